@@ -1,0 +1,65 @@
+"""Small discrete filters for the planners' band splits (no I/O, scalar per sample, allocation-free).
+
+Second-order sections designed by the bilinear transform with pre-warping, so a corner given in Hz
+stays at that frequency at any sample rate below Nyquist.
+"""
+from __future__ import annotations
+
+import math
+
+__all__ = ["Biquad", "lowpass2", "highpass2", "lowpass1", "highpass1"]
+
+
+class Biquad:
+    """Direct form II transposed second-order section: y = (b0 + b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2 z^-2)."""
+
+    __slots__ = ("b0", "b1", "b2", "a1", "a2", "s1", "s2")
+
+    def __init__(self, b0: float, b1: float, b2: float, a1: float, a2: float):
+        self.b0, self.b1, self.b2, self.a1, self.a2 = b0, b1, b2, a1, a2
+        self.s1 = self.s2 = 0.0
+
+    def reset(self, x0: float = 0.0) -> None:
+        """Set the state to the steady state for a constant input ``x0``."""
+        dc = (self.b0 + self.b1 + self.b2) / (1.0 + self.a1 + self.a2)
+        y0 = dc * x0
+        self.s1 = y0 - self.b0 * x0
+        self.s2 = self.b2 * x0 - self.a2 * y0
+
+    def __call__(self, x: float) -> float:
+        y = self.b0 * x + self.s1
+        self.s1 = self.b1 * x - self.a1 * y + self.s2
+        self.s2 = self.b2 * x - self.a2 * y
+        return y
+
+
+def _check(f_hz: float, fs_hz: float) -> float:
+    if not (0.0 < f_hz < 0.5 * fs_hz):
+        raise ValueError(f"corner frequency {f_hz!r} Hz must lie in (0, {0.5 * fs_hz}) Hz at {fs_hz} Hz sampling")
+    return math.tan(math.pi * f_hz / fs_hz)
+
+
+def lowpass2(f_hz: float, fs_hz: float, zeta: float = math.sqrt(0.5)) -> Biquad:
+    """Second-order low-pass, damping ``zeta`` (0.707: Butterworth)."""
+    k = _check(f_hz, fs_hz)
+    norm = 1.0 + 2.0 * zeta * k + k * k
+    return Biquad(k * k / norm, 2 * k * k / norm, k * k / norm, 2 * (k * k - 1) / norm, (1 - 2 * zeta * k + k * k) / norm)
+
+
+def highpass2(f_hz: float, fs_hz: float, zeta: float = math.sqrt(0.5)) -> Biquad:
+    """Second-order high-pass, damping ``zeta``."""
+    k = _check(f_hz, fs_hz)
+    norm = 1.0 + 2.0 * zeta * k + k * k
+    return Biquad(1 / norm, -2 / norm, 1 / norm, 2 * (k * k - 1) / norm, (1 - 2 * zeta * k + k * k) / norm)
+
+
+def lowpass1(f_hz: float, fs_hz: float) -> Biquad:
+    """First-order low-pass as a degenerate biquad."""
+    k = _check(f_hz, fs_hz)
+    return Biquad(k / (1 + k), k / (1 + k), 0.0, (k - 1) / (1 + k), 0.0)
+
+
+def highpass1(f_hz: float, fs_hz: float) -> Biquad:
+    """First-order high-pass as a degenerate biquad."""
+    k = _check(f_hz, fs_hz)
+    return Biquad(1 / (1 + k), -1 / (1 + k), 0.0, (k - 1) / (1 + k), 0.0)

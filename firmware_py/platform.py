@@ -1,0 +1,161 @@
+"""The platform limiter: turns a planner's acceleration command into a motion within every limit.
+
+Each axis of the planar platform pose (y2, z2, theta2) has a position, rate and acceleration limit.
+Per step the limiter narrows the commanded acceleration to the set from which the axis can still
+stop inside its position limit with its acceleration limit (a braking-distance rule, solved exactly
+for the constant-acceleration step), keeps the rate within its limit, integrates exactly, and then
+checks the resulting pose through inverse kinematics: every leg inside its length range (less a
+margin) and every leg's rate inside its limit. A pose that fails is replaced by the hardest stop the
+limits allow, and the event is counted. All planners share this one mechanism.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .model import PlanarMotion
+
+__all__ = ["PlatformLimits", "PlatformLimiter", "LegChecker"]
+
+
+@dataclass(frozen=True)
+class PlatformLimits:
+    """Limits of the planar platform motion about its neutral pose (defaults: DESIGN.md section 4).
+
+    Attributes:
+        theta2_max_rad, theta2_rate_max_rad_s, theta2_acc_max_rad_s2: tilt, tilt rate, tilt
+            acceleration (alpha_max of the FMPA search).
+        stroke_max_m, stroke_rate_max_m_s, stroke_acc_max_m_s2: translation in y2 and z2.
+        leg_margin_m: the limiter keeps every leg this far inside its length range.
+    """
+
+    theta2_max_rad: float = math.radians(25.0)
+    theta2_rate_max_rad_s: float = 1.5
+    theta2_acc_max_rad_s2: float = 20.0
+    stroke_max_m: float = 0.05
+    stroke_rate_max_m_s: float = 0.5
+    stroke_acc_max_m_s2: float = 8.0
+    leg_margin_m: float = 0.002
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        for name, value in self.__dict__.items():
+            if not (math.isfinite(value) and value > 0.0) and not (name == "leg_margin_m" and value == 0.0):
+                raise ValueError(f"platform.limits.{name} must be a positive number, got {value!r}")
+
+    @property
+    def q_max(self) -> np.ndarray:
+        return np.array([self.stroke_max_m, self.stroke_max_m, self.theta2_max_rad])
+
+    @property
+    def qd_max(self) -> np.ndarray:
+        return np.array([self.stroke_rate_max_m_s, self.stroke_rate_max_m_s, self.theta2_rate_max_rad_s])
+
+    @property
+    def qdd_max(self) -> np.ndarray:
+        return np.array([self.stroke_acc_max_m_s2, self.stroke_acc_max_m_s2, self.theta2_acc_max_rad_s2])
+
+
+class LegChecker:
+    """Checks planar platform states against the legs of a Stewart platform (inverse kinematics)."""
+
+    def __init__(self, geometry, leg_rate_max_m_s: float, margin_m: float = 0.0):
+        from . import kinematics
+
+        self.k = kinematics
+        self.geometry = geometry
+        self.leg_rate_max_m_s = float(leg_rate_max_m_s)
+        self.margin_m = float(margin_m)
+
+    def legs(self, q2) -> np.ndarray:
+        """Leg lengths [m] of planar poses q2 (..., 3)."""
+        q2 = np.asarray(q2, dtype=float)
+        pose = self.k.planar_to_pose6(q2[..., 0], q2[..., 1], q2[..., 2], self.geometry.h0_m)
+        return self.k.inverse_kinematics(self.geometry, pose)
+
+    def leg_rates(self, q2, qd2) -> np.ndarray:
+        pose = self.k.planar_to_pose6(q2[0], q2[1], q2[2], self.geometry.h0_m)
+        rates6 = np.array([0.0, qd2[0], qd2[1], qd2[2], 0.0, 0.0])
+        return self.k.jacobian(self.geometry, pose) @ rates6
+
+    def ok(self, q2: np.ndarray, qd2: np.ndarray) -> bool:
+        lengths = self.legs(q2)
+        g = self.geometry
+        if np.any(lengths < g.leg_min_m + self.margin_m) or np.any(lengths > g.leg_max_m - self.margin_m):
+            return False
+        return bool(np.all(np.abs(self.leg_rates(q2, qd2)) <= self.leg_rate_max_m_s))
+
+
+def _max_rate_towards(distance: np.ndarray, v: np.ndarray, acc: np.ndarray, dt: float) -> np.ndarray:
+    """Largest v_next (towards the limit) from which a stop at acc fits in ``distance``.
+
+    Solves u^2 / (2 A) + (u - v) dt / 2 <= D for u; -inf where no such u exists (already past).
+    """
+    disc = (acc * dt) ** 2 + 4.0 * (acc * v * dt + 2.0 * acc * distance)
+    with np.errstate(invalid="ignore"):
+        root = np.sqrt(np.maximum(disc, 0.0))
+    return np.where(disc >= 0.0, 0.5 * (-acc * dt + root), -np.inf)
+
+
+class PlatformLimiter:
+    """Integrates acceleration commands into a limited platform motion (constant acceleration per step)."""
+
+    #: the braking-distance rule uses this share of the acceleration limit, leaving room for the
+    #: discrete steps of the stop itself.
+    BRAKE_SHARE = 0.9
+
+    def __init__(self, limits: PlatformLimits, leg_checker: LegChecker | None = None, translates: bool = True):
+        self.limits = limits
+        self.leg_checker = leg_checker
+        self.active = np.array([translates, translates, True])
+        self.q_max = limits.q_max
+        self.qd_max = limits.qd_max
+        self.qdd_max = limits.qdd_max
+        self.reset()
+
+    def reset(self, state: PlanarMotion | None = None) -> None:
+        self.state = PlanarMotion.zeros() if state is None else PlanarMotion(*(np.array(a, float) for a in state))
+        self.clamped_steps = 0
+        self.leg_interventions = 0
+
+    def bounds(self, q: np.ndarray, qd: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The admissible acceleration interval per axis for the next step."""
+        a_max = self.qdd_max
+        brake = self.BRAKE_SHARE * a_max
+        coast = q + qd * dt
+        u_hi = np.minimum(self.qd_max, _max_rate_towards(self.q_max - coast, qd, brake, dt))
+        u_lo = np.maximum(-self.qd_max, -_max_rate_towards(self.q_max + coast, -qd, brake, dt))
+        lo = np.maximum(-a_max, (u_lo - qd) / dt)
+        hi = np.minimum(a_max, (u_hi - qd) / dt)
+        stuck = lo > hi  # no admissible value: stop as hard as allowed
+        if np.any(stuck):
+            stop = np.clip(-qd / dt, -a_max, a_max)
+            lo = np.where(stuck, stop, lo)
+            hi = np.where(stuck, stop, hi)
+        return lo, hi
+
+    def step(self, qdd_cmd, dt: float) -> PlanarMotion:
+        """Apply ``qdd_cmd`` (3,) from the current state for ``dt`` seconds; returns the state at the
+        start of the step with the acceleration actually applied (the row to score), and advances."""
+        qdd_cmd = np.asarray(qdd_cmd, dtype=float)
+        if qdd_cmd.shape != (3,) or not np.all(np.isfinite(qdd_cmd)):
+            raise ValueError(f"acceleration command must be 3 finite numbers, got {qdd_cmd!r}")
+        q, qd = self.state.q, self.state.qd
+        lo, hi = self.bounds(q, qd, dt)
+        qdd = np.where(self.active, np.clip(qdd_cmd, lo, hi), 0.0)
+        if np.any(qdd != np.where(self.active, qdd_cmd, 0.0)):
+            self.clamped_steps += 1
+        q_next = q + qd * dt + 0.5 * qdd * dt * dt
+        qd_next = qd + qdd * dt
+        if self.leg_checker is not None and not self.leg_checker.ok(q_next, qd_next):
+            self.leg_interventions += 1
+            qdd = np.where(self.active, np.clip(-qd / dt, -self.qdd_max, self.qdd_max), 0.0)
+            q_next = q + qd * dt + 0.5 * qdd * dt * dt
+            qd_next = qd + qdd * dt
+        applied = PlanarMotion(q.copy(), qd.copy(), qdd)
+        self.state = PlanarMotion(q_next, qd_next, np.zeros(3))
+        return applied

@@ -1,0 +1,313 @@
+"""The vehicle's motion: the paper's scenarios (section 5) and user trajectory files (DESIGN.md 5).
+
+A :class:`VehicleTrajectory` gives the vehicle's planar pose ``q1 = (y1, z1, theta1)`` in the world
+frame and its first two derivatives at any time in ``[t_start_s, t_end_s]`` (vectorised).
+"""
+from __future__ import annotations
+
+import csv
+import math
+from abc import ABC, abstractmethod
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from firmware_py.model import PlanarMotion
+
+__all__ = [
+    "ScenarioError",
+    "VehicleTrajectory",
+    "HorizontalParams",
+    "WaveParams",
+    "ScenarioParams",
+    "HorizontalScenario",
+    "WaveScenario",
+    "CsvTrajectory",
+    "load_scenario",
+    "SCENARIO_NAMES",
+]
+
+SCENARIO_NAMES = ("horizontal", "wave")
+
+
+class ScenarioError(ValueError):
+    """A scenario cannot be built: bad parameters or a bad trajectory file (the message says where)."""
+
+
+class VehicleTrajectory(ABC):
+    """The vehicle's motion over a finite time span."""
+
+    name: str
+    t_start_s: float = 0.0
+    t_end_s: float
+
+    @abstractmethod
+    def sample(self, t_s) -> PlanarMotion:
+        """Pose, velocity and acceleration at times ``t_s`` (array, s); last axis (y, z, theta)."""
+
+    def params(self) -> dict:
+        """The parameters that define this scenario (for summary.json)."""
+        return {}
+
+    @property
+    def duration_s(self) -> float:
+        return self.t_end_s - self.t_start_s
+
+
+def _check_positive(section: str, **values: float) -> None:
+    for name, value in values.items():
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ScenarioError(f"scenario.{section}.{name} must be a positive number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class HorizontalParams:
+    """Horizontal scenario: rest for ``t0_s``, then y1'' = a_peak sin(pi (t - t0) / T) for T, then 0.
+
+    T follows from the final speed: integral = 2 a_peak T / pi = v_final (paper: 4 m/s^2, 6 m/s,
+    T = 6 pi / 8 s).
+    """
+
+    t0_s: float = 1.0
+    a_peak_m_s2: float = 4.0
+    v_final_m_s: float = 6.0
+    duration_s: float = 9.0
+
+    def validate(self) -> None:
+        _check_positive("horizontal", a_peak_m_s2=self.a_peak_m_s2, v_final_m_s=self.v_final_m_s,
+                        duration_s=self.duration_s)
+        if not (math.isfinite(self.t0_s) and self.t0_s >= 0):
+            raise ScenarioError(f"scenario.horizontal.t0_s must be >= 0, got {self.t0_s!r}")
+
+    @property
+    def pulse_s(self) -> float:
+        return math.pi * self.v_final_m_s / (2.0 * self.a_peak_m_s2)
+
+
+@dataclass(frozen=True)
+class WaveParams:
+    """Wave scenario: constant path speed over a climbing sinusoidal profile, then a level plateau.
+
+    The road is z(y) = f (y - sin(k y) / k) for 0 <= y <= y_end = 2 pi n_waves / k, then level, with
+    k = omega / v: its slope z'(y) = f (1 - cos k y) swings between 0 and 2 f, so the vehicle climbs
+    in waves, and slope and curvature rate both return to zero at the plateau, where the curvature
+    steps (the transition that the paper's Fig. 10 shows near 10 s). The defaults (1 m/s, 0.5 Hz,
+    f = 0.1, five waves) put the plateau near 10 s and pitch the vehicle between 0 and 11 deg, like
+    the paper's Fig. 8.
+    """
+
+    v_m_s: float = 1.0
+    omega_rad_s: float = math.pi
+    f: float = 0.1
+    n_waves: int = 5
+    duration_s: float = 14.0
+
+    def validate(self) -> None:
+        _check_positive("wave", v_m_s=self.v_m_s, omega_rad_s=self.omega_rad_s, f=self.f,
+                        duration_s=self.duration_s)
+        if not (isinstance(self.n_waves, int) and self.n_waves >= 1):
+            raise ScenarioError(f"scenario.wave.n_waves must be an integer >= 1, got {self.n_waves!r}")
+
+
+@dataclass(frozen=True)
+class ScenarioParams:
+    """The ``[scenario]`` section: parameters of the built-in scenarios."""
+
+    horizontal: HorizontalParams = field(default_factory=HorizontalParams)
+    wave: WaveParams = field(default_factory=WaveParams)
+
+
+class HorizontalScenario(VehicleTrajectory):
+    """Paper Fig. 7: accelerate from rest to v_final with a half-sine acceleration; theta1 = 0."""
+
+    name = "horizontal"
+
+    def __init__(self, p: HorizontalParams = HorizontalParams()):
+        p.validate()
+        self.p = p
+        self.t_end_s = p.duration_s
+
+    def params(self) -> dict:
+        return {**asdict(self.p), "pulse_s": self.p.pulse_s}
+
+    def sample(self, t_s) -> PlanarMotion:
+        t = np.asarray(t_s, dtype=float)
+        p, T = self.p, self.p.pulse_s
+        tau = np.clip(t - p.t0_s, 0.0, T)
+        w = math.pi / T
+        during = (t >= p.t0_s) & (t <= p.t0_s + T)
+        acc = np.where(during, p.a_peak_m_s2 * np.sin(w * tau), 0.0)
+        vel = p.a_peak_m_s2 / w * (1.0 - np.cos(w * tau))
+        pos_pulse = p.a_peak_m_s2 / w * (tau - np.sin(w * tau) / w)
+        pos = pos_pulse + np.where(t > p.t0_s + T, p.v_final_m_s * (t - p.t0_s - T), 0.0)
+        zero = np.zeros_like(t)
+        return PlanarMotion(
+            np.stack([pos, zero, zero], -1), np.stack([vel, zero, zero], -1), np.stack([acc, zero, zero], -1)
+        )
+
+
+class WaveScenario(VehicleTrajectory):
+    """Paper Fig. 8: constant path speed over climbing waves, theta1 tangential to the path."""
+
+    name = "wave"
+
+    def __init__(self, p: WaveParams = WaveParams()):
+        from scipy.integrate import solve_ivp
+
+        p.validate()
+        self.p = p
+        self.t_end_s = p.duration_s
+        self.k = p.omega_rad_s / p.v_m_s
+        self.y_end = 2.0 * math.pi * p.n_waves / self.k
+        sol = solve_ivp(
+            lambda _t, y: [self._speed_y(y[0])], (0.0, p.duration_s + 1.0), [0.0],
+            method="DOP853", rtol=1e-11, atol=1e-12, dense_output=True, max_step=0.01,
+        )
+        self._y_of_t = sol.sol
+
+    def params(self) -> dict:
+        return {**asdict(self.p), "k_rad_m": self.k, "y_end_m": self.y_end}
+
+    def _slope(self, y):
+        """z'(y), z''(y), z'''(y) of the road."""
+        y = np.asarray(y, dtype=float)
+        on = (y >= 0.0) & (y <= self.y_end)
+        ky = self.k * y
+        f, k = self.p.f, self.k
+        return (
+            np.where(on, f * (1.0 - np.cos(ky)), 0.0),
+            np.where(on, f * k * np.sin(ky), 0.0),
+            np.where(on, f * k * k * np.cos(ky), 0.0),
+        )
+
+    def _height(self, y):
+        y = np.asarray(y, dtype=float)
+        yc = np.clip(y, 0.0, self.y_end)
+        return self.p.f * (yc - np.sin(self.k * yc) / self.k)
+
+    def _speed_y(self, y: float) -> float:
+        slope = self._slope(y)[0]
+        return self.p.v_m_s / math.sqrt(1.0 + float(slope) ** 2)
+
+    def sample(self, t_s) -> PlanarMotion:
+        t = np.asarray(t_s, dtype=float)
+        y = self._y_of_t(t.ravel())[0].reshape(t.shape)
+        p1, p2, p3 = self._slope(y)
+        v = self.p.v_m_s
+        s = 1.0 + p1**2
+        yd = v / np.sqrt(s)
+        ydd = -v * p1 * p2 * yd / s**1.5
+        zd = p1 * yd
+        zdd = p2 * yd**2 + p1 * ydd
+        theta = np.arctan(p1)
+        thetad = p2 * yd / s
+        thetadd = (p3 * yd**2 + p2 * ydd) / s - 2.0 * p1 * p2**2 * yd**2 / s**2
+        return PlanarMotion(
+            np.stack([y, self._height(y), theta], -1),
+            np.stack([yd, zd, thetad], -1),
+            np.stack([ydd, zdd, thetadd], -1),
+        )
+
+
+_CSV_REQUIRED = ("t", "y1", "z1", "theta1")
+_CSV_VELOCITY = ("vy1", "vz1", "omega1")
+_CSV_ACCELERATION = ("ay1", "az1", "alpha1")
+
+
+class CsvTrajectory(VehicleTrajectory):
+    """A trajectory file: columns t, y1, z1, theta1 (s, m, m, rad) and optionally the derivatives
+    vy1, vz1, omega1, ay1, az1, alpha1. Missing derivatives come from a smoothing spline (scipy's
+    ``make_smoothing_spline``, its smoothing chosen by generalised cross-validation) differentiated
+    analytically; given ones are interpolated by cubic splines."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.name = str(self.path)
+        columns = self._read(self.path)
+        self._build(columns)
+
+    def params(self) -> dict:
+        return {"file": str(self.path), "rows": int(self._t.size), "columns": sorted(self._given)}
+
+    @staticmethod
+    def _read(path: Path) -> dict[str, np.ndarray]:
+        def fail(msg: str) -> ScenarioError:
+            return ScenarioError(f"{path}: {msg}")
+
+        try:
+            handle = open(path, newline="", encoding="utf-8")
+        except OSError as exc:
+            raise fail(f"cannot read trajectory file: {exc.strerror or exc}") from exc
+        with handle:
+            try:
+                reader = csv.reader(line for line in handle if line.strip() and not line.lstrip().startswith("#"))
+                rows = list(reader)
+            except (csv.Error, UnicodeDecodeError) as exc:
+                raise fail(f"not a readable CSV file: {exc}") from exc
+        if not rows:
+            raise fail("empty file: expected a header line with columns " + ", ".join(_CSV_REQUIRED))
+        header = [h.strip() for h in rows[0]]
+        known = set(_CSV_REQUIRED + _CSV_VELOCITY + _CSV_ACCELERATION)
+        for name in header:
+            if name not in known:
+                raise fail(f"unknown column {name!r} (known: {', '.join(sorted(known))})")
+        if len(set(header)) != len(header):
+            raise fail("a column name appears twice in the header")
+        for name in _CSV_REQUIRED:
+            if name not in header:
+                raise fail(f"missing required column {name!r}")
+        data = rows[1:]
+        if len(data) < 5:
+            raise fail(f"needs at least 5 data rows, found {len(data)}")
+        values = np.empty((len(data), len(header)))
+        # Line numbers count the file's lines as a person sees them (header = line 1, no comments).
+        for i, row in enumerate(data):
+            line = i + 2
+            if len(row) != len(header):
+                raise fail(f"line {line}: expected {len(header)} values, found {len(row)}")
+            for j, cell in enumerate(row):
+                try:
+                    v = float(cell)
+                except ValueError:
+                    raise fail(f"line {line}, column {header[j]!r}: not a number: {cell.strip()!r}") from None
+                if not math.isfinite(v):
+                    raise fail(f"line {line}, column {header[j]!r}: value must be finite, got {cell.strip()!r}")
+                values[i, j] = v
+        t = values[:, header.index("t")]
+        bad = np.nonzero(np.diff(t) <= 0.0)[0]
+        if bad.size:
+            i = int(bad[0]) + 1
+            raise fail(f"line {i + 2}, column 't': time must be strictly increasing ({t[i - 1]!r} then {t[i]!r})")
+        return {name: values[:, j] for j, name in enumerate(header)}
+
+    def _build(self, columns: dict[str, np.ndarray]) -> None:
+        from scipy.interpolate import CubicSpline, make_smoothing_spline
+
+        t = columns["t"]
+        self._t = t
+        self._given = set(columns)
+        self.t_start_s = float(t[0])
+        self.t_end_s = float(t[-1])
+        self._splines = []
+        for pos, vel, acc in zip(("y1", "z1", "theta1"), _CSV_VELOCITY, _CSV_ACCELERATION):
+            pos_spline = make_smoothing_spline(t, columns[pos]) if vel not in columns else CubicSpline(t, columns[pos])
+            vel_spline = CubicSpline(t, columns[vel]) if vel in columns else pos_spline.derivative()
+            acc_spline = CubicSpline(t, columns[acc]) if acc in columns else vel_spline.derivative()
+            self._splines.append((pos_spline, vel_spline, acc_spline))
+
+    def sample(self, t_s) -> PlanarMotion:
+        t = np.clip(np.asarray(t_s, dtype=float), self.t_start_s, self.t_end_s)
+        parts = [np.stack([s[k](t) for s in self._splines], -1) for k in range(3)]
+        return PlanarMotion(*parts)
+
+
+def load_scenario(spec: str, params: ScenarioParams = ScenarioParams()) -> VehicleTrajectory:
+    """``horizontal``, ``wave`` or the path of a trajectory CSV file."""
+    if spec == "horizontal":
+        return HorizontalScenario(params.horizontal)
+    if spec == "wave":
+        return WaveScenario(params.wave)
+    if spec.lower().endswith(".csv") or Path(spec).exists():
+        return CsvTrajectory(spec)
+    raise ScenarioError(f"unknown scenario {spec!r}: use one of {', '.join(SCENARIO_NAMES)} or a .csv file")

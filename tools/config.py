@@ -1,0 +1,221 @@
+"""One TOML file configures everything (DESIGN.md section 6); every key has a default.
+
+The sections map 1:1 onto the frozen parameter dataclasses that the algorithms own (each documents
+its keys, units and why its defaults are what they are). The loader is generic over dataclasses:
+an unknown key, a value of the wrong type or a value that the dataclass's own validation refuses is
+a :class:`ConfigError` that names the file and the dotted key.
+
+    [object]            dz, b, mu_s, k2          (firmware_py.model.ObjectParams, less g and h0)
+    [world]             g
+    [platform.geometry] Stewart geometry, h0_m   (firmware_py.kinematics.GeometryParams)
+    [platform.limits]   tilt, rate, stroke       (firmware_py.platform.PlatformLimits)
+    [cost]              c1..c14 and limits       (firmware_py.cost.CostParams)
+    [planner.NAME]      per-planner parameters   (firmware_py.planners.PlannerParams)
+    [scenario.NAME]     horizontal, wave         (hil.vehicle.ScenarioParams)
+    [simulation]        dt_s, imu lever arm
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from firmware_py.cost import CostParams
+from firmware_py.kinematics import GeometryParams, StewartGeometry
+from firmware_py.model import ObjectParams
+from firmware_py.planners import PlannerParams
+from firmware_py.platform import PlatformLimits
+from hil.vehicle import ScenarioParams
+
+__all__ = ["ConfigError", "Config", "load_config", "config_from_dict", "config_to_dict"]
+
+
+class ConfigError(ValueError):
+    """A configuration file or value is bad; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class ObjectSection:
+    """The ``[object]`` section: the object on the tray (defaults: a 10 cm cube, DESIGN.md 4).
+
+    dz [m] centre of mass above the tray; b [m] base width; mu_s [-] static friction; k2 [m^2]
+    I_xx / m (omit for a solid cube: (b^2 + (2 dz)^2) / 12).
+    """
+
+    dz: float = 0.05
+    b: float = 0.10
+    mu_s: float = 0.3
+    k2: float | None = None
+
+    def __post_init__(self) -> None:
+        ObjectParams(dz=self.dz, b=self.b, mu_s=self.mu_s, k2=self.k2)  # validates
+
+
+@dataclass(frozen=True)
+class WorldSection:
+    """The ``[world]`` section: g [m/s^2]."""
+
+    g: float = 9.81
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.g) and self.g > 0.0):
+            raise ValueError(f"world.g must be a positive number, got {self.g!r}")
+
+
+@dataclass(frozen=True)
+class PlatformSection:
+    """The ``[platform]`` section: geometry and motion limits."""
+
+    geometry: GeometryParams = field(default_factory=GeometryParams)
+    limits: PlatformLimits = field(default_factory=PlatformLimits)
+    leg_rate_max_m_s: float = 0.5
+
+
+@dataclass(frozen=True)
+class SimulationSection:
+    """The ``[simulation]`` section of ``aac simulate`` (ideal sensing and actuation).
+
+    dt_s: control step [s] (200 Hz as in the paper).
+    """
+
+    dt_s: float = 0.005
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dt_s) and 1e-4 <= self.dt_s <= 0.1):
+            raise ValueError(f"simulation.dt_s must lie in [1e-4, 0.1] s, got {self.dt_s!r}")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration; build it with :func:`load_config` or :func:`config_from_dict`."""
+
+    world: WorldSection = field(default_factory=WorldSection)
+    object: ObjectSection = field(default_factory=ObjectSection)
+    platform: PlatformSection = field(default_factory=PlatformSection)
+    cost: CostParams = field(default_factory=CostParams)
+    planner: PlannerParams = field(default_factory=PlannerParams)
+    scenario: ScenarioParams = field(default_factory=ScenarioParams)
+    simulation: SimulationSection = field(default_factory=SimulationSection)
+
+    def model_params(self) -> ObjectParams:
+        """The model's parameters; h0 is the platform's neutral height."""
+        o = self.object
+        return ObjectParams(g=self.world.g, h0=self.platform.geometry.h0_m, dz=o.dz, b=o.b, mu_s=o.mu_s, k2=o.k2)
+
+    def geometry(self) -> StewartGeometry:
+        return StewartGeometry.from_params(self.platform.geometry)
+
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(value: Any, tp, key: str):
+    """Check/convert one TOML value against a dataclass field type."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _convert(value, arg, key)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{key}: bad value {value!r}")
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a table [{key}], got {type(value).__name__}")
+        return _build(tp, value, key)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected an array, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{key}: expected {len(args)} values, got {len(value)}")
+        return tuple(_convert(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    raise ConfigError(f"{key}: unsupported type {_type_name(tp)}")  # pragma: no cover
+
+
+def _build(cls, table: dict, prefix: str):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    for key in table:
+        if key not in names:
+            dotted = f"{prefix}.{key}" if prefix else key
+            raise ConfigError(f"unknown key {dotted!r} (known here: {', '.join(sorted(names))})")
+    kwargs = {}
+    for name in names:
+        if name in table:
+            dotted = f"{prefix}.{name}" if prefix else name
+            kwargs[name] = _convert(table[name], hints[name], dotted)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as exc:
+        where = prefix or "config"
+        raise ConfigError(f"{where}: {exc}") from exc
+
+
+def config_from_dict(table: dict) -> Config:
+    """Build a :class:`Config` from a parsed TOML table (keys not given take their defaults)."""
+    return _build(Config, table, "")
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Read a TOML file (``None``: all defaults). Errors name the file and the key."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        with open(path, "rb") as handle:
+            table = tomllib.load(handle)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read configuration: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    try:
+        return config_from_dict(table)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+
+
+def config_to_dict(value) -> Any:
+    """The configuration as plain data (for summary.json and ``aac config``)."""
+    if dataclasses.is_dataclass(value):
+        return {f.name: config_to_dict(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, tuple):
+        return [config_to_dict(v) for v in value]
+    return value

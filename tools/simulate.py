@@ -1,0 +1,120 @@
+"""``aac simulate``: the model alone, with ideal sensing and actuation (paper section 6).
+
+The platform follows the planner exactly, but within its limits (the shared platform limiter with
+the inverse-kinematics leg check). The planner sees ideal vehicle-frame measurements at the base
+centre: the specific force, the pitch rate and its derivative.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware_py.cost import performance
+from firmware_py.model import PlanarMotion, contact_world, specific_force_vehicle
+from firmware_py.planners import Planner, VehicleInputSeries, make_planner
+from firmware_py.platform import LegChecker, PlatformLimiter
+from hil.scoring import score
+from hil.vehicle import VehicleTrajectory
+
+from .config import Config
+
+__all__ = ["SimulationResult", "vehicle_inputs", "run_simulation", "simulate"]
+
+
+@dataclass
+class SimulationResult:
+    """Everything a run produced, as arrays over the N control steps."""
+
+    scenario: VehicleTrajectory
+    planner: Planner
+    config: Config
+    t_s: np.ndarray
+    vehicle: PlanarMotion
+    platform: PlanarMotion
+    legs_m: np.ndarray
+    contact: object
+    cost: np.ndarray
+    metrics: dict
+    diagnostics: dict = field(default_factory=dict)
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """The trajectory.csv columns (DESIGN.md section 6), SI units and radians."""
+        v, p, c = self.vehicle, self.platform, self.contact
+        cols = {
+            "t": self.t_s, "y1": v.q[:, 0], "z1": v.q[:, 1], "theta1": v.q[:, 2],
+            "y2": p.q[:, 0], "z2": p.q[:, 1], "theta2": p.q[:, 2],
+            "f_t": c.f_t, "f_n": c.f_n, "m_r": c.m_r, "mu": c.mu, "n_min": c.n_min, "L": self.cost,
+        }
+        cols.update({f"leg{i + 1}": self.legs_m[:, i] for i in range(self.legs_m.shape[1])})
+        cols.update({"theta2_d": p.qd[:, 2], "theta2_dd": p.qdd[:, 2], "ay1": v.qdd[:, 0], "az1": v.qdd[:, 1]})
+        return cols
+
+
+def vehicle_inputs(vehicle: PlanarMotion, t_s: np.ndarray, config: Config) -> VehicleInputSeries:
+    """Ideal sensing: the vehicle-frame specific force at the base centre, the pitch rate and its rate."""
+    f_base = specific_force_vehicle(vehicle, (0.0, 0.0), config.model_params())
+    return VehicleInputSeries(t_s, f_base, vehicle.qd[:, 2].copy(), vehicle.qdd[:, 2].copy())
+
+
+def run_simulation(scenario: VehicleTrajectory, planner: Planner, config: Config, progress=None) -> SimulationResult:
+    """Run ``planner`` over ``scenario`` at the configured step; returns arrays and metrics."""
+    dt = config.simulation.dt_s
+    n = int(np.floor(scenario.duration_s / dt + 1e-9)) + 1
+    t = scenario.t_start_s + dt * np.arange(n)
+    vehicle = scenario.sample(t)
+    series = vehicle_inputs(vehicle, t, config)
+    model = config.model_params()
+    geometry = config.geometry()
+    checker = LegChecker(geometry, config.platform.leg_rate_max_m_s, config.platform.limits.leg_margin_m)
+    limiter = PlatformLimiter(config.platform.limits, checker, translates=planner.translates)
+    planner.reset(dt)
+    diagnostics: dict = {}
+    if not planner.online:
+        started = time.perf_counter()
+        planner.prepare(series)
+        diagnostics["offline_solve_s"] = time.perf_counter() - started
+    q = np.empty((n, 3)); qd = np.empty((n, 3)); qdd = np.empty((n, 3))
+    step_s = np.empty(n)
+    for k in range(n):
+        u = series.at(k)
+        started = time.perf_counter()
+        command = planner.step(u, limiter.state)
+        step_s[k] = time.perf_counter() - started
+        applied = limiter.step(command, dt)
+        q[k], qd[k], qdd[k] = applied
+        if progress is not None:
+            progress(k + 1, n)
+    platform = PlanarMotion(q, qd, qdd)
+    contact = contact_world(vehicle, platform, model)
+    stroke = np.max(np.abs(q[:, :2]), axis=1)
+    cost = performance(contact, q[:, 2], qd[:, 2], model.mu_s, config.cost, stroke)
+    legs = checker.legs(q)
+    metrics = score(contact, q[:, 2], model)
+    g = geometry
+    metrics.update({
+        "leg_min": float(legs.min()), "leg_max": float(legs.max()),
+        "theta2_rate_peak": float(np.max(np.abs(qd[:, 2]))),
+        "stroke_peak": float(np.max(stroke)),
+        "limits_exceeded": bool(
+            legs.min() < g.leg_min_m or legs.max() > g.leg_max_m
+            or np.max(np.abs(q[:, 2])) > config.platform.limits.theta2_max_rad + 1e-9
+            or np.max(np.abs(qd[:, 2])) > config.platform.limits.theta2_rate_max_rad_s + 1e-9
+            or np.max(stroke) > config.platform.limits.stroke_max_m + 1e-9
+        ),
+    })
+    diagnostics.update({
+        "limiter_clamped_steps": limiter.clamped_steps,
+        "limiter_leg_interventions": limiter.leg_interventions,
+        "planner_step_us_median": float(np.median(step_s) * 1e6),
+        "planner_step_us_max": float(np.max(step_s) * 1e6),
+        **planner.diagnostics(),
+    })
+    return SimulationResult(scenario, planner, config, t, vehicle, platform, legs, contact, cost, metrics, diagnostics)
+
+
+def simulate(scenario: VehicleTrajectory, planner_name: str, config: Config, progress=None) -> SimulationResult:
+    """Build the named planner from the configuration and run it."""
+    planner = make_planner(planner_name, config.planner, config.model_params(), config.cost, config.platform.limits)
+    return run_simulation(scenario, planner, config, progress)
