@@ -1,0 +1,540 @@
+"""Kinematics of the 6-6 Gough-Stewart platform that carries the tray.
+
+Pure numpy, no I/O, no clock.
+
+Frames (see docs/ARCHITECTURE.md): {2} base/vehicle frame, origin at the centre of the base
+joint circle, x right, y forward, z up; {3} tray frame, origin at the tray's centre of rotation in
+the tray surface. The 6-DOF pose ``pose6 = (x, y, z, rx, ry, rz)`` is the position of the tray
+origin in {2} (m, ``z`` includes ``h0``) and Euler angles (rad) with
+``R_23 = Rz(rz) @ Ry(ry) @ Rx(rx)`` (columns: tray axes in {2}). Leg ``i`` runs from base joint
+``b_i`` (in {2}) to platform joint ``p + R a_i`` (``a_i`` in {3}); its length is the distance.
+
+Rates: ``pose6_rates`` are the time derivatives of the six pose coordinates (Euler-angle rates,
+not the angular velocity), so ``leg_rates = J @ pose6_rates`` and
+``leg_accs = J @ pose6_accs + h(pose6_rates)``.
+
+Everything that takes a pose is vectorised over leading axes (a whole trajectory ``(N, 6)`` at
+once) unless stated otherwise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import math
+
+import numpy as np
+
+__all__ = [
+    "ForwardKinematicsError",
+    "GeometryParams",
+    "StewartGeometry",
+    "WorkspaceError",
+    "check_workspace",
+    "forward_kinematics",
+    "in_workspace",
+    "inverse_kinematics",
+    "jacobian",
+    "leg_margins",
+    "leg_second_order_term",
+    "leg_vectors",
+    "neutral_pose",
+    "planar_to_pose6",
+    "pose6_to_planar",
+    "pose_derivatives_from_legs",
+    "rotation_matrix",
+]
+
+
+class ForwardKinematicsError(ValueError):
+    """Forward kinematics failed: bad lengths, singular Jacobian or no convergence."""
+
+
+class WorkspaceError(ValueError):
+    """A pose (or leg rate) lies outside the platform's workspace / actuator limits."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Rotations
+# ---------------------------------------------------------------------------------------------
+
+def _rot_factors(angles):
+    """Return (cos, sin) arrays of shape (..., 3) for angles (..., 3)."""
+    a = np.asarray(angles, dtype=float)
+    return np.cos(a), np.sin(a)
+
+
+def _rx(c, s, d=0):
+    """d-th derivative (d in 0,1,2) of Rx(a) w.r.t. a, batched: c, s of shape (...)."""
+    z, o = np.zeros_like(c), np.ones_like(c)
+    if d == 0:
+        m = [[o, z, z], [z, c, -s], [z, s, c]]
+    elif d == 1:
+        m = [[z, z, z], [z, -s, -c], [z, c, -s]]
+    else:
+        m = [[z, z, z], [z, -c, s], [z, -s, -c]]
+    return np.moveaxis(np.array(m), (0, 1), (-2, -1))
+
+
+def _ry(c, s, d=0):
+    z, o = np.zeros_like(c), np.ones_like(c)
+    if d == 0:
+        m = [[c, z, s], [z, o, z], [-s, z, c]]
+    elif d == 1:
+        m = [[-s, z, c], [z, z, z], [-c, z, -s]]
+    else:
+        m = [[-c, z, -s], [z, z, z], [s, z, -c]]
+    return np.moveaxis(np.array(m), (0, 1), (-2, -1))
+
+
+def _rz(c, s, d=0):
+    z, o = np.zeros_like(c), np.ones_like(c)
+    if d == 0:
+        m = [[c, -s, z], [s, c, z], [z, z, o]]
+    elif d == 1:
+        m = [[-s, -c, z], [c, -s, z], [z, z, z]]
+    else:
+        m = [[-c, s, z], [-s, -c, z], [z, z, z]]
+    return np.moveaxis(np.array(m), (0, 1), (-2, -1))
+
+
+def _factors(angles, orders=(0, 1, 2)):
+    """Per-axis rotation factors and their derivatives: dict[(axis, order)] -> (..., 3, 3)."""
+    c, s = _rot_factors(angles)
+    out = {}
+    for axis, fn in enumerate((_rx, _ry, _rz)):
+        for d in orders:
+            out[(axis, d)] = fn(c[..., axis], s[..., axis], d)
+    return out
+
+
+def rotation_matrix(rx, ry, rz):
+    """R = Rz(rz) @ Ry(ry) @ Rx(rx) (angles in rad; broadcast over leading shapes -> (..., 3, 3)).
+
+    Positive ``rx`` rotates +y toward +z (counter-clockwise about +x, the planar theta).
+    """
+    angles = np.stack(np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (rx, ry, rz))),
+                      axis=-1)
+    f = _factors(angles, orders=(0,))
+    return f[(2, 0)] @ f[(1, 0)] @ f[(0, 0)]
+
+
+def _rotation_and_partials(angles):
+    """R (..., 3, 3) and dR/d(rx, ry, rz) stacked as (..., 3, 3, 3) (last axis: angle index)."""
+    f = _factors(angles, orders=(0, 1))
+    X, Y, Z = f[(0, 0)], f[(1, 0)], f[(2, 0)]
+    Xd, Yd, Zd = f[(0, 1)], f[(1, 1)], f[(2, 1)]
+    R = Z @ Y @ X
+    dR = np.stack((Z @ Y @ Xd, Z @ Yd @ X, Zd @ Y @ X), axis=-1)
+    return R, dR
+
+
+def _rotation_second_order(angles, rates):
+    """sum_jk d2R/(da_j da_k) w_j w_k for Euler rates w (..., 3) -> (..., 3, 3)."""
+    f = _factors(angles)
+    X, Y, Z = f[(0, 0)], f[(1, 0)], f[(2, 0)]
+    X1, Y1, Z1 = f[(0, 1)], f[(1, 1)], f[(2, 1)]
+    X2, Y2, Z2 = f[(0, 2)], f[(1, 2)], f[(2, 2)]
+    w = np.asarray(rates, dtype=float)
+    wx, wy, wz = (w[..., k, None, None] for k in range(3))
+    return (wx * wx * (Z @ Y @ X2) + wy * wy * (Z @ Y2 @ X) + wz * wz * (Z2 @ Y @ X)
+            + 2.0 * wx * wy * (Z @ Y1 @ X1) + 2.0 * wx * wz * (Z1 @ Y @ X1)
+            + 2.0 * wy * wz * (Z1 @ Y1 @ X))
+
+
+# ---------------------------------------------------------------------------------------------
+# Geometry
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class GeometryParams:
+    """Configurable geometry of a semi-regular 6-6 hexapod (SI units, degrees where named).
+
+    Base joints lie on a circle in the z = 0 plane of {2}, in three pairs centred at 90, 210 and
+    330 deg (angle from +x toward +y), each joint ``base_half_angle_deg`` either side of its pair
+    centre. Platform joints lie on a circle at height ``platform_joint_z_m`` in {3}, in pairs
+    centred at 30, 150 and 270 deg, ``platform_half_angle_deg`` either side. The layout is
+    mirror-symmetric about the y-z plane, so planar motion (y, z, rx) is symmetric.
+
+    Defaults: a benchtop industrial hexapod (base joint circle 0.40 m across, platform joint
+    circle 0.24 m across, actuators of 0.25 m stroke from 0.27 m to 0.52 m, neutral legs
+    0.391 m). Over the box y2, z2 in +-5 cm, theta2 in +-25 deg about the neutral pose (all
+    combinations) every leg stays within 0.300 .. 0.493 m, i.e. >= 2.7 cm margin to both
+    limits; the box +-6.5 cm / +-30 deg is still reachable (see tests/test_kinematics.py).
+    """
+
+    base_radius_m: float = 0.20
+    """Radius of the base joint circle (m), > 0."""
+    platform_radius_m: float = 0.12
+    """Radius of the platform joint circle (m), > 0."""
+    base_half_angle_deg: float = 12.0
+    """Half the angular separation of a base joint pair (deg), in (0, 60)."""
+    platform_half_angle_deg: float = 12.0
+    """Half the angular separation of a platform joint pair (deg), in (0, 60)."""
+    platform_joint_z_m: float = -0.03
+    """Height of the platform joints in the tray frame {3} (m), <= 0 (below the tray surface)."""
+    h0_m: float = 0.40
+    """Neutral height of the tray-frame origin above the base-frame origin (m), > 0."""
+    leg_min_m: float = 0.27
+    """Shortest leg length, joint centre to joint centre (m), > 0."""
+    leg_max_m: float = 0.52
+    """Longest leg length (m), > leg_min_m."""
+
+    def validate(self) -> "GeometryParams":
+        """Check the numbers; raise ValueError naming the bad field. Returns self."""
+        for name in ("base_radius_m", "platform_radius_m", "base_half_angle_deg",
+                     "platform_half_angle_deg", "platform_joint_z_m", "h0_m", "leg_min_m",
+                     "leg_max_m"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float, np.floating, np.integer)) or isinstance(value, bool):
+                raise ValueError(f"GeometryParams.{name} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"GeometryParams.{name} must be finite, got {value!r}")
+        for name in ("base_radius_m", "platform_radius_m", "h0_m", "leg_min_m"):
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"GeometryParams.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("base_half_angle_deg", "platform_half_angle_deg"):
+            if not 0.0 < getattr(self, name) < 60.0:
+                raise ValueError(
+                    f"GeometryParams.{name} must lie in (0, 60) deg, got {getattr(self, name)!r}")
+        if self.platform_joint_z_m > 0.0:
+            raise ValueError(
+                f"GeometryParams.platform_joint_z_m must be <= 0 (joints below the tray surface), "
+                f"got {self.platform_joint_z_m!r}")
+        if self.h0_m + self.platform_joint_z_m <= 0.0:
+            raise ValueError(
+                f"GeometryParams.h0_m ({self.h0_m!r}) must place the platform joints above the "
+                f"base (h0_m + platform_joint_z_m > 0)")
+        if self.leg_min_m >= self.leg_max_m:
+            raise ValueError(
+                f"GeometryParams.leg_min_m ({self.leg_min_m!r}) must be < leg_max_m "
+                f"({self.leg_max_m!r})")
+        geom = StewartGeometry._from_valid_params(self)
+        lengths = inverse_kinematics(geom, neutral_pose(geom))
+        if np.any(lengths <= self.leg_min_m) or np.any(lengths >= self.leg_max_m):
+            raise ValueError(
+                f"GeometryParams.h0_m: neutral leg length {lengths.min():.4f} m lies outside "
+                f"(leg_min_m, leg_max_m) = ({self.leg_min_m}, {self.leg_max_m}) m")
+        jac = jacobian(geom, neutral_pose(geom))
+        if np.linalg.cond(jac) > 1e8:
+            raise ValueError(
+                "GeometryParams: the neutral pose is singular (check base_half_angle_deg, "
+                "platform_half_angle_deg)")
+        return self
+
+
+def _read_only(a) -> np.ndarray:
+    arr = np.array(a, dtype=float, copy=True)
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True)
+class StewartGeometry:
+    """Joint positions and leg limits of a 6-6 Stewart platform (read-only arrays).
+
+    ``base_joints_m`` (6, 3): base joint centres in {2}; ``platform_joints_m`` (6, 3): platform
+    joint centres in {3}; leg i joins row i of both. ``h0_m``: neutral tray height in {2};
+    ``leg_min_m``/``leg_max_m``: actuator length limits (m).
+    """
+
+    base_joints_m: np.ndarray
+    platform_joints_m: np.ndarray
+    h0_m: float
+    leg_min_m: float
+    leg_max_m: float
+    params: GeometryParams | None = field(default=None, compare=False)
+
+    def __post_init__(self):
+        for name in ("base_joints_m", "platform_joints_m"):
+            arr = _read_only(getattr(self, name))
+            if arr.shape != (6, 3) or not np.all(np.isfinite(arr)):
+                raise ValueError(f"StewartGeometry.{name} must be a finite (6, 3) array")
+            object.__setattr__(self, name, arr)
+        for name in ("h0_m", "leg_min_m", "leg_max_m"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        if not self.leg_min_m < self.leg_max_m:
+            raise ValueError(
+                f"StewartGeometry.leg_min_m ({self.leg_min_m}) must be < leg_max_m "
+                f"({self.leg_max_m})")
+
+    @classmethod
+    def _from_valid_params(cls, p: GeometryParams) -> "StewartGeometry":
+        ab, ap = math.radians(p.base_half_angle_deg), math.radians(p.platform_half_angle_deg)
+        base_angles, plat_angles = [], []
+        for k in range(3):
+            cb = math.radians(90.0 + 120.0 * k)   # base pair centre
+            cp = cb + math.radians(60.0)          # platform pair centre, between base pairs
+            # Legs 2k and 2k+1 (0-based) come from the + joint of base pair k and the - joint
+            # of base pair k+1 and meet at platform pair k, centred between those base pairs;
+            # the two legs of one base pair go to different platform pairs (classic layout).
+            base_angles += [cb + ab, cb + math.radians(120.0) - ab]
+            plat_angles += [cp - ap, cp + ap]
+        ba, pa = np.array(base_angles), np.array(plat_angles)
+        base = np.column_stack((p.base_radius_m * np.cos(ba), p.base_radius_m * np.sin(ba),
+                                np.zeros(6)))
+        plat = np.column_stack((p.platform_radius_m * np.cos(pa), p.platform_radius_m * np.sin(pa),
+                                np.full(6, p.platform_joint_z_m)))
+        return cls(base, plat, p.h0_m, p.leg_min_m, p.leg_max_m, params=p)
+
+    @classmethod
+    def from_params(cls, p: GeometryParams) -> "StewartGeometry":
+        """Build the joint layout from validated params (raises ValueError on bad params)."""
+        p.validate()
+        return cls._from_valid_params(p)
+
+    @classmethod
+    def default(cls) -> "StewartGeometry":
+        """The default benchtop hexapod (``GeometryParams()``)."""
+        return cls.from_params(GeometryParams())
+
+
+# ---------------------------------------------------------------------------------------------
+# Pose conventions
+# ---------------------------------------------------------------------------------------------
+
+def planar_to_pose6(y2, z2, theta2, h0_m):
+    """Planar platform pose (m, m, rad; relative to neutral) -> pose6 (..., 6) = (0, y2, h0+z2, theta2, 0, 0)."""
+    y2, z2, theta2 = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (y2, z2, theta2)))
+    zero = np.zeros_like(y2)
+    return np.stack((zero, y2, h0_m + z2, theta2, zero, zero), axis=-1)
+
+
+def pose6_to_planar(pose6, h0_m):
+    """pose6 (..., 6) -> planar (..., 3) = (y2, z2, theta2); x, ry, rz are dropped."""
+    q = np.asarray(pose6, dtype=float)
+    return np.stack((q[..., 1], q[..., 2] - h0_m, q[..., 3]), axis=-1)
+
+
+def neutral_pose(geom: StewartGeometry) -> np.ndarray:
+    """pose6 of the neutral pose: (0, 0, h0, 0, 0, 0)."""
+    return np.array([0.0, 0.0, geom.h0_m, 0.0, 0.0, 0.0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Inverse kinematics and derivatives
+# ---------------------------------------------------------------------------------------------
+
+def _as_pose(pose6) -> np.ndarray:
+    q = np.asarray(pose6, dtype=float)
+    if q.shape[-1:] != (6,):
+        raise ValueError(f"pose6 must have last axis 6 (x, y, z, rx, ry, rz), got shape {q.shape}")
+    return q
+
+
+def leg_vectors(geom: StewartGeometry, pose6) -> np.ndarray:
+    """Leg vectors (..., 6, 3) in {2} (m), from base joint i to platform joint i."""
+    q = _as_pose(pose6)
+    R = rotation_matrix(q[..., 3], q[..., 4], q[..., 5])
+    a_2 = np.einsum("...jk,ik->...ij", R, geom.platform_joints_m)
+    return q[..., None, :3] + a_2 - geom.base_joints_m
+
+
+def inverse_kinematics(geom: StewartGeometry, pose6) -> np.ndarray:
+    """Leg lengths (..., 6) in m for pose6 (..., 6). No limit check (see check_workspace)."""
+    return np.linalg.norm(leg_vectors(geom, pose6), axis=-1)
+
+
+def _rotation_and_partials_single(rx, ry, rz):
+    """Fast path of _rotation_and_partials for one pose (plain floats): R (3,3), dR (3,3,3)."""
+    cx, sx, cy, sy, cz, sz = (math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry),
+                              math.cos(rz), math.sin(rz))
+    R = np.array([[cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
+                  [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
+                  [-sy, cy * sx, cy * cx]])
+    dR = np.empty((3, 3, 3))
+    dR[:, :, 0] = [[0.0, cz * sy * cx + sz * sx, -cz * sy * sx + sz * cx],
+                   [0.0, sz * sy * cx - cz * sx, -sz * sy * sx - cz * cx],
+                   [0.0, cy * cx, -cy * sx]]
+    dR[:, :, 1] = [[-cz * sy, cz * cy * sx, cz * cy * cx],
+                   [-sz * sy, sz * cy * sx, sz * cy * cx],
+                   [-cy, -sy * sx, -sy * cx]]
+    dR[:, :, 2] = [[-sz * cy, -sz * sy * sx - cz * cx, -sz * sy * cx + cz * sx],
+                   [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
+                   [0.0, 0.0, 0.0]]
+    return R, dR
+
+
+def _ik_jac(geom: StewartGeometry, q: np.ndarray):
+    """Lengths (..., 6), unit legs (..., 6, 3), Jacobian (..., 6, 6), dv/dangles (..., 6, 3, 3)."""
+    if q.ndim == 1:
+        R, dR = _rotation_and_partials_single(float(q[3]), float(q[4]), float(q[5]))
+        a = geom.platform_joints_m
+        v = q[:3] + a @ R.T - geom.base_joints_m
+        lengths = np.sqrt(np.einsum("ij,ij->i", v, v))
+        u = v / lengths[:, None]
+        dv_dang = np.einsum("jkm,ik->ijm", dR, a)
+        jac = np.empty((6, 6))
+        jac[:, :3] = u
+        jac[:, 3:] = np.einsum("ij,ijm->im", u, dv_dang)
+        return lengths, u, jac, v, dv_dang
+    R, dR = _rotation_and_partials(q[..., 3:])
+    a = geom.platform_joints_m
+    v = q[..., None, :3] + np.einsum("...jk,ik->...ij", R, a) - geom.base_joints_m
+    lengths = np.linalg.norm(v, axis=-1)
+    u = v / lengths[..., None]
+    dv_dang = np.einsum("...jkm,ik->...ijm", dR, a)       # (..., 6, 3, 3): leg, xyz, angle
+    jac = np.concatenate((u, np.einsum("...ij,...ijm->...im", u, dv_dang)), axis=-1)
+    return lengths, u, jac, v, dv_dang
+
+
+def jacobian(geom: StewartGeometry, pose6) -> np.ndarray:
+    """Analytic Jacobian d(leg lengths)/d(pose6), (6, 6) (or (..., 6, 6) for batched poses).
+
+    Rows: legs; columns: x, y, z (m/m), rx, ry, rz (m/rad). ``leg_rates = J @ pose6_rates``.
+    """
+    return _ik_jac(geom, _as_pose(pose6))[2]
+
+
+def leg_second_order_term(geom: StewartGeometry, pose6, pose6_rates) -> np.ndarray:
+    """h (..., 6) in m/s^2 with ``leg_accs = J @ pose6_accs + h``.
+
+    Per leg ``h_i = qd^T H_i qd`` (H_i the Hessian of leg length i w.r.t. pose6): the
+    centripetal part |v_dot_perp|^2 / l plus the rotation's second-order term along the leg.
+    """
+    q = _as_pose(pose6)
+    qd = np.asarray(pose6_rates, dtype=float)
+    lengths, u, _, _, dv_dang = _ik_jac(geom, q)
+    vdot = qd[..., None, :3] + np.einsum("...ijm,...m->...ij", dv_dang, qd[..., 3:])
+    rdd = _rotation_second_order(q[..., 3:], qd[..., 3:])
+    vddot = np.einsum("...jk,ik->...ij", rdd, geom.platform_joints_m)
+    along = np.einsum("...ij,...ij->...i", u, vdot)
+    perp_sq = np.einsum("...ij,...ij->...i", vdot, vdot) - along ** 2
+    return perp_sq / lengths + np.einsum("...ij,...ij->...i", u, vddot)
+
+
+def pose_derivatives_from_legs(geom: StewartGeometry, pose6, leg_rates, leg_accs):
+    """(pose6_rates, pose6_accs) from leg rates (m/s) and accelerations (m/s^2) at pose6.
+
+    Solves ``J qd = leg_rates`` and ``J qdd = leg_accs - h(qd)``. Raises
+    ForwardKinematicsError if the Jacobian is singular at pose6.
+    """
+    q = _as_pose(pose6)
+    jac = _ik_jac(geom, q)[2]
+    try:
+        qd = np.linalg.solve(jac, np.asarray(leg_rates, dtype=float)[..., None])[..., 0]
+        rhs = np.asarray(leg_accs, dtype=float) - leg_second_order_term(geom, q, qd)
+        qdd = np.linalg.solve(jac, rhs[..., None])[..., 0]
+    except np.linalg.LinAlgError as exc:
+        raise ForwardKinematicsError(f"singular Jacobian at pose {q}: {exc}") from exc
+    return qd, qdd
+
+
+# ---------------------------------------------------------------------------------------------
+# Forward kinematics
+# ---------------------------------------------------------------------------------------------
+
+def forward_kinematics(geom: StewartGeometry, leg_lengths, initial_pose=None, tol_m=1e-12,
+                       max_iter=50, limit_tol_m=1e-3, max_condition=1e10) -> np.ndarray:
+    """pose6 (6,) whose leg lengths equal ``leg_lengths`` (6,) (m), by Newton-Raphson.
+
+    Starts at ``initial_pose`` (default neutral; pass the previous pose for a few iterations)
+    and stops when max |IK(pose) - lengths| <= tol_m (m) (tol_m is floored at a few ulps of the
+    lengths so a reachable target always converges). Raises ForwardKinematicsError if the
+    lengths are not six finite numbers, lie outside [leg_min_m, leg_max_m] by more than
+    ``limit_tol_m``, the Jacobian gets singular (1-norm condition > ``max_condition``) or the
+    iteration does not converge in ``max_iter`` steps (unreachable lengths).
+    """
+    target = np.asarray(leg_lengths, dtype=float)
+    if target.shape != (6,):
+        raise ForwardKinematicsError(f"leg_lengths must have shape (6,), got {target.shape}")
+    if not np.all(np.isfinite(target)):
+        raise ForwardKinematicsError(f"leg_lengths must be finite, got {target.tolist()}")
+    low, high = geom.leg_min_m - limit_tol_m, geom.leg_max_m + limit_tol_m
+    bad = np.flatnonzero((target < low) | (target > high))
+    if bad.size:
+        i = int(bad[0])
+        raise ForwardKinematicsError(
+            f"leg {i + 1} length {target[i]:.6f} m outside limits [{geom.leg_min_m}, "
+            f"{geom.leg_max_m}] m (tolerance {limit_tol_m} m)")
+    q = neutral_pose(geom) if initial_pose is None else np.array(initial_pose, dtype=float)
+    if q.shape != (6,) or not np.all(np.isfinite(q)):
+        raise ForwardKinematicsError(f"initial_pose must be 6 finite numbers, got {q.tolist()}")
+    tol = max(float(tol_m), 8.0 * np.finfo(float).eps * float(np.max(target)))
+    # A pose this far from neutral means the iteration has run away (unreachable lengths).
+    reach_m = 2.0 * (geom.leg_max_m + float(np.max(np.abs(geom.base_joints_m)))
+                     + float(np.max(np.abs(geom.platform_joints_m))))
+    residual_max = math.inf
+    for _ in range(max_iter + 1):
+        lengths, _, jac, _, _ = _ik_jac(geom, q)
+        residual = lengths - target
+        residual_max = float(np.abs(residual).max())
+        if not math.isfinite(residual_max):
+            break
+        if residual_max <= tol:
+            return q
+        q_abs = np.abs(q)
+        if q_abs[:3].max() > reach_m or q_abs[3:].max() > 2.0 * math.pi:
+            raise ForwardKinematicsError(
+                f"forward kinematics diverged (pose {q.tolist()}): leg lengths "
+                f"{target.tolist()} are unreachable or the initial pose is too far away")
+        try:
+            jac_inv = np.linalg.inv(jac)
+        except np.linalg.LinAlgError:
+            jac_inv = None
+        # 1-norm condition number (max column sum of |J| times that of |J^-1|); NaN fails too.
+        if jac_inv is None or not (np.abs(jac).sum(axis=0).max()
+                                   * np.abs(jac_inv).sum(axis=0).max() <= max_condition):
+            raise ForwardKinematicsError(
+                f"singular Jacobian during forward kinematics at pose {q.tolist()} "
+                f"(leg lengths {target.tolist()})")
+        step = jac_inv @ residual
+        # Limit the step (0.05 m, 0.2 rad) so a far initial guess cannot jump to a spurious branch.
+        step_abs = np.abs(step)
+        scale = max(1.0, float(step_abs[:3].max()) / 0.05, float(step_abs[3:].max()) / 0.2)
+        q = q - step / scale
+    raise ForwardKinematicsError(
+        f"forward kinematics did not converge in {max_iter} iterations (residual "
+        f"{residual_max:.3e} m > {tol:.1e} m): leg lengths {target.tolist()} are unreachable "
+        f"or the initial pose is too far away")
+
+
+# ---------------------------------------------------------------------------------------------
+# Workspace
+# ---------------------------------------------------------------------------------------------
+
+def leg_margins(geom: StewartGeometry, pose6) -> np.ndarray:
+    """Distance (..., 6) in m of each leg length to its nearer limit (negative outside)."""
+    lengths = inverse_kinematics(geom, pose6)
+    return np.minimum(lengths - geom.leg_min_m, geom.leg_max_m - lengths)
+
+
+def in_workspace(geom: StewartGeometry, pose6):
+    """True where every leg length lies within [leg_min_m, leg_max_m] and the pose is finite.
+
+    Returns a bool for one pose (6,), a bool array (...) for batched poses.
+    """
+    q = _as_pose(pose6)
+    ok = np.all(leg_margins(geom, q) >= 0.0, axis=-1) & np.all(np.isfinite(q), axis=-1)
+    return bool(ok) if ok.ndim == 0 else ok
+
+
+def check_workspace(geom: StewartGeometry, pose6, leg_rates=None, leg_rate_max=None) -> None:
+    """Raise WorkspaceError naming the leg and the limit if pose6 (or a leg rate) is out of range.
+
+    ``pose6`` (6,) or (..., 6); ``leg_rates`` (m/s) of matching shape (..., 6) are checked
+    against ``leg_rate_max`` (m/s, scalar or (6,)) when both are given.
+    """
+    q = _as_pose(pose6)
+    def where(idx):
+        return f" at sample {tuple(int(k) for k in idx[:-1])}" if len(idx) > 1 else ""
+
+    if not np.all(np.isfinite(q)):
+        idx = np.argwhere(~np.isfinite(q))[0]
+        raise WorkspaceError(f"pose6 is not finite{where(idx)}: {q[tuple(idx[:-1])].tolist()}")
+    lengths = inverse_kinematics(geom, q)
+    for mask, limit_name, limit in ((lengths < geom.leg_min_m, "leg_min_m", geom.leg_min_m),
+                                    (lengths > geom.leg_max_m, "leg_max_m", geom.leg_max_m)):
+        if np.any(mask):
+            idx = np.argwhere(mask)[0]
+            raise WorkspaceError(
+                f"leg {int(idx[-1]) + 1} length {lengths[tuple(idx)]:.6f} m violates "
+                f"{limit_name} = {limit} m{where(idx)}")
+    if leg_rates is not None and leg_rate_max is not None:
+        rates = np.asarray(leg_rates, dtype=float)
+        rate_max = np.broadcast_to(np.asarray(leg_rate_max, dtype=float), rates.shape)
+        mask = ~(np.abs(rates) <= rate_max)
+        if np.any(mask):
+            idx = np.argwhere(mask)[0]
+            raise WorkspaceError(
+                f"leg {int(idx[-1]) + 1} rate {rates[tuple(idx)]:.6f} m/s violates "
+                f"leg_rate_max = {rate_max[tuple(idx)]} m/s{where(idx)}")
