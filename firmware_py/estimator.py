@@ -1,0 +1,371 @@
+"""Vehicle-motion estimator: a small Kalman filter on the IMU's specific force and pitch rate.
+
+Inputs (one IMU sample): the specific force at the IMU mount point in the vehicle frame {2},
+`f_imu = (f_y, f_z)` [m/s^2] (about (0, +9.81) at rest on level ground), and the pitch rate
+`omega1` = theta1' [rad/s] about x, both taken at the sample time `t_sample` [s].
+Lever-arm correction from the IMU to the tray is not done here: the model does it from
+`omega1`, `alpha1` and the IMU offset.
+
+Model (one block filter, block-diagonal F, Q, R; seven states, column vector):
+
+    x = (f_y, f_y', f_z, f_z', omega1, alpha1, alpha1')
+
+- each force channel: value and rate, driven by white d2f/dt2 ("white jerk-rate") with spectral
+  density `accel_process_noise_psd` [(m/s^4)^2/Hz]; a constant-jerk model.
+- the rate channel: omega1, alpha1 = omega1', alpha1' driven by white alpha1'' (white snap of
+  theta1) with density `gyro_process_noise_psd` [(rad/s^4)^2/Hz]; a constant-alpha1' model.
+
+The discrete F(dt), Q(dt) are the exact discretisations. They are cached per dt (quantised to
+`dt_resolution_s`), so at a steady sample rate they are computed once. One block filter with
+a 3-row H was measured faster than three separate filterpy filters (about 19 us vs 53 us for
+predict + update in filterpy on the dev machine) because filterpy's cost is per call, not per
+element.
+
+Robustness:
+- time: the filter's own time only moves forward; a sample older than the filter's time
+  raises ValueError (the caller sorts samples). `estimate_at(t)` extrapolates without touching
+  the filter, so the loop can ask for the state at the time its command will act
+  (t_now + sensor latency + actuation delay) without committing to it.
+- coasting: with samples missing, `estimate_at` keeps extrapolating; the covariance grows
+  with Q(t - t_filter) and `age_s` = t - time of the last accepted measurement tells the caller
+  when to call the estimate stale.
+- outliers: per-channel normalised innovation squared (NIS, chi-square with 1 DOF) gate;
+  a gated channel is left out of the update and counted in `rejected_count`. After
+  `max_consecutive_rejections` in a row on one channel the measurement is taken as a real step
+  (e.g. a bump, not a spike): the channel is re-initialised at the measurement, counted in
+  `reinitialised_count`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+__all__ = ["EstimatorParams", "VehicleMotionEstimate", "VehicleMotionEstimator"]
+
+STANDARD_GRAVITY_M_S2 = 9.80665
+
+# state indices
+_FY, _FY_RATE, _FZ, _FZ_RATE, _OMEGA, _ALPHA, _ALPHA_RATE = range(7)
+_MEASURED_STATES = (_FY, _FZ, _OMEGA)
+_DIM_X = 7
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    """Noise model and gate of `VehicleMotionEstimator`.
+
+    Measurement noise defaults describe a datasheet-like MEMS IMU read at 200 Hz through the
+    J1939 ACC/ARI frames: accelerometer 150 ug/sqrt(Hz) and 0.01 m/s^2 per bit, gyro
+    0.01 deg/s/sqrt(Hz) and 1/128 deg/s per bit. The per-sample std is
+    sqrt(density^2 * rate/2 + step^2/12 + extra^2) (noise bandwidth = Nyquist).
+    """
+
+    sample_rate_hz: float = 200.0
+    """Nominal IMU sample rate [Hz]; sets the noise bandwidth of the measurement std."""
+    accel_noise_density_m_s2_rt_hz: float = 150e-6 * STANDARD_GRAVITY_M_S2
+    """Accelerometer white-noise density [m/s^2/sqrt(Hz)] (150 ug/sqrt(Hz))."""
+    accel_quantisation_m_s2: float = 0.01
+    """Accelerometer output step [m/s^2] (J1939 ACC: 0.01 m/s^2 per bit)."""
+    accel_extra_noise_std_m_s2: float = 0.0
+    """Extra per-sample accel noise [m/s^2], e.g. floor vibration the model does not know."""
+    gyro_noise_density_rad_s_rt_hz: float = math.radians(0.01)
+    """Gyro white-noise density [rad/s/sqrt(Hz)] (0.01 deg/s/sqrt(Hz))."""
+    gyro_quantisation_rad_s: float = math.radians(1.0 / 128.0)
+    """Gyro output step [rad/s] (J1939 ARI: 1/128 deg/s per bit)."""
+    accel_process_noise_psd: float = 100.0
+    """Density of the white d2f/dt2 driving each force channel [(m/s^4)^2/Hz]. Sets the
+    tracking bandwidth, (q / (r dt))^(1/4) ~ 97 rad/s (15 Hz) with the default noise: the
+    4 m/s^2 sine profile is tracked to ~0.01 m/s^2 rms and its kinks within a few samples,
+    while the rate (jerk) estimate stays smooth enough (~0.7 m/s^3 rms noise) for a 20 ms
+    look-ahead (tuned on that profile; raise it for rougher floors)."""
+    gyro_process_noise_psd: float = 500.0
+    """Density of the white alpha1'' driving the rate channel [(rad/s^4)^2/Hz]; bandwidth
+    (q / (r dt))^(1/6) ~ 56 rad/s (9 Hz) with the default gyro noise."""
+    initial_f_rate_std_m_s3: float = 5.0
+    """Std of the force rate at initialisation [m/s^3]."""
+    initial_alpha_std_rad_s2: float = 2.0
+    """Std of alpha1 at initialisation [rad/s^2]."""
+    initial_alpha_rate_std_rad_s3: float = 20.0
+    """Std of alpha1' at initialisation [rad/s^3]."""
+    gate_nis_threshold: float = 25.0
+    """Per-channel NIS gate (chi-square, 1 DOF): 25 = a 5-sigma innovation."""
+    max_consecutive_rejections: int = 4
+    """After this many gated samples in a row a channel is re-initialised at the measurement
+    (20 ms at 200 Hz: longer than a spike, shorter than the 3 Hz platform reacts to)."""
+    dt_resolution_s: float = 1e-6
+    """Quantum for the F(dt), Q(dt) cache [s]; the propagation error is <= dt_resolution/2."""
+
+    def validate(self) -> "EstimatorParams":
+        positive = (
+            "sample_rate_hz", "accel_noise_density_m_s2_rt_hz", "gyro_noise_density_rad_s_rt_hz",
+            "accel_process_noise_psd", "gyro_process_noise_psd", "initial_f_rate_std_m_s3",
+            "initial_alpha_std_rad_s2", "initial_alpha_rate_std_rad_s3", "gate_nis_threshold",
+            "dt_resolution_s",
+        )
+        non_negative = ("accel_quantisation_m_s2", "accel_extra_noise_std_m_s2",
+                        "gyro_quantisation_rad_s")
+        for name in positive:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"EstimatorParams.{name} must be a finite number > 0, got {value!r}")
+        for name in non_negative:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"EstimatorParams.{name} must be a finite number >= 0, got {value!r}")
+        m = self.max_consecutive_rejections
+        if not (isinstance(m, int) and not isinstance(m, bool) and m >= 1):
+            raise ValueError(f"EstimatorParams.max_consecutive_rejections must be an int >= 1, got {m!r}")
+        return self
+
+    @property
+    def accel_measurement_std_m_s2(self) -> float:
+        """Per-sample accelerometer noise std [m/s^2]."""
+        return math.sqrt(self.accel_noise_density_m_s2_rt_hz ** 2 * self.sample_rate_hz / 2.0
+                         + self.accel_quantisation_m_s2 ** 2 / 12.0
+                         + self.accel_extra_noise_std_m_s2 ** 2)
+
+    @property
+    def gyro_measurement_std_rad_s(self) -> float:
+        """Per-sample gyro noise std [rad/s]."""
+        return math.sqrt(self.gyro_noise_density_rad_s_rt_hz ** 2 * self.sample_rate_hz / 2.0
+                         + self.gyro_quantisation_rad_s ** 2 / 12.0)
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleMotionEstimate:
+    """The vehicle's motion at time `t_s` as seen at the IMU (vehicle frame {2}).
+
+    Arrays are read-only (equality is identity: compare fields with numpy). `covariance_trace` is the trace over all seven states (mixed units:
+    use it as a growth indicator, the stds for magnitudes).
+    """
+
+    t_s: float
+    f_imu_vehicle: np.ndarray        # (2,) specific force (f_y, f_z) at the IMU [m/s^2]
+    f_imu_rate_vehicle: np.ndarray   # (2,) its time derivative [m/s^3]
+    omega1_rad_s: float              # pitch rate theta1' [rad/s]
+    alpha1_rad_s2: float             # theta1'' [rad/s^2]
+    alpha1_rate_rad_s3: float        # theta1''' [rad/s^3]
+    age_s: float                     # t_s - time of the last accepted measurement [s]
+    covariance_trace: float
+    f_imu_std_vehicle: np.ndarray    # (2,) 1-sigma of f_imu_vehicle [m/s^2]
+    omega1_std_rad_s: float          # 1-sigma of omega1 [rad/s]
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+class VehicleMotionEstimator:
+    """Kalman filter over (f_y, f_y', f_z, f_z', omega1, alpha1, alpha1'); see module doc."""
+
+    def __init__(self, params: EstimatorParams | None = None) -> None:
+        self.params = (params or EstimatorParams()).validate()
+        p = self.params
+        self._r_f = p.accel_measurement_std_m_s2 ** 2
+        self._r_w = p.gyro_measurement_std_rad_s ** 2
+        self._r_diag = np.array([self._r_f, self._r_f, self._r_w])
+        self._gate = float(p.gate_nis_threshold)
+        self._transition_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # H and R for each non-empty subset of accepted channels (bit i = channel i accepted)
+        self._h_r_by_mask: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for mask in range(1, 8):
+            rows = [i for i in range(3) if mask >> i & 1]
+            h = np.zeros((len(rows), _DIM_X))
+            for k, i in enumerate(rows):
+                h[k, _MEASURED_STATES[i]] = 1.0
+            self._h_r_by_mask[mask] = (h, np.diag(self._r_diag[rows]))
+        self._rows_by_mask = {m: [i for i in range(3) if m >> i & 1] for m in range(1, 8)}
+        self.kf = KalmanFilter(dim_x=_DIM_X, dim_z=3)
+        self.kf.H, self.kf.R = self._h_r_by_mask[7]
+        self.reset()
+
+    # ----------------------------------------------------------------- state
+    def reset(self) -> None:
+        """Forget everything; the next `update` initialises the filter."""
+        self._initialised = False
+        self._t_filter = math.nan
+        self._t_last_accepted = math.nan
+        self._consecutive_rejections = [0, 0, 0]
+        self.rejected_count = 0
+        self.reinitialised_count = 0
+        self.update_count = 0
+
+    @property
+    def is_initialised(self) -> bool:
+        return self._initialised
+
+    @property
+    def t_filter_s(self) -> float:
+        """Time the filter state refers to [s] (nan before the first sample)."""
+        return self._t_filter
+
+    @property
+    def t_last_accepted_s(self) -> float:
+        """Time of the last sample that updated at least one channel [s]."""
+        return self._t_last_accepted
+
+    # ------------------------------------------------------------ the model
+    def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        key = round(dt / self.params.dt_resolution_s)
+        cached = self._transition_cache.get(key)
+        if cached is not None:
+            return cached
+        h = key * self.params.dt_resolution_s
+        f = np.eye(_DIM_X)
+        f[_FY, _FY_RATE] = f[_FZ, _FZ_RATE] = f[_OMEGA, _ALPHA] = f[_ALPHA, _ALPHA_RATE] = h
+        f[_OMEGA, _ALPHA_RATE] = h * h / 2.0
+        qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
+        h2, h3 = h * h, h * h * h
+        h4, h5 = h3 * h, h3 * h * h
+        q = np.zeros((_DIM_X, _DIM_X))
+        block_f = qa * np.array([[h3 / 3.0, h2 / 2.0], [h2 / 2.0, h]])
+        q[0:2, 0:2] = block_f
+        q[2:4, 2:4] = block_f
+        q[4:7, 4:7] = qg * np.array([[h5 / 20.0, h4 / 8.0, h3 / 6.0],
+                                     [h4 / 8.0, h3 / 3.0, h2 / 2.0],
+                                     [h3 / 6.0, h2 / 2.0, h]])
+        if len(self._transition_cache) >= 64:
+            self._transition_cache.clear()
+        self._transition_cache[key] = (f, q)
+        return f, q
+
+    def _initial_channel(self, channel: int, z: float) -> None:
+        """(Re-)initialise one channel's block of x and P at measurement z."""
+        p, x, cov = self.params, self.kf.x, self.kf.P
+        if channel < 2:
+            s = 2 * channel
+            idx, values = (s, s + 1), (z, 0.0)
+            variances = (self._r_f, p.initial_f_rate_std_m_s3 ** 2)
+        else:
+            idx, values = (_OMEGA, _ALPHA, _ALPHA_RATE), (z, 0.0, 0.0)
+            variances = (self._r_w, p.initial_alpha_std_rad_s2 ** 2,
+                         p.initial_alpha_rate_std_rad_s3 ** 2)
+        cov[list(idx), :] = 0.0
+        cov[:, list(idx)] = 0.0
+        for i, value, var in zip(idx, values, variances):
+            x[i, 0] = value
+            cov[i, i] = var
+
+    # ---------------------------------------------------------------- inputs
+    @staticmethod
+    def _check_time(name: str, t) -> float:
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"{name} must be finite, got {t!r}")
+        return t
+
+    def update(self, t_sample: float, f_imu, omega1: float) -> bool:
+        """Predict to `t_sample` [s] and fuse one IMU sample.
+
+        f_imu: (2,) specific force (f_y, f_z) at the IMU in the vehicle frame [m/s^2];
+        omega1: pitch rate [rad/s]. Returns True when every channel passed the gate.
+        Raises ValueError on non-finite input, a wrong shape or t_sample before the filter time.
+        """
+        t = self._check_time("t_sample", t_sample)
+        f = np.asarray(f_imu, dtype=float)
+        if f.shape != (2,):
+            raise ValueError(f"f_imu must have shape (2,) (f_y, f_z), got shape {f.shape}")
+        fy, fz = float(f[0]), float(f[1])
+        w = float(omega1)
+        if not (math.isfinite(fy) and math.isfinite(fz)):
+            raise ValueError(f"f_imu must be finite, got {f_imu!r}")
+        if not math.isfinite(w):
+            raise ValueError(f"omega1 must be finite, got {omega1!r}")
+        z = (fy, fz, w)
+        kf = self.kf
+        if not self._initialised:
+            kf.x = np.zeros((_DIM_X, 1))
+            kf.P = np.zeros((_DIM_X, _DIM_X))
+            for channel in range(3):
+                self._initial_channel(channel, z[channel])
+            self._initialised = True
+            self._t_filter = self._t_last_accepted = t
+            self.update_count += 1
+            return True
+        dt = t - self._t_filter
+        if dt < 0.0:
+            raise ValueError(
+                f"t_sample {t!r} is before the filter time {self._t_filter!r}: time went backwards")
+        if dt > 0.0:
+            f_dt, q_dt = self._transition(dt)
+            kf.predict(F=f_dt, Q=q_dt)
+            self._t_filter = t
+        # per-channel NIS gate
+        x, cov = kf.x, kf.P
+        mask = 0
+        all_accepted = True
+        for i in range(3):
+            s = _MEASURED_STATES[i]
+            innovation = z[i] - x[s, 0]
+            if innovation * innovation <= self._gate * (cov[s, s] + self._r_diag[i]):
+                mask |= 1 << i
+                self._consecutive_rejections[i] = 0
+                continue
+            all_accepted = False
+            self.rejected_count += 1
+            self._consecutive_rejections[i] += 1
+            if self._consecutive_rejections[i] >= self.params.max_consecutive_rejections:
+                self._initial_channel(i, z[i])
+                self._consecutive_rejections[i] = 0
+                self.reinitialised_count += 1
+                self._t_last_accepted = t
+        if mask:
+            h, r = self._h_r_by_mask[mask]
+            rows = self._rows_by_mask[mask]
+            z_column = np.array(z).reshape(3, 1) if mask == 7 else np.array([[z[i]] for i in rows])
+            kf.update(z_column, R=r, H=h)
+            self._t_last_accepted = t
+        self.update_count += 1
+        return all_accepted
+
+    def predict_to(self, t: float) -> None:
+        """Commit a prediction of the filter to time `t` [s] (t >= filter time).
+
+        Only for when no sample older than `t` can still arrive; for look-ahead use
+        `estimate_at`, which leaves the filter untouched.
+        """
+        t = self._check_time("t", t)
+        self._require_initialised()
+        dt = t - self._t_filter
+        if dt < 0.0:
+            raise ValueError(f"predict_to({t!r}) is before the filter time {self._t_filter!r}")
+        if dt > 0.0:
+            f_dt, q_dt = self._transition(dt)
+            self.kf.predict(F=f_dt, Q=q_dt)
+            self._t_filter = t
+
+    def estimate_at(self, t: float) -> VehicleMotionEstimate:
+        """The state extrapolated to time `t` [s] (>= filter time) without changing the filter."""
+        t = self._check_time("t", t)
+        self._require_initialised()
+        dt = t - self._t_filter
+        if dt < 0.0:
+            raise ValueError(f"estimate_at({t!r}) is before the filter time {self._t_filter!r}")
+        if dt > 0.0:
+            f_dt, q_dt = self._transition(dt)
+            x = (f_dt @ self.kf.x).ravel()
+            cov = f_dt @ self.kf.P @ f_dt.T + q_dt
+        else:
+            x = self.kf.x.ravel()
+            cov = self.kf.P
+        d = cov.diagonal()
+        return VehicleMotionEstimate(
+            t_s=t,
+            f_imu_vehicle=_readonly(np.array((x[_FY], x[_FZ]))),
+            f_imu_rate_vehicle=_readonly(np.array((x[_FY_RATE], x[_FZ_RATE]))),
+            omega1_rad_s=float(x[_OMEGA]),
+            alpha1_rad_s2=float(x[_ALPHA]),
+            alpha1_rate_rad_s3=float(x[_ALPHA_RATE]),
+            age_s=t - self._t_last_accepted,
+            covariance_trace=float(d.sum()),
+            f_imu_std_vehicle=_readonly(np.sqrt(np.array((d[_FY], d[_FZ])))),
+            omega1_std_rad_s=math.sqrt(d[_OMEGA]),
+        )
+
+    def _require_initialised(self) -> None:
+        if not self._initialised:
+            raise RuntimeError("VehicleMotionEstimator has no sample yet: call update() first")

@@ -1,0 +1,379 @@
+"""Leg-space setpoints: a jerk-limited online generator (Ruckig) and a drive-lag compensator.
+
+`SetpointGenerator` runs Ruckig in its online mode: one `update` per control cycle from the
+generator's own last setpoint (p, v, a) towards the current target state. The target carries
+the desired leg velocity and acceleration (from the planner via the kinematics Jacobian), so
+Ruckig arrives *on* the moving target instead of stopping at each sample of it; with a smooth
+target the lag is below one cycle. Every target is made valid before Ruckig sees it:
+
+- positions are clipped into [length_min_m, length_max_m];
+- accelerations into +-a_max and velocities into +-(v_max - a^2/(2 j_max)), so the target
+  state's velocity stays within +-v_max before and after it (Ruckig's target-state validity);
+- the velocity towards a stroke end is limited to what can still stop before that end under
+  a_max, j_max (and an acceleration towards the end is dropped when it would not stop).
+
+Every new state is checked to be able to brake within v_max and the stroke; if not (Ruckig
+extrapolates past a reached target with the target's acceleration when a target with v, a != 0
+is held still), that cycle is re-planned to rest at the target (`unsafe_output_count`). A failed
+time-synchronised solve is retried once unsynchronised (`unsynchronised_retry_count`).
+A Ruckig error (result < 0, or an exception) is never passed on: the generator brakes to rest
+within the jerk limit with a velocity-interface Ruckig (hold position, v = a = 0, as a last
+resort) and counts it in `error_count`.
+
+`LagCompensator` inverts the drive's closed position loop, modelled as the second-order lag
+x'' = wn^2 (u - x) - 2 zeta wn x' (see `hil.drive_model`): feeding u = x + 2 zeta/wn x' +
+x''/wn^2 makes the drive follow x(t) exactly (up to saturation). The drive's transport delay
+is not inverted here: the caller plans for the time the command will act (estimator
+`estimate_at(t + delay)`), i.e. passes a reference already predicted ahead by the delay;
+`transport_delay_s > 0` adds a Taylor lead by that delay inside `command` as a convenience.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from ruckig import (ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError,
+                    Synchronization)
+
+__all__ = ["LegLimits", "LegSetpoint", "SetpointGenerator", "LagCompensator"]
+
+# targets are shrunk by this factor of the limit so rounding never lands on the boundary
+_LIMIT_SAFETY = 0.999
+
+
+def _check_positive(owner: str, name: str, value) -> None:
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool)
+            and math.isfinite(value) and value > 0):
+        raise ValueError(f"{owner}.{name} must be a finite number > 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class LegLimits:
+    """Limits of each linear actuator (the same for all legs), SI units.
+
+    Defaults describe a fast ball-screw actuator of 0.25 m stroke (matching the default
+    `GeometryParams` legs 0.27-0.52 m): 0.5 m/s, 8 m/s^2 (~0.8 g), 200 m/s^3 (a 0->a_max
+    ramp in 40 ms, i.e. within the 3 Hz position loop's bandwidth).
+    """
+
+    v_max_m_s: float = 0.5
+    a_max_m_s2: float = 8.0
+    j_max_m_s3: float = 200.0
+    length_min_m: float = 0.27
+    length_max_m: float = 0.52
+
+    def validate(self) -> "LegLimits":
+        for name in ("v_max_m_s", "a_max_m_s2", "j_max_m_s3", "length_min_m", "length_max_m"):
+            _check_positive("LegLimits", name, getattr(self, name))
+        if self.length_max_m <= self.length_min_m:
+            raise ValueError(f"LegLimits.length_max_m ({self.length_max_m!r}) must exceed "
+                             f"length_min_m ({self.length_min_m!r})")
+        return self
+
+
+@dataclass(frozen=True, eq=False)
+class LegSetpoint:
+    """One cycle's leg setpoint, arrays (n_legs,) in m, m/s, m/s^2.
+
+    `result` is Ruckig's result for this cycle (`Result.Working`/`Finished`, or the error that
+    triggered the fallback); `fallback_used` tells the setpoint came from the safe brake;
+    `target_clamped` tells some target component was changed to be valid.
+    """
+
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    result: Result
+    fallback_used: bool = False
+    target_clamped: bool = False
+
+
+def _vector(name: str, value, n: int) -> np.ndarray:
+    a = np.asarray(value, dtype=float)
+    if a.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite, got {a.tolist()}")
+    return a
+
+
+class SetpointGenerator:
+    """Jerk-limited leg setpoints, one `step` per control cycle of `dt_s` seconds."""
+
+    def __init__(self, limits: LegLimits | None = None, dt_s: float = 0.005, n_legs: int = 6):
+        self.limits = (limits or LegLimits()).validate()
+        _check_positive("SetpointGenerator", "dt_s", dt_s)
+        if not (isinstance(n_legs, int) and n_legs >= 1):
+            raise ValueError(f"SetpointGenerator.n_legs must be an int >= 1, got {n_legs!r}")
+        self.dt_s = float(dt_s)
+        self.n_legs = n_legs
+        lim = self.limits
+        self._v_lim = lim.v_max_m_s * _LIMIT_SAFETY
+        # an acceleration whose ramp to 0 alone would exceed v_max cannot be a target
+        self._a_lim = min(lim.a_max_m_s2, math.sqrt(2.0 * lim.j_max_m_s3 * lim.v_max_m_s)) \
+            * _LIMIT_SAFETY
+        self._otg = Ruckig(n_legs, self.dt_s)
+        self._input = InputParameter(n_legs)
+        self._output = OutputParameter(n_legs)
+        self._brake_otg = Ruckig(n_legs, self.dt_s)
+        self._brake_input = InputParameter(n_legs)
+        self._brake_output = OutputParameter(n_legs)
+        self._brake_input.control_interface = ControlInterface.Velocity
+        self._brake_input.target_velocity = [0.0] * n_legs
+        self._brake_input.target_acceleration = [0.0] * n_legs
+        for inp in (self._input, self._brake_input):
+            inp.max_velocity = [lim.v_max_m_s] * n_legs
+            inp.max_acceleration = [lim.a_max_m_s2] * n_legs
+            inp.max_jerk = [lim.j_max_m_s3] * n_legs
+        self._zeros = np.zeros(n_legs)
+        self.error_count = 0
+        self.clamp_count = 0
+        self.unsafe_output_count = 0
+        self.unsynchronised_retry_count = 0
+        self._position = None
+        self._velocity = self._zeros.copy()
+        self._acceleration = self._zeros.copy()
+
+    # ------------------------------------------------------------- state
+    def reset(self, lengths, velocities=None, accelerations=None) -> None:
+        """Start from the measured leg state (m, m/s, m/s^2); velocities/accelerations default 0."""
+        n = self.n_legs
+        self._position = _vector("lengths", lengths, n).copy()
+        self._velocity = (self._zeros.copy() if velocities is None
+                          else _vector("velocities", velocities, n).copy())
+        self._acceleration = (self._zeros.copy() if accelerations is None
+                              else _vector("accelerations", accelerations, n).copy())
+
+    @property
+    def is_initialised(self) -> bool:
+        return self._position is not None
+
+    @property
+    def position(self) -> np.ndarray:
+        self._require_initialised()
+        return self._position.copy()
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self._velocity.copy()
+
+    @property
+    def acceleration(self) -> np.ndarray:
+        return self._acceleration.copy()
+
+    def _require_initialised(self) -> None:
+        if self._position is None:
+            raise RuntimeError("SetpointGenerator has no state: call reset(lengths) first")
+
+    # ---------------------------------------------------------- clamping
+    def _stoppable_speed(self, room: float) -> float:
+        """Largest speed (a = 0) that can brake to rest within `room` [m] under a_max, j_max.
+
+        Uses d(v) = v^2/(2a) + v a/(2j), exact for v >= a^2/j and an overestimate below.
+        """
+        a, j = self.limits.a_max_m_s2, self.limits.j_max_m_s3
+        room = max(room, 0.0)
+        return 0.5 * (-a * a / j + math.sqrt((a * a / j) ** 2 + 8.0 * a * room)) * _LIMIT_SAFETY
+
+    def _stop_distance(self, speed: float, accel: float) -> float:
+        """Conservative distance to rest moving at speed >= 0 with accel >= 0 in that direction."""
+        a, j = self.limits.a_max_m_s2, self.limits.j_max_m_s3
+        t1 = accel / j
+        v_eff = speed + accel * accel / (2.0 * j)
+        return (speed * t1 + accel * t1 * t1 / 2.0
+                + v_eff * v_eff / (2.0 * a) + v_eff * a / (2.0 * j))
+
+    def clamp_targets(self, position, velocity, acceleration) -> tuple[list, list, list]:
+        """Make a target state valid for Ruckig (see module doc); returns three lists.
+
+        A per-leg scalar loop: with six legs it is several times faster than numpy.
+        """
+        lim = self.limits
+        lo, hi, j2 = lim.length_min_m, lim.length_max_m, 2.0 * lim.j_max_m_s3
+        a_lim, v_lim = self._a_lim, self._v_lim
+        ps, vs, accs = [], [], []
+        for p, v, a in zip(position, velocity, acceleration):
+            if p < lo or p > hi:  # outside the stroke: rest at the end instead
+                ps.append(lo if p < lo else hi)
+                vs.append(0.0)
+                accs.append(0.0)
+                continue
+            a = -a_lim if a < -a_lim else a_lim if a > a_lim else a
+            v_cap = v_lim - a * a / j2
+            v = -v_cap if v < -v_cap else v_cap if v > v_cap else v
+            # a pass-through state needs room on both sides: to stop after it (direction of
+            # v) and to have come from before it (against v); either way the speed is |v|
+            # and only the acceleration pointing at that end adds to the distance.
+            speed = abs(v)
+            room_up, room_down = hi - p, p - lo
+            if self._stop_distance(speed, max(a, 0.0)) > room_up * _LIMIT_SAFETY:
+                a = min(a, 0.0)
+                speed = min(speed, self._stoppable_speed(room_up))
+            if self._stop_distance(speed, max(-a, 0.0)) > room_down * _LIMIT_SAFETY:
+                a = max(a, 0.0)
+                speed = min(speed, self._stoppable_speed(room_down))
+            v = math.copysign(speed, v)
+            ps.append(p)
+            vs.append(v)
+            accs.append(a)
+        return ps, vs, accs
+
+    # -------------------------------------------------------------- steps
+    def step(self, target_lengths, target_velocities=None, target_accelerations=None) -> LegSetpoint:
+        """One cycle towards the target leg state (m, m/s, m/s^2; vel/acc default 0)."""
+        self._require_initialised()
+        n = self.n_legs
+        p_raw = _vector("target_lengths", target_lengths, n)
+        v_raw = self._zeros if target_velocities is None else \
+            _vector("target_velocities", target_velocities, n)
+        a_raw = self._zeros if target_accelerations is None else \
+            _vector("target_accelerations", target_accelerations, n)
+        p_list, v_list, a_list = p_raw.tolist(), v_raw.tolist(), a_raw.tolist()
+        p_t, v_t, a_t = self.clamp_targets(p_list, v_list, a_list)
+        clamped = p_t != p_list or v_t != v_list or a_t != a_list
+        if clamped:
+            self.clamp_count += 1
+        inp, out = self._input, self._output
+        inp.current_position = self._position.tolist()
+        inp.current_velocity = self._velocity.tolist()
+        inp.current_acceleration = self._acceleration.tolist()
+        inp.target_position = p_t
+        inp.target_velocity = v_t
+        inp.target_acceleration = a_t
+        result = self._update(inp, out)
+        if int(result) >= 0 and not self._is_safe(out):
+            # e.g. Ruckig extrapolating past a reached target with the target's acceleration
+            # (a target held still although it has v, a != 0): come to rest at it instead.
+            self.unsafe_output_count += 1
+            inp.target_velocity = inp.target_acceleration = [0.0] * n
+            result = self._update(inp, out)
+        if int(result) < 0:
+            self.error_count += 1
+            return self._brake(result, clamped)
+        return self._accept(out, result, fallback=False, clamped=clamped)
+
+    def _update(self, inp: InputParameter, out: OutputParameter):
+        """Ruckig update; on a failed time-synchronised solve retry once with each leg on its
+        own time-optimal profile (Synchronization.No; rare numerical misses)."""
+        try:
+            result = self._otg.update(inp, out)
+        except RuckigError:
+            result = Result.Error
+        if int(result) < 0:
+            self.unsynchronised_retry_count += 1
+            inp.synchronization = Synchronization.No
+            try:
+                result = self._otg.update(inp, out)
+            except RuckigError:
+                result = Result.Error
+            finally:
+                inp.synchronization = Synchronization.Time
+        return result
+
+    def _is_safe(self, out: OutputParameter) -> bool:
+        """Can the new state still brake to rest within v_max and the stroke?"""
+        lim = self.limits
+        lo, hi, j2 = lim.length_min_m, lim.length_max_m, 2.0 * lim.j_max_m_s3
+        v_tol = lim.v_max_m_s * (1.0 + 1e-9)
+        for p, v, a in zip(out.new_position, out.new_velocity, out.new_acceleration):
+            if not (lo - 1e-9 <= p <= hi + 1e-9):
+                return False
+            if abs(v) + (a * a / j2 if a * v > 0.0 else 0.0) > v_tol:
+                return False
+            if v > 0.0 and self._stop_distance(v, max(a, 0.0)) > hi - p + 1e-9:
+                return False
+            if v < 0.0 and self._stop_distance(-v, max(-a, 0.0)) > p - lo + 1e-9:
+                return False
+        return True
+
+    def ramp_to(self, target_lengths) -> LegSetpoint:
+        """One cycle of a safe ramp to rest at `target_lengths` (target v = a = 0)."""
+        return self.step(target_lengths, self._zeros, self._zeros)
+
+    def brake_step(self) -> LegSetpoint:
+        """One cycle of braking to rest within the jerk limit, wherever that ends."""
+        self._require_initialised()
+        return self._brake(Result.Working, clamped=False, count_as_fallback=False)
+
+    def _brake(self, result, clamped: bool, count_as_fallback: bool = True) -> LegSetpoint:
+        inp, out = self._brake_input, self._brake_output
+        inp.current_position = self._position.tolist()
+        inp.current_velocity = self._velocity.tolist()
+        inp.current_acceleration = self._acceleration.tolist()
+        try:
+            brake_result = self._brake_otg.update(inp, out)
+        except RuckigError:
+            brake_result = Result.Error
+        if int(brake_result) < 0:  # last resort: hold where we are
+            self._velocity = self._zeros.copy()
+            self._acceleration = self._zeros.copy()
+            return self._setpoint(brake_result, count_as_fallback, clamped)
+        return self._accept(out, brake_result if not count_as_fallback else result,
+                            fallback=count_as_fallback, clamped=clamped)
+
+    def _accept(self, out: OutputParameter, result, fallback: bool, clamped: bool) -> LegSetpoint:
+        self._position = np.array(out.new_position)
+        self._velocity = np.array(out.new_velocity)
+        self._acceleration = np.array(out.new_acceleration)
+        return self._setpoint(result, fallback, clamped)
+
+    def _setpoint(self, result, fallback: bool, clamped: bool) -> LegSetpoint:
+        return LegSetpoint(self._position.copy(), self._velocity.copy(), self._acceleration.copy(),
+                           result, fallback, clamped)
+
+
+class LagCompensator:
+    """Position command that makes a second-order-lag drive follow a reference.
+
+    Drive model (closed position loop): x'' = wn^2 (u - x) - 2 zeta wn x', wn = 2 pi
+    bandwidth_hz (for zeta = 0.7 the -3 dB frequency is 1.01 wn). Its inverse:
+
+        u = x_ref + (2 zeta / wn) x_ref' + x_ref'' / wn^2
+
+    With `transport_delay_s = 0` (default) the caller passes a reference already predicted
+    for the time the command acts (the recommended way: the estimator extrapolates the vehicle
+    motion). With `transport_delay_s = tau > 0`, the reference is first led by tau with a
+    Taylor step (x + tau x' + tau^2/2 x'' [+ tau^3/6 jerk]), which needs `jerk` to lead x''.
+    The command is not clipped to the stroke: clip it (the drive clamps it anyway).
+    """
+
+    def __init__(self, bandwidth_hz: float = 3.0, damping: float = 0.7,
+                 transport_delay_s: float = 0.0) -> None:
+        _check_positive("LagCompensator", "bandwidth_hz", bandwidth_hz)
+        _check_positive("LagCompensator", "damping", damping)
+        if not (math.isfinite(transport_delay_s) and transport_delay_s >= 0.0):
+            raise ValueError(f"LagCompensator.transport_delay_s must be finite and >= 0, "
+                             f"got {transport_delay_s!r}")
+        self.bandwidth_hz = float(bandwidth_hz)
+        self.damping = float(damping)
+        self.transport_delay_s = float(transport_delay_s)
+        self.omega_n_rad_s = 2.0 * math.pi * self.bandwidth_hz
+        self._k_velocity = 2.0 * self.damping / self.omega_n_rad_s
+        self._k_acceleration = 1.0 / self.omega_n_rad_s ** 2
+
+    def command(self, position, velocity, acceleration, jerk=None) -> np.ndarray:
+        """Position command [m] for reference position/velocity/acceleration (same shapes)."""
+        x = np.asarray(position, dtype=float)
+        v = np.asarray(velocity, dtype=float)
+        a = np.asarray(acceleration, dtype=float)
+        if not (x.shape == v.shape == a.shape):
+            raise ValueError(f"position, velocity, acceleration must have one shape, got "
+                             f"{x.shape}, {v.shape}, {a.shape}")
+        arrays = [("position", x), ("velocity", v), ("acceleration", a)]
+        j = None
+        if jerk is not None:
+            j = np.asarray(jerk, dtype=float)
+            if j.shape != x.shape:
+                raise ValueError(f"jerk must have shape {x.shape}, got {j.shape}")
+            arrays.append(("jerk", j))
+        for name, arr in arrays:
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{name} must be finite")
+        tau = self.transport_delay_s
+        if tau > 0.0:
+            jj = 0.0 if j is None else j
+            x = x + tau * v + tau * tau / 2.0 * a + tau ** 3 / 6.0 * jj
+            v = v + tau * a + tau * tau / 2.0 * jj
+            a = a + tau * jj
+        return x + self._k_velocity * v + self._k_acceleration * a

@@ -1,0 +1,259 @@
+"""Pure model of the six linear-actuator drives in CSP mode (no bus, no clock).
+
+Per leg (vectorised over legs), in the drive's own time t [s], lengths in m:
+
+    demand(t)  = CSP interpolation of the targets taken at SYNC (piecewise linear, below)
+    u(t)       = demand(t - transport_delay_s)                     (FIFO of timestamped targets)
+    x''        = wn^2 (u - x) - 2 zeta wn x',  wn = 2 pi bandwidth_hz  (closed position loop)
+
+with |x'| <= v_max_m_s, |x''| <= a_max_m_s2 and a hard end stop at [length_min_m, length_max_m]
+(targets are first clamped into that stroke, like CiA 402 software position limits).
+
+CSP interpolation: a target taken at SYNC time t_k is reached linearly over one SYNC period
+(t_k - t_{k-1}, or `nominal_cycle_s` for the first one), starting from wherever the demand is
+at t_k; after that the demand holds.
+
+Integration: RK4 with the saturations inside the derivative, at fixed substeps of at most
+`substep_s` between the times `advance` is asked for. The exposed `acceleration` is the
+model's x'' at the current state (with the saturations), as the HIL plant needs it.
+"""
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["DriveModelParams", "DriveModel"]
+
+
+@dataclass(frozen=True)
+class DriveModelParams:
+    """Parameters of one linear-actuator drive (the same for every leg).
+
+    bandwidth_hz: natural frequency of the closed position loop [Hz]; with damping 0.7 its
+        -3 dB frequency is 1.01 x this (so "a 3 Hz drive").
+    damping: 0.7 ~ 1/sqrt(2), the maximally flat (Butterworth) tuning a position loop is
+        usually set to: no resonant peak, 4.6 % step overshoot, shortest settling.
+    transport_delay_s: pure delay from taking the target to the loop acting on it (drive
+        cycle, interpolation and current-loop latency) [s].
+    v_max_m_s / a_max_m_s2: speed limit and the motor's force limit as an acceleration;
+        a_max is above the setpoint generator's 8 m/s^2 so a planned trajectory never hits it.
+    length_min_m / length_max_m: stroke (matches `GeometryParams` 0.27-0.52 m).
+    following_error_limit_m: |demand - actual| above which the following-error flag is set
+        (CiA 402 statusword bit 13 in CSP) [m].
+    substep_s: longest integration substep [s] (1 kHz: wn * h = 0.019).
+    nominal_cycle_s: interpolation period for the first target (before two SYNCs are seen).
+    """
+
+    bandwidth_hz: float = 3.0
+    damping: float = 0.7
+    transport_delay_s: float = 0.004
+    v_max_m_s: float = 0.5
+    a_max_m_s2: float = 20.0
+    length_min_m: float = 0.27
+    length_max_m: float = 0.52
+    following_error_limit_m: float = 0.05
+    substep_s: float = 0.001
+    nominal_cycle_s: float = 0.005
+
+    def validate(self) -> "DriveModelParams":
+        for name in ("bandwidth_hz", "damping", "v_max_m_s", "a_max_m_s2", "length_min_m",
+                     "length_max_m", "following_error_limit_m", "substep_s", "nominal_cycle_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and not math.isnan(value) and value > 0):
+                raise ValueError(f"DriveModelParams.{name} must be > 0, got {value!r}")
+        d = self.transport_delay_s
+        if not (isinstance(d, (int, float)) and math.isfinite(d) and d >= 0):
+            raise ValueError(f"DriveModelParams.transport_delay_s must be finite and >= 0, got {d!r}")
+        if self.length_max_m <= self.length_min_m:
+            raise ValueError(f"DriveModelParams.length_max_m ({self.length_max_m!r}) must exceed "
+                             f"length_min_m ({self.length_min_m!r})")
+        return self
+
+    @property
+    def omega_n_rad_s(self) -> float:
+        return 2.0 * math.pi * self.bandwidth_hz
+
+
+def _finite_time(name: str, t) -> float:
+    t = float(t)
+    if not math.isfinite(t):
+        raise ValueError(f"{name} must be finite, got {t!r}")
+    return t
+
+
+class DriveModel:
+    """The six drives (or `n_legs`): targets in with `set_target`, time moved with `advance`."""
+
+    def __init__(self, params: DriveModelParams | None = None, n_legs: int = 6) -> None:
+        self.params = (params or DriveModelParams()).validate()
+        if not (isinstance(n_legs, int) and n_legs >= 1):
+            raise ValueError(f"n_legs must be an int >= 1, got {n_legs!r}")
+        self.n_legs = n_legs
+        p = self.params
+        self._wn2 = p.omega_n_rad_s ** 2
+        self._two_zeta_wn = 2.0 * p.damping * p.omega_n_rad_s
+        self._initialised = False
+
+    # -------------------------------------------------------------- inputs
+    def _lengths(self, name: str, value) -> np.ndarray:
+        a = np.asarray(value, dtype=float)
+        if a.shape != (self.n_legs,):
+            raise ValueError(f"{name} must have shape ({self.n_legs},), got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} must be finite, got {a.tolist()}")
+        return a
+
+    def reset(self, lengths, t: float = 0.0) -> None:
+        """Drives at rest at `lengths` [m] (clamped into the stroke) at time `t` [s]."""
+        p = self.params
+        x = np.clip(self._lengths("lengths", lengths), p.length_min_m, p.length_max_m)
+        self._t = _finite_time("t", t)
+        self._x = x.copy()
+        self._v = np.zeros(self.n_legs)
+        self._knot_times: list[float] = [self._t]
+        self._knot_values: list[np.ndarray] = [x.copy()]
+        self._t_last_sync = math.nan
+        self._initialised = True
+        self._a = self._derivative(self._x, self._v, self._u(self._t))
+
+    def set_target(self, t: float, target_lengths) -> None:
+        """Take a CSP target [m] at SYNC time `t` [s] (non-decreasing between calls)."""
+        self._require_initialised()
+        t = _finite_time("t", t)
+        p = self.params
+        target = np.clip(self._lengths("target_lengths", target_lengths),
+                         p.length_min_m, p.length_max_m)
+        if not math.isnan(self._t_last_sync) and t < self._t_last_sync:
+            raise ValueError(f"set_target time {t!r} is before the previous SYNC "
+                             f"{self._t_last_sync!r}: time went backwards")
+        period = p.nominal_cycle_s if math.isnan(self._t_last_sync) else t - self._t_last_sync
+        start = self._demand(t)
+        # drop any interpolation not yet finished (a SYNC earlier than the last period)
+        keep = bisect.bisect_right(self._knot_times, t)
+        del self._knot_times[keep:], self._knot_values[keep:]
+        self._knot_times.append(t)
+        self._knot_values.append(start)
+        if period > 0.0:
+            self._knot_times.append(t + period)
+            self._knot_values.append(target)
+        else:  # two targets at one instant: the later one replaces the earlier
+            self._knot_values[-1] = target
+        self._t_last_sync = t
+
+    # ------------------------------------------------------------- the model
+    def _demand(self, t: float) -> np.ndarray:
+        """CSP demand position at drive time t (before the transport delay) [m]."""
+        times = self._knot_times
+        i = bisect.bisect_right(times, t)
+        if i == 0:
+            return self._knot_values[0].copy()
+        if i == len(times):
+            return self._knot_values[-1].copy()
+        t0, t1 = times[i - 1], times[i]
+        v0, v1 = self._knot_values[i - 1], self._knot_values[i]
+        return v0 + (v1 - v0) * ((t - t0) / (t1 - t0))
+
+    def _u(self, t: float) -> np.ndarray:
+        return self._demand(t - self.params.transport_delay_s)
+
+    def _derivative(self, x: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        p = self.params
+        a = self._wn2 * (u - x) - self._two_zeta_wn * v
+        a = np.clip(a, -p.a_max_m_s2, p.a_max_m_s2)
+        a = np.where(((v >= p.v_max_m_s) & (a > 0.0)) | ((v <= -p.v_max_m_s) & (a < 0.0)), 0.0, a)
+        a = np.where(((x >= p.length_max_m) & (a > 0.0)) | ((x <= p.length_min_m) & (a < 0.0)),
+                     0.0, a)
+        return a
+
+    def _saturate(self, x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = self.params
+        v = np.clip(v, -p.v_max_m_s, p.v_max_m_s)
+        at_max, at_min = x >= p.length_max_m, x <= p.length_min_m
+        x = np.clip(x, p.length_min_m, p.length_max_m)
+        v = np.where((at_max & (v > 0.0)) | (at_min & (v < 0.0)), 0.0, v)  # end stop
+        return x, v
+
+    def advance(self, t_to: float) -> None:
+        """Integrate the drives from the current time to `t_to` [s] (>= current time)."""
+        self._require_initialised()
+        t_to = _finite_time("t_to", t_to)
+        if t_to < self._t:
+            raise ValueError(f"advance({t_to!r}) is before the model time {self._t!r}")
+        span = t_to - self._t
+        if span == 0.0:
+            return
+        n = max(1, math.ceil(span / self.params.substep_s - 1e-9))
+        h = span / n
+        x, v, t0 = self._x, self._v, self._t
+        for k in range(n):
+            t = t0 + k * h
+            u0, um, u1 = self._u(t), self._u(t + h / 2), self._u(t + h)
+            a1 = self._derivative(x, v, u0)
+            x2, v2 = x + h / 2 * v, v + h / 2 * a1
+            a2 = self._derivative(x2, v2, um)
+            x3, v3 = x + h / 2 * v2, v + h / 2 * a2
+            a3 = self._derivative(x3, v3, um)
+            x4, v4 = x + h * v3, v + h * a3
+            a4 = self._derivative(x4, v4, u1)
+            x = x + h / 6 * (v + 2 * v2 + 2 * v3 + v4)
+            v = v + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
+            x, v = self._saturate(x, v)
+        self._x, self._v, self._t = x, v, t_to
+        self._a = self._derivative(x, v, self._u(t_to))
+        self._prune()
+
+    def _prune(self) -> None:
+        """Forget knots the delayed demand can no longer reach."""
+        horizon = self._t - self.params.transport_delay_s
+        i = bisect.bisect_right(self._knot_times, horizon) - 1
+        if i > 0:
+            del self._knot_times[:i], self._knot_values[:i]
+
+    def _require_initialised(self) -> None:
+        if not self._initialised:
+            raise RuntimeError("DriveModel has no state: call reset(lengths) first")
+
+    # ------------------------------------------------------------- outputs
+    @property
+    def t(self) -> float:
+        """Model time [s]."""
+        return self._t
+
+    @property
+    def position(self) -> np.ndarray:
+        """Actual leg lengths [m], (n_legs,)."""
+        return self._x.copy()
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Leg velocities [m/s]."""
+        return self._v.copy()
+
+    @property
+    def acceleration(self) -> np.ndarray:
+        """Leg accelerations [m/s^2] from the dynamics at the current state."""
+        return self._a.copy()
+
+    @property
+    def demand_position(self) -> np.ndarray:
+        """Interpolated demand the loop is acting on now (after the delay) [m]."""
+        return self._u(self._t)
+
+    @property
+    def following_error_m(self) -> np.ndarray:
+        """demand_position - position [m]."""
+        return self._u(self._t) - self._x
+
+    @property
+    def following_error(self) -> np.ndarray:
+        """Per-leg flag: |following error| > following_error_limit_m."""
+        return np.abs(self.following_error_m) > self.params.following_error_limit_m
+
+    @property
+    def at_stroke_limit(self) -> np.ndarray:
+        """Per-leg flag: on an end stop."""
+        p = self.params
+        return (self._x <= p.length_min_m) | (self._x >= p.length_max_m)

@@ -1,0 +1,258 @@
+import dataclasses
+import math
+import timeit
+
+import numpy as np
+import pytest
+
+from firmware_py.estimator import EstimatorParams, VehicleMotionEstimate, VehicleMotionEstimator
+
+DT = 0.005
+T_PROFILE = 6 * math.pi / 8  # DESIGN.md section 5, horizontal scenario
+T0 = 1.0
+G = 9.81
+ACC_STEP = 0.01
+GYRO_STEP = math.radians(1 / 128)
+
+
+def f_y_true(t):
+    t = np.asarray(t, dtype=float)
+    inside = (t >= T0) & (t <= T0 + T_PROFILE)
+    return np.where(inside, 4.0 * np.sin(np.pi * (t - T0) / T_PROFILE), 0.0)
+
+
+def f_y_rate_true(t):
+    t = np.asarray(t, dtype=float)
+    inside = (t >= T0) & (t <= T0 + T_PROFILE)
+    return np.where(inside, 4.0 * np.pi / T_PROFILE * np.cos(np.pi * (t - T0) / T_PROFILE), 0.0)
+
+
+W_OMEGA = 2 * np.pi * 0.7
+
+
+def omega_true(t):
+    return 0.3 * np.sin(W_OMEGA * t)
+
+
+def alpha_true(t):
+    return 0.3 * W_OMEGA * np.cos(W_OMEGA * t)
+
+
+def alpha_rate_true(t):
+    return -0.3 * W_OMEGA ** 2 * np.sin(W_OMEGA * t)
+
+
+def noisy_samples(seed=1, duration=6.0):
+    rng = np.random.default_rng(seed)
+    ts = np.arange(0.0, duration, DT)
+    f = np.stack([f_y_true(ts), np.full_like(ts, G)], axis=1) + rng.normal(0, 0.0147, (ts.size, 2))
+    f = np.round(f / ACC_STEP) * ACC_STEP
+    w = omega_true(ts) + rng.normal(0, 1.745e-3, ts.size)
+    w = np.round(w / GYRO_STEP) * GYRO_STEP
+    return ts, f, w
+
+
+def rms(a):
+    return float(np.sqrt(np.mean(np.square(a))))
+
+
+def run_tracking(lead_s=0.0, seed=1):
+    ts, f, w = noisy_samples(seed)
+    est = VehicleMotionEstimator()
+    rows = []
+    for t, fk, wk in zip(ts, f, w):
+        est.update(t, fk, wk)
+        if t >= 0.5:
+            rows.append((t, fk, est.estimate_at(t + lead_s)))
+    return est, rows
+
+
+def test_tracks_smooth_profile_and_its_derivatives():
+    est, rows = run_tracking()
+    t = np.array([r[0] for r in rows])
+    f_est = np.array([r[2].f_imu_vehicle for r in rows])
+    rate_est = np.array([r[2].f_imu_rate_vehicle for r in rows])
+    assert rms(f_est[:, 0] - f_y_true(t)) < 0.015  # noise std is 0.015
+    assert np.max(np.abs(f_est[:, 0] - f_y_true(t))) < 0.07
+    assert rms(f_est[:, 1] - G) < 0.01
+    # derivative (jerk-like): peak 5.3 m/s^3, rms error well below
+    assert rms(rate_est[:, 0] - f_y_rate_true(t)) < 1.0
+    mid = (t > T0 + 0.3) & (t < T0 + T_PROFILE - 0.3)
+    corr = np.corrcoef(rate_est[mid, 0], f_y_rate_true(t[mid]))[0, 1]
+    assert corr > 0.97
+    omega = np.array([r[2].omega1_rad_s for r in rows])
+    alpha = np.array([r[2].alpha1_rad_s2 for r in rows])
+    alpha_rate = np.array([r[2].alpha1_rate_rad_s3 for r in rows])
+    assert rms(omega - omega_true(t)) < 0.0015
+    assert rms(alpha - alpha_true(t)) < 0.1 * 0.3 * W_OMEGA
+    assert rms(alpha_rate - alpha_rate_true(t)) < 0.5 * 0.3 * W_OMEGA ** 2
+    assert est.rejected_count == 0
+
+
+def test_prediction_ahead_beats_holding_last_sample():
+    lead = 0.020
+    _, rows = run_tracking(lead_s=lead)
+    t = np.array([r[0] for r in rows])
+    predicted = np.array([r[2].f_imu_vehicle[0] for r in rows])
+    held = np.array([r[1][0] for r in rows])
+    err_pred = rms(predicted - f_y_true(t + lead))
+    err_hold = rms(held - f_y_true(t + lead))
+    assert err_pred < 0.6 * err_hold, (err_pred, err_hold)
+    for _, _, e in rows:
+        assert e.age_s == pytest.approx(lead)
+
+
+def test_estimate_at_does_not_change_the_filter():
+    est = VehicleMotionEstimator()
+    ts, f, w = noisy_samples(duration=1.5)
+    for t, fk, wk in zip(ts, f, w):
+        est.update(t, fk, wk)
+    x_before, p_before = est.kf.x.copy(), est.kf.P.copy()
+    a = est.estimate_at(ts[-1] + 0.03)
+    b = est.estimate_at(ts[-1] + 0.03)
+    assert np.array_equal(est.kf.x, x_before) and np.array_equal(est.kf.P, p_before)
+    assert np.array_equal(a.f_imu_vehicle, b.f_imu_vehicle)
+    assert a.covariance_trace == b.covariance_trace
+    now = est.estimate_at(ts[-1])
+    assert now.age_s == 0.0
+
+
+def test_coasting_over_gap_grows_age_and_covariance():
+    est = VehicleMotionEstimator()
+    ts, f, w = noisy_samples(duration=2.0)
+    gap = (ts > 1.5) & (ts < 1.55)
+    last_before_gap = ts[~gap & (ts <= 1.5)][-1]
+    traces, ages = [], []
+    for t, fk, wk, missing in zip(ts, f, w, gap):
+        if missing:
+            e = est.estimate_at(t)
+            traces.append(e.covariance_trace)
+            ages.append(e.age_s)
+            continue
+        est.update(t, fk, wk)
+    assert len(ages) == 9
+    assert ages == pytest.approx([t - last_before_gap for t in ts[gap]])
+    assert np.all(np.diff(traces) > 0) and np.all(np.diff(ages) > 0)
+    steady = est.estimate_at(ts[-1])
+    assert steady.age_s == 0.0
+    assert traces[-1] > 2 * steady.covariance_trace
+    # predict_to commits the coast: same age and spread as the look-ahead
+    est2 = VehicleMotionEstimator()
+    est2.update(0.0, (0.0, G), 0.0)
+    look = est2.estimate_at(0.05)
+    est2.predict_to(0.05)
+    committed = est2.estimate_at(0.05)
+    assert committed.age_s == pytest.approx(0.05)
+    assert committed.covariance_trace == pytest.approx(look.covariance_trace)
+    # the estimate stays close to the truth after the gap
+    assert abs(steady.f_imu_vehicle[0] - f_y_true(ts[-1])) < 0.06
+
+
+def test_spike_is_rejected_and_counted():
+    est = VehicleMotionEstimator()
+    ts, f, w = noisy_samples(duration=2.0)
+    spike_index = int(1.5 / DT)
+    errors = []
+    for k, (t, fk, wk) in enumerate(zip(ts, f, w)):
+        fk = fk.copy()
+        if k == spike_index:
+            fk[0] += 3.0
+            wk += 0.5
+            assert est.update(t, fk, wk) is False
+        else:
+            est.update(t, fk, wk)
+        errors.append(est.estimate_at(t).f_imu_vehicle[0] - f_y_true(t))
+    assert est.rejected_count == 2  # f_y and omega at the spike
+    assert est.reinitialised_count == 0
+    assert abs(errors[spike_index]) < 0.06
+
+
+def test_persistent_step_is_accepted_after_reinitialisation():
+    params = EstimatorParams()
+    est = VehicleMotionEstimator(params)
+    for k in range(200):
+        est.update(k * DT, (0.0, G), 0.0)
+    for k in range(200, 230):
+        est.update(k * DT, (0.0, G + 2.0), 0.0)
+    assert est.reinitialised_count == 1
+    assert est.rejected_count == params.max_consecutive_rejections
+    assert est.estimate_at(229 * DT).f_imu_vehicle[1] == pytest.approx(G + 2.0, abs=0.05)
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        ((math.nan, (0.0, G), 0.0), "t_sample"),
+        ((1.0, (math.nan, G), 0.0), "f_imu"),
+        ((1.0, (0.0, math.inf), 0.0), "f_imu"),
+        ((1.0, (0.0, G), math.nan), "omega1"),
+        ((1.0, (0.0, G, 1.0), 0.0), "shape"),
+        ((0.5, (0.0, G), 0.0), "backwards"),
+    ],
+)
+def test_bad_input_raises_value_error(args, match):
+    est = VehicleMotionEstimator()
+    est.update(1.0, (0.0, G), 0.0)
+    with pytest.raises(ValueError, match=match):
+        est.update(*args)
+
+
+def test_bad_lookup_times_and_uninitialised():
+    est = VehicleMotionEstimator()
+    with pytest.raises(RuntimeError, match="no sample"):
+        est.estimate_at(0.0)
+    est.update(1.0, (0.0, G), 0.0)
+    with pytest.raises(ValueError, match="before the filter time"):
+        est.estimate_at(0.9)
+    with pytest.raises(ValueError, match="before the filter time"):
+        est.predict_to(0.9)
+    with pytest.raises(ValueError, match="finite"):
+        est.estimate_at(math.nan)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("accel_process_noise_psd", 0.0), ("gate_nis_threshold", -1.0),
+     ("accel_quantisation_m_s2", math.nan), ("max_consecutive_rejections", 0)],
+)
+def test_params_validate_names_bad_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        VehicleMotionEstimator(dataclasses.replace(EstimatorParams(), **{field: value}))
+
+
+def test_default_measurement_noise_matches_datasheet():
+    p = EstimatorParams()
+    assert p.accel_measurement_std_m_s2 == pytest.approx(0.0150, abs=0.0003)
+    assert p.gyro_measurement_std_rad_s == pytest.approx(1.75e-3, abs=0.02e-3)
+
+
+def test_deterministic_and_frozen_output():
+    _, rows_a = run_tracking(lead_s=0.01)
+    _, rows_b = run_tracking(lead_s=0.01)
+    for (_, _, a), (_, _, b) in zip(rows_a, rows_b):
+        assert np.array_equal(a.f_imu_vehicle, b.f_imu_vehicle)
+        assert a.alpha1_rate_rad_s3 == b.alpha1_rate_rad_s3
+    e = rows_a[0][2]
+    assert isinstance(e, VehicleMotionEstimate)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        e.age_s = 1.0
+    with pytest.raises(ValueError):
+        e.f_imu_vehicle[0] = 1.0
+
+
+def test_update_cost_is_reported(capsys):
+    """Measures (does not assert) the per-call cost; the 60 us target is reported."""
+    est = VehicleMotionEstimator()
+    est.update(0.0, (0.0, G), 0.0)
+    state = {"t": 0.0}
+
+    def cycle():
+        state["t"] += DT
+        est.update(state["t"], (0.01, G), 0.001)
+        est.estimate_at(state["t"] + 0.02)
+
+    n = 2000
+    cost = min(timeit.repeat(cycle, number=n, repeat=3)) / n
+    with capsys.disabled():
+        print(f"\n[estimator] update + estimate_at: {cost * 1e6:.1f} us per cycle")
+    assert cost < 0.01  # sanity only (shared machine): 10 ms
