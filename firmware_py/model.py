@@ -33,6 +33,7 @@ __all__ = [
     "contact_vehicle",
     "contact_from_tray_force",
     "contact_from_tray_force_scalar",
+    "contact_vehicle_scalar",
     "object_position_world",
     "specific_force_vehicle",
     "specific_force_at_point",
@@ -70,12 +71,13 @@ class ObjectParams:
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad field."""
+        # dz first: a bad dz or b would otherwise surface as a bad derived k2.
+        if not (math.isfinite(self.dz) and self.dz >= 0.0):
+            raise ValueError(f"object.dz must be a finite number >= 0, got {self.dz!r}")
         for name in ("g", "h0", "b", "k2"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"object.{name} must be a positive finite number, got {value!r}")
-        if not (math.isfinite(self.dz) and self.dz >= 0.0):
-            raise ValueError(f"object.dz must be >= 0, got {self.dz!r}")
         if not (math.isfinite(self.mu_s) and self.mu_s > 0.0):
             raise ValueError(f"object.mu_s must be > 0, got {self.mu_s!r}")
 
@@ -276,3 +278,34 @@ def contact_vehicle(
     f_q = f_base + s_dd + 2.0 * w * _perp(s_d) + alpha1[..., None] * _perp(s) - w**2 * s
     f_t, f_n = _tray_axes_components(f_q, theta2)
     return contact_from_tray_force(f_t, f_n, alpha1 + theta2_dd, p)
+
+
+def contact_vehicle_scalar(
+    f_y: float, f_z: float, omega1: float, alpha1: float,
+    y2: float, z2: float, theta2: float,
+    y2_d: float, z2_d: float, theta2_d: float,
+    y2_dd: float, z2_dd: float, theta2_dd: float,
+    p: ObjectParams,
+):
+    """Scalar twin of :func:`contact_vehicle` for the online planners' inner loop.
+
+    ``(f_y, f_z)`` is the specific force at the *base centre* in the vehicle frame [m/s^2] (carry an
+    IMU reading there with :func:`base_specific_force` first). Returns ``(f_t, f_n, m_r, mu, n_min)``.
+    The test suite checks it against the array form.
+    """
+    c, s = math.cos(theta2), math.sin(theta2)
+    dz = p.dz
+    # Q relative to the base centre, vehicle frame, and its derivatives.
+    s_y = y2 - dz * s
+    s_z = p.h0 + z2 + dz * c
+    sd_y = y2_d - dz * c * theta2_d
+    sd_z = z2_d - dz * s * theta2_d
+    w2 = theta2_d * theta2_d
+    sdd_y = y2_dd + dz * (s * w2 - c * theta2_dd)
+    sdd_z = z2_dd - dz * (c * w2 + s * theta2_dd)
+    ww = omega1 * omega1
+    fq_y = f_y + sdd_y - 2.0 * omega1 * sd_z - alpha1 * s_z - ww * s_y
+    fq_z = f_z + sdd_z + 2.0 * omega1 * sd_y + alpha1 * s_y - ww * s_z
+    f_t = fq_y * c + fq_z * s
+    f_n = -fq_y * s + fq_z * c
+    return contact_from_tray_force_scalar(f_t, f_n, alpha1 + theta2_dd, p)

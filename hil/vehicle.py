@@ -89,14 +89,17 @@ class HorizontalParams:
 class WaveParams:
     """Wave scenario: constant path speed over a climbing sinusoidal profile, then a level plateau.
 
-    The road is z(y) = f (y - sin(k y) / k) for 0 <= y <= y_end = 2 pi n_waves / k, then level, with
+    The road is z(y) = f (y - sin(k y) / k) for 0 <= y <= 2 pi n_waves / k (y from the start of the
+    waves), level before and after, with
     k = omega / v: its slope z'(y) = f (1 - cos k y) swings between 0 and 2 f, so the vehicle climbs
     in waves, and slope and curvature rate both return to zero at the plateau, where the curvature
     steps (the transition that the paper's Fig. 10 shows near 10 s). The defaults (1 m/s, 0.5 Hz,
     f = 0.1, five waves) put the plateau near 10 s and pitch the vehicle between 0 and 11 deg, like
-    the paper's Fig. 8.
+    the paper's Fig. 8. The vehicle first drives ``lead_in_s`` on level ground at speed v, so the
+    run starts in a steady state and the entry into the waves is a transition like the exit.
     """
 
+    lead_in_s: float = 0.5
     v_m_s: float = 1.0
     omega_rad_s: float = math.pi
     f: float = 0.1
@@ -104,6 +107,8 @@ class WaveParams:
     duration_s: float = 14.0
 
     def validate(self) -> None:
+        if not (math.isfinite(self.lead_in_s) and self.lead_in_s >= 0):
+            raise ScenarioError(f"scenario.wave.lead_in_s must be >= 0, got {self.lead_in_s!r}")
         _check_positive("wave", v_m_s=self.v_m_s, omega_rad_s=self.omega_rad_s, f=self.f,
                         duration_s=self.duration_s)
         if not (isinstance(self.n_waves, int) and self.n_waves >= 1):
@@ -159,7 +164,8 @@ class WaveScenario(VehicleTrajectory):
         self.p = p
         self.t_end_s = p.duration_s
         self.k = p.omega_rad_s / p.v_m_s
-        self.y_end = 2.0 * math.pi * p.n_waves / self.k
+        self.y_start = p.v_m_s * p.lead_in_s
+        self.y_end = self.y_start + 2.0 * math.pi * p.n_waves / self.k
         sol = solve_ivp(
             lambda _t, y: [self._speed_y(y[0])], (0.0, p.duration_s + 1.0), [0.0],
             method="DOP853", rtol=1e-11, atol=1e-12, dense_output=True, max_step=0.01,
@@ -167,13 +173,13 @@ class WaveScenario(VehicleTrajectory):
         self._y_of_t = sol.sol
 
     def params(self) -> dict:
-        return {**asdict(self.p), "k_rad_m": self.k, "y_end_m": self.y_end}
+        return {**asdict(self.p), "k_rad_m": self.k, "y_start_m": self.y_start, "y_end_m": self.y_end}
 
     def _slope(self, y):
         """z'(y), z''(y), z'''(y) of the road."""
         y = np.asarray(y, dtype=float)
-        on = (y >= 0.0) & (y <= self.y_end)
-        ky = self.k * y
+        on = (y >= self.y_start) & (y <= self.y_end)
+        ky = self.k * (y - self.y_start)
         f, k = self.p.f, self.k
         return (
             np.where(on, f * (1.0 - np.cos(ky)), 0.0),
@@ -183,7 +189,7 @@ class WaveScenario(VehicleTrajectory):
 
     def _height(self, y):
         y = np.asarray(y, dtype=float)
-        yc = np.clip(y, 0.0, self.y_end)
+        yc = np.clip(y, self.y_start, self.y_end) - self.y_start
         return self.p.f * (yc - np.sin(self.k * yc) / self.k)
 
     def _speed_y(self, y: float) -> float:
@@ -236,13 +242,17 @@ class CsvTrajectory(VehicleTrajectory):
             return ScenarioError(f"{path}: {msg}")
 
         try:
-            handle = open(path, newline="", encoding="utf-8")
+            handle = open(path, newline="", encoding="utf-8-sig")  # -sig: spreadsheets write a BOM
         except OSError as exc:
             raise fail(f"cannot read trajectory file: {exc.strerror or exc}") from exc
         with handle:
             try:
-                reader = csv.reader(line for line in handle if line.strip() and not line.lstrip().startswith("#"))
-                rows = list(reader)
+                # Keep each row's physical line number (1-based) so that errors point at the file's
+                # real line even when comments and blank lines were skipped.
+                kept = [(n, line) for n, line in enumerate(handle, 1)
+                        if line.strip() and not line.lstrip().startswith("#")]
+                rows = [next(csv.reader([line])) for _, line in kept]
+                line_of = [n for n, _ in kept]
             except (csv.Error, UnicodeDecodeError) as exc:
                 raise fail(f"not a readable CSV file: {exc}") from exc
         if not rows:
@@ -261,9 +271,9 @@ class CsvTrajectory(VehicleTrajectory):
         if len(data) < 5:
             raise fail(f"needs at least 5 data rows, found {len(data)}")
         values = np.empty((len(data), len(header)))
-        # Line numbers count the file's lines as a person sees them (header = line 1, no comments).
+        # Line numbers are the file's physical lines (comments and blank lines counted).
         for i, row in enumerate(data):
-            line = i + 2
+            line = line_of[i + 1]
             if len(row) != len(header):
                 raise fail(f"line {line}: expected {len(header)} values, found {len(row)}")
             for j, cell in enumerate(row):
@@ -278,7 +288,7 @@ class CsvTrajectory(VehicleTrajectory):
         bad = np.nonzero(np.diff(t) <= 0.0)[0]
         if bad.size:
             i = int(bad[0]) + 1
-            raise fail(f"line {i + 2}, column 't': time must be strictly increasing ({t[i - 1]!r} then {t[i]!r})")
+            raise fail(f"line {line_of[i + 1]}, column 't': time must be strictly increasing ({t[i - 1]!r} then {t[i]!r})")
         return {name: values[:, j] for j, name in enumerate(header)}
 
     def _build(self, columns: dict[str, np.ndarray]) -> None:

@@ -1,0 +1,139 @@
+"""3DOF-FMPA (paper section 4.2, Fig. 5): FMPA for the tilt, the pendulum for the translation.
+
+The vehicle's signals (specific force f, pitch acceleration alpha1) are split at ``low_hz`` and
+``mid_hz`` (3 Hz, what the platform can follow): low = LP(low_hz), mid = LP(mid_hz) - LP(low_hz).
+
+- tilt: theta2'' = FMPA choice - alpha1_mid (the negated mid-range rotation of Fig. 5). The FMPA's
+  search runs on the full model with the pendulum's translation and the mid-band feedforward held
+  over its look-ahead, so it optimises the tilt it will really get.
+- translation: the virtual pendulum (:mod:`.pendulum`), minus the mid-band heave (z2'' gets
+  -f_z,mid, double-integrated with a return-to-centre spring so it cannot drift), plus the
+  translation that turns the tray about the object's centre of mass (below).
+
+Where we depart from the paper's figure, and why (measured with ``aac simulate``, ideal):
+
+- The FMPA sees the input itself, not its low band. Our FMPA evaluates the full model including
+  the pendulum's translation, which answers to the low + mid band; feeding it only the low band
+  made its model of the object's force wrong, and any low-pass in front of it adds lag (a 3 Hz
+  second-order low-pass delays by ~75 ms): horizontal mu_peak 0.06-0.10 that way, against 0.007.
+- The tray turns about the object's centre of mass (``rotate_about_m``, default dz): with y2 =
+  r sin theta2, z2 = r (1 - cos theta2) added, the object does not move when the tray turns, so the
+  sideways push -dz theta2'' that limits every tilt-only planner (the right-half-plane zero at
+  sqrt(g / dz), see :mod:`.fmpa`) is gone, and the FMPA can look ahead only 30-60 ms and act fast.
+  This is what three degrees of freedom buy over one; set ``rotate_about_m = 0`` for the plain
+  structure (horizontal 0.037, wave 0.057).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..cost import CostParams
+from ..filters import lowpass2
+from ..model import ObjectParams, PlanarMotion
+from ..platform import PlatformLimits
+from .base import Planner, VehicleInput
+from .fmpa import FmpaCore, FmpaParams, InputPredictor
+from .pendulum import PendulumParams, PendulumPlanner
+
+__all__ = ["Fmpa3Params", "Fmpa3Planner"]
+
+
+@dataclass(frozen=True)
+class Fmpa3Params:
+    """Band split [Hz], the heave channel's return to centre [Hz], the height of the tray's turning
+    point above its surface ``rotate_about_m`` [m] (omit: the object's centre of mass, dz); the FMPA
+    and pendulum parts take their parameters from ``[planner.fmpa3.fmpa]`` and
+    ``[planner.fmpa3.pendulum]`` (the FMPA here looks ahead 30 and 60 ms: without the sideways push
+    nothing forces the look-ahead past 0.1 s)."""
+
+    low_hz: float = 1.5
+    mid_hz: float = 3.0
+    heave_return_hz: float = 0.5
+    rotate_about_m: float | None = None
+    fmpa: FmpaParams = field(default_factory=lambda: FmpaParams(horizon_points_s=(0.03, 0.06)))
+    pendulum: PendulumParams = field(default_factory=PendulumParams)
+
+    def __post_init__(self) -> None:
+        if self.rotate_about_m is not None and not (math.isfinite(self.rotate_about_m) and self.rotate_about_m >= 0):
+            raise ValueError(f"planner.fmpa3.rotate_about_m must be >= 0, got {self.rotate_about_m!r}")
+        for name in ("low_hz", "mid_hz", "heave_return_hz"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"planner.fmpa3.{name} must be a positive number, got {value!r}")
+        if self.low_hz >= self.mid_hz:
+            raise ValueError(f"planner.fmpa3.low_hz ({self.low_hz}) must be below mid_hz ({self.mid_hz})")
+
+
+class Fmpa3Planner(Planner):
+    """Tilt by FMPA on the low band, translation by the pendulum (see the module docstring)."""
+
+    name = "fmpa3"
+    translates = True
+
+    def __init__(self, params: Fmpa3Params = Fmpa3Params(), model: ObjectParams = ObjectParams(),
+                 cost: CostParams = CostParams(), limits: PlatformLimits = PlatformLimits()):
+        self.params = params
+        self.model = model
+        self.rotate_about_m = model.dz if params.rotate_about_m is None else params.rotate_about_m
+        self.core = FmpaCore(params.fmpa, model, cost, limits)
+        self.pendulum = PendulumPlanner(params.pendulum, model)
+
+    def reset(self, dt_s: float) -> None:
+        super().reset(dt_s)
+        fs = 1.0 / dt_s
+        p = self.params
+        self.low = [lowpass2(min(p.low_hz, 0.45 * fs), fs) for _ in range(3)]
+        self.mid = [lowpass2(min(p.mid_hz, 0.45 * fs), fs) for _ in range(3)]
+        self.core.reset()
+        self.pendulum.reset(dt_s)
+        self.predictor = InputPredictor(dt_s, p.fmpa.rate_filter_hz)
+        self.heave = np.zeros(2)  # heave reference z and z'
+        self._first = True
+
+    def step(self, u: VehicleInput, state: PlanarMotion) -> np.ndarray:
+        dt, p = self.dt_s, self.params
+        x = (float(u.f_vehicle[0]), float(u.f_vehicle[1]), float(u.alpha1_rad_s2))
+        if self._first:
+            for filt, x0 in zip(self.low + self.mid, x + x):
+                filt.reset(x0)
+            self._first = False
+        low = [filt(v) for filt, v in zip(self.low, x)]
+        upto_mid = [filt(v) for filt, v in zip(self.mid, x)]
+        mid = [b - a for a, b in zip(low, upto_mid)]
+        # Translation: pendulum on low + mid, minus the mid-band heave.
+        self.pendulum.drive_pendulum(u)
+        w_c = 2.0 * math.pi * p.heave_return_hz
+        heave_acc = -mid[1] - w_c * w_c * self.heave[0] - 2.0 * w_c * self.heave[1]
+        # Turning about a point r above the tray surface (default: the object's centre of mass, which
+        # removes the sideways push -dz theta2'' and with it the tilt's bandwidth limit):
+        # the platform adds y2 = r sin(theta2), z2 = r (1 - cos theta2).
+        r = self.rotate_about_m
+        th, th_d = float(state.q[2]), float(state.qd[2])
+        c, s = math.cos(th), math.sin(th)
+        pivot_pos = (r * s, r * (1.0 - c))
+        pivot_vel = (r * c * th_d, r * s * th_d)
+        trans = self.pendulum.translation_command(
+            state, extra_acc=(0.0, heave_acc), extra_pos=(pivot_pos[0], self.heave[0] + pivot_pos[1]),
+            extra_vel=(pivot_vel[0], self.heave[1] + pivot_vel[1]))
+        self.heave += dt * np.array([self.heave[1] + 0.5 * heave_acc * dt, heave_acc])
+        # Tilt: FMPA on the band the platform can follow, with the translation and the mid-band
+        # feedforward held over its look-ahead. The negated mid-band pitch acceleration cancels the
+        # vehicle's mid-band rotation, so the search sees the vehicle's pitch acceleration as is.
+        fy_rate, fz_rate, a1_rate = self.predictor.rates(u)
+        feedforward = -mid[2]
+        delta = self.core.choose(
+            dt, x[0], x[1], fy_rate, fz_rate, float(u.omega1_rad_s), x[2], a1_rate, th, th_d,
+            (float(state.q[0]) - pivot_pos[0], float(state.q[1]) - pivot_pos[1],
+             float(state.qd[0]) - pivot_vel[0], float(state.qd[1]) - pivot_vel[1],
+             float(trans[0]), float(trans[1])),
+            theta2_dd_offset=feedforward, rotate_about_m=r,
+        )
+        alpha = delta + feedforward
+        pivot_acc = (r * (c * alpha - s * th_d * th_d), r * (s * alpha + c * th_d * th_d))
+        return np.array([trans[0] + pivot_acc[0], trans[1] + pivot_acc[1], alpha])
+
+    def diagnostics(self) -> dict:
+        return self.core.diagnostics()
