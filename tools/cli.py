@@ -37,6 +37,25 @@ def cmd_simulate(args) -> int:
     return simulate_command(args.scenario, args.planner, args.out, config, quiet=args.quiet)
 
 
+def cmd_reproduce(args) -> int:
+    from .config import load_config
+    from .reproduce import reproduce
+
+    reproduce(args.out, load_config(args.config), quiet=args.quiet)
+    if not args.quiet:
+        print(f"wrote {args.out}/figure9.png, figure10.png, results.md", file=sys.stderr)
+    return EXIT_OK
+
+
+def cmd_hil(args) -> int:
+    from .config import load_config
+    from .hil import hil_command
+
+    config = load_config(args.config)
+    return hil_command(args.scenario, args.planner, args.out, config, seed=args.seed,
+                       realtime=args.realtime, quiet=args.quiet)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="aac",
@@ -49,6 +68,26 @@ def build_parser() -> argparse.ArgumentParser:
                                    "DIR/trajectory.csv, DIR/summary.json and DIR/plot.png.")
     _add_common_run_args(p, "washout")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("hil", help="run the firmware against emulated sensors and drives over CAN",
+                       description="Hardware in the loop: the firmware against the emulated IMU and "
+                                   "six CiA 402 drives on a python-can virtual bus; writes "
+                                   "DIR/trajectory.csv, DIR/summary.json, DIR/bus.log (candump), "
+                                   "DIR/plot.png and DIR/legs.png.")
+    _add_common_run_args(p, "fmpa3")
+    p.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="seed of the emulated sensor noise (default: hil.seed of the configuration)")
+    p.add_argument("--realtime", action="store_true",
+                   help="run on the monotonic clock with absolute deadlines (jitter is reported)")
+    p.set_defaults(func=cmd_hil)
+
+    p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 9 and 10 and a results table",
+                       description="Run every planner on the horizontal and wave scenarios (ideal sensing and "
+                                   "actuation); writes DIR/figure9.png, DIR/figure10.png, DIR/results.md.")
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created)")
+    p.add_argument("--config", type=Path, metavar="FILE.toml", help="configuration file")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=cmd_reproduce)
     return parser
 
 
