@@ -19,6 +19,11 @@ from ..cost import CostParams
 from ..model import ObjectParams
 from ..platform import PlatformLimits
 from .base import Planner, PlannerError, VehicleInput, VehicleInputSeries
+from .fmpa import FmpaParams, FmpaPlanner
+from .fmpa3 import Fmpa3Params, Fmpa3Planner
+from .pendulum import PendulumParams, PendulumPlanner
+from .gma import GmaParams, GmaPlanner
+from .oca import OcaParams, OcaPlanner
 from .washout import UnactuatedPlanner, WashoutParams, WashoutPlanner
 
 __all__ = [
@@ -34,6 +39,11 @@ class PlannerParams:
     """The ``[planner]`` section: one sub-section per planner."""
 
     washout: WashoutParams = field(default_factory=WashoutParams)
+    oca: OcaParams = field(default_factory=OcaParams)
+    gma: GmaParams = field(default_factory=GmaParams)
+    fmpa: FmpaParams = field(default_factory=FmpaParams)
+    pendulum: PendulumParams = field(default_factory=PendulumParams)
+    fmpa3: Fmpa3Params = field(default_factory=Fmpa3Params)
 
 
 def make_planner(
@@ -48,6 +58,16 @@ def make_planner(
         return UnactuatedPlanner()
     if name == "washout":
         return WashoutPlanner(params.washout)
+    if name == "oca":
+        return OcaPlanner(params.oca, model, cost, limits)
+    if name in ("gma-sine", "gma-poly"):
+        return GmaPlanner(params.gma, model, cost, limits, basis=name.split("-", 1)[1])
+    if name == "fmpa":
+        return FmpaPlanner(params.fmpa, model, cost, limits)
+    if name == "pendulum":
+        return PendulumPlanner(params.pendulum, model)
+    if name == "fmpa3":
+        return Fmpa3Planner(params.fmpa3, model, cost, limits)
     if name in PLANNER_NAMES:
         raise PlannerError(f"planner {name!r} is not built yet")
     raise PlannerError(f"unknown planner {name!r}: choose one of {', '.join(PLANNER_NAMES)}")

@@ -1,0 +1,172 @@
+"""The online planners (FMPA, pendulum, 3DOF-FMPA): figures, stability, causality, limits."""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.optimize import fminbound
+
+from firmware_py.model import ObjectParams, PlanarMotion, contact_vehicle, contact_vehicle_scalar
+from firmware_py.optimize import brent_bounded
+from firmware_py.planners import PLANNER_NAMES, PlannerError, make_planner
+from firmware_py.planners.base import VehicleInputSeries
+from hil.vehicle import CsvTrajectory, HorizontalScenario, WaveScenario, load_scenario
+from tools.config import Config, load_config
+from tools.simulate import run_simulation, simulate
+
+CFG = load_config()
+ONLINE = ("unactuated", "washout", "fmpa", "pendulum", "fmpa3")
+
+
+@pytest.fixture(scope="module")
+def runs():
+    out = {}
+    for s in ("horizontal", "wave"):
+        scenario = load_scenario(s, CFG.scenario)
+        for p in ONLINE:
+            out[(s, p)] = simulate(scenario, p, CFG)
+    return out
+
+
+def test_fmpa_horizontal_figure(runs):
+    mu = runs[("horizontal", "fmpa")].metrics["mu_peak"]
+    assert mu <= 0.05, mu
+    # a tilt-only planner cannot beat the ~0.035 bound without tilting ahead of the start
+    assert mu > 0.03
+
+
+def test_fmpa3_beats_fmpa_on_horizontal(runs):
+    assert runs[("horizontal", "fmpa3")].metrics["mu_peak"] < runs[("horizontal", "fmpa")].metrics["mu_peak"]
+
+
+def test_fmpa3_wave_quarter_of_unactuated_and_below_washout(runs):
+    mu3 = runs[("wave", "fmpa3")].metrics["mu_peak"]
+    assert mu3 <= 0.25 * runs[("wave", "unactuated")].metrics["mu_peak"]
+    assert mu3 < runs[("wave", "washout")].metrics["mu_peak"]
+
+
+@pytest.mark.parametrize("scenario", ["horizontal", "wave"])
+@pytest.mark.parametrize("planner", ONLINE)
+def test_limits_never_exceeded(runs, scenario, planner):
+    r = runs[(scenario, planner)]
+    lim = CFG.platform.limits
+    geom = CFG.geometry()
+    assert not r.metrics["limits_exceeded"]
+    assert np.max(np.abs(r.platform.q[:, 2])) <= lim.theta2_max_rad + 1e-12
+    assert np.max(np.abs(r.platform.qd[:, 2])) <= lim.theta2_rate_max_rad_s + 1e-12
+    assert np.max(np.abs(r.platform.q[:, :2])) <= lim.stroke_max_m + 1e-12
+    assert r.legs_m.min() >= geom.leg_min_m and r.legs_m.max() <= geom.leg_max_m
+
+
+@pytest.mark.parametrize("planner", ["fmpa", "fmpa3"])
+@pytest.mark.parametrize("scenario", ["horizontal", "wave"])
+def test_fmpa_is_stable_and_smooth(runs, planner, scenario):
+    """No run-away: the tilt settles back to neutral once the input is steady, and theta2'' does
+    not chatter (its sign changes are few, its step-to-step change bounded by the jerk bound)."""
+    r = runs[(scenario, planner)]
+    q = r.platform.q[:, 2]
+    tail = r.t_s > r.t_s[-1] - 1.0
+    assert np.max(np.abs(q[tail])) < math.radians(0.5)
+    acc = r.platform.qdd[:, 2]
+    jerk_bound = CFG.planner.fmpa.tilt_jerk_max_rad_s3 * CFG.simulation.dt_s
+    assert np.max(np.abs(np.diff(acc))) <= jerk_bound + 1e-9 + (10.0 if planner == "fmpa3" else 0.0)
+    significant = acc[np.abs(acc) > 0.05]
+    assert np.count_nonzero(np.diff(np.sign(significant))) < 40
+
+
+def test_literal_one_step_fmpa_is_the_trap():
+    """With the look-ahead shortened to one 5 ms step the search is destabilising (DESIGN.md 4)."""
+    cfg = replace(CFG, planner=replace(CFG.planner, fmpa=replace(CFG.planner.fmpa, horizon_points_s=(0.005,))))
+    r = simulate(HorizontalScenario(CFG.scenario.horizontal), "fmpa", cfg)
+    good = simulate(HorizontalScenario(CFG.scenario.horizontal), "fmpa", CFG)
+    assert r.metrics["mu_peak"] > 3 * good.metrics["mu_peak"]
+
+
+class _ChangedFuture(HorizontalScenario):
+    """The horizontal scenario, but from ``t_change`` on the vehicle brakes and pitches instead."""
+
+    def __init__(self, t_change: float):
+        super().__init__(CFG.scenario.horizontal)
+        self.t_change = t_change
+
+    def sample(self, t_s):
+        m = super().sample(t_s)
+        late = np.asarray(t_s) >= self.t_change
+        qdd = m.qdd.copy()
+        qdd[late, 0] = -3.0
+        qdd[late, 2] = 0.5
+        return PlanarMotion(m.q, m.qd, qdd)
+
+
+@pytest.mark.parametrize("planner", ONLINE)
+def test_online_planners_never_look_ahead(planner):
+    """Changing the future of a scenario leaves the past output unchanged, to the bit."""
+    ra = simulate(HorizontalScenario(CFG.scenario.horizontal), planner, CFG)
+    rb = simulate(_ChangedFuture(2.0), planner, CFG)
+    past = ra.t_s < 2.0
+    if planner != "unactuated":  # the change is seen once it happens
+        assert np.any(ra.platform.qdd[~past] != rb.platform.qdd[~past])
+    np.testing.assert_array_equal(ra.platform.q[past], rb.platform.q[past])
+    np.testing.assert_array_equal(ra.platform.qdd[past], rb.platform.qdd[past])
+
+
+def test_online_planner_refuses_the_future():
+    planner = make_planner("fmpa")
+    planner.reset(0.005)
+    series = VehicleInputSeries(np.zeros(3), np.zeros((3, 2)), np.zeros(3), np.zeros(3))
+    with pytest.raises(PlannerError):
+        planner.prepare(series)
+
+
+def test_unknown_planner_name():
+    with pytest.raises(PlannerError, match="unknown planner"):
+        make_planner("greedy")
+
+
+def test_fmpa_per_step_evaluations_are_capped(runs):
+    for s in ("horizontal", "wave"):
+        d = runs[(s, "fmpa")].diagnostics
+        assert d["fmpa_evaluations_max"] <= CFG.planner.fmpa.max_evaluations + 1
+
+
+def test_brent_matches_scipy_fminbound():
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        c, w = rng.uniform(-1, 1), rng.uniform(0.1, 3)
+        f = lambda x: (x - c) ** 2 * w + 0.3 * math.cos(3 * x)
+        ours = brent_bounded(f, -2.0, 2.0, 1e-8, 200)
+        ref = fminbound(f, -2.0, 2.0, xtol=1e-8)
+        assert abs(f(ours.x) - f(ref)) < 1e-9
+
+
+def test_brent_cap_and_bad_interval():
+    calls = []
+    res = brent_bounded(lambda x: calls.append(x) or math.sin(5 * x), -3, 3, 1e-12, 5)
+    assert len(calls) <= 6 and not res.converged
+    with pytest.raises(ValueError):
+        brent_bounded(lambda x: x, 1.0, 0.0)
+    with pytest.raises(ValueError):
+        brent_bounded(lambda x: x, float("nan"), 1.0)
+
+
+def test_scalar_vehicle_form_matches_array_form():
+    p = ObjectParams()
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        q, qd, qdd = rng.normal(size=(3, 3)) * [0.05, 0.05, 0.4]
+        f = rng.normal(size=2) * 3 + [0.0, 9.81]
+        w, a = rng.normal(size=2)
+        vec = contact_vehicle(f, w, a, (0.0, 0.0), PlanarMotion(q, qd, qdd), p)
+        sca = contact_vehicle_scalar(*f, w, a, *q, *qd, *qdd, p)
+        np.testing.assert_allclose(np.array(vec, dtype=float), np.array(sca), rtol=1e-12, atol=1e-12)
+
+
+def test_bad_planner_params_named():
+    from firmware_py.planners.fmpa import FmpaParams
+    from firmware_py.planners.fmpa3 import Fmpa3Params
+    with pytest.raises(ValueError, match="horizon_points_s"):
+        FmpaParams(horizon_points_s=(-0.1,))
+    with pytest.raises(ValueError, match="low_hz"):
+        Fmpa3Params(low_hz=5.0, mid_hz=3.0)
