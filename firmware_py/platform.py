@@ -82,10 +82,14 @@ class LegChecker:
         rates6 = np.array([0.0, qd2[0], qd2[1], qd2[2], 0.0, 0.0])
         return self.k.jacobian(self.geometry, pose) @ rates6
 
-    def ok(self, q2: np.ndarray, qd2: np.ndarray) -> bool:
+    def in_range(self, q2: np.ndarray) -> bool:
+        """Every leg of pose q2 inside [leg_min + margin, leg_max - margin]."""
         lengths = self.legs(q2)
         g = self.geometry
-        if np.any(lengths < g.leg_min_m + self.margin_m) or np.any(lengths > g.leg_max_m - self.margin_m):
+        return not (np.any(lengths < g.leg_min_m + self.margin_m) or np.any(lengths > g.leg_max_m - self.margin_m))
+
+    def ok(self, q2: np.ndarray, qd2: np.ndarray) -> bool:
+        if not self.in_range(q2):
             return False
         return bool(np.all(np.abs(self.leg_rates(q2, qd2)) <= self.leg_rate_max_m_s))
 
@@ -151,9 +155,17 @@ class PlatformLimiter:
             self.clamped_steps += 1
         q_next = q + qd * dt + 0.5 * qdd * dt * dt
         qd_next = qd + qdd * dt
-        if self.leg_checker is not None and not self.leg_checker.ok(q_next, qd_next):
+        # Check the next pose and the pose where the platform would come to rest if it braked from
+        # there (braking-rule deceleration): checking the next pose alone lets a fast axis coast
+        # through a leg limit, since the hard stop below cannot cancel its rate in one step.
+        stop_next = q_next + qd_next * np.abs(qd_next) / (2.0 * self.BRAKE_SHARE * self.qdd_max)
+        if self.leg_checker is not None and not (
+            self.leg_checker.ok(q_next, qd_next) and self.leg_checker.in_range(stop_next)
+        ):
             self.leg_interventions += 1
-            qdd = np.where(self.active, np.clip(-qd / dt, -self.qdd_max, self.qdd_max), 0.0)
+            # the hardest stop that the braking rule allows (it may ask for a slight reversal, the
+            # discrete stop from a low rate would otherwise creep past the position limit)
+            qdd = np.where(self.active, np.clip(-qd / dt, lo, hi), 0.0)
             q_next = q + qd * dt + 0.5 * qdd * dt * dt
             qd_next = qd + qdd * dt
         applied = PlanarMotion(q.copy(), qd.copy(), qdd)

@@ -13,6 +13,7 @@ a :class:`ConfigError` that names the file and the dotted key.
     [planner.NAME]      per-planner parameters   (firmware_py.planners.PlannerParams)
     [scenario.NAME]     horizontal, wave         (hil.vehicle.ScenarioParams)
     [simulation]        dt_s, imu lever arm
+    [hil]               seed, rates, bring-up, imu, drive, drives (hil.harness.HilParams)
 """
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ from firmware_py.kinematics import GeometryParams, StewartGeometry
 from firmware_py.model import ObjectParams
 from firmware_py.planners import PlannerParams
 from firmware_py.platform import PlatformLimits
+from hil.harness import HilParams
 from hil.vehicle import ScenarioParams
 
 __all__ = ["ConfigError", "Config", "load_config", "config_from_dict", "config_to_dict"]
@@ -80,6 +82,10 @@ class PlatformSection:
     limits: PlatformLimits = field(default_factory=PlatformLimits)
     leg_rate_max_m_s: float = 0.5
 
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.leg_rate_max_m_s) and self.leg_rate_max_m_s > 0.0):
+            raise ValueError(f"platform.leg_rate_max_m_s must be a positive number, got {self.leg_rate_max_m_s!r}")
+
 
 @dataclass(frozen=True)
 class SimulationSection:
@@ -106,6 +112,7 @@ class Config:
     planner: PlannerParams = field(default_factory=PlannerParams)
     scenario: ScenarioParams = field(default_factory=ScenarioParams)
     simulation: SimulationSection = field(default_factory=SimulationSection)
+    hil: HilParams = field(default_factory=HilParams)
 
     def model_params(self) -> ObjectParams:
         """The model's parameters; h0 is the platform's neutral height."""
@@ -181,7 +188,11 @@ def _build(cls, table: dict, prefix: str):
             dotted = f"{prefix}.{name}" if prefix else name
             kwargs[name] = _convert(table[name], hints[name], dotted)
     try:
-        return cls(**kwargs)
+        obj = cls(**kwargs)
+        validate = getattr(obj, "validate", None)
+        if callable(validate):  # dataclasses that validate on demand, not in __post_init__
+            validate()
+        return obj
     except ConfigError:
         raise
     except (ValueError, TypeError) as exc:
@@ -204,7 +215,7 @@ def load_config(path: str | Path | None = None) -> Config:
             table = tomllib.load(handle)
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read configuration: {exc.strerror or exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:  # TOML is UTF-8 only
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     try:
         return config_from_dict(table)

@@ -1,0 +1,106 @@
+"""Tests of firmware_py.filters: the biquads behind the planners' band splits."""
+from __future__ import annotations
+
+import cmath
+import math
+
+import numpy as np
+import pytest
+
+from firmware_py.filters import Biquad, highpass1, highpass2, lowpass1, lowpass2
+
+FS = 200.0
+MINUS_3DB = 1.0 / math.sqrt(2.0)
+
+
+def response(f: Biquad, f_hz: float, fs_hz: float = FS) -> complex:
+    """Frequency response H(e^{jw}) from the coefficients."""
+    z1 = cmath.exp(-2j * math.pi * f_hz / fs_hz)
+    return (f.b0 + f.b1 * z1 + f.b2 * z1 * z1) / (1.0 + f.a1 * z1 + f.a2 * z1 * z1)
+
+
+def measured_gain(make, f_hz: float, fs_hz: float = FS, seconds: float = 20.0) -> float:
+    """Amplitude ratio of a sine run through the filter, after the transient."""
+    filt = make()
+    n = int(seconds * fs_hz)
+    t = np.arange(n) / fs_hz
+    x = np.sin(2 * math.pi * f_hz * t)
+    y = np.array([filt(v) for v in x])
+    tail = slice(n // 2, n)
+    return math.sqrt(np.mean(y[tail] ** 2) / np.mean(x[tail] ** 2))
+
+
+@pytest.mark.parametrize("fc,fs", [(1.0, 200.0), (3.0, 200.0), (0.3, 200.0), (20.0, 100.0), (45.0, 100.0)])
+@pytest.mark.parametrize("design", [lowpass2, highpass2, lowpass1, highpass1])
+def test_minus_3db_at_the_corner(design, fc, fs):
+    """Butterworth damping (and first order): |H| = 1/sqrt(2) at the corner at any sample rate
+    (pre-warping), within 2 %."""
+    f = design(fc, fs)
+    assert abs(response(f, fc, fs)) == pytest.approx(MINUS_3DB, rel=0.02)
+
+
+@pytest.mark.parametrize("design,fc", [(lowpass2, 3.0), (highpass2, 1.0), (lowpass1, 2.0), (highpass1, 0.5)])
+def test_minus_3db_measured_by_simulation(design, fc):
+    assert measured_gain(lambda: design(fc, FS), fc) == pytest.approx(MINUS_3DB, rel=0.02)
+
+
+def test_dc_gain_and_roll_off():
+    for fc in (0.3, 1.0, 3.0):
+        lp, hp = lowpass2(fc, FS), highpass2(fc, FS)
+        assert abs(response(lp, 0.0)) == pytest.approx(1.0, abs=1e-12)
+        assert abs(response(hp, 0.0)) == pytest.approx(0.0, abs=1e-12)
+        assert abs(response(lowpass1(fc, FS), 0.0)) == pytest.approx(1.0, abs=1e-12)
+        assert abs(response(highpass1(fc, FS), 0.0)) == pytest.approx(0.0, abs=1e-12)
+        # a decade away: second order -40 dB, first order -20 dB
+        assert 0.007 < abs(response(lp, 10 * fc)) < 0.0105  # the bilinear map steepens it near Nyquist
+        assert abs(response(hp, fc / 10)) == pytest.approx(0.01, rel=0.1)
+        assert abs(response(hp, 0.49 * FS)) == pytest.approx(1.0, abs=0.01)
+    # pass band: a constant input settles to 1x (low-pass) and 0x (high-pass)
+    lp, hp = lowpass2(2.0, FS), highpass2(2.0, FS)
+    for _ in range(2000):
+        y_lp, y_hp = lp(3.5), hp(3.5)
+    assert y_lp == pytest.approx(3.5, abs=1e-9)
+    assert y_hp == pytest.approx(0.0, abs=1e-9)
+
+
+def test_damping_parameter_shapes_the_response():
+    # zeta = 1 (critically damped): the corner gain is 1/2, not 1/sqrt(2)
+    assert abs(response(lowpass2(1.0, FS, zeta=1.0), 1.0)) == pytest.approx(0.5, rel=1e-9)
+    assert abs(response(highpass2(1.0, FS, zeta=1.0), 1.0)) == pytest.approx(0.5, rel=1e-9)
+    # a step into a critically damped low-pass does not overshoot, a lightly damped one does
+    for zeta, overshoots in ((1.0, False), (0.3, True)):
+        f = lowpass2(2.0, FS, zeta)
+        peak = max(f(1.0) for _ in range(1000))
+        assert (peak > 1.01) is overshoots
+
+
+@pytest.mark.parametrize("design", [lowpass2, highpass2, lowpass1, highpass1])
+@pytest.mark.parametrize("x0", [0.0, 9.81, -3.2])
+def test_reset_gives_steady_state(design, x0):
+    f = design(1.5, FS)
+    f.reset(x0)
+    expected = x0 if design in (lowpass2, lowpass1) else 0.0
+    for _ in range(50):
+        assert f(x0) == pytest.approx(expected, abs=1e-12)
+
+
+def test_reset_after_use_forgets_history():
+    f = lowpass2(1.0, FS)
+    for v in np.sin(np.arange(300)):
+        f(v)
+    f.reset(0.0)
+    assert f(0.0) == 0.0 and f.s1 == 0.0 and f.s2 == 0.0
+
+
+@pytest.mark.parametrize("design", [lowpass2, highpass2, lowpass1, highpass1])
+@pytest.mark.parametrize("fc", [0.0, -1.0, 100.0, 150.0, math.nan, math.inf])
+def test_bad_corner_frequency_rejected(design, fc):
+    with pytest.raises(ValueError, match="corner frequency"):
+        design(fc, FS)
+
+
+def test_biquad_is_a_direct_form_ii_transposed_section():
+    """Impulse response of y[n] = x[n] + 0.5 x[n-1] - 0.25 y[n-1] (by hand)."""
+    f = Biquad(1.0, 0.5, 0.0, 0.25, 0.0)
+    out = [f(1.0), f(0.0), f(0.0), f(0.0)]
+    np.testing.assert_allclose(out, [1.0, 0.25, -0.0625, 0.015625])
