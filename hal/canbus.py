@@ -20,8 +20,25 @@ from typing import Any
 import can
 import can.util
 
-__all__ = ["BusOpenError", "resolve_bus_config", "open_bus", "add_bus_arguments",
+__all__ = ["BusOpenError", "BusParams", "resolve_bus_config", "open_bus", "add_bus_arguments",
            "open_bus_from_args"]
+
+
+@dataclasses.dataclass(frozen=True)
+class BusParams:
+    """The ``[bus]`` section: python-can settings; None leaves it to can.conf / CAN_* variables.
+
+    Pass it as ``open_bus(config=params)`` (None fields are skipped, explicit arguments win).
+    """
+
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.bitrate is not None and (isinstance(self.bitrate, bool)
+                                         or not isinstance(self.bitrate, int) or self.bitrate <= 0):
+            raise ValueError(f"bus.bitrate must be a positive integer (bit/s), got {self.bitrate!r}")
 
 
 class BusOpenError(RuntimeError):

@@ -13,6 +13,11 @@ a :class:`ConfigError` that names the file and the dotted key.
     [planner.NAME]      per-planner parameters   (firmware_py.planners.PlannerParams)
     [scenario.NAME]     horizontal, wave         (hil.vehicle.ScenarioParams)
     [simulation]        dt_s, imu lever arm
+    [firmware]          rate, planner, timeouts, look-ahead (firmware_py.app.FirmwareParams)
+    [firmware.imu]      IMU plausibility limits  (hal.imu.ImuParams)
+    [estimator]         Kalman filter noise/gate (firmware_py.estimator.EstimatorParams)
+    [actuator]          leg v/a/j limits, stroke (firmware_py.trajectory.LegLimits)
+    [bus]               interface, channel, bitrate (hal.canbus.BusParams; unset: can.conf)
     [hil]               seed, rates, bring-up, imu, drive, drives (hil.harness.HilParams)
 """
 from __future__ import annotations
@@ -31,11 +36,15 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+from firmware_py.app import FirmwareParams
 from firmware_py.cost import CostParams
+from firmware_py.estimator import EstimatorParams
 from firmware_py.kinematics import GeometryParams, StewartGeometry
 from firmware_py.model import ObjectParams
 from firmware_py.planners import PlannerParams
 from firmware_py.platform import PlatformLimits
+from firmware_py.trajectory import LegLimits
+from hal.canbus import BusParams
 from hil.harness import HilParams
 from hil.vehicle import ScenarioParams
 
@@ -113,6 +122,10 @@ class Config:
     scenario: ScenarioParams = field(default_factory=ScenarioParams)
     simulation: SimulationSection = field(default_factory=SimulationSection)
     hil: HilParams = field(default_factory=HilParams)
+    firmware: FirmwareParams = field(default_factory=FirmwareParams)
+    estimator: EstimatorParams = field(default_factory=EstimatorParams)
+    actuator: LegLimits = field(default_factory=LegLimits)
+    bus: BusParams = field(default_factory=BusParams)
 
     def model_params(self) -> ObjectParams:
         """The model's parameters; h0 is the platform's neutral height."""

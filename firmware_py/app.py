@@ -1,0 +1,1003 @@
+"""The compensation firmware: one non-blocking read -> update -> write cycle on a CAN bus.
+
+This is the one module of ``firmware_py`` that touches I/O: it wires the pure algorithms
+(estimator, planner, platform limiter, kinematics, setpoint generator) to the hardware
+abstraction (:mod:`hal.dispatch`, :mod:`hal.imu`, :mod:`hal.actuators`) and a clock
+(:mod:`hal.clock`). It uses only what arrives on the bus; it never sees a scenario.
+
+One cycle at ``t = clock.now()`` (:meth:`Firmware.cycle`, never sleeps), with the compute time
+of each stage recorded in microseconds (:meth:`Firmware.stage_times`):
+
+- ``decode``: drain the bus once (bounded), decode, feed the IMU source and the drives;
+- ``estimate``: every new IMU reading into the Kalman filter, then the state predicted to
+  ``t + lookahead`` (the extrapolation starts at the sample time, so it spans the IMU's
+  measured latency, the reading's age and the look-ahead: drive transport delay + half a
+  cycle), carried from the IMU to the base centre (rigid-body lever arm);
+- ``plan``: VehicleInput (force, force rate, pitch rate, alpha1, alpha1 rate) -> planner.step
+  with the fed-back reference state -> PlatformLimiter (tilt, stroke, rates, every leg);
+- ``kinematics``: reference pose/velocity/acceleration -> leg lengths (IK), leg velocities
+  (J qd) and accelerations (J qdd + second-order term), then the inverse of the drives'
+  second-order lag (``LagCompensator``);
+- ``trajectory``: Ruckig (jerk-limited) leg setpoint;
+- ``encode_send``: RPDO1 per drive, SYNC, and FW_STATUS every ``status_period_s``.
+
+Lifecycle (:mod:`firmware_py.lifecycle`): UNCONFIGURED -> ``configure()`` (NMT start; sensors
+read, SYNC only) -> ``activate()`` (CiA 402 enable handshake; holds each leg where it is) ->
+ACTIVE once all drives report "operation enabled" -> ``request_stop()`` (gentle ramp to
+neutral, then the drives are disabled, back to CONFIGURED) -> ``shutdown()`` -> FINALIZED.
+A drive fault statusword, an EMCY, a lost heartbeat, lost drive feedback, a following error or
+an internal error -> FAULT: every leg brakes within its jerk limit, then holds or ramps to
+neutral (``safe_state``). A stale IMU in ACTIVE is no fault: the reference brakes to rest and
+holds for ``imu_hold_s``, then ramps to neutral; it resumes when fresh readings return.
+
+The dependency rule of ARCHITECTURE.md (firmware_py imports only numpy/scipy/filterpy/ruckig)
+holds for the algorithm modules; this application module also imports ``hal`` and ``bus``.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator, NamedTuple
+
+import can
+import numpy as np
+
+from bus.codec import DEFAULT_CODEC, Codec
+from bus.messages import DriveState, FirmwareState
+from hal.actuators import ActuatorArray, ActuatorParams, DriveMode, HealthCode
+from hal.dispatch import FrameDispatcher
+from hal.imu import ImuParams, ImuSource
+
+from .cost import CostParams
+from .estimator import EstimatorParams, VehicleMotionEstimator
+from .kinematics import (ForwardKinematicsError, GeometryParams, StewartGeometry,
+                         forward_kinematics, inverse_kinematics, neutral_pose, pose6_to_planar)
+from .lifecycle import LegSafeStop, Lifecycle, LifecycleError
+from .model import ObjectParams, PlanarMotion, contact_vehicle_scalar
+from .planners import PlannerParams, VehicleInput, make_planner
+from .platform import PlatformLimiter, PlatformLimits
+from .trajectory import LagCompensator, LegLimits, SetpointGenerator
+
+__all__ = ["FirmwareParams", "FirmwareConfig", "Firmware", "CycleReport", "FaultCode",
+           "LoopReport", "run_fixed_rate", "PlanarLegKinematics", "PlanarLegChecker",
+           "ScalarPlatformLimiter",
+           "STAGES", "LifecycleError"]
+
+STAGES = ("decode", "estimate", "plan", "kinematics", "trajectory", "encode_send")
+"""Names of the timed stages of one cycle, in order (plus "total" in stage_times())."""
+
+
+class FaultCode:
+    """FW_STATUS fault_code values (0 = none)."""
+
+    NONE = 0
+    DRIVE_FAULT = 1        # a drive's statusword reports FAULT / fault reaction active
+    EMCY = 2               # an EMCY with error code != 0
+    HEARTBEAT_LOST = 3
+    FEEDBACK_LOST = 4      # no TPDO1 for feedback_timeout_s
+    FOLLOWING_ERROR = 5    # statusword bit 13
+    ENABLE_TIMEOUT = 6     # the enable handshake did not finish in enable_timeout_s
+    INTERNAL = 7           # an exception in the cycle (a bug): see Firmware.last_exception
+    NAMES = {0: "none", 1: "drive fault", 2: "emergency", 3: "heartbeat lost",
+             4: "feedback lost", 5: "following error", 6: "enable timeout", 7: "internal error"}
+
+
+_HEALTH_TO_FAULT = {HealthCode.FAULT_STATUSWORD: FaultCode.DRIVE_FAULT,
+                    HealthCode.EMCY: FaultCode.EMCY,
+                    HealthCode.HEARTBEAT_LOST: FaultCode.HEARTBEAT_LOST,
+                    HealthCode.FEEDBACK_LOST: FaultCode.FEEDBACK_LOST,
+                    HealthCode.FOLLOWING_ERROR: FaultCode.FOLLOWING_ERROR}
+
+
+@dataclass(frozen=True)
+class FirmwareParams:
+    """The ``[firmware]`` section (SI units).
+
+    Timing defaults: the IMU's latency (3 ms, measured per frame and taken off at stamping)
+    and the drives' transport delay (4 ms) plus half a cycle of CSP interpolation are what the
+    loop predicts across; ``lookahead_s`` None means drive_transport_delay_s + 0.5 / rate_hz
+    (6.5 ms at 200 Hz) from now, i.e. about 3 + 4 + 2.5 ms from the sample time.
+    """
+
+    rate_hz: float = 200.0
+    """Control rate [Hz]."""
+    planner: str = "fmpa3"
+    """Online planner name (see firmware_py.planners.PLANNER_NAMES)."""
+    imu_max_age_s: float = 0.02
+    """An IMU reading older than this is stale (3 ms latency + 3 lost samples)."""
+    imu_hold_s: float = 0.5
+    """With a stale IMU the platform holds this long, then ramps to neutral."""
+    heartbeat_timeout_s: float = 0.35
+    """A drive heartbeat older than this is lost (3.5 heartbeat periods of 100 ms)."""
+    feedback_timeout_s: float = 0.05
+    """A drive's TPDO1 older than this (in ACTIVE) is lost feedback."""
+    enable_timeout_s: float = 2.0
+    """The enable handshake must finish within this, else FAULT."""
+    safe_state: str = "neutral"
+    """After braking in FAULT: "neutral" (ramp to the neutral legs) or "hold"."""
+    lag_compensation: bool = True
+    """Invert the drives' second-order lag (drive_bandwidth_hz, drive_damping)."""
+    lookahead_s: float | None = None
+    """Prediction from now [s]; None: drive_transport_delay_s + half a cycle."""
+    drive_transport_delay_s: float = 0.004
+    drive_bandwidth_hz: float = 3.0
+    drive_damping: float = 0.7
+    r_imu_vehicle_m: tuple[float, float] = (0.0, 0.0)
+    """IMU mount point relative to the base centre, vehicle frame (y, z) [m]."""
+    node_ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
+    """CANopen node ids of the six legs, in leg order."""
+    status_period_s: float = 0.1
+    """FW_STATUS period [s] (its table cycle time)."""
+    max_frames_per_cycle: int = 32
+    """Bound on frames drained per cycle (a flood cannot stall the loop)."""
+    stop_ramp_hz: float = 0.5
+    """Natural frequency of the critically damped ramp to neutral (stop, stale IMU) [Hz]."""
+    stop_timeout_s: float = 10.0
+    """The context manager's exit waits at most this for the stop ramp."""
+    fault_on_following_error: bool = True
+    sync_when_configured: bool = True
+    """Send SYNC in CONFIGURED so the drives report (no RPDO is sent)."""
+    timing_capacity: int = 65536
+    """Cycles kept in the stage-time ring."""
+    imu: ImuParams = field(default_factory=ImuParams)
+
+    def __post_init__(self) -> None:
+        positive = ("rate_hz", "imu_max_age_s", "imu_hold_s", "heartbeat_timeout_s",
+                    "feedback_timeout_s", "enable_timeout_s", "drive_bandwidth_hz",
+                    "drive_damping", "status_period_s", "stop_ramp_hz", "stop_timeout_s")
+        for name in positive:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not (math.isfinite(value) and value > 0):
+                raise ValueError(f"firmware.{name} must be a finite number > 0, got {value!r}")
+        for name in ("drive_transport_delay_s",) + (("lookahead_s",) if self.lookahead_s is not None else ()):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= 0.5):
+                raise ValueError(f"firmware.{name} must lie in [0, 0.5] s, got {value!r}")
+        if self.safe_state not in ("neutral", "hold"):
+            raise ValueError(f"firmware.safe_state must be 'neutral' or 'hold', got {self.safe_state!r}")
+        if len(self.r_imu_vehicle_m) != 2 or not all(math.isfinite(v) for v in self.r_imu_vehicle_m):
+            raise ValueError(f"firmware.r_imu_vehicle_m must be 2 finite numbers, got {self.r_imu_vehicle_m!r}")
+        if len(self.node_ids) != 6 or len(set(self.node_ids)) != 6 \
+                or not all(isinstance(n, int) and 1 <= n <= 127 for n in self.node_ids):
+            raise ValueError(f"firmware.node_ids must be 6 distinct ids in 1..127, got {self.node_ids!r}")
+        for name in ("max_frames_per_cycle", "timing_capacity"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"firmware.{name} must be an integer >= 1, got {value!r}")
+        from .planners import PLANNER_NAMES
+        if self.planner not in PLANNER_NAMES:
+            raise ValueError(f"firmware.planner {self.planner!r} unknown: choose one of "
+                             f"{', '.join(PLANNER_NAMES)}")
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def effective_lookahead_s(self) -> float:
+        if self.lookahead_s is not None:
+            return float(self.lookahead_s)
+        return self.drive_transport_delay_s + 0.5 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class FirmwareConfig:
+    """Everything the firmware needs; :meth:`from_config` reads a ``tools.config.Config``."""
+
+    firmware: FirmwareParams = field(default_factory=FirmwareParams)
+    estimator: EstimatorParams = field(default_factory=EstimatorParams)
+    actuator: LegLimits = field(default_factory=LegLimits)
+    planner: PlannerParams = field(default_factory=PlannerParams)
+    cost: CostParams = field(default_factory=CostParams)
+    model: ObjectParams = field(default_factory=ObjectParams)
+    limits: PlatformLimits = field(default_factory=PlatformLimits)
+    geometry: GeometryParams = field(default_factory=GeometryParams)
+    leg_rate_max_m_s: float = 0.5
+
+    @classmethod
+    def from_config(cls, config: Any) -> "FirmwareConfig":
+        """From a tools.config.Config-like object (missing sections take their defaults)."""
+        if config is None:
+            return cls()
+        if isinstance(config, FirmwareConfig):
+            return config
+        platform = getattr(config, "platform", None)
+        model = config.model_params() if hasattr(config, "model_params") else ObjectParams()
+        return cls(
+            firmware=getattr(config, "firmware", None) or FirmwareParams(),
+            estimator=getattr(config, "estimator", None) or EstimatorParams(),
+            actuator=getattr(config, "actuator", None) or LegLimits(),
+            planner=getattr(config, "planner", None) or PlannerParams(),
+            cost=getattr(config, "cost", None) or CostParams(),
+            model=model,
+            limits=getattr(platform, "limits", None) or PlatformLimits(),
+            geometry=getattr(platform, "geometry", None) or GeometryParams(),
+            leg_rate_max_m_s=getattr(platform, "leg_rate_max_m_s", 0.5))
+
+
+# ---------------------------------------------------------------------------------------------
+# Planar leg kinematics, scalar fast path (checked against firmware_py.kinematics in the tests)
+# ---------------------------------------------------------------------------------------------
+
+class PlanarLegKinematics:
+    """Leg lengths, rates and accelerations of planar poses (0, y2, h0 + z2, theta2, 0, 0).
+
+    Equal to ``inverse_kinematics``, ``jacobian(...) @ rates6`` and ``jacobian @ accs6 +
+    leg_second_order_term`` of :mod:`firmware_py.kinematics` for planar poses, in plain floats
+    (six legs: a few microseconds instead of a few hundred for the general batched code).
+    """
+
+    def __init__(self, geometry: StewartGeometry) -> None:
+        a, b = geometry.platform_joints_m, geometry.base_joints_m
+        self.h0 = float(geometry.h0_m)
+        self._legs = tuple((float(a[i, 0] - b[i, 0]), float(a[i, 1]), float(a[i, 2]),
+                            float(b[i, 1]), float(b[i, 2])) for i in range(6))
+
+    def lengths(self, y: float, z: float, theta: float) -> list[float]:
+        c, s = math.cos(theta), math.sin(theta)
+        zz = self.h0 + z
+        sqrt = math.sqrt
+        out = []
+        for vx, ay, az, by, bz in self._legs:
+            vy = y + c * ay - s * az - by
+            vz = zz + s * ay + c * az - bz
+            out.append(sqrt(vx * vx + vy * vy + vz * vz))
+        return out
+
+    def rates(self, y, z, theta, yd, zd, thd) -> list[float]:
+        """Leg rates J qd [m/s]."""
+        c, s = math.cos(theta), math.sin(theta)
+        zz = self.h0 + z
+        out = []
+        for vx, ay, az, by, bz in self._legs:
+            ry = c * ay - s * az
+            rz = s * ay + c * az
+            vy = y + ry - by
+            vz = zz + rz - bz
+            inv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
+            out.append(((vy * (yd - thd * rz)) + vz * (zd + thd * ry)) * inv)
+        return out
+
+    def full(self, q, qd, qdd, out_l: list, out_v: list, out_a: list) -> None:
+        """Lengths, rates, accelerations of planar (q, qd, qdd) into the three lists (len 6)."""
+        y, z, th = q
+        yd, zd, thd = qd
+        ydd, zdd, thdd = qdd
+        c, s = math.cos(th), math.sin(th)
+        zz = self.h0 + z
+        w2 = thd * thd
+        sqrt = math.sqrt
+        i = 0
+        for vx, ay, az, by, bz in self._legs:
+            ry = c * ay - s * az
+            rz = s * ay + c * az
+            vy = y + ry - by
+            vz = zz + rz - bz
+            length = sqrt(vx * vx + vy * vy + vz * vz)
+            inv = 1.0 / length
+            vdy = yd - thd * rz
+            vdz = zd + thd * ry
+            ld = (vy * vdy + vz * vdz) * inv
+            vddy = ydd - thdd * rz - w2 * ry
+            vddz = zdd + thdd * ry - w2 * rz
+            out_l[i] = length
+            out_v[i] = ld
+            out_a[i] = (vy * vddy + vz * vddz) * inv + (vdy * vdy + vdz * vdz - ld * ld) * inv
+            i += 1
+
+
+class PlanarLegChecker:
+    """Drop-in for :class:`firmware_py.platform.LegChecker` on the scalar fast path."""
+
+    def __init__(self, geometry: StewartGeometry, leg_rate_max_m_s: float, margin_m: float = 0.0):
+        self.kin = PlanarLegKinematics(geometry)
+        self.geometry = geometry
+        self.leg_rate_max_m_s = float(leg_rate_max_m_s)
+        self.margin_m = float(margin_m)
+        self._lo = geometry.leg_min_m + self.margin_m
+        self._hi = geometry.leg_max_m - self.margin_m
+
+    def legs(self, q2) -> np.ndarray:
+        return np.array(self.kin.lengths(float(q2[0]), float(q2[1]), float(q2[2])))
+
+    def in_range(self, q2) -> bool:
+        lo, hi = self._lo, self._hi
+        for length in self.kin.lengths(float(q2[0]), float(q2[1]), float(q2[2])):
+            if length < lo or length > hi:
+                return False
+        return True
+
+    def ok(self, q2, qd2) -> bool:
+        if not self.in_range(q2):
+            return False
+        vmax = self.leg_rate_max_m_s
+        for rate in self.kin.rates(float(q2[0]), float(q2[1]), float(q2[2]),
+                                   float(qd2[0]), float(qd2[1]), float(qd2[2])):
+            if abs(rate) > vmax:
+                return False
+        return True
+
+
+class ScalarPlatformLimiter(PlatformLimiter):
+    """:class:`firmware_py.platform.PlatformLimiter` with ``step`` on plain floats.
+
+    The same braking-distance bounds, clamping, integration and leg check (the tests compare
+    it with the numpy original step by step); three axes in a float loop cost a fraction of
+    the numpy calls' fixed overhead.
+    """
+
+    def __init__(self, limits: PlatformLimits, leg_checker=None, translates: bool = True):
+        super().__init__(limits, leg_checker, translates)
+        self._active_l = [bool(a) for a in self.active]
+        self._q_max_l = [float(v) for v in self.q_max]
+        self._qd_max_l = [float(v) for v in self.qd_max]
+        self._a_max_l = [float(v) for v in self.qdd_max]
+        self._zeros3 = np.zeros(3)
+
+    def step(self, qdd_cmd, dt: float) -> PlanarMotion:
+        if len(qdd_cmd) != 3:
+            raise ValueError(f"acceleration command must be 3 finite numbers, got {qdd_cmd!r}")
+        c0, c1, c2 = float(qdd_cmd[0]), float(qdd_cmd[1]), float(qdd_cmd[2])
+        if not (math.isfinite(c0) and math.isfinite(c1) and math.isfinite(c2)):
+            raise ValueError(f"acceleration command must be 3 finite numbers, got {qdd_cmd!r}")
+        cmd = (c0, c1, c2)
+        q, qd = self.state.q.tolist(), self.state.qd.tolist()
+        share = self.BRAKE_SHARE
+        sqrt = math.sqrt
+        qdd = [0.0, 0.0, 0.0]
+        clamped = False
+        for i in range(3):
+            if not self._active_l[i]:
+                continue
+            a_max = self._a_max_l[i]
+            brake = share * a_max
+            qi, vi = q[i], qd[i]
+            coast = qi + vi * dt
+            ad = brake * dt
+            # _max_rate_towards(q_max - coast, v, brake, dt) and its mirror
+            disc = ad * ad + 4.0 * (brake * vi * dt + 2.0 * brake * (self._q_max_l[i] - coast))
+            r_hi = 0.5 * (-ad + sqrt(disc)) if disc >= 0.0 else -math.inf
+            disc = ad * ad + 4.0 * (brake * -vi * dt + 2.0 * brake * (self._q_max_l[i] + coast))
+            r_lo = 0.5 * (-ad + sqrt(disc)) if disc >= 0.0 else -math.inf
+            u_hi = min(self._qd_max_l[i], r_hi)
+            u_lo = max(-self._qd_max_l[i], -r_lo)
+            lo = max(-a_max, (u_lo - vi) / dt)
+            hi = min(a_max, (u_hi - vi) / dt)
+            if lo > hi:
+                lo = hi = min(max(-vi / dt, -a_max), a_max)
+            value = min(max(cmd[i], lo), hi)
+            if value != cmd[i]:
+                clamped = True
+            qdd[i] = value
+        if clamped:
+            self.clamped_steps += 1
+        half = 0.5 * dt * dt
+        q_next = [q[i] + qd[i] * dt + half * qdd[i] for i in range(3)]
+        qd_next = [qd[i] + qdd[i] * dt for i in range(3)]
+        checker = self.leg_checker
+        if checker is not None:
+            stop_next = [q_next[i] + qd_next[i] * abs(qd_next[i]) / (2.0 * share * self._a_max_l[i])
+                         for i in range(3)]
+            if not (checker.ok(q_next, qd_next) and checker.in_range(stop_next)):
+                self.leg_interventions += 1
+                for i in range(3):
+                    a_max = self._a_max_l[i]
+                    qdd[i] = min(max(-qd[i] / dt, -a_max), a_max) if self._active_l[i] else 0.0
+                q_next = [q[i] + qd[i] * dt + half * qdd[i] for i in range(3)]
+                qd_next = [qd[i] + qdd[i] * dt for i in range(3)]
+        applied = PlanarMotion(np.array(q), np.array(qd), np.array(qdd))
+        self.state = PlanarMotion(np.array(q_next), np.array(qd_next), self._zeros3.copy())
+        return applied
+
+
+# ---------------------------------------------------------------------------------------------
+# The firmware
+# ---------------------------------------------------------------------------------------------
+
+class CycleReport(NamedTuple):
+    """What one cycle did.
+
+    mode: "unconfigured", "configured", "activating", "track", "hold" (stale IMU, reference
+    braked), "ramp" (stale IMU, ramp to neutral), "stopping", "safe" (FAULT motion),
+    "finalized". setpoint_m: the leg positions sent this cycle (None if no RPDO was sent).
+    reference_q2: the planar reference (y2, z2, theta2) (None outside ACTIVE).
+    """
+
+    t_s: float
+    state: FirmwareState
+    mode: str
+    fault_code: int
+    imu_fresh: bool
+    frames: int
+    setpoint_m: np.ndarray | None
+    reference_q2: tuple[float, float, float] | None
+    compute_us: float
+
+
+class Firmware:
+    """The compensation firmware on ``bus`` with ``clock`` (see the module docstring).
+
+    ``config``: a tools.config.Config (sections firmware, estimator, actuator, planner, cost,
+    platform, object/world), a :class:`FirmwareConfig`, or None (all defaults).
+    """
+
+    def __init__(self, config: Any, bus: can.BusABC, clock: Any, *, codec: Codec = DEFAULT_CODEC):
+        cfg = FirmwareConfig.from_config(config)
+        self.config = cfg
+        p = self.params = cfg.firmware
+        self.bus = bus
+        self.clock = clock
+        self.codec = codec
+        self.dt_s = p.period_s
+        self.lookahead_s = p.effective_lookahead_s
+        self.geometry = StewartGeometry.from_params(cfg.geometry)
+        self.neutral_legs = inverse_kinematics(self.geometry, neutral_pose(self.geometry))
+        self.dispatcher = FrameDispatcher(bus, clock, codec, p.max_frames_per_cycle)
+        self.imu = ImuSource(self.dispatcher, clock, p.imu)
+        self.actuators = ActuatorArray(bus, p.node_ids, clock,
+                                       ActuatorParams(heartbeat_timeout_s=p.heartbeat_timeout_s,
+                                                      feedback_timeout_s=p.feedback_timeout_s),
+                                       codec)
+        self.dispatcher.attach(self.actuators)
+        self.estimator = VehicleMotionEstimator(cfg.estimator)
+        self.planner = make_planner(p.planner, cfg.planner, cfg.model, cfg.cost, cfg.limits)
+        self.planner.reset(self.dt_s)
+        self.kin = PlanarLegKinematics(self.geometry)
+        self.limiter = ScalarPlatformLimiter(
+            cfg.limits, PlanarLegChecker(self.geometry, cfg.leg_rate_max_m_s, cfg.limits.leg_margin_m),
+            translates=self.planner.translates)
+        self.setpoints = SetpointGenerator(cfg.actuator, self.dt_s, 6)
+        self.lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping)
+        self.safe_stop = LegSafeStop(self.setpoints, self.neutral_legs, p.safe_state)
+        self.lifecycle = Lifecycle()
+        self.model = cfg.model
+        self._r_y, self._r_z = (float(v) for v in p.r_imu_vehicle_m)
+        # preallocated work lists (no per-cycle array allocation on the kinematics path)
+        self._legs = [0.0] * 6
+        self._leg_v = [0.0] * 6
+        self._leg_a = [0.0] * 6
+        self._u_l = [0.0] * 6
+        self._u_v = [0.0] * 6
+        self._qdd = np.zeros(3)
+        self._k_v = self.lag._k_velocity if p.lag_compensation else 0.0
+        self._k_a = self.lag._k_acceleration if p.lag_compensation else 0.0
+        self._wn_stop = 2.0 * math.pi * p.stop_ramp_hz
+        # timing ring: rows = STAGES + total, microseconds
+        self._times = np.zeros((len(STAGES) + 1, p.timing_capacity))
+        self._n_timed = 0
+        # state
+        self._mode = "unconfigured"
+        self._activating = False
+        self._t_activate = math.nan
+        self._stop_requested = False
+        self._stop_final = False
+        self._t_stale_since: float | None = None
+        self._was_tracking = False
+        self._last_estimate = None
+        self._last_f_base = (0.0, 0.0)
+        self._t_next_status = -math.inf
+        self.fault_code = FaultCode.NONE
+        self.fault_node: int | None = None
+        self.fault_reason = ""
+        self.last_exception: BaseException | None = None
+        self.cycles = 0
+        self.overruns = 0
+        self.skipped_deadlines = 0
+        self.stale_cycles = 0
+        self.imu_out_of_order = 0
+        self.planner_errors = 0
+        self.cycle_exceptions = 0
+        self.status_frames = 0
+        self.faults = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def state(self) -> FirmwareState:
+        return self.lifecycle.state
+
+    @property
+    def mode(self) -> str:
+        return self._mode
+
+    @property
+    def activating(self) -> bool:
+        return self._activating
+
+    @property
+    def stopping(self) -> bool:
+        """A requested stop has not finished yet."""
+        return self._stop_requested
+
+    def configure(self) -> None:
+        """UNCONFIGURED -> CONFIGURED: NMT start; from now on sensors are read, no commands."""
+        now = self.clock.now()
+        self.lifecycle.transition(FirmwareState.CONFIGURED, now, "configure")
+        self.actuators.start()
+        self._mode = "configured"
+
+    def activate(self) -> None:
+        """Start the enable handshake; the state becomes ACTIVE when all drives are enabled."""
+        if self.state is not FirmwareState.CONFIGURED:
+            raise LifecycleError(f"activate() needs CONFIGURED, the firmware is {self.state.name}")
+        if self._activating:
+            return
+        self._activating = True
+        self._t_activate = self.clock.now()
+        self._stop_requested = False
+        self.actuators.enable()
+        self._mode = "activating"
+
+    def request_stop(self) -> None:
+        """Ramp gently to neutral within every limit, then disable the drives (-> CONFIGURED).
+
+        Outside ACTIVE: an activation is abandoned and the drives are disabled at once; in FAULT
+        the safe motion goes on to neutral and the drives are disabled once it is there.
+        """
+        state = self.state
+        if state is FirmwareState.ACTIVE:
+            self._stop_requested = True
+            self._stop_final = False
+        elif state is FirmwareState.FAULT:
+            self.safe_stop.safe_state = "neutral"
+            if self.safe_stop.phase == "holding":
+                self.safe_stop.phase = "braking"
+            self._stop_requested = True
+        else:
+            self._activating = False
+            if state is FirmwareState.CONFIGURED:
+                self._mode = "configured"
+            if self.actuators.mode != DriveMode.IDLE:
+                self.actuators.disable()
+
+    def shutdown(self) -> None:
+        """Disable the drives and go to FINALIZED (terminal)."""
+        if self.state is FirmwareState.FINALIZED:
+            return
+        self.actuators.disable()
+        self._activating = False
+        self._stop_requested = False
+        self.lifecycle.transition(FirmwareState.FINALIZED, self.clock.now(), "shutdown")
+        self._mode = "finalized"
+
+    def recover(self) -> None:
+        """FAULT -> CONFIGURED: drives disabled, latched EMCYs forgotten; activate() again."""
+        if self.state is not FirmwareState.FAULT:
+            raise LifecycleError(f"recover() needs FAULT, the firmware is {self.state.name}")
+        self.actuators.disable()
+        self.actuators.clear_faults()
+        self.lifecycle.transition(FirmwareState.CONFIGURED, self.clock.now(), "recover")
+        self.fault_code, self.fault_node, self.fault_reason = FaultCode.NONE, None, ""
+        self._stop_requested = False
+        self._mode = "configured"
+
+    def _enter_fault(self, code: int, node: int | None, reason: str, now: float) -> None:
+        self.faults += 1
+        self.fault_code, self.fault_node = code, node
+        self.fault_reason = reason or FaultCode.NAMES.get(code, str(code))
+        was_active = self.state is FirmwareState.ACTIVE
+        self.lifecycle.transition(FirmwareState.FAULT, now, self.fault_reason)
+        self._activating = False
+        self._stop_requested = False
+        self._mode = "safe"
+        if was_active and self.setpoints.is_initialised:
+            self.actuators.keep_enabled()
+            self.safe_stop.safe_state = self.params.safe_state
+            self.safe_stop.start()
+        else:
+            self.actuators.disable()
+
+    @contextlib.contextmanager
+    def running(self, on_cycle: Callable | None = None) -> Iterator["Firmware"]:
+        """``with firmware.running():`` -- on any exit (exception, KeyboardInterrupt) request the
+        safe stop, run it at the loop rate for at most ``stop_timeout_s``, then disable the drives
+        and finalize (ODrive style: the axes go idle whatever happened)."""
+        try:
+            yield self
+        finally:
+            self.safe_shutdown(on_cycle=on_cycle)
+
+    def safe_shutdown(self, on_cycle: Callable | None = None) -> None:
+        """Stop gently if moving (bounded by stop_timeout_s), then disable and finalize."""
+        try:
+            if self.state in (FirmwareState.ACTIVE, FirmwareState.FAULT) and self.setpoints.is_initialised:
+                self.request_stop()
+                t_end = self.clock.now() + self.params.stop_timeout_s
+                run_fixed_rate(self, self.clock, self.dt_s, until=lambda fw: (
+                    not fw.stopping or fw.clock.now() >= t_end), on_cycle=on_cycle)
+        finally:
+            try:
+                self.actuators.disable()
+            finally:
+                if self.state is not FirmwareState.FINALIZED:
+                    self.lifecycle.transition(FirmwareState.FINALIZED, self.clock.now(), "safe shutdown")
+                self._mode = "finalized"
+
+    # ------------------------------------------------------------------ the cycle
+    def record_overrun(self, skipped: int = 0) -> None:
+        """Called by the loop when a cycle missed its deadline (``skipped`` deadlines dropped)."""
+        self.overruns += 1
+        self.skipped_deadlines += skipped
+
+    def cycle(self) -> CycleReport:
+        """One non-blocking read -> update -> write at ``clock.now()``."""
+        perf = time.perf_counter_ns
+        t0 = perf()
+        now = self.clock.now()
+        state = self.lifecycle.state
+        frames = self.dispatcher.poll()
+        t1 = perf()
+        fresh = self._estimate(now)
+        t2 = perf()
+        setpoint = None
+        reference = None
+        tk = [t2, t2, t2]  # end of plan, kinematics, trajectory
+        if state is FirmwareState.ACTIVE:
+            try:
+                setpoint, reference = self._active_cycle(now, fresh, tk)
+            except Exception as exc:  # noqa: BLE001 - a bug must end in the safe state
+                self.cycle_exceptions += 1
+                self.last_exception = exc
+                self._enter_fault(FaultCode.INTERNAL, None, f"{type(exc).__name__}: {exc}", now)
+                tk = [perf()] * 3
+        elif state is FirmwareState.CONFIGURED:
+            if self._activating:
+                self._activation_cycle(now)
+            elif self.params.sync_when_configured:
+                self.actuators.sync()
+            tk = [perf()] * 3
+        elif state is FirmwareState.FAULT:
+            setpoint = self._fault_cycle(now)
+            tk = [perf()] * 3
+        if state is not FirmwareState.UNCONFIGURED and state is not FirmwareState.FINALIZED \
+                and now >= self._t_next_status:
+            self._send_status(now, fresh)
+        t6 = perf()
+        self.cycles += 1
+        j = self._n_timed % self._times.shape[1]
+        times = self._times
+        times[0, j] = (t1 - t0) * 1e-3
+        times[1, j] = (t2 - t1) * 1e-3
+        times[2, j] = (tk[0] - t2) * 1e-3
+        times[3, j] = (tk[1] - tk[0]) * 1e-3
+        times[4, j] = (tk[2] - tk[1]) * 1e-3
+        times[5, j] = (t6 - tk[2]) * 1e-3
+        total = (t6 - t0) * 1e-3
+        times[6, j] = total
+        self._n_timed += 1
+        return CycleReport(now, self.lifecycle.state, self._mode, self.fault_code, fresh, frames,
+                           setpoint, reference, total)
+
+    def _estimate(self, now: float) -> bool:
+        """Fuse new IMU readings; True when a fresh estimate for now + lookahead is available."""
+        est = self.estimator
+        if self.imu.has_new():
+            for r in self.imu.take_new():
+                if est.is_initialised and r.t_sample_s < est.t_filter_s:
+                    self.imu_out_of_order += 1
+                    continue
+                est.update(r.t_sample_s, r.f_imu_vehicle, r.omega1_rad_s)
+        latest = self.imu.latest
+        fresh = latest is not None and not latest.is_stale(now, self.params.imu_max_age_s)
+        if fresh:
+            t_pred = now + self.lookahead_s
+            if t_pred < est.t_filter_s:
+                t_pred = est.t_filter_s
+            e = est.estimate_at(t_pred)
+            self._last_estimate = e
+            # carry to the base centre: f_O = f_P - (alpha1 J r - omega1^2 r), J r = (-r_z, r_y)
+            # (model.base_specific_force, inlined on floats; its rate likewise)
+            ry, rz = self._r_y, self._r_z
+            w, a, da = e.omega1_rad_s, e.alpha1_rad_s2, e.alpha1_rate_rad_s3
+            f = e.f_imu_vehicle
+            df = e.f_imu_rate_vehicle
+            w2 = w * w
+            self._last_f_base = (float(f[0]) - (-a * rz - w2 * ry), float(f[1]) - (a * ry - w2 * rz))
+            self._last_f_base_rate = (float(df[0]) - (-da * rz - 2.0 * w * a * ry),
+                                      float(df[1]) - (da * ry - 2.0 * w * a * rz))
+        else:
+            self.stale_cycles += self.lifecycle.state is not FirmwareState.UNCONFIGURED
+        return fresh
+
+    def _activation_cycle(self, now: float) -> None:
+        act = self.actuators
+        code, node = act.health_code(now, check_feedback=False, check_following_error=False)
+        if code != HealthCode.OK and code != HealthCode.FAULT_STATUSWORD:
+            # a faulted drive is what the handshake's fault reset is for; EMCY / heartbeat are not
+            self._enter_fault(_HEALTH_TO_FAULT[code], node, f"{HealthCode.NAMES[code]} (node {node})"
+                              " during activation", now)
+            return
+        if act.has_feedback() and act.all_operation_enabled():
+            self._start_active(now)
+            return
+        if now - self._t_activate > self.params.enable_timeout_s:
+            self._enter_fault(FaultCode.ENABLE_TIMEOUT, None, "enable handshake timed out "
+                              f"(states {[s.value for s in act.states]})", now)
+            return
+        act.write(act.hold_targets(self.neutral_legs))
+
+    def _start_active(self, now: float) -> None:
+        legs = self.actuators.positions_m.copy()
+        self.setpoints.reset(legs)
+        q0 = np.zeros(3)
+        try:
+            pose = forward_kinematics(self.geometry, legs)
+            q0 = pose6_to_planar(pose, self.geometry.h0_m)
+            if not self.planner.translates:
+                q0[:2] = 0.0
+        except ForwardKinematicsError:
+            pass
+        self.limiter.reset(PlanarMotion(q0, np.zeros(3), np.zeros(3)))
+        self.planner.reset(self.dt_s)
+        self._activating = False
+        self._t_stale_since = None
+        self._was_tracking = False
+        self.lifecycle.transition(FirmwareState.ACTIVE, now, "all drives operation enabled")
+        self._mode = "hold"
+        # this cycle: hold where the legs are (first RPDO of ACTIVE)
+        self.actuators.write(legs)
+
+    def _active_cycle(self, now: float, fresh: bool, tk: list) -> tuple:
+        perf = time.perf_counter_ns
+        p = self.params
+        act = self.actuators
+        code, node = act.health_code(now, True, p.fault_on_following_error)
+        if code != HealthCode.OK:
+            self._enter_fault(_HEALTH_TO_FAULT[code], node, f"{HealthCode.NAMES[code]} (node {node})", now)
+            sp = self._fault_cycle(now)
+            t = perf()
+            tk[0] = tk[1] = tk[2] = t
+            return sp, None
+        dt = self.dt_s
+        lim = self.limiter
+        state = lim.state
+        qdd = self._qdd
+        # ---- plan
+        if self._stop_requested:
+            self._mode = "stopping"
+            if self._stop_final:
+                return self._finish_stop(now, tk)
+            self._ramp_command(state, qdd)
+        elif fresh:
+            if not self._was_tracking:
+                self.planner.reset(dt)
+                self._was_tracking = True
+            self._t_stale_since = None
+            self._mode = "track"
+            e = self._last_estimate
+            u = VehicleInput(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2,
+                             np.array(self._last_f_base_rate), e.alpha1_rate_rad_s3)
+            command = self.planner.step(u, state)
+            if command.shape != (3,) or not np.all(np.isfinite(command)):
+                self.planner_errors += 1
+                command = np.zeros(3)
+            qdd[:] = command
+        else:
+            self._was_tracking = False
+            if self._t_stale_since is None:
+                self._t_stale_since = now
+            if now - self._t_stale_since < p.imu_hold_s:
+                self._mode = "hold"
+                np.clip(-state.qd / dt, -lim.qdd_max, lim.qdd_max, out=qdd)
+            else:
+                self._mode = "ramp"
+                self._ramp_command(state, qdd)
+        ref = lim.step(qdd, dt)
+        if self._stop_requested and not self._stop_final:
+            qn, qdn = lim.state.q, lim.state.qd
+            if float(np.max(np.abs(qn))) < 1e-4 and float(np.max(np.abs(qdn))) < 1e-3:
+                self._stop_final = True
+        t3 = perf()
+        tk[0] = t3
+        # ---- kinematics
+        legs, leg_v, leg_a, u_l, u_v = self._legs, self._leg_v, self._leg_a, self._u_l, self._u_v
+        self.kin.full(ref.q.tolist(), ref.qd.tolist(), ref.qdd.tolist(), legs, leg_v, leg_a)
+        k_v, k_a = self._k_v, self._k_a
+        for i in range(6):
+            v, a = leg_v[i], leg_a[i]
+            u_l[i] = legs[i] + k_v * v + k_a * a
+            u_v[i] = v + k_v * a
+        t4 = perf()
+        tk[1] = t4
+        # ---- trajectory
+        sp = self.setpoints.step(u_l, u_v, leg_a)
+        tk[2] = perf()
+        act.write(sp.position)
+        q = ref.q
+        return sp.position, (float(q[0]), float(q[1]), float(q[2]))
+
+    def _ramp_command(self, state: PlanarMotion, out: np.ndarray) -> None:
+        """Critically damped ramp to neutral (limited by the limiter downstream)."""
+        w = self._wn_stop
+        np.clip(-w * w * state.q - 2.0 * w * state.qd, -self.limiter.qdd_max, self.limiter.qdd_max,
+                out=out)
+
+    def _finish_stop(self, now: float, tk: list) -> tuple:
+        """Last part of a stop: the legs to rest at neutral (leg space), then disable."""
+        sp = self.setpoints.ramp_to(self.neutral_legs)
+        t = time.perf_counter_ns()
+        tk[0] = tk[1] = tk[2] = t
+        self.actuators.write(sp.position)
+        if np.all(np.abs(sp.velocity) < 1e-6) and np.allclose(sp.position, self.neutral_legs,
+                                                              atol=1e-7, rtol=0.0):
+            self._complete_stop(now)
+        return sp.position, (0.0, 0.0, 0.0)
+
+    def _complete_stop(self, now: float) -> None:
+        self.actuators.disable()
+        self._stop_requested = False
+        self._stop_final = False
+        if self.state is FirmwareState.ACTIVE:
+            self.lifecycle.transition(FirmwareState.CONFIGURED, now, "stopped")
+            self._mode = "configured"
+        else:
+            self._mode = "safe"
+
+    def _fault_cycle(self, now: float) -> np.ndarray | None:
+        if not self.setpoints.is_initialised or self.actuators.mode == DriveMode.DISABLE:
+            self.actuators.sync()
+            return None
+        sp = self.safe_stop.step()
+        self.actuators.write(sp.position)
+        if self._stop_requested and self.safe_stop.phase == "done":
+            self._complete_stop(now)
+        return sp.position
+
+    def _send_status(self, now: float, fresh: bool) -> None:
+        period = self.params.status_period_s
+        self._t_next_status = now + period if self._t_next_status == -math.inf or \
+            now - self._t_next_status > period else self._t_next_status + period
+        mu = None
+        if fresh and self.state is FirmwareState.ACTIVE and self._mode == "track":
+            s = self.limiter.state
+            e = self._last_estimate
+            fy, fz = self._last_f_base
+            _, f_n, _, mu_value, _ = contact_vehicle_scalar(
+                fy, fz, e.omega1_rad_s, e.alpha1_rad_s2, float(s.q[0]), float(s.q[1]),
+                float(s.q[2]), float(s.qd[0]), float(s.qd[1]), float(s.qd[2]),
+                0.0, 0.0, 0.0, self.model)
+            if math.isfinite(mu_value) and f_n > 0.0:
+                mu = min(mu_value, 65.534)
+        values = {"lifecycle_state": int(self.state), "fault_code": int(self.fault_code) & 0xFF,
+                  "cycle_counter": self.cycles % 65536,
+                  "overrun_count": min(self.overruns, 65535), "mu_estimate": mu}
+        try:
+            msg = self.codec.encode("FW_STATUS", values)
+        except ValueError:
+            return
+        if self.actuators._send(msg):
+            self.status_frames += 1
+
+    # ------------------------------------------------------------------ diagnostics
+    @property
+    def counters(self) -> dict[str, int]:
+        """Every counter of the firmware and its parts (a fresh dict; not for the hot path)."""
+        d = self.dispatcher.counters()
+        out = {
+            "cycles": self.cycles,
+            "overruns": self.overruns,
+            "skipped_deadlines": self.skipped_deadlines,
+            "stale": self.stale_cycles,
+            "imu_rejected": self.imu.rejected,
+            "imu_out_of_order": self.imu_out_of_order,
+            "estimator_gated": self.estimator.rejected_count,
+            "estimator_reinitialised": self.estimator.reinitialised_count,
+            "unknown_frames": d["unknown_frames"],
+            "malformed_frames": d["malformed_frames"],
+            "send_failures": self.actuators.send_failures,
+            "ruckig_errors": self.setpoints.error_count,
+            "ruckig_clamps": self.setpoints.clamp_count,
+            "ruckig_unsafe_outputs": self.setpoints.unsafe_output_count,
+            "limiter_clamped_steps": self.limiter.clamped_steps,
+            "limiter_leg_interventions": self.limiter.leg_interventions,
+            "planner_errors": self.planner_errors,
+            "cycle_exceptions": self.cycle_exceptions,
+            "faults": self.faults,
+            "status_frames": self.status_frames,
+        }
+        out.update({k: v for k, v in d.items() if k not in out})
+        out.update({k: v for k, v in self.imu.counters().items() if k not in out})
+        out.update({k: v for k, v in self.actuators.counters().items() if k not in out})
+        return out
+
+    def stage_times(self) -> dict[str, np.ndarray]:
+        """Compute time per stage [us] of the recorded cycles, oldest first (copies).
+
+        Keys: the :data:`STAGES` and "total"; at most ``timing_capacity`` cycles.
+        """
+        cap = self._times.shape[1]
+        n = min(self._n_timed, cap)
+        if self._n_timed <= cap:
+            block = self._times[:, :n]
+        else:
+            j = self._n_timed % cap
+            block = np.concatenate((self._times[:, j:], self._times[:, :j]), axis=1)
+        return {name: block[i].copy() for i, name in enumerate(STAGES + ("total",))}
+
+    def reset_stage_times(self) -> None:
+        self._n_timed = 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Fixed-rate loop
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class LoopReport:
+    """What :func:`run_fixed_rate` did: cycles run, overruns (cycles that ended after the next
+    deadline), deadlines skipped to catch up, and the start lateness [s] of each cycle
+    (now - deadline at the start of the cycle; the last ``lateness_capacity`` cycles)."""
+
+    cycles: int = 0
+    overruns: int = 0
+    skipped_deadlines: int = 0
+    t0_s: float = math.nan
+    lateness_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    max_lateness_s: float = 0.0
+
+
+def run_fixed_rate(firmware: Any, clock: Any, period_s: float, until: float | Callable | None = None,
+                   n_cycles: int | None = None, on_cycle: Callable | None = None,
+                   lateness_capacity: int = 100_000) -> LoopReport:
+    """Call ``firmware.cycle()`` at absolute deadlines t_k = t0 + k period_s (t0 = clock.now()).
+
+    The deadlines never drift: lateness does not accumulate. A cycle that ends after the next
+    deadline is an overrun (counted here and via ``firmware.record_overrun``); the loop then
+    skips to the first deadline still ahead instead of running a burst of late cycles.
+    Stops after ``n_cycles`` cycles, when ``until`` is reached (a time on ``clock``: no cycle
+    starts at or after it; or a callable ``until(firmware) -> bool`` checked after each cycle),
+    or when the firmware is FINALIZED. ``on_cycle(report, k)`` runs after each cycle (tests
+    and the HIL step the emulated world there). Works with SimulatedClock and MonotonicClock.
+    """
+    if not (math.isfinite(period_s) and period_s > 0.0):
+        raise ValueError(f"period_s must be > 0, got {period_s!r}")
+    if until is None and n_cycles is None:
+        raise ValueError("give until= or n_cycles= (the loop must end)")
+    stop_time = float(until) if isinstance(until, (int, float)) else None
+    stop_test = until if callable(until) else None
+    cap = max(1, int(lateness_capacity if n_cycles is None else min(n_cycles, lateness_capacity)))
+    lateness = np.zeros(cap)
+    report = LoopReport(t0_s=clock.now())
+    t0 = report.t0_s
+    k = 0
+    record = getattr(firmware, "record_overrun", None)
+    while True:
+        if n_cycles is not None and report.cycles >= n_cycles:
+            break
+        deadline = t0 + k * period_s
+        if stop_time is not None and deadline >= stop_time:
+            break
+        if clock.now() < deadline:
+            clock.sleep_until(deadline)
+        late = clock.now() - deadline
+        lateness[report.cycles % cap] = late
+        if late > report.max_lateness_s:
+            report.max_lateness_s = late
+        result = firmware.cycle()
+        report.cycles += 1
+        if on_cycle is not None:
+            on_cycle(result, report.cycles - 1)
+        k += 1
+        now = clock.now()
+        next_deadline = t0 + k * period_s
+        if now > next_deadline:  # overrun: this cycle ended after the next one should start
+            k_next = int(math.floor((now - t0) / period_s)) + 1
+            skipped = k_next - k
+            report.overruns += 1
+            report.skipped_deadlines += skipped
+            if record is not None:
+                record(skipped)
+            k = k_next
+        if stop_test is not None and stop_test(firmware):
+            break
+        if getattr(firmware, "state", None) is FirmwareState.FINALIZED:
+            break
+    n = min(report.cycles, cap)
+    if report.cycles <= cap:
+        report.lateness_s = lateness[:n].copy()
+    else:
+        j = report.cycles % cap
+        report.lateness_s = np.concatenate((lateness[j:], lateness[:j]))
+    return report
