@@ -1,0 +1,453 @@
+"""Hardware in the loop: the firmware against the emulated IMU, drives and plant, over a CAN bus.
+
+By default everything runs in ONE process on python-can's ``virtual`` interface: two (three) Bus
+objects on one unique channel, one for the firmware, one for the HIL world, and one that captures
+every frame for ``bus.log``. All buses keep the timestamps the sender gave
+(``preserve_timestamps=True``) and every frame is stamped with simulated time, so a run is
+deterministic per seed: the same seed gives the same trajectory and a byte-identical capture.
+
+One control step at HIL time t (a :class:`SimulatedClock`, starting at 0):
+
+1. the world advances to t: drive mechanics, plant (FK + contact forces), IMU samples whose publish
+   time has come, heartbeats and TPDO1s that are due; these frames are sent in time order, each
+   stamped with its due time;
+2. ``firmware.cycle()`` (one non-blocking read -> update -> write at ``clock.now() == t``);
+3. the world handles the frames the firmware sent (NMT, RPDO1 controlwords and targets, SYNC: the
+   drives latch the targets at t and queue their TPDO1s for just after t);
+4. t += period.
+
+Bring-up: the scenario's motion starts after ``bringup_s`` of HIL time in which the vehicle holds
+its initial state (at rest for the built-in horizontal scenario; steady driving on the level for a
+trajectory that starts moving); the firmware's configure/activate handshake (NMT start, CiA 402
+enable) runs in it. The outputs drop the bring-up: their time axis is the scenario's.
+
+``realtime=True`` runs the same loop on a :class:`MonotonicClock` (offset so that HIL time starts
+at 0) with absolute deadlines; the world still advances on the nominal grid, so physics stays
+the same, and the wake-up lateness of each cycle is reported (never asserted: DESIGN.md 7).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import can
+import numpy as np
+
+from bus.codec import DEFAULT_CODEC
+from firmware_py.kinematics import inverse_kinematics, neutral_pose
+from firmware_py.model import PlanarMotion
+from hal.clock import MonotonicClock, SimulatedClock
+from hil.drive_model import DriveModelParams
+from hil.drive_node import DriveBank, DriveNodeParams, Outbox
+from hil.imu_model import ImuModelParams
+from hil.imu_node import ImuNode
+from hil.plant import Plant, PlantRecord
+from hil.scoring import score
+
+__all__ = ["HilParams", "HilResult", "HilWorld", "run_hil", "percentiles_us", "BusCapture"]
+
+
+@dataclass(frozen=True)
+class HilParams:
+    """The ``[hil]`` section: the emulated world of ``aac hil``.
+
+    seed: seeds the IMU's noise (``--seed`` overrides it).
+    control_rate_hz: the firmware's cycle rate, which is also the HIL's step (200 Hz as on the bus).
+    duration_s: run length override [s] (0 or omitted: the scenario's own duration).
+    bringup_s: HIL time before the scenario starts, for the firmware's handshake [s]; rounded to
+        whole control periods.
+    shutdown_s: HIL time after the scenario for ``request_stop`` to take effect (not recorded) [s].
+    imu_lever_arm_m: the IMU's mount point relative to the base centre, vehicle frame (y, z) [m].
+    imu / drive / drives: the sensor model, the actuator mechanics and the drives' bus behaviour.
+    log_channel: the channel name that bus.log gives every frame (candump style).
+    realtime_spin_s: busy-wait before each deadline with ``--realtime`` [s].
+    """
+
+    seed: int = 0
+    control_rate_hz: float = 200.0
+    duration_s: float = 0.0
+    bringup_s: float = 1.0
+    shutdown_s: float = 0.1
+    imu_lever_arm_m: tuple[float, float] = (0.0, 0.0)
+    imu: ImuModelParams = field(default_factory=ImuModelParams)
+    drive: DriveModelParams = field(default_factory=DriveModelParams)
+    drives: DriveNodeParams = field(default_factory=DriveNodeParams)
+    log_channel: str = "vcan0"
+    realtime_spin_s: float = 0.0003
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> "HilParams":
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"hil.seed must be an integer >= 0, got {self.seed!r}")
+        r = self.control_rate_hz
+        if not (math.isfinite(r) and 1.0 <= r <= 2000.0):
+            raise ValueError(f"hil.control_rate_hz must lie in [1, 2000], got {r!r}")
+        for name in ("duration_s", "bringup_s", "shutdown_s", "realtime_spin_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"hil.{name} must be a finite number >= 0, got {v!r}")
+        if len(self.imu_lever_arm_m) != 2 or not all(math.isfinite(v) for v in self.imu_lever_arm_m):
+            raise ValueError(f"hil.imu_lever_arm_m must be two finite numbers, got {self.imu_lever_arm_m!r}")
+        self.imu.validate()
+        self.drive.validate()
+        self.drives.validate()
+        if self.drives.tpdo_delay_s + 6 * self.drives.tpdo_stagger_s >= 1.0 / r:
+            raise ValueError("hil.drives.tpdo_delay_s (+ stagger) must stay below the control period")
+        if not self.log_channel or any(c.isspace() for c in self.log_channel):
+            raise ValueError(f"hil.log_channel must be a non-empty name without spaces, got {self.log_channel!r}")
+        return self
+
+
+def percentiles_us(samples_s) -> dict:
+    """{n, p50, p99, max} of durations given in seconds, in microseconds."""
+    a = np.asarray(list(samples_s), dtype=float)
+    if a.size == 0:
+        return {"n": 0, "p50": None, "p99": None, "max": None}
+    return {"n": int(a.size), "p50": float(np.percentile(a, 50) * 1e6),
+            "p99": float(np.percentile(a, 99) * 1e6), "max": float(a.max() * 1e6)}
+
+
+class BusCapture:
+    """Drains a bus that sees every frame into a candump log (python-can's CanutilsLogWriter).
+
+    The harness drains it twice per step: after the world's frames (``sent_since`` = the previous
+    step: they carry their due times) and after the firmware's cycle (``sent_since`` = this step).
+    A frame keeps its sender's stamp when that lies in [sent_since, t]; otherwise (a sender that
+    does not stamp, e.g. 0.0) it gets the step's time t. The channel column is ``channel`` for
+    every frame (the virtual bus's unique channel id would break byte-identity).
+    """
+
+    def __init__(self, bus: can.BusABC, path: Path | None, channel: str, period_s: float) -> None:
+        self.bus = bus
+        self.period_s = period_s
+        self.frames = 0
+        self._file = open(path, "w", encoding="ascii", newline="\n") if path is not None else None
+        self._writer = can.io.CanutilsLogWriter(self._file, channel=channel) if self._file else None
+
+    def drain(self, t: float, sent_since: float) -> None:
+        while True:
+            msg = self.bus.recv(timeout=0)
+            if msg is None:
+                return
+            if not (sent_since - 1e-9 <= msg.timestamp <= t + 1e-9):
+                msg.timestamp = t
+            msg.channel = None
+            self.frames += 1
+            if self._writer is not None:
+                self._writer.on_message_received(msg)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.stop()  # flushes and closes the file
+            self._writer = None
+
+
+class HilWorld:
+    """The emulated world around the firmware: drives, IMU, plant, and the outbox they share."""
+
+    def __init__(self, scenario, config, params: HilParams, seed: int, bus: can.BusABC) -> None:
+        self.scenario = scenario
+        self.params = params
+        self.bus = bus
+        self.period_s = 1.0 / params.control_rate_hz
+        self.n_bringup = int(round(params.bringup_s * params.control_rate_hz))
+        self.t_offset_s = scenario.t_start_s - self.n_bringup * self.period_s  # scenario t - HIL t
+        self.model_params = config.model_params()
+        self.geometry = config.geometry()
+        start = scenario.sample(np.array([scenario.t_start_s]))
+        self._start = PlanarMotion(start.q[0], start.qd[0], start.qdd[0])
+        self._cache: tuple[float, PlanarMotion] | None = None
+        self._grid: dict[float, PlanarMotion] = {}
+        self.outbox = Outbox()
+        legs0 = inverse_kinematics(self.geometry, neutral_pose(self.geometry))
+        self.drives = DriveBank(self.outbox, legs0, model_params=params.drive,
+                                node_params=params.drives)
+        self.imu = ImuNode(self.outbox, self.vehicle_at, self.model_params, imu_params=params.imu,
+                           rng=np.random.default_rng(seed), lever_arm_m=params.imu_lever_arm_m)
+        self.plant = Plant(self.geometry, self.model_params, config.cost)
+        self.frames_sent = 0
+        self.frames_from_firmware = 0
+        self.unknown_frames = 0
+        self.fw_status: list[tuple[float, dict]] = []
+
+    def scenario_time(self, t_hil: float) -> float:
+        return t_hil + self.t_offset_s
+
+    def precompute(self, t_hil_end: float) -> None:
+        """Sample the vehicle at once on the control grid (i * period) and the IMU's sample grid
+        (k / rate_hz) up to ``t_hil_end``: one vectorised call instead of one per step."""
+        n = int(math.floor(t_hil_end / self.period_s + 1e-9)) + 1
+        times = [i * self.period_s for i in range(n)]
+        rate = self.imu.params.rate_hz
+        times += [k / rate for k in range(int(math.floor(t_hil_end * rate + 1e-9)) + 1)]
+        times = sorted(set(times))
+        ts = np.array([self.scenario_time(t) for t in times])
+        moving = ts >= self.scenario.t_start_s
+        m = self.scenario.sample(np.minimum(ts[moving], self.scenario.t_end_s))
+        j = 0
+        for t, is_moving in zip(times, moving):
+            if is_moving:
+                self._grid[t] = PlanarMotion(m.q[j], m.qd[j], m.qdd[j])
+                j += 1
+
+    def vehicle_at(self, t_hil: float) -> PlanarMotion:
+        """The vehicle's true motion at HIL time t (held at its initial state before the start)."""
+        hit = self._grid.get(t_hil)
+        if hit is not None:
+            return hit
+        if self._cache is not None and self._cache[0] == t_hil:
+            return self._cache[1]
+        ts = self.scenario_time(t_hil)
+        s = self._start
+        if ts < self.scenario.t_start_s:
+            dt = ts - self.scenario.t_start_s
+            motion = PlanarMotion(s.q + s.qd * dt, s.qd.copy(), np.zeros(3))
+        else:
+            m = self.scenario.sample(np.array([min(ts, self.scenario.t_end_s)]))
+            motion = PlanarMotion(m.q[0], m.qd[0], m.qdd[0])
+        self._cache = (t_hil, motion)
+        return motion
+
+    def advance(self, t: float, record: bool, t_scenario: float | None = None) -> None:
+        """Step 1 of the loop: world to t, frames due sent in time order. ``t_scenario`` is the
+        row's time as recorded (default: mapped from t)."""
+        self.drives.advance(t)
+        ts = self.scenario_time(t) if t_scenario is None else t_scenario
+        self.plant.step(ts, self.vehicle_at(t), self.drives.position,
+                        self.drives.velocity, self.drives.acceleration, record=record)
+        self.imu.advance(t)
+        for msg in self.outbox.pop_due(t):
+            self.bus.send(msg)
+            self.frames_sent += 1
+
+    def handle_firmware_frames(self, t: float) -> None:
+        """Step 3: the frames the firmware sent in its cycle at t."""
+        while True:
+            msg = self.bus.recv(timeout=0)
+            if msg is None:
+                break
+            self.frames_from_firmware += 1
+            if self.drives.handle(msg, t):
+                continue
+            decoded = DEFAULT_CODEC.try_decode(msg)
+            if decoded.ok and decoded.name == "FW_STATUS":
+                self.fw_status.append((t, decoded.values))
+            else:
+                self.unknown_frames += 1
+        # EMCYs raised while handling (fault reset) go out with the next advance.
+
+
+@dataclass
+class HilResult:
+    """What a HIL run produced; arrays over the recorded control steps (scenario time)."""
+
+    scenario: Any
+    planner_name: str
+    config: Any
+    params: HilParams
+    seed: int
+    record: PlantRecord
+    cmd_legs_m: np.ndarray
+    metrics: dict
+    diagnostics: dict
+    firmware_counters: dict
+    stage_stats_us: dict
+    timing: dict
+
+    @property
+    def t_s(self) -> np.ndarray:
+        return self.record.t_s
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """trajectory.csv: the simulate columns (platform = the ACTUAL pose), legs, commanded legs."""
+        r = self.record
+        v, p, c = r.vehicle, r.platform, r.contact
+        cols = {
+            "t": r.t_s, "y1": v.q[:, 0], "z1": v.q[:, 1], "theta1": v.q[:, 2],
+            "y2": p.q[:, 0], "z2": p.q[:, 1], "theta2": p.q[:, 2],
+            "f_t": c.f_t, "f_n": c.f_n, "m_r": c.m_r, "mu": c.mu, "n_min": c.n_min, "L": r.cost,
+        }
+        cols.update({f"leg{i + 1}": r.legs_m[:, i] for i in range(r.legs_m.shape[1])})
+        cols.update({"theta2_d": p.qd[:, 2], "theta2_dd": p.qdd[:, 2], "ay1": v.qdd[:, 0],
+                     "az1": v.qdd[:, 1]})
+        cols.update({f"cmd_leg{i + 1}": self.cmd_legs_m[:, i] for i in range(self.cmd_legs_m.shape[1])})
+        return cols
+
+
+class _OffsetMonotonicClock:
+    """MonotonicClock whose time starts at 0 when built (so HIL time and bus stamps start at 0)."""
+
+    def __init__(self, spin_s: float) -> None:
+        self._clock = MonotonicClock(spin_s)
+        self._t0 = self._clock.now()
+
+    def now(self) -> float:
+        return self._clock.now() - self._t0
+
+    def sleep_until(self, t: float) -> None:
+        self._clock.sleep_until(t + self._t0)
+
+
+FirmwareFactory = Callable[[Any, str, can.BusABC, Any], Any]
+
+
+def default_firmware_factory(config, planner_name: str, bus: can.BusABC, clock) -> Any:
+    """The real firmware (``firmware_py.app.Firmware``) from the configuration, running
+    ``planner_name`` at the HIL's control rate (both override the ``[firmware]`` section)."""
+    from firmware_py.app import Firmware, FirmwareConfig
+
+    fw_config = FirmwareConfig.from_config(config)
+    params: HilParams = getattr(config, "hil", None) or HilParams()
+    fw_config = dataclasses.replace(fw_config, firmware=dataclasses.replace(
+        fw_config.firmware, planner=planner_name, rate_hz=params.control_rate_hz))
+    return Firmware(fw_config, bus, clock)
+
+
+def _stats_of_stage_times(stage_times) -> dict:
+    """{stage: {n, p50, p99, max}} in us of the firmware's ``stage_times()`` (given in us)."""
+    if not stage_times:
+        return {}
+    return {name: percentiles_us(np.asarray(samples, dtype=float) * 1e-6)
+            for name, samples in dict(stage_times).items()}
+
+
+def _state_name(firmware) -> str:
+    state = getattr(firmware, "state", None)
+    name = getattr(state, "name", state)
+    return str(name).lower() if name is not None else ""
+
+
+def run_hil(scenario, planner_name: str, config, seed: int | None = None, realtime: bool = False,
+            progress=None, *, bus_log: str | Path | None = None,
+            firmware_factory: FirmwareFactory | None = None,
+            on_step: Callable[[HilWorld, int, float], None] | None = None) -> HilResult:
+    """Run ``planner_name``'s firmware against ``scenario`` in the loop; see the module doc.
+
+    ``config`` is the project's Config (its ``hil`` section gives :class:`HilParams`);
+    ``seed`` overrides ``hil.seed``; ``bus_log`` is where the candump capture goes (None: not
+    written); ``firmware_factory(config, planner_name, bus, clock)`` builds the firmware (default:
+    :func:`default_firmware_factory`); ``on_step(world, step, t)`` is called after each world
+    advance (fault injection in tests).
+    """
+    params: HilParams = getattr(config, "hil", None) or HilParams()
+    seed = params.seed if seed is None else int(seed)
+    factory = firmware_factory or default_firmware_factory
+    period = 1.0 / params.control_rate_hz
+    duration = params.duration_s if params.duration_s > 0 else scenario.duration_s
+    n_rows = int(math.floor(duration / period + 1e-9)) + 1
+    channel = f"aac-hil-{uuid.uuid4().hex}"
+    buses = [can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+             for _ in range(3)]
+    fw_bus, hil_bus, cap_bus = buses
+    capture = BusCapture(cap_bus, Path(bus_log) if bus_log is not None else None,
+                         params.log_channel, period)
+    clock = _OffsetMonotonicClock(params.realtime_spin_s) if realtime else SimulatedClock(0.0)
+    try:
+        world = HilWorld(scenario, config, params, seed, hil_bus)
+        firmware = factory(config, planner_name, fw_bus, clock)
+        n_bringup = world.n_bringup
+        n_shutdown = int(round(params.shutdown_s / period))
+        n_total = n_bringup + n_rows + n_shutdown
+        world.precompute((n_total + 1) * period)
+        cmd = np.full((n_rows, len(world.drives.nodes)), np.nan)
+        cycle_s = np.empty(n_total)
+        lateness_s = []
+        overruns = 0
+        activated_at = None
+        active_at = None
+        firmware.configure()
+        wall_start = time.perf_counter()
+        for i in range(n_total):
+            t = i * period
+            if realtime:
+                clock.sleep_until(t)
+                lateness_s.append(clock.now() - t)
+            else:
+                clock.sleep_until(t)
+            k = i - n_bringup
+            world.advance(t, record=0 <= k < n_rows, t_scenario=scenario.t_start_s + period * k)
+            capture.drain(t, sent_since=t - period)
+            if on_step is not None:
+                on_step(world, i, t)
+            if activated_at is None and (_state_name(firmware) in ("configured", "inactive")
+                                         or i >= n_bringup // 4):
+                firmware.activate()
+                activated_at = t
+            if k == n_rows:
+                firmware.request_stop()
+            started = time.perf_counter()
+            firmware.cycle()
+            cycle_s[i] = time.perf_counter() - started
+            world.handle_firmware_frames(t)
+            capture.drain(t, sent_since=t)
+            if active_at is None and _state_name(firmware) == "active":
+                active_at = t
+            if 0 <= k < n_rows:
+                cmd[k] = world.drives.latched_targets()
+            if realtime and clock.now() > t + period:  # this step ended after the next deadline
+                overruns += 1
+                record_overrun = getattr(firmware, "record_overrun", None)
+                if record_overrun is not None:
+                    record_overrun(0)
+            if progress is not None:
+                progress(i + 1, n_total)
+        wall_s = time.perf_counter() - wall_start
+        # frames still due after the last step (TPDOs of the last SYNC) complete the capture
+        world.advance(n_total * period, record=False)
+        capture.drain(n_total * period, sent_since=(n_total - 1) * period)
+    finally:
+        capture.close()
+        for b in buses:
+            b.shutdown()
+
+    record = world.plant.record()
+    mp = world.model_params
+    metrics = score(record.contact, record.platform.q[:, 2], mp)
+    legs_all = record.legs_m
+    stroke = np.max(np.abs(record.platform.q[:, :2]), axis=1)
+    metrics.update({
+        "leg_min": float(legs_all.min()), "leg_max": float(legs_all.max()),
+        "theta2_rate_peak": float(np.max(np.abs(record.platform.qd[:, 2]))),
+        "stroke_peak": float(np.max(stroke)),
+        "off_plane_peak": float(np.max(np.abs(record.pose6[:, [0, 4, 5]]))),
+        "tracking_error_peak_m": float(np.nanmax(np.abs(cmd - legs_all))) if np.isfinite(cmd).any() else None,
+    })
+    counters = dict(getattr(firmware, "counters", {}) or {})
+    stage_fn = getattr(firmware, "stage_times", None)
+    stage_stats = _stats_of_stage_times(stage_fn() if callable(stage_fn) else None)
+    sim_s = n_total * period
+    timing = {
+        "realtime": realtime,
+        "hil_time_s": sim_s,
+        "wall_s": wall_s,
+        "speed_x_realtime": sim_s / wall_s if wall_s > 0 else None,
+        "firmware_cycle_us": percentiles_us(cycle_s),
+        "firmware_wall_s": float(np.sum(cycle_s)),
+        "lateness_us": percentiles_us(lateness_s) if realtime else None,
+        "overruns": overruns if realtime else None,
+    }
+    diagnostics = {
+        "control_period_s": period,
+        "bringup_s": n_bringup * period,
+        "bringup_complete": active_at is not None and active_at < n_bringup * period,
+        "firmware_active_at_s": None if active_at is None else active_at - n_bringup * period,
+        "activate_called_at_s": None if activated_at is None else activated_at - n_bringup * period,
+        "frames_hil_to_firmware": world.frames_sent,
+        "frames_firmware_to_hil": world.frames_from_firmware,
+        "frames_captured": capture.frames,
+        "unknown_frames": world.unknown_frames,
+        "imu_samples": world.imu.model.sample_count,
+        "imu_samples_dropped": world.imu.samples_dropped,
+        "drive_counters": {str(n): c for n, c in world.drives.counters().items()},
+        "firmware_state_final": _state_name(firmware),
+        "fw_status_frames": len(world.fw_status),
+    }
+    return HilResult(scenario, planner_name, config, params, seed, record, cmd, metrics, diagnostics,
+                     counters, stage_stats, timing)
