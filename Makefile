@@ -12,9 +12,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-## demo: the main job (HIL run of the default planner on the horizontal scenario)
+## demo: the main job: the firmware against the HIL on the horizontal scenario
 demo: $(STAMP)
-	$(BIN)/aac simulate --scenario horizontal --planner washout --out out/demo
+	$(BIN)/aac hil --scenario horizontal --planner fmpa3 --out out/demo
 
 ## simulate: the model alone, every scenario with the default planner
 simulate: $(STAMP)
