@@ -47,7 +47,7 @@ from hil.drive_node import DriveBank, DriveNodeParams, Outbox
 from hil.imu_model import ImuModelParams
 from hil.imu_node import ImuNode
 from hil.plant import Plant, PlantRecord
-from hil.scoring import score
+from hil.scoring import score, trajectory_columns
 
 __all__ = ["HilParams", "HilResult", "HilWorld", "run_hil", "percentiles_us", "BusCapture"]
 
@@ -268,15 +268,7 @@ class HilResult:
     def columns(self) -> dict[str, np.ndarray]:
         """trajectory.csv: the simulate columns (platform = the ACTUAL pose), legs, commanded legs."""
         r = self.record
-        v, p, c = r.vehicle, r.platform, r.contact
-        cols = {
-            "t": r.t_s, "y1": v.q[:, 0], "z1": v.q[:, 1], "theta1": v.q[:, 2],
-            "y2": p.q[:, 0], "z2": p.q[:, 1], "theta2": p.q[:, 2],
-            "f_t": c.f_t, "f_n": c.f_n, "m_r": c.m_r, "mu": c.mu, "n_min": c.n_min, "L": r.cost,
-        }
-        cols.update({f"leg{i + 1}": r.legs_m[:, i] for i in range(r.legs_m.shape[1])})
-        cols.update({"theta2_d": p.qd[:, 2], "theta2_dd": p.qdd[:, 2], "ay1": v.qdd[:, 0],
-                     "az1": v.qdd[:, 1]})
+        cols = trajectory_columns(r.t_s, r.vehicle, r.platform, r.contact, r.cost, r.legs_m)
         cols.update({f"cmd_leg{i + 1}": self.cmd_legs_m[:, i] for i in range(self.cmd_legs_m.shape[1])})
         return cols
 

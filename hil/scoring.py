@@ -37,3 +37,17 @@ def score(contact: ContactForces, theta2_rad: np.ndarray, p: ObjectParams) -> di
         "tipped": bool(np.any(np.asarray(contact.n_min) < 0.0)),
         "lifted": lifted,
     }
+
+
+def trajectory_columns(t_s, vehicle, platform, contact: ContactForces, cost, legs_m) -> dict[str, np.ndarray]:
+    """The trajectory.csv columns of a run (DESIGN.md section 6), SI units and radians: the
+    required ones first, then the six leg lengths and a few extras for plots."""
+    v, p, c = vehicle, platform, contact
+    cols = {
+        "t": t_s, "y1": v.q[:, 0], "z1": v.q[:, 1], "theta1": v.q[:, 2],
+        "y2": p.q[:, 0], "z2": p.q[:, 1], "theta2": p.q[:, 2],
+        "f_t": c.f_t, "f_n": c.f_n, "m_r": c.m_r, "mu": c.mu, "n_min": c.n_min, "L": cost,
+    }
+    cols.update({f"leg{i + 1}": legs_m[:, i] for i in range(legs_m.shape[1])})
+    cols.update({"theta2_d": p.qd[:, 2], "theta2_dd": p.qdd[:, 2], "ay1": v.qdd[:, 0], "az1": v.qdd[:, 1]})
+    return cols

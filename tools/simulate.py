@@ -15,7 +15,7 @@ from firmware_py.cost import performance
 from firmware_py.model import PlanarMotion, contact_world, specific_force_vehicle
 from firmware_py.planners import Planner, VehicleInputSeries, make_planner
 from firmware_py.platform import LegChecker, PlatformLimiter
-from hil.scoring import score
+from hil.scoring import score, trajectory_columns
 from hil.vehicle import VehicleTrajectory
 
 from .config import Config
@@ -41,15 +41,7 @@ class SimulationResult:
 
     def columns(self) -> dict[str, np.ndarray]:
         """The trajectory.csv columns (DESIGN.md section 6), SI units and radians."""
-        v, p, c = self.vehicle, self.platform, self.contact
-        cols = {
-            "t": self.t_s, "y1": v.q[:, 0], "z1": v.q[:, 1], "theta1": v.q[:, 2],
-            "y2": p.q[:, 0], "z2": p.q[:, 1], "theta2": p.q[:, 2],
-            "f_t": c.f_t, "f_n": c.f_n, "m_r": c.m_r, "mu": c.mu, "n_min": c.n_min, "L": self.cost,
-        }
-        cols.update({f"leg{i + 1}": self.legs_m[:, i] for i in range(self.legs_m.shape[1])})
-        cols.update({"theta2_d": p.qd[:, 2], "theta2_dd": p.qdd[:, 2], "ay1": v.qdd[:, 0], "az1": v.qdd[:, 1]})
-        return cols
+        return trajectory_columns(self.t_s, self.vehicle, self.platform, self.contact, self.cost, self.legs_m)
 
 
 def vehicle_inputs(vehicle: PlanarMotion, t_s: np.ndarray, config: Config) -> VehicleInputSeries:
