@@ -81,6 +81,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run on the monotonic clock with absolute deadlines (jitter is reported)")
     p.set_defaults(func=cmd_hil)
 
+    from bus.dbc import add_dbc_arguments, run_dbc
+
+    p = sub.add_parser("dbc", help="write the DBC file generated from the message table",
+                       description="Generate the DBC from bus/messages.py (the single source of truth); "
+                                   "--check exits 1 when the file on disk is out of date.")
+    add_dbc_arguments(p)
+    p.set_defaults(func=run_dbc)
+
     p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 9 and 10 and a results table",
                        description="Run every planner on the horizontal and wave scenarios (ideal sensing and "
                                    "actuation); writes DIR/figure9.png, DIR/figure10.png, DIR/results.md.")
