@@ -89,14 +89,21 @@ class HorizontalParams:
 class WaveParams:
     """Wave scenario: constant path speed over a climbing sinusoidal profile, then a level plateau.
 
-    The road is z(y) = f (y - sin(k y) / k) for 0 <= y <= 2 pi n_waves / k (y from the start of the
-    waves), level before and after, with
-    k = omega / v: its slope z'(y) = f (1 - cos k y) swings between 0 and 2 f, so the vehicle climbs
-    in waves, and slope and curvature rate both return to zero at the plateau, where the curvature
-    steps (the transition that the paper's Fig. 10 shows near 10 s). The defaults (1 m/s, 0.5 Hz,
-    f = 0.1, five waves) put the plateau near 10 s and pitch the vehicle between 0 and 11 deg, like
-    the paper's Fig. 8. The vehicle first drives ``lead_in_s`` on level ground at speed v, so the
-    run starts in a steady state and the entry into the waves is a transition like the exit.
+    Over 0 <= y <= 2 pi n_waves / k (y from the start of the waves, k = omega / v) the road's slope
+    swings between 0 and 2 f, so the vehicle climbs in waves, and it is level before and after. The
+    defaults (1 m/s, 0.5 Hz, f = 0.1, five waves) put the plateau near 10 s and pitch the vehicle
+    between 0 and 11 deg, like the paper's Fig. 8. The vehicle first drives ``lead_in_s`` on level
+    ground at speed v, so the run starts in a steady state.
+
+    ``profile`` chooses the slope's shape:
+
+    - ``"smooth"`` (default): z'(y) = 2 f sin^4(k y / 2). Slope, curvature and curvature rate all
+      return to zero where the waves meet the level road, so the pitch acceleration theta1'' is
+      continuous: the transitions are as gentle as the waves themselves.
+    - ``"cosine"``: z'(y) = f (1 - cos k y). Its curvature rate jumps to f k^2 where the waves
+      begin and end, so theta1'' steps by f k^2 v^2 (1 rad/s^2 with the defaults). An object H above
+      the pitch axis then feels a step of H f k^2 v^2 in sideways force that no planner can cancel
+      before it has seen it: a floor near 0.045 of mu for every causal planner (H = 0.45 m).
     """
 
     lead_in_s: float = 0.5
@@ -105,8 +112,11 @@ class WaveParams:
     f: float = 0.1
     n_waves: int = 5
     duration_s: float = 14.0
+    profile: str = "smooth"
 
     def validate(self) -> None:
+        if self.profile not in ("smooth", "cosine"):
+            raise ScenarioError(f"scenario.wave.profile must be 'smooth' or 'cosine', got {self.profile!r}")
         if not (math.isfinite(self.lead_in_s) and self.lead_in_s >= 0):
             raise ScenarioError(f"scenario.wave.lead_in_s must be >= 0, got {self.lead_in_s!r}")
         _check_positive("wave", v_m_s=self.v_m_s, omega_rad_s=self.omega_rad_s, f=self.f,
@@ -181,16 +191,27 @@ class WaveScenario(VehicleTrajectory):
         on = (y >= self.y_start) & (y <= self.y_end)
         ky = self.k * (y - self.y_start)
         f, k = self.p.f, self.k
+        if self.p.profile == "cosine":
+            return (
+                np.where(on, f * (1.0 - np.cos(ky)), 0.0),
+                np.where(on, f * k * np.sin(ky), 0.0),
+                np.where(on, f * k * k * np.cos(ky), 0.0),
+            )
+        sn, cs = np.sin(0.5 * ky), np.cos(0.5 * ky)
         return (
-            np.where(on, f * (1.0 - np.cos(ky)), 0.0),
-            np.where(on, f * k * np.sin(ky), 0.0),
-            np.where(on, f * k * k * np.cos(ky), 0.0),
+            np.where(on, 2.0 * f * sn**4, 0.0),
+            np.where(on, 4.0 * f * k * sn**3 * cs, 0.0),
+            np.where(on, 2.0 * f * k * k * (3.0 * sn**2 * cs**2 - sn**4), 0.0),
         )
 
     def _height(self, y):
         y = np.asarray(y, dtype=float)
         yc = np.clip(y, self.y_start, self.y_end) - self.y_start
-        return self.p.f * (yc - np.sin(self.k * yc) / self.k)
+        f, k = self.p.f, self.k
+        if self.p.profile == "cosine":
+            return f * (yc - np.sin(k * yc) / k)
+        u = 0.5 * k * yc  # integral of 2 f sin^4(u) dy with dy = 2 du / k
+        return (4.0 * f / k) * (0.375 * u - 0.25 * np.sin(2.0 * u) + np.sin(4.0 * u) / 32.0)
 
     def _speed_y(self, y: float) -> float:
         slope = self._slope(y)[0]

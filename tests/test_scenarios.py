@@ -82,9 +82,9 @@ def test_horizontal_params_scale_and_are_exposed():
 # wave
 # ---------------------------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def wave():
-    return WaveScenario()
+@pytest.fixture(scope="module", params=["smooth", "cosine"])
+def wave(request):
+    return WaveScenario(WaveParams(profile=request.param))
 
 
 def _time_at_y(sc: WaveScenario, y: float) -> float:
@@ -120,12 +120,14 @@ def test_wave_starts_level_at_speed(wave):
 def test_wave_derivatives_match_finite_differences_of_positions(wave):
     h = 1e-3
     t = np.linspace(0.01, wave.t_end_s - 0.01, 3000)
-    # the curvature steps where the waves begin and where the plateau begins
+    # the cosine profile's curvature steps where the waves begin and where the plateau begins
     kinks = np.array([_time_at_y(wave, getattr(wave, "y_start", 0.0)), _time_at_y(wave, wave.y_end)])
     t = t[np.min(np.abs(t[:, None] - kinks[None, :]), axis=1) > 3 * h]
-    q = [wave.sample(t + k * h).q for k in (-1, 0, 1)]
     m = wave.sample(t)
-    np.testing.assert_allclose((q[2] - q[0]) / (2 * h), m.qd, atol=1e-6)
+    h1 = 2e-4  # first derivative: a shorter step keeps the h^2 truncation error below 1e-7
+    q1 = [wave.sample(t + k * h1).q for k in (-1, 1)]
+    np.testing.assert_allclose((q1[1] - q1[0]) / (2 * h1), m.qd, atol=1e-6)
+    q = [wave.sample(t + k * h).q for k in (-1, 0, 1)]
     np.testing.assert_allclose((q[2] - 2 * q[1] + q[0]) / h**2, m.qdd, atol=1e-4)
     # not trivial: there is real pitch acceleration and vertical acceleration
     assert np.max(np.abs(m.qdd[:, 2])) > 0.5 and np.max(np.abs(m.qdd[:, 1])) > 0.2
@@ -137,7 +139,9 @@ def test_wave_ends_on_a_level_plateau(wave):
     after = m.q[:, 0] > wave.y_end + 1e-9
     assert after.any() and 9.5 <= t[after][0] <= 11.0  # paper Fig. 8: near 10 s
     assert wave.t_end_s - t[after][0] > 2.0  # and the run shows the plateau for a while
-    z_end = wave.p.f * (wave.y_end - getattr(wave, "y_start", 0.0))
+    # mean slope over whole waves: f for f (1 - cos), 2 f * 3/8 for 2 f sin^4
+    mean_slope = wave.p.f if wave.p.profile == "cosine" else 0.75 * wave.p.f
+    z_end = mean_slope * (wave.y_end - getattr(wave, "y_start", 0.0))
     np.testing.assert_allclose(m.q[after, 1], z_end, rtol=1e-12)
     np.testing.assert_allclose(m.q[after, 2], 0.0, atol=1e-12)
     np.testing.assert_allclose(m.qd[after, 0], wave.p.v_m_s, rtol=1e-9)
