@@ -122,6 +122,7 @@ class _CompiledMessage(NamedTuple):
     fill: int  # bits set before the signals are OR-ed in
     signals: tuple[_CompiledSignal, ...]
     names: frozenset[str]
+    decode_values: Any  # payload (int, little-endian) -> {signal: physical value}, generated
 
 
 def _out_of_range(value: Any, x: float, sig: _CompiledSignal) -> str:
@@ -149,11 +150,37 @@ def _compile_message(message: MessageDef) -> _CompiledMessage:
         used |= ((1 << sig.length_bits) - 1) << sig.start_bit
     all_bits = (1 << (8 * message.dlc)) - 1
     fill = (all_bits & ~used) if message.unused_bits_ones else 0
+    signals = tuple(_compile_signal(s) for s in message.signals)
     return _CompiledMessage(
         message=message, kind=message.kind, node=message.node, frame_id=message.frame_id,
-        is_extended=message.is_extended, dlc=message.dlc, fill=fill,
-        signals=tuple(_compile_signal(s) for s in message.signals),
-        names=frozenset(s.name for s in message.signals))
+        is_extended=message.is_extended, dlc=message.dlc, fill=fill, signals=signals,
+        names=frozenset(s.name for s in message.signals),
+        decode_values=_generate_decoder(message.name, signals))
+
+
+def _generate_decoder(message_name: str, signals: tuple[_CompiledSignal, ...]):
+    """A function payload -> values dict for one message, generated from its signal constants
+    (one expression per signal, the constants inlined: about half the time of a loop over the
+    signal tuples). Floats are written with repr (exact round trip)."""
+    lines = [f"def decode_{_identifier(message_name)}(payload):"]
+    items = []
+    for k, sig in enumerate(signals):
+        raw = f"((payload >> {sig.shift}) & {sig.mask})" if sig.shift else f"(payload & {sig.mask})"
+        if sig.sign_bit:  # two's complement of the field: (x ^ sign) - sign
+            raw = f"(({raw} ^ {sig.sign_bit}) - {sig.sign_bit})"
+        lines.append(f"    r{k} = {raw}")
+        value = f"r{k}" if sig.is_integer else f"r{k} * {sig.scale!r} + {sig.offset!r}"
+        if sig.invalid_low is not None:
+            value = f"None if {sig.invalid_low} <= r{k} <= {sig.invalid_high} else {value}"
+        items.append(f"{sig.name!r}: {value}")
+    lines.append("    return {" + ", ".join(items) + "}")
+    namespace: dict[str, Any] = {}
+    exec("\n".join(lines), namespace)  # noqa: S102 - source built from the table's numbers
+    return namespace[f"decode_{_identifier(message_name)}"]
+
+
+def _identifier(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name)
 
 
 class Codec:
@@ -280,18 +307,7 @@ class Codec:
         if dlc != compiled.dlc:
             return DecodeFailure(DecodeFailureReason.WRONG_DLC, msg.arbitration_id,
                                  msg.is_extended_id, dlc, compiled.message)
-        payload = int.from_bytes(data, "little")
-        values: dict[str, Any] = {}
-        for sig in compiled.signals:
-            raw = (payload >> sig.shift) & sig.mask
-            if raw & sig.sign_bit:
-                raw -= sig.mask + 1
-            if sig.invalid_low is not None and sig.invalid_low <= raw <= sig.invalid_high:
-                values[sig.name] = None
-            elif sig.is_integer:
-                values[sig.name] = raw
-            else:
-                values[sig.name] = raw * sig.scale + sig.offset
+        values = compiled.decode_values(int.from_bytes(data, "little"))
         return Decoded(compiled.kind, compiled.node, values, msg.timestamp, compiled.message)
 
     def decode(self, msg: can.Message) -> Decoded | None:

@@ -159,6 +159,15 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _inverse_diagonal_first(s: np.ndarray) -> np.ndarray:
+    """Inverse of the innovation covariance S for ``KalmanFilter.inv``: 1/diagonal when S is
+    diagonal (always here, see VehicleMotionEstimator), else numpy.linalg.inv."""
+    d = s.diagonal()
+    if np.count_nonzero(s) == np.count_nonzero(d) == d.shape[0]:
+        return np.diag(1.0 / d)
+    return np.linalg.inv(s)
+
+
 class VehicleMotionEstimator:
     """Kalman filter over (f_y, f_y', f_z, f_z', omega1, alpha1, alpha1'); see module doc."""
 
@@ -170,6 +179,8 @@ class VehicleMotionEstimator:
         self._r_diag = np.array([self._r_f, self._r_f, self._r_w])
         self._gate = float(p.gate_nis_threshold)
         self._transition_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # (h, diag(Q(h)) as floats) per cache key: the closed-form extrapolation of estimate_at
+        self._extrapolation_cache: dict[int, tuple[float, tuple[float, ...]]] = {}
         # H and R for each non-empty subset of accepted channels (bit i = channel i accepted)
         self._h_r_by_mask: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for mask in range(1, 8):
@@ -179,8 +190,13 @@ class VehicleMotionEstimator:
                 h[k, _MEASURED_STATES[i]] = 1.0
             self._h_r_by_mask[mask] = (h, np.diag(self._r_diag[rows]))
         self._rows_by_mask = {m: [i for i in range(3) if m >> i & 1] for m in range(1, 8)}
+        self._z_column = np.zeros((3, 1))
         self.kf = KalmanFilter(dim_x=_DIM_X, dim_z=3)
         self.kf.H, self.kf.R = self._h_r_by_mask[7]
+        # filterpy's documented hook for the inverse of S (default numpy.linalg.inv): S is
+        # diagonal here (H picks one state of each independent block, R is diagonal), so its
+        # inverse is the reciprocal of the diagonal; anything else goes to numpy.linalg.inv
+        self.kf.inv = _inverse_diagonal_first
         self.reset()
 
     # ----------------------------------------------------------------- state
@@ -230,7 +246,9 @@ class VehicleMotionEstimator:
                                      [h3 / 6.0, h2 / 2.0, h]])
         if len(self._transition_cache) >= 64:
             self._transition_cache.clear()
+            self._extrapolation_cache.clear()
         self._transition_cache[key] = (f, q)
+        self._extrapolation_cache[key] = (h, tuple(float(v) for v in q.diagonal()))
         return f, q
 
     def _initial_channel(self, channel: int, z: float) -> None:
@@ -265,11 +283,16 @@ class VehicleMotionEstimator:
         omega1: pitch rate [rad/s]. Returns True when every channel passed the gate.
         Raises ValueError on non-finite input, a wrong shape or t_sample before the filter time.
         """
-        t = self._check_time("t_sample", t_sample)
-        f = np.asarray(f_imu, dtype=float)
-        if f.shape != (2,):
-            raise ValueError(f"f_imu must have shape (2,) (f_y, f_z), got shape {f.shape}")
-        fy, fz = float(f[0]), float(f[1])
+        t = float(t_sample)
+        if not math.isfinite(t):
+            raise ValueError(f"t_sample must be finite, got {t!r}")
+        if f_imu.__class__ is tuple and len(f_imu) == 2:  # the hot path: ImuReading's tuple
+            fy, fz = float(f_imu[0]), float(f_imu[1])
+        else:
+            f = np.asarray(f_imu, dtype=float)
+            if f.shape != (2,):
+                raise ValueError(f"f_imu must have shape (2,) (f_y, f_z), got shape {f.shape}")
+            fy, fz = float(f[0]), float(f[1])
         w = float(omega1)
         if not (math.isfinite(fy) and math.isfinite(fz)):
             raise ValueError(f"f_imu must be finite, got {f_imu!r}")
@@ -296,12 +319,15 @@ class VehicleMotionEstimator:
             self._t_filter = t
         # per-channel NIS gate
         x, cov = kf.x, kf.P
+        predicted = (float(x[_FY, 0]), float(x[_FZ, 0]), float(x[_OMEGA, 0]))
+        variances = (float(cov[_FY, _FY]) + self._r_f, float(cov[_FZ, _FZ]) + self._r_f,
+                     float(cov[_OMEGA, _OMEGA]) + self._r_w)
+        gate = self._gate
         mask = 0
         all_accepted = True
         for i in range(3):
-            s = _MEASURED_STATES[i]
-            innovation = z[i] - x[s, 0]
-            if innovation * innovation <= self._gate * (cov[s, s] + self._r_diag[i]):
+            innovation = z[i] - predicted[i]
+            if innovation * innovation <= gate * variances[i]:
                 mask |= 1 << i
                 self._consecutive_rejections[i] = 0
                 continue
@@ -316,7 +342,11 @@ class VehicleMotionEstimator:
         if mask:
             h, r = self._h_r_by_mask[mask]
             rows = self._rows_by_mask[mask]
-            z_column = np.array(z).reshape(3, 1) if mask == 7 else np.array([[z[i]] for i in rows])
+            if mask == 7:
+                z_column = self._z_column  # filterpy keeps a deep copy (kf.z), never this array
+                z_column[0, 0], z_column[1, 0], z_column[2, 0] = z
+            else:
+                z_column = np.array([[z[i]] for i in rows])
             kf.update(z_column, R=r, H=h)
             self._t_last_accepted = t
         self.update_count += 1
@@ -339,31 +369,58 @@ class VehicleMotionEstimator:
             self._t_filter = t
 
     def estimate_at(self, t: float) -> VehicleMotionEstimate:
-        """The state extrapolated to time `t` [s] (>= filter time) without changing the filter."""
-        t = self._check_time("t", t)
-        self._require_initialised()
+        """The state extrapolated to time `t` [s] (>= filter time) without changing the filter.
+
+        The state is F(dt) x; of the covariance only the diagonal of F(dt) P F(dt)^T + Q(dt) is
+        reported, in closed form (no 7x7 products): F is block-diagonal with the blocks
+        [[1, h], [0, 1]] (each force channel) and [[1, h, h^2/2], [0, 1, h], [0, 0, 1]] (the
+        rate channel), so each diagonal entry takes only its own block of P.
+        """
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"t must be finite, got {t!r}")
+        if not self._initialised:
+            self._require_initialised()
         dt = t - self._t_filter
         if dt < 0.0:
             raise ValueError(f"estimate_at({t!r}) is before the filter time {self._t_filter!r}")
+        kf = self.kf
+        cov = kf.P
+        d0, d1, d2, d3, d4, d5, d6 = cov.diagonal().tolist()
         if dt > 0.0:
-            f_dt, q_dt = self._transition(dt)
-            x = (f_dt @ self.kf.x).ravel()
-            cov = f_dt @ self.kf.P @ f_dt.T + q_dt
+            f_dt, _ = self._transition(dt)
+            # the state by the matrix product (bit-identical to the filter's own predict)
+            fy, fyd, fz, fzd, w, a, ad = (f_dt @ kf.x).ravel().tolist()
+            h, q = self._extrapolation_cache[round(dt / self.params.dt_resolution_s)]
+            h2 = h * h
+            p01 = float(cov[0, 1]) + float(cov[1, 0])
+            p23 = float(cov[2, 3]) + float(cov[3, 2])
+            p45 = float(cov[4, 5]) + float(cov[5, 4])
+            p46 = float(cov[4, 6]) + float(cov[6, 4])
+            p56 = float(cov[5, 6]) + float(cov[6, 5])
+            d0 = d0 + h * p01 + h2 * d1 + q[0]
+            d1 = d1 + q[1]
+            d2 = d2 + h * p23 + h2 * d3 + q[2]
+            d3 = d3 + q[3]
+            d4 = (d4 + h * p45 + 0.5 * h2 * p46 + h2 * d5 + 0.5 * h2 * h * p56
+                  + 0.25 * h2 * h2 * d6 + q[4])
+            d5 = d5 + h * p56 + h2 * d6 + q[5]
+            d6 = d6 + q[6]
         else:
-            x = self.kf.x.ravel()
-            cov = self.kf.P
-        d = cov.diagonal()
+            fy, fyd, fz, fzd, w, a, ad = kf.x.ravel().tolist()
+        # one read-only array, three read-only views of it (one allocation instead of three)
+        values = _readonly(np.array((fy, fz, fyd, fzd, math.sqrt(d0), math.sqrt(d2))))
         return VehicleMotionEstimate(
             t_s=t,
-            f_imu_vehicle=_readonly(np.array((x[_FY], x[_FZ]))),
-            f_imu_rate_vehicle=_readonly(np.array((x[_FY_RATE], x[_FZ_RATE]))),
-            omega1_rad_s=float(x[_OMEGA]),
-            alpha1_rad_s2=float(x[_ALPHA]),
-            alpha1_rate_rad_s3=float(x[_ALPHA_RATE]),
+            f_imu_vehicle=values[0:2],
+            f_imu_rate_vehicle=values[2:4],
+            omega1_rad_s=w,
+            alpha1_rad_s2=a,
+            alpha1_rate_rad_s3=ad,
             age_s=t - self._t_last_accepted,
-            covariance_trace=float(d.sum()),
-            f_imu_std_vehicle=_readonly(np.sqrt(np.array((d[_FY], d[_FZ])))),
-            omega1_std_rad_s=math.sqrt(d[_OMEGA]),
+            covariance_trace=d0 + d1 + d2 + d3 + d4 + d5 + d6,
+            f_imu_std_vehicle=values[4:6],
+            omega1_std_rad_s=math.sqrt(d4),
         )
 
     def _require_initialised(self) -> None:

@@ -135,14 +135,20 @@ class ActuatorArray:
         self._controlwords = [int(Controlword.DISABLE_VOLTAGE)] * n
         self._targets = [math.nan] * n
         self._rpdo_values = [{"target_position": 0.0, "controlword": 0} for _ in range(n)]
+        # one RPDO1 message per node, refilled in place each round (python-can's send does not
+        # keep the object: SocketCAN packs it at once, the virtual bus sends deep copies)
+        self._rpdo_msgs = [can.Message(arbitration_id=fid, is_extended_id=False, dlc=6,
+                                       data=bytearray(6), check=False) for fid in self._rpdo_ids]
         self.positions_m = np.full(n, math.nan)
         self.statuswords = np.zeros(n, dtype=np.int64)
         self._states = [DriveState.UNKNOWN] * n
-        self._t_feedback = np.full(n, -math.inf)
-        self._t_heartbeat = np.full(n, -math.inf)
+        # per-node supervision state as plain lists (read every cycle by health_code)
+        self._t_feedback = [-math.inf] * n
+        self._t_heartbeat = [-math.inf] * n
+        self._following_error = [False] * n
         self._nmt_states: list[int | None] = [None] * n
-        self._emcy = np.zeros(n, dtype=bool)
-        self._emcy_codes = np.zeros(n, dtype=np.int64)
+        self._emcy = [False] * n
+        self._emcy_codes = [0] * n
         self._t_start = -math.inf
         self.frames_sent = 0
         self.send_failures = 0
@@ -187,8 +193,8 @@ class ActuatorArray:
 
     def clear_faults(self) -> None:
         """Forget latched EMCYs (a fault statusword clears only by the drive's fault reset)."""
-        self._emcy[:] = False
-        self._emcy_codes[:] = 0
+        self._emcy = [False] * self.n
+        self._emcy_codes = [0] * self.n
 
     def hold_targets(self, default_m: float | Sequence[float]) -> np.ndarray:
         """Targets that hold each drive where it is: the actual position, else ``default_m``."""
@@ -229,33 +235,42 @@ class ActuatorArray:
 
     def _send_round(self) -> None:
         self._next_controlwords()
-        encode = self.codec.encode
         cws = self._controlwords
-        for i, node in enumerate(self.node_ids):
-            target = self._targets[i]
+        targets = self._targets
+        fast = self._fast_rpdo
+        send = self.bus.send
+        timeout = self.params.send_timeout_s
+        for i in range(self.n):
+            target = targets[i]
             if target != target:  # nan: no target known yet, nothing to hold
-                target = self.positions_m[i]
+                target = float(self.positions_m[i])
                 if target != target:
                     continue
-            if self._fast_rpdo:
+            if fast:
                 raw = round(target * 1e6) if target == target else None
                 if raw is None or not -2147483648 <= raw <= 2147483647:
                     self.encode_failures += 1
-                    self.last_send_error = f"RPDO1_{node}: target {target!r} not encodable"
+                    self.last_send_error = f"RPDO1_{self.node_ids[i]}: target {target!r} not encodable"
                     continue
-                msg = can.Message(arbitration_id=self._rpdo_ids[i], is_extended_id=False, dlc=6,
-                                  data=_PACK_RPDO(raw, cws[i]), check=False)
+                msg = self._rpdo_msgs[i]
+                _PACK_RPDO_INTO(msg.data, 0, raw, cws[i])
             else:
                 values = self._rpdo_values[i]
                 values["target_position"] = target
                 values["controlword"] = cws[i]
                 try:
-                    msg = encode("RPDO1", values, node=node)
+                    msg = self.codec.encode("RPDO1", values, node=self.node_ids[i])
                 except ValueError as exc:  # EncodeError: a target beyond the int32 range
                     self.encode_failures += 1
                     self.last_send_error = str(exc)
                     continue
-            self._send(msg)
+            try:  # _send, inlined
+                send(msg, timeout)
+            except (can.CanError, OSError) as exc:
+                self.send_failures += 1
+                self.last_send_error = f"{type(exc).__name__}: {exc}"
+            else:
+                self.frames_sent += 1
         self._send(self._sync)
 
     def _send(self, msg: can.Message) -> bool:
@@ -280,7 +295,13 @@ class ActuatorArray:
             self.positions_m[i] = values["actual_position"]
             word = values["statusword"]
             self.statuswords[i] = word
-            self._states[i] = drive_state_from_statusword(word)
+            state = _STATE_OF_WORD.get(word)
+            if state is None:
+                state = drive_state_from_statusword(word)
+                if len(_STATE_OF_WORD) < 65536:
+                    _STATE_OF_WORD[word] = state
+            self._states[i] = state
+            self._following_error[i] = bool(word & _FOLLOWING_ERROR)
             self._t_feedback[i] = t_received_s
             self.tpdo_received += 1
         elif name == "HEARTBEAT":
@@ -307,23 +328,29 @@ class ActuatorArray:
         return bool(np.all(np.isfinite(self.positions_m)))
 
     def heartbeat_age_s(self, now: float) -> np.ndarray:
-        return now - np.maximum(self._t_heartbeat, self._t_start)
+        return now - np.maximum(np.array(self._t_heartbeat), self._t_start)
 
     def health_code(self, now: float, check_feedback: bool = True,
                     check_following_error: bool = True) -> tuple[int, int | None]:
         """(HealthCode, node) of the first problem found, (0, None) when healthy. Cheap."""
+        states, emcy, t_hb, t_fb = self._states, self._emcy, self._t_heartbeat, self._t_feedback
+        following = self._following_error
+        t_start = self._t_start
+        hb_timeout = self.params.heartbeat_timeout_s
+        fb_timeout = self.params.feedback_timeout_s
+        fault, reaction = DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE
         for i in range(self.n):
-            state = self._states[i]
-            if state is DriveState.FAULT or state is DriveState.FAULT_REACTION_ACTIVE:
+            state = states[i]
+            if state is fault or state is reaction:
                 return HealthCode.FAULT_STATUSWORD, self.node_ids[i]
-            if self._emcy[i]:
+            if emcy[i]:
                 return HealthCode.EMCY, self.node_ids[i]
-            t_hb = self._t_heartbeat[i]
-            if now - (t_hb if t_hb > self._t_start else self._t_start) > self.params.heartbeat_timeout_s:
+            t = t_hb[i]
+            if now - (t if t > t_start else t_start) > hb_timeout:
                 return HealthCode.HEARTBEAT_LOST, self.node_ids[i]
-            if check_feedback and now - self._t_feedback[i] > self.params.feedback_timeout_s:
+            if check_feedback and now - t_fb[i] > fb_timeout:
                 return HealthCode.FEEDBACK_LOST, self.node_ids[i]
-            if check_following_error and int(self.statuswords[i]) & _FOLLOWING_ERROR:
+            if check_following_error and following[i]:
                 return HealthCode.FOLLOWING_ERROR, self.node_ids[i]
         return HealthCode.OK, None
 
@@ -334,10 +361,10 @@ class ActuatorArray:
         words = self.statuswords.copy()
         return ActuatorFeedback(
             t_s=now, positions_m=self.positions_m.copy(), statuswords=words,
-            states=tuple(self._states), feedback_age_s=now - self._t_feedback,
+            states=tuple(self._states), feedback_age_s=now - np.array(self._t_feedback),
             heartbeat_age_s=hb_age, heartbeat_lost=hb_age > self.params.heartbeat_timeout_s,
-            nmt_states=tuple(self._nmt_states), emcy=self._emcy.copy(),
-            emcy_codes=self._emcy_codes.copy(),
+            nmt_states=tuple(self._nmt_states), emcy=np.array(self._emcy, dtype=bool),
+            emcy_codes=np.array(self._emcy_codes, dtype=np.int64),
             fault=np.array([s in _FAULT_STATES for s in self._states]),
             following_error=(words & _FOLLOWING_ERROR) != 0,
             operation_enabled=np.array([s is DriveState.OPERATION_ENABLED for s in self._states]))
@@ -350,6 +377,9 @@ class ActuatorArray:
 
 
 _PACK_RPDO = struct.Struct("<iH").pack
+_PACK_RPDO_INTO = struct.Struct("<iH").pack_into
+_STATE_OF_WORD: dict[int, DriveState] = {}
+"""Memo of drive_state_from_statusword (a pure function of the 16-bit word)."""
 
 
 def _rpdo_layout_is_int32_uint16(codec: Codec, node: int) -> bool:
