@@ -58,6 +58,7 @@ from .lifecycle import LegSafeStop, Lifecycle, LifecycleError
 from .model import ObjectParams, PlanarMotion, contact_vehicle_scalar
 from .planners import PlannerParams, VehicleInput, make_planner
 from .platform import PlatformLimiter, PlatformLimits
+from .filters import lowpass2
 from .trajectory import LagCompensator, LegLimits, SetpointGenerator
 
 __all__ = ["FirmwareParams", "FirmwareConfig", "Firmware", "CycleReport", "FaultCode",
@@ -95,10 +96,14 @@ _HEALTH_TO_FAULT = {HealthCode.FAULT_STATUSWORD: FaultCode.DRIVE_FAULT,
 class FirmwareParams:
     """The ``[firmware]`` section (SI units).
 
-    Timing defaults: the IMU's latency (3 ms, measured per frame and taken off at stamping)
-    and the drives' transport delay (4 ms) plus half a cycle of CSP interpolation are what the
-    loop predicts across; ``lookahead_s`` None means drive_transport_delay_s + 0.5 / rate_hz
-    (6.5 ms at 200 Hz) from now, i.e. about 3 + 4 + 2.5 ms from the sample time.
+    Timing: the IMU's latency (3 ms, measured per frame) is taken off when a sample is stamped;
+    the estimate is predicted ``lookahead_s`` from now (None: half a cycle, the mean wait of a
+    sample for its cycle); everything downstream of the planner (Ruckig's cycle, CSP
+    interpolation, the drives' transport delay, the lag inverse's filtered acceleration terms) is
+    covered on the output side by ``output_lead_s``. The defaults were calibrated in the HIL
+    (``aac hil``, 3DOF-FMPA, seeds 0-2): without the output lead the legs' motion trailed the
+    planner's reference by 7 cycles (best-fit shift), and the wave's mu_peak was 0.069; with
+    lookahead 2.5 ms, lead 50 ms and a 5 Hz acceleration low-pass it was 0.036.
     """
 
     rate_hz: float = 200.0
@@ -120,8 +125,17 @@ class FirmwareParams:
     lag_compensation: bool = True
     """Invert the drives' second-order lag (drive_bandwidth_hz, drive_damping)."""
     lookahead_s: float | None = None
-    """Prediction from now [s]; None: drive_transport_delay_s + half a cycle."""
-    drive_transport_delay_s: float = 0.004
+    """Prediction of the estimate from now [s]; None: half a cycle."""
+    output_lead_s: float = 0.05
+    """Lead [s] given to the leg setpoints on top of the lag inverse: the setpoint aims at the
+    reference ``output_lead_s`` ahead (x + v d + a d^2 / 2), covering the delays downstream of
+    the planner (Ruckig's one cycle, CSP interpolation, the drives' transport delay)."""
+    lead_acceleration_hz: float = 5.0
+    """Low-pass [Hz] on the legs' reference acceleration where the lag inverse and Ruckig use it
+    (0: none). The planner's acceleration is piecewise constant and changes every cycle; through
+    the lag inverse (x'' / w_n^2, 2 zeta / w_n x'') each change becomes a step of the setpoint's
+    velocity, asking for setpoint accelerations of ~40 m/s^2 and jerks of ~10^4 m/s^3 that Ruckig
+    must clip, which made the legs lag the reference by 4 cycles."""
     drive_bandwidth_hz: float = 3.0
     drive_damping: float = 0.7
     r_imu_vehicle_m: tuple[float, float] = (0.0, 0.0)
@@ -152,10 +166,12 @@ class FirmwareParams:
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not (math.isfinite(value) and value > 0):
                 raise ValueError(f"firmware.{name} must be a finite number > 0, got {value!r}")
-        for name in ("drive_transport_delay_s",) + (("lookahead_s",) if self.lookahead_s is not None else ()):
+        for name in ("output_lead_s",) + (("lookahead_s",) if self.lookahead_s is not None else ()):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 0.5):
                 raise ValueError(f"firmware.{name} must lie in [0, 0.5] s, got {value!r}")
+        if not (math.isfinite(self.lead_acceleration_hz) and self.lead_acceleration_hz >= 0):
+            raise ValueError(f"firmware.lead_acceleration_hz must be >= 0, got {self.lead_acceleration_hz!r}")
         if self.safe_state not in ("neutral", "hold"):
             raise ValueError(f"firmware.safe_state must be 'neutral' or 'hold', got {self.safe_state!r}")
         if len(self.r_imu_vehicle_m) != 2 or not all(math.isfinite(v) for v in self.r_imu_vehicle_m):
@@ -180,7 +196,7 @@ class FirmwareParams:
     def effective_lookahead_s(self) -> float:
         if self.lookahead_s is not None:
             return float(self.lookahead_s)
-        return self.drive_transport_delay_s + 0.5 / self.rate_hz
+        return 0.5 / self.rate_hz
 
 
 @dataclass(frozen=True)
@@ -311,12 +327,29 @@ class PlanarLegChecker:
         return True
 
     def ok(self, q2, qd2) -> bool:
-        if not self.in_range(q2):
-            return False
+        """in_range(q2) and every leg rate within leg_rate_max_m_s: kin.lengths and kin.rates
+        fused into one pass (the same float expressions, so the same decisions)."""
+        y, z, theta = float(q2[0]), float(q2[1]), float(q2[2])
+        yd, zd, thd = float(qd2[0]), float(qd2[1]), float(qd2[2])
+        c, s = math.cos(theta), math.sin(theta)
+        kin = self.kin
+        zz = kin.h0 + z
+        sqrt = math.sqrt
+        lo, hi = self._lo, self._hi
+        for vx, ay, az, by, bz in kin._legs:  # lengths (the in_range part) first, as before
+            vy = y + c * ay - s * az - by
+            vz = zz + s * ay + c * az - bz
+            length = sqrt(vx * vx + vy * vy + vz * vz)
+            if length < lo or length > hi:
+                return False
         vmax = self.leg_rate_max_m_s
-        for rate in self.kin.rates(float(q2[0]), float(q2[1]), float(q2[2]),
-                                   float(qd2[0]), float(qd2[1]), float(qd2[2])):
-            if abs(rate) > vmax:
+        for vx, ay, az, by, bz in kin._legs:
+            ry = c * ay - s * az
+            rz = s * ay + c * az
+            vy = y + ry - by
+            vz = zz + rz - bz
+            inv = 1.0 / sqrt(vx * vx + vy * vy + vz * vz)
+            if abs(((vy * (yd - thd * rz)) + vz * (zd + thd * ry)) * inv) > vmax:
                 return False
         return True
 
@@ -336,6 +369,7 @@ class ScalarPlatformLimiter(PlatformLimiter):
         self._qd_max_l = [float(v) for v in self.qd_max]
         self._a_max_l = [float(v) for v in self.qdd_max]
         self._zeros3 = np.zeros(3)
+        self._zero_list3 = [0.0, 0.0, 0.0]
 
     def step(self, qdd_cmd, dt: float) -> PlanarMotion:
         if len(qdd_cmd) != 3:
@@ -388,8 +422,11 @@ class ScalarPlatformLimiter(PlatformLimiter):
                     qdd[i] = min(max(-qd[i] / dt, -a_max), a_max) if self._active_l[i] else 0.0
                 q_next = [q[i] + qd[i] * dt + half * qdd[i] for i in range(3)]
                 qd_next = [qd[i] + qdd[i] * dt for i in range(3)]
-        applied = PlanarMotion(np.array(q), np.array(qd), np.array(qdd))
-        self.state = PlanarMotion(np.array(q_next), np.array(qd_next), self._zeros3.copy())
+        # one (3, 3) array per PlanarMotion, its rows the fields (distinct memory each)
+        a = np.array((q, qd, qdd))
+        applied = PlanarMotion(a[0], a[1], a[2])
+        b = np.array((q_next, qd_next, self._zero_list3))
+        self.state = PlanarMotion(b[0], b[1], b[2])
         return applied
 
 
@@ -451,6 +488,8 @@ class Firmware:
             translates=self.planner.translates)
         self.setpoints = SetpointGenerator(cfg.actuator, self.dt_s, 6)
         self.lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping)
+        self._lead_filters = ([lowpass2(min(p.lead_acceleration_hz, 0.45 * p.rate_hz), p.rate_hz) for _ in range(6)]
+                              if p.lead_acceleration_hz > 0 else None)
         self.safe_stop = LegSafeStop(self.setpoints, self.neutral_legs, p.safe_state)
         self.lifecycle = Lifecycle()
         self.model = cfg.model
@@ -462,8 +501,12 @@ class Firmware:
         self._u_l = [0.0] * 6
         self._u_v = [0.0] * 6
         self._qdd = np.zeros(3)
-        self._k_v = self.lag._k_velocity if p.lag_compensation else 0.0
-        self._k_a = self.lag._k_acceleration if p.lag_compensation else 0.0
+        k_v = self.lag._k_velocity if p.lag_compensation else 0.0
+        k_a = self.lag._k_acceleration if p.lag_compensation else 0.0
+        d = p.output_lead_s
+        # inverse lag of the reference d ahead: x(t+d) + k_v x'(t+d) + k_a x''(t+d), to first order
+        self._k_v = k_v + d
+        self._k_a = k_a + k_v * d + 0.5 * d * d
         self._wn_stop = 2.0 * math.pi * p.stop_ramp_hz
         # timing ring: rows = STAGES + total, microseconds
         self._times = np.zeros((len(STAGES) + 1, p.timing_capacity))
@@ -492,6 +535,8 @@ class Firmware:
         self.cycle_exceptions = 0
         self.status_frames = 0
         self.faults = 0
+        self._backlog_cycles = 0   # consecutive cycles whose drain hit max_frames_per_cycle
+        self.backlog_cycles = 0
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -606,7 +651,7 @@ class Firmware:
                 self.request_stop()
                 t_end = self.clock.now() + self.params.stop_timeout_s
                 run_fixed_rate(self, self.clock, self.dt_s, until=lambda fw: (
-                    not fw.stopping or fw.clock.now() >= t_end), on_cycle=on_cycle)
+                    fw._stop_finished(t_end)), on_cycle=on_cycle)
         finally:
             try:
                 self.actuators.disable()
@@ -614,6 +659,18 @@ class Firmware:
                 if self.state is not FirmwareState.FINALIZED:
                     self.lifecycle.transition(FirmwareState.FINALIZED, self.clock.now(), "safe shutdown")
                 self._mode = "finalized"
+
+    def _stop_finished(self, t_end: float) -> bool:
+        """safe_shutdown's loop condition. A fault during the stop ramp clears the stop request
+        (``_enter_fault``); without a new request the loop would end at once and disable the
+        drives mid-motion, so the stop is requested again: the fault's safe motion (brake
+        within the jerk limit, then ramp) goes on to neutral."""
+        if self.clock.now() >= t_end:
+            return True
+        if self.state is FirmwareState.FAULT and not self._stop_requested \
+                and self.setpoints.is_initialised and self.actuators.mode != DriveMode.DISABLE:
+            self.request_stop()
+        return not self._stop_requested
 
     # ------------------------------------------------------------------ the cycle
     def record_overrun(self, skipped: int = 0) -> None:
@@ -628,6 +685,14 @@ class Firmware:
         now = self.clock.now()
         state = self.lifecycle.state
         frames = self.dispatcher.poll()
+        # A drain that hit its bound left frames queued: the frames taken now may have waited
+        # up to about that many cycles, but are stamped with now (the drain time), so their age
+        # is unknown by that much. _estimate and _active_cycle add it to the ages they check.
+        if frames >= self.dispatcher.max_frames:
+            self._backlog_cycles += 1
+            self.backlog_cycles += 1
+        else:
+            self._backlog_cycles = 0
         t1 = perf()
         fresh = self._estimate(now)
         t2 = perf()
@@ -680,7 +745,8 @@ class Firmware:
                     continue
                 est.update(r.t_sample_s, r.f_imu_vehicle, r.omega1_rad_s)
         latest = self.imu.latest
-        fresh = latest is not None and not latest.is_stale(now, self.params.imu_max_age_s)
+        fresh = latest is not None and not latest.is_stale(now + self._backlog_cycles * self.dt_s,
+                                                           self.params.imu_max_age_s)
         if fresh:
             t_pred = now + self.lookahead_s
             if t_pred < est.t_filter_s:
@@ -744,8 +810,11 @@ class Firmware:
         p = self.params
         act = self.actuators
         code, node = act.health_code(now, True, p.fault_on_following_error)
+        if code == HealthCode.OK and self._backlog_cycles * self.dt_s > p.feedback_timeout_s:
+            code = HealthCode.FEEDBACK_LOST   # a receive backlog: the feedback's age is unknown
         if code != HealthCode.OK:
-            self._enter_fault(_HEALTH_TO_FAULT[code], node, f"{HealthCode.NAMES[code]} (node {node})", now)
+            self._enter_fault(_HEALTH_TO_FAULT[code], node, f"{HealthCode.NAMES[code]} (node {node})"
+                              + (" (receive backlog)" if self._backlog_cycles else ""), now)
             sp = self._fault_cycle(now)
             t = perf()
             tk[0] = tk[1] = tk[2] = t
@@ -770,7 +839,13 @@ class Firmware:
             u = VehicleInput(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2,
                              np.array(self._last_f_base_rate), e.alpha1_rate_rad_s3)
             command = self.planner.step(u, state)
-            if command.shape != (3,) or not np.all(np.isfinite(command)):
+            if command.__class__ is np.ndarray and command.dtype == np.float64 \
+                    and command.shape == (3,):
+                c0, c1, c2 = command.tolist()
+                finite = c0 - c0 == 0.0 and c1 - c1 == 0.0 and c2 - c2 == 0.0  # no nan / inf
+            else:
+                finite = command.shape == (3,) and bool(np.all(np.isfinite(command)))
+            if not finite:
                 self.planner_errors += 1
                 command = np.zeros(3)
             qdd[:] = command
@@ -795,8 +870,11 @@ class Firmware:
         legs, leg_v, leg_a, u_l, u_v = self._legs, self._leg_v, self._leg_a, self._u_l, self._u_v
         self.kin.full(ref.q.tolist(), ref.qd.tolist(), ref.qdd.tolist(), legs, leg_v, leg_a)
         k_v, k_a = self._k_v, self._k_a
+        filters = self._lead_filters
         for i in range(6):
-            v, a = leg_v[i], leg_a[i]
+            v = leg_v[i]
+            a = leg_a[i] if filters is None else filters[i](leg_a[i])
+            leg_a[i] = a
             u_l[i] = legs[i] + k_v * v + k_a * a
             u_v[i] = v + k_v * a
         t4 = perf()
@@ -895,6 +973,7 @@ class Firmware:
             "planner_errors": self.planner_errors,
             "cycle_exceptions": self.cycle_exceptions,
             "faults": self.faults,
+            "receive_backlog_cycles": self.backlog_cycles,
             "status_frames": self.status_frames,
         }
         out.update({k: v for k, v in d.items() if k not in out})

@@ -53,13 +53,17 @@ class LegLimits:
     """Limits of each linear actuator (the same for all legs), SI units.
 
     Defaults describe a fast ball-screw actuator of 0.25 m stroke (matching the default
-    `GeometryParams` legs 0.27-0.52 m): 0.5 m/s, 8 m/s^2 (~0.8 g), 200 m/s^3 (a 0->a_max
-    ramp in 40 ms, i.e. within the 3 Hz position loop's bandwidth).
+    `GeometryParams` legs 0.27-0.52 m): 0.5 m/s, 20 m/s^2 (~2 g, the drive model's own
+    saturation), 1000 m/s^3 (a 0->a_max ramp in 20 ms). These are limits on the *setpoints*: the
+    inverse of the drives' 3 Hz lag leads the reference by 2 zeta / w_n ~ 74 ms of velocity, which
+    needs setpoint acceleration and jerk well above the tray's own; with 8 m/s^2 and 200 m/s^3
+    Ruckig could not follow the lead at an onset and the HIL's horizontal mu_peak was 0.052
+    instead of 0.029 (measured, 3DOF-FMPA, seed 0).
     """
 
     v_max_m_s: float = 0.5
-    a_max_m_s2: float = 8.0
-    j_max_m_s3: float = 200.0
+    a_max_m_s2: float = 20.0
+    j_max_m_s3: float = 1000.0
     length_min_m: float = 0.27
     length_max_m: float = 0.52
 
@@ -87,6 +91,22 @@ class LegSetpoint:
     result: Result
     fallback_used: bool = False
     target_clamped: bool = False
+
+
+def _float_list(name: str, value, n: int) -> list:
+    """``_vector(name, value, n).tolist()``, without numpy for a list or tuple of n floats."""
+    if value.__class__ is list or value.__class__ is tuple:
+        if len(value) == n:
+            out = [float(v) for v in value]
+            total = sum(out)
+            if total - total == 0.0:  # no nan, no inf (else: let _vector name the problem)
+                return out
+    elif value.__class__ is np.ndarray and value.shape == (n,) and value.dtype == np.float64:
+        out = value.tolist()
+        total = sum(out)
+        if total - total == 0.0:
+            return out
+    return _vector(name, value, n).tolist()
 
 
 def _vector(name: str, value, n: int) -> np.ndarray:
@@ -127,6 +147,7 @@ class SetpointGenerator:
             inp.max_acceleration = [lim.a_max_m_s2] * n_legs
             inp.max_jerk = [lim.j_max_m_s3] * n_legs
         self._zeros = np.zeros(n_legs)
+        self._zero_list = [0.0] * n_legs
         self.error_count = 0
         self.clamp_count = 0
         self.unsafe_output_count = 0
@@ -187,10 +208,17 @@ class SetpointGenerator:
     def clamp_targets(self, position, velocity, acceleration) -> tuple[list, list, list]:
         """Make a target state valid for Ruckig (see module doc); returns three lists.
 
-        A per-leg scalar loop: with six legs it is several times faster than numpy.
+        A per-leg scalar loop: with six legs it is several times faster than numpy
+        (``_stop_distance`` and ``_stoppable_speed`` inlined).
         """
         lim = self.limits
-        lo, hi, j2 = lim.length_min_m, lim.length_max_m, 2.0 * lim.j_max_m_s3
+        lo, hi = lim.length_min_m, lim.length_max_m
+        a_max, j_max = lim.a_max_m_s2, lim.j_max_m_s3
+        j2, a2 = 2.0 * j_max, 2.0 * a_max
+        a2_j = a_max * a_max / j_max
+        a2_j_sq, eight_a = a2_j ** 2, 8.0 * a_max
+        safety = _LIMIT_SAFETY
+        sqrt = math.sqrt
         a_lim, v_lim = self._a_lim, self._v_lim
         ps, vs, accs = [], [], []
         for p, v, a in zip(position, velocity, acceleration):
@@ -207,12 +235,22 @@ class SetpointGenerator:
             # and only the acceleration pointing at that end adds to the distance.
             speed = abs(v)
             room_up, room_down = hi - p, p - lo
-            if self._stop_distance(speed, max(a, 0.0)) > room_up * _LIMIT_SAFETY:
+            acc = a if a > 0.0 else 0.0  # _stop_distance(speed, max(a, 0))
+            t1 = acc / j_max
+            v_eff = speed + acc * acc / j2
+            if (speed * t1 + acc * t1 * t1 / 2.0 + v_eff * v_eff / a2 + v_eff * a_max / j2
+                    > room_up * safety):
                 a = min(a, 0.0)
-                speed = min(speed, self._stoppable_speed(room_up))
-            if self._stop_distance(speed, max(-a, 0.0)) > room_down * _LIMIT_SAFETY:
+                room = room_up if room_up > 0.0 else 0.0  # _stoppable_speed(room_up)
+                speed = min(speed, 0.5 * (-a2_j + sqrt(a2_j_sq + eight_a * room)) * safety)
+            acc = -a if a < 0.0 else 0.0  # _stop_distance(speed, max(-a, 0))
+            t1 = acc / j_max
+            v_eff = speed + acc * acc / j2
+            if (speed * t1 + acc * t1 * t1 / 2.0 + v_eff * v_eff / a2 + v_eff * a_max / j2
+                    > room_down * safety):
                 a = max(a, 0.0)
-                speed = min(speed, self._stoppable_speed(room_down))
+                room = room_down if room_down > 0.0 else 0.0
+                speed = min(speed, 0.5 * (-a2_j + sqrt(a2_j_sq + eight_a * room)) * safety)
             v = math.copysign(speed, v)
             ps.append(p)
             vs.append(v)
@@ -222,14 +260,14 @@ class SetpointGenerator:
     # -------------------------------------------------------------- steps
     def step(self, target_lengths, target_velocities=None, target_accelerations=None) -> LegSetpoint:
         """One cycle towards the target leg state (m, m/s, m/s^2; vel/acc default 0)."""
-        self._require_initialised()
+        if self._position is None:
+            self._require_initialised()
         n = self.n_legs
-        p_raw = _vector("target_lengths", target_lengths, n)
-        v_raw = self._zeros if target_velocities is None else \
-            _vector("target_velocities", target_velocities, n)
-        a_raw = self._zeros if target_accelerations is None else \
-            _vector("target_accelerations", target_accelerations, n)
-        p_list, v_list, a_list = p_raw.tolist(), v_raw.tolist(), a_raw.tolist()
+        p_list = _float_list("target_lengths", target_lengths, n)
+        v_list = self._zero_list if target_velocities is None else \
+            _float_list("target_velocities", target_velocities, n)
+        a_list = self._zero_list if target_accelerations is None else \
+            _float_list("target_accelerations", target_accelerations, n)
         p_t, v_t, a_t = self.clamp_targets(p_list, v_list, a_list)
         clamped = p_t != p_list or v_t != v_list or a_t != a_list
         if clamped:
@@ -275,15 +313,24 @@ class SetpointGenerator:
         """Can the new state still brake to rest within v_max and the stroke?"""
         lim = self.limits
         lo, hi, j2 = lim.length_min_m, lim.length_max_m, 2.0 * lim.j_max_m_s3
+        lo_tol, hi_tol = lo - 1e-9, hi + 1e-9
         v_tol = lim.v_max_m_s * (1.0 + 1e-9)
+        a_max, j_max, a2 = lim.a_max_m_s2, lim.j_max_m_s3, 2.0 * lim.a_max_m_s2
         for p, v, a in zip(out.new_position, out.new_velocity, out.new_acceleration):
-            if not (lo - 1e-9 <= p <= hi + 1e-9):
+            if not (lo_tol <= p <= hi_tol):
                 return False
             if abs(v) + (a * a / j2 if a * v > 0.0 else 0.0) > v_tol:
                 return False
-            if v > 0.0 and self._stop_distance(v, max(a, 0.0)) > hi - p + 1e-9:
-                return False
-            if v < 0.0 and self._stop_distance(-v, max(-a, 0.0)) > p - lo + 1e-9:
+            if v == 0.0:
+                continue
+            # _stop_distance(|v|, acceleration towards the end it moves to, >= 0)
+            speed, acc = (v, a) if v > 0.0 else (-v, -a)
+            if acc < 0.0:
+                acc = 0.0
+            t1 = acc / j_max
+            v_eff = speed + acc * acc / j2
+            stop = speed * t1 + acc * t1 * t1 / 2.0 + v_eff * v_eff / a2 + v_eff * a_max / j2
+            if stop > ((hi - p) if v > 0.0 else (p - lo)) + 1e-9:
                 return False
         return True
 
