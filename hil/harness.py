@@ -49,7 +49,8 @@ from hil.imu_node import ImuNode
 from hil.plant import Plant, PlantRecord
 from hil.scoring import score, trajectory_columns
 
-__all__ = ["HilParams", "HilResult", "HilWorld", "run_hil", "percentiles_us", "BusCapture"]
+__all__ = ["HilParams", "HilResult", "HilWorld", "run_hil", "hil_metrics", "percentiles_us",
+           "BusCapture"]
 
 
 @dataclass(frozen=True)
@@ -233,15 +234,56 @@ class HilWorld:
             msg = self.bus.recv(timeout=0)
             if msg is None:
                 break
-            self.frames_from_firmware += 1
-            if self.drives.handle(msg, t):
-                continue
-            decoded = DEFAULT_CODEC.try_decode(msg)
-            if decoded.ok and decoded.name == "FW_STATUS":
-                self.fw_status.append((t, decoded.values))
-            else:
-                self.unknown_frames += 1
+            self.handle_frame(msg, t)
         # EMCYs raised while handling (fault reset) go out with the next advance.
+
+    def handle_frame(self, msg: can.Message, t: float) -> bool:
+        """One frame from the firmware at time t (drives: NMT, RPDO1, SYNC; FW_STATUS is kept);
+        False for a frame the world does not know (counted in ``unknown_frames``)."""
+        self.frames_from_firmware += 1
+        if self.drives.handle(msg, t):
+            return True
+        decoded = DEFAULT_CODEC.try_decode(msg)
+        if decoded.ok and decoded.name == "FW_STATUS":
+            self.fw_status.append((t, decoded.values))
+            return True
+        self.unknown_frames += 1
+        return False
+
+    # ---- event-driven stepping for the real-time emulator (``aac emulate``); run_hil uses
+    # ---- advance() / handle_firmware_frames() only.
+    def schedule_motion(self, t_hil_start: float) -> None:
+        """The scenario's motion starts at HIL time ``t_hil_start`` (the vehicle holds its
+        initial state before it). Forgets the precomputed grid (:meth:`precompute` again)."""
+        self.t_offset_s = self.scenario.t_start_s - float(t_hil_start)
+        self._grid.clear()
+        self._cache = None
+
+    def pump(self, t: float) -> int:
+        """The bus side of :meth:`advance` without the plant: drives (heartbeats) and IMU to t,
+        the frames due sent in time order; returns how many were sent. The drive mechanics
+        are integrated only when a heartbeat is due (every call costs an RK4 substep; a SYNC
+        and :meth:`advance` integrate them anyway)."""
+        drives = self.drives
+        if any(st.next_heartbeat_s <= t + 1e-12 for st in drives.states.values()):
+            drives.advance(t)
+        self.imu.advance(t)
+        n = 0
+        for msg in self.outbox.pop_due(t):
+            self.bus.send(msg)
+            self.frames_sent += 1
+            n += 1
+        return n
+
+    def next_event_s(self) -> float:
+        """HIL time of the next frame the world will send by itself (outbox head, next IMU
+        publish time, next heartbeat)."""
+        heap = self.outbox._heap
+        t_out = heap[0][0] if heap else math.inf
+        imu = self.imu
+        t_imu = imu._k_next / imu.params.rate_hz + imu.params.latency_s
+        t_hb = min((st.next_heartbeat_s for st in self.drives.states.values()), default=math.inf)
+        return min(t_out, t_imu, t_hb)
 
 
 @dataclass
@@ -260,6 +302,9 @@ class HilResult:
     firmware_counters: dict
     stage_stats_us: dict
     timing: dict
+    step_samples: dict = field(default_factory=dict)
+    """Per control step (for ``aac timing``): ``lateness_s`` (wake-up minus deadline, real
+    time only, else empty) and ``cycle_s`` (wall time of ``firmware.cycle()``)."""
 
     @property
     def t_s(self) -> np.ndarray:
@@ -308,6 +353,22 @@ def _stats_of_stage_times(stage_times) -> dict:
         return {}
     return {name: percentiles_us(np.asarray(samples, dtype=float) * 1e-6)
             for name, samples in dict(stage_times).items()}
+
+
+def hil_metrics(record: PlantRecord, cmd: np.ndarray, model_params) -> dict:
+    """summary.json ``metrics`` of a HIL run: :func:`hil.scoring.score` plus the leg range,
+    tilt rate, stroke, off-plane motion and the peak tracking error (cmd: latched targets)."""
+    metrics = score(record.contact, record.platform.q[:, 2], model_params)
+    legs_all = record.legs_m
+    stroke = np.max(np.abs(record.platform.q[:, :2]), axis=1)
+    metrics.update({
+        "leg_min": float(legs_all.min()), "leg_max": float(legs_all.max()),
+        "theta2_rate_peak": float(np.max(np.abs(record.platform.qd[:, 2]))),
+        "stroke_peak": float(np.max(stroke)),
+        "off_plane_peak": float(np.max(np.abs(record.pose6[:, [0, 4, 5]]))),
+        "tracking_error_peak_m": float(np.nanmax(np.abs(cmd - legs_all))) if np.isfinite(cmd).any() else None,
+    })
+    return metrics
 
 
 def _state_name(firmware) -> str:
@@ -400,17 +461,7 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
             b.shutdown()
 
     record = world.plant.record()
-    mp = world.model_params
-    metrics = score(record.contact, record.platform.q[:, 2], mp)
-    legs_all = record.legs_m
-    stroke = np.max(np.abs(record.platform.q[:, :2]), axis=1)
-    metrics.update({
-        "leg_min": float(legs_all.min()), "leg_max": float(legs_all.max()),
-        "theta2_rate_peak": float(np.max(np.abs(record.platform.qd[:, 2]))),
-        "stroke_peak": float(np.max(stroke)),
-        "off_plane_peak": float(np.max(np.abs(record.pose6[:, [0, 4, 5]]))),
-        "tracking_error_peak_m": float(np.nanmax(np.abs(cmd - legs_all))) if np.isfinite(cmd).any() else None,
-    })
+    metrics = hil_metrics(record, cmd, world.model_params)
     counters = dict(getattr(firmware, "counters", {}) or {})
     stage_fn = getattr(firmware, "stage_times", None)
     stage_stats = _stats_of_stage_times(stage_fn() if callable(stage_fn) else None)
@@ -442,4 +493,6 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
         "fw_status_frames": len(world.fw_status),
     }
     return HilResult(scenario, planner_name, config, params, seed, record, cmd, metrics, diagnostics,
-                     counters, stage_stats, timing)
+                     counters, stage_stats, timing,
+                     step_samples={"lateness_s": np.asarray(lateness_s, dtype=float),
+                                   "cycle_s": cycle_s})

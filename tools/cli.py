@@ -56,6 +56,31 @@ def cmd_hil(args) -> int:
                        realtime=args.realtime, quiet=args.quiet)
 
 
+def cmd_timing(args) -> int:
+    from .timing import timing_command
+
+    return timing_command(args)
+
+
+def cmd_firmware(args) -> int:
+    from .firmware_cmd import firmware_command
+
+    return firmware_command(args)
+
+
+def cmd_emulate(args) -> int:
+    from .emulate_cmd import emulate_command
+
+    return emulate_command(args)
+
+
+def cmd_faults(args) -> int:
+    from .config import load_config
+    from .faults import faults_command
+
+    return faults_command(args.out, load_config(args.config), seed=args.seed, quiet=args.quiet)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="aac",
@@ -81,6 +106,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run on the monotonic clock with absolute deadlines (jitter is reported)")
     p.set_defaults(func=cmd_hil)
 
+    p = sub.add_parser("faults", help="fault campaign: the HIL once per injected fault",
+                       description="Run the HIL (horizontal, fmpa3) once without and once per fault "
+                                   "(IMU stale/lost/implausible, drive faults, send failures, full bus, "
+                                   "overrun, unknown/malformed frames, a flood), injected at t = 2 s; "
+                                   "writes DIR/faults.md (the table) and DIR/faults.json.")
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created)")
+    p.add_argument("--config", type=Path, metavar="FILE.toml", help="configuration file")
+    p.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="seed of the emulated sensor noise (default: hil.seed of the configuration)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=cmd_faults)
+
     from bus.dbc import add_dbc_arguments, run_dbc
 
     p = sub.add_parser("dbc", help="write the DBC file generated from the message table",
@@ -96,6 +133,44 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, metavar="FILE.toml", help="configuration file")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_reproduce)
+
+    from .emulate_cmd import add_emulate_arguments
+    from .firmware_cmd import add_firmware_arguments
+
+    p = sub.add_parser("firmware", help="run the firmware alone in real time on a CAN bus (onboard)",
+                       description="The compensation firmware on a CAN bus chosen as python-can's "
+                                   "tools choose it (-i/-c/-b, the config's [bus], can.conf, "
+                                   "CAN_INTERFACE / CAN_CHANNEL): brings the drives up, runs at "
+                                   "firmware.rate_hz, and on SIGINT / SIGTERM, --duration or a "
+                                   "fault ramps the legs to neutral and disables the drives. Exit "
+                                   "status: 0 clean stop, 1 unexpected error, 2 bad configuration, "
+                                   "3 bus could not be opened, 4 drives failed to come up / enable, "
+                                   "5 stopped on a fault, 6 safe stop did not finish in time.")
+    add_firmware_arguments(p)
+    p.set_defaults(func=cmd_firmware)
+
+    p = sub.add_parser("emulate", help="run the HIL emulators alone in real time on a CAN bus",
+                       description="The emulated IMU, six CiA 402 drives, plant and vehicle "
+                                   "scenario in real time on a CAN bus, for a firmware in another "
+                                   "process (aac firmware). The motion starts hil.bringup_s after "
+                                   "the firmware enabled the drives (or after --wait-enable). "
+                                   "--out DIR writes what aac hil writes. Exit status: 0 scenario "
+                                   "complete, 1 interrupted, 2 bad input, 3 bus could not be "
+                                   "opened, 4 drives never enabled.")
+    add_emulate_arguments(p)
+    p.set_defaults(func=cmd_emulate)
+
+    from .timing import add_timing_arguments
+
+    p = sub.add_parser("timing", help="check the firmware's timing budget (compute, jitter, bus, latency)",
+                       description="Run the firmware against the HIL at --rate (real time, or "
+                                   "--simulated-clock: compute only) and compare per-stage compute "
+                                   "time, jitter, deadline misses, CPU load, CAN bus load and the "
+                                   "end-to-end latency with a budget file; exit 1 when a line is "
+                                   "over (named), 2 for a bad budget file. --report DIR writes "
+                                   "DIR/timing.md, DIR/timing.json and DIR/timing.png.")
+    add_timing_arguments(p)
+    p.set_defaults(func=cmd_timing)
     return parser
 
 
