@@ -23,6 +23,7 @@ height c pi across it. Lower is better. Why the defaults are what they are:
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields
 
@@ -30,7 +31,7 @@ import numpy as np
 
 from .model import ContactForces
 
-__all__ = ["CostParams", "performance", "performance_scalar"]
+__all__ = ["CostParams", "performance", "performance_scalar", "performance_scalar_fn"]
 
 _F_N_FLOOR = 1e-3  # m/s^2: keeps f_t / f_n finite at lift-off (where L is huge anyway)
 
@@ -95,20 +96,36 @@ def performance(
     )
 
 
+@functools.lru_cache(maxsize=16)
+def performance_scalar_fn(cp: CostParams, mu_s: float):
+    """:func:`performance_scalar` with the constants bound: ``fn(f_t, f_n, n_min, theta2, theta2_d,
+    stroke) -> L``; closure locals instead of attribute look-ups for the planners' inner loop."""
+    c1, c2, c3, c4, c5, c6, c7 = cp.c1, cp.c2, cp.c3, cp.c4, cp.c5, cp.c6, cp.c7
+    c8, c9, c10, c11, c12, c13, c14 = cp.c8, cp.c9, cp.c10, cp.c11, cp.c12, cp.c13, cp.c14
+    f_n_limit, n_min_limit = cp.f_n_limit, cp.n_min_limit
+    theta2_limit, rate_limit, stroke_limit = cp.theta2_limit, cp.theta2_rate_limit, cp.stroke_limit
+    atan, floor = math.atan, _F_N_FLOOR
+
+    def fn(f_t, f_n, n_min, theta2, theta2_d, stroke=0.0):
+        ratio = f_t / (f_n if f_n > floor else floor)
+        return (
+            c1 * ratio * ratio
+            - c2 * f_n
+            - c3 * atan(c4 * (f_n - f_n_limit))
+            - c5 * atan(c6 * (n_min - n_min_limit))
+            + c7 * atan(c8 * ((ratio if ratio >= 0.0 else -ratio) - mu_s))
+            + c9 * atan(c10 * ((theta2 if theta2 >= 0.0 else -theta2) - theta2_limit))
+            + c11 * atan(c12 * ((theta2_d if theta2_d >= 0.0 else -theta2_d) - rate_limit))
+            + c13 * atan(c14 * (stroke - stroke_limit))
+        )
+
+    return fn
+
+
 def performance_scalar(
     f_t: float, f_n: float, n_min: float, theta2: float, theta2_d: float, mu_s: float, cp: CostParams,
     stroke: float = 0.0,
 ) -> float:
-    """Scalar twin of :func:`performance` for the online planners' inner loop (tested against it)."""
-    ratio = f_t / (f_n if f_n > _F_N_FLOOR else _F_N_FLOOR)
-    atan = math.atan
-    return (
-        cp.c1 * ratio * ratio
-        - cp.c2 * f_n
-        - cp.c3 * atan(cp.c4 * (f_n - cp.f_n_limit))
-        - cp.c5 * atan(cp.c6 * (n_min - cp.n_min_limit))
-        + cp.c7 * atan(cp.c8 * (abs(ratio) - mu_s))
-        + cp.c9 * atan(cp.c10 * (abs(theta2) - cp.theta2_limit))
-        + cp.c11 * atan(cp.c12 * (abs(theta2_d) - cp.theta2_rate_limit))
-        + cp.c13 * atan(cp.c14 * (stroke - cp.stroke_limit))
-    )
+    """Scalar twin of :func:`performance` for the online planners' inner loop (tested against it);
+    hot loops should hold ``performance_scalar_fn(cp, mu_s)`` instead."""
+    return performance_scalar_fn(cp, mu_s)(f_t, f_n, n_min, theta2, theta2_d, stroke)

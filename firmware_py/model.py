@@ -18,6 +18,7 @@ Two independent forms give the object's contact forces:
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -34,6 +35,7 @@ __all__ = [
     "contact_from_tray_force",
     "contact_from_tray_force_scalar",
     "contact_vehicle_scalar",
+    "contact_vehicle_scalar_fn",
     "object_position_world",
     "specific_force_vehicle",
     "specific_force_at_point",
@@ -280,6 +282,39 @@ def contact_vehicle(
     return contact_from_tray_force(f_t, f_n, alpha1 + theta2_dd, p)
 
 
+@functools.lru_cache(maxsize=16)
+def contact_vehicle_scalar_fn(p: ObjectParams):
+    """The scalar vehicle form with the object's constants bound: ``fn(f_y, f_z, omega1, alpha1,
+    y2, z2, theta2, y2_d, z2_d, theta2_d, y2_dd, z2_dd, theta2_dd) -> (f_t, f_n, m_r, mu, n_min)``.
+
+    The online planners call it tens of times per control step, so the constants are closure
+    locals rather than attribute look-ups (about a third faster); see :func:`contact_vehicle_scalar`.
+    """
+    dz, h0, k2, b = float(p.dz), float(p.h0), float(p.k2), float(p.b)
+    cos, sin, inf = math.cos, math.sin, math.inf
+
+    def fn(f_y, f_z, omega1, alpha1, y2, z2, theta2, y2_d, z2_d, theta2_d, y2_dd, z2_dd, theta2_dd):
+        c, s = cos(theta2), sin(theta2)
+        # Q relative to the base centre, vehicle frame, and its derivatives.
+        s_y = y2 - dz * s
+        s_z = h0 + z2 + dz * c
+        sd_y = y2_d - dz * c * theta2_d
+        sd_z = z2_d - dz * s * theta2_d
+        w2 = theta2_d * theta2_d
+        sdd_y = y2_dd + dz * (s * w2 - c * theta2_dd)
+        sdd_z = z2_dd - dz * (c * w2 + s * theta2_dd)
+        ww = omega1 * omega1
+        fq_y = f_y + sdd_y - 2.0 * omega1 * sd_z - alpha1 * s_z - ww * s_y
+        fq_z = f_z + sdd_z + 2.0 * omega1 * sd_y + alpha1 * s_y - ww * s_z
+        f_t = fq_y * c + fq_z * s
+        f_n = -fq_y * s + fq_z * c
+        m_r = k2 * (alpha1 + theta2_dd) - f_t * dz
+        mu = (f_t if f_t >= 0.0 else -f_t) / f_n if f_n > 0.0 else inf
+        return f_t, f_n, m_r, mu, f_n * 0.5 - (m_r if m_r >= 0.0 else -m_r) / b
+
+    return fn
+
+
 def contact_vehicle_scalar(
     f_y: float, f_z: float, omega1: float, alpha1: float,
     y2: float, z2: float, theta2: float,
@@ -291,21 +326,8 @@ def contact_vehicle_scalar(
 
     ``(f_y, f_z)`` is the specific force at the *base centre* in the vehicle frame [m/s^2] (carry an
     IMU reading there with :func:`base_specific_force` first). Returns ``(f_t, f_n, m_r, mu, n_min)``.
-    The test suite checks it against the array form.
+    The test suite checks it against the array form. Hot loops should hold
+    ``contact_vehicle_scalar_fn(p)`` instead.
     """
-    c, s = math.cos(theta2), math.sin(theta2)
-    dz = p.dz
-    # Q relative to the base centre, vehicle frame, and its derivatives.
-    s_y = y2 - dz * s
-    s_z = p.h0 + z2 + dz * c
-    sd_y = y2_d - dz * c * theta2_d
-    sd_z = z2_d - dz * s * theta2_d
-    w2 = theta2_d * theta2_d
-    sdd_y = y2_dd + dz * (s * w2 - c * theta2_dd)
-    sdd_z = z2_dd - dz * (c * w2 + s * theta2_dd)
-    ww = omega1 * omega1
-    fq_y = f_y + sdd_y - 2.0 * omega1 * sd_z - alpha1 * s_z - ww * s_y
-    fq_z = f_z + sdd_z + 2.0 * omega1 * sd_y + alpha1 * s_y - ww * s_z
-    f_t = fq_y * c + fq_z * s
-    f_n = -fq_y * s + fq_z * c
-    return contact_from_tray_force_scalar(f_t, f_n, alpha1 + theta2_dd, p)
+    return contact_vehicle_scalar_fn(p)(f_y, f_z, omega1, alpha1, y2, z2, theta2, y2_d, z2_d, theta2_d,
+                                        y2_dd, z2_dd, theta2_dd)

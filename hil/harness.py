@@ -396,11 +396,13 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
     duration = params.duration_s if params.duration_s > 0 else scenario.duration_s
     n_rows = int(math.floor(duration / period + 1e-9)) + 1
     channel = f"aac-hil-{uuid.uuid4().hex}"
+    # The capture bus only when a capture is asked for: the virtual bus copies every frame for
+    # every other bus on the channel, and that copy would be charged to the firmware's send.
     buses = [can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
-             for _ in range(3)]
-    fw_bus, hil_bus, cap_bus = buses
-    capture = BusCapture(cap_bus, Path(bus_log) if bus_log is not None else None,
-                         params.log_channel, period)
+             for _ in range(3 if bus_log is not None else 2)]
+    fw_bus, hil_bus = buses[:2]
+    capture = (BusCapture(buses[2], Path(bus_log), params.log_channel, period)
+               if bus_log is not None else None)
     clock = _OffsetMonotonicClock(params.realtime_spin_s) if realtime else SimulatedClock(0.0)
     try:
         world = HilWorld(scenario, config, params, seed, hil_bus)
@@ -426,7 +428,8 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
                 clock.sleep_until(t)
             k = i - n_bringup
             world.advance(t, record=0 <= k < n_rows, t_scenario=scenario.t_start_s + period * k)
-            capture.drain(t, sent_since=t - period)
+            if capture is not None:
+                capture.drain(t, sent_since=t - period)
             if on_step is not None:
                 on_step(world, i, t)
             if activated_at is None and (_state_name(firmware) in ("configured", "inactive")
@@ -439,7 +442,8 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
             firmware.cycle()
             cycle_s[i] = time.perf_counter() - started
             world.handle_firmware_frames(t)
-            capture.drain(t, sent_since=t)
+            if capture is not None:
+                capture.drain(t, sent_since=t)
             if active_at is None and _state_name(firmware) == "active":
                 active_at = t
             if 0 <= k < n_rows:
@@ -454,9 +458,11 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
         wall_s = time.perf_counter() - wall_start
         # frames still due after the last step (TPDOs of the last SYNC) complete the capture
         world.advance(n_total * period, record=False)
-        capture.drain(n_total * period, sent_since=(n_total - 1) * period)
+        if capture is not None:
+            capture.drain(n_total * period, sent_since=(n_total - 1) * period)
     finally:
-        capture.close()
+        if capture is not None:
+            capture.close()
         for b in buses:
             b.shutdown()
 
@@ -484,7 +490,7 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
         "activate_called_at_s": None if activated_at is None else activated_at - n_bringup * period,
         "frames_hil_to_firmware": world.frames_sent,
         "frames_firmware_to_hil": world.frames_from_firmware,
-        "frames_captured": capture.frames,
+        "frames_captured": capture.frames if capture is not None else None,
         "unknown_frames": world.unknown_frames,
         "imu_samples": world.imu.model.sample_count,
         "imu_samples_dropped": world.imu.samples_dropped,

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..cost import CostParams, performance_scalar
+from ..cost import CostParams, performance_scalar_fn
 from ..filters import lowpass1
-from ..model import ObjectParams, PlanarMotion, contact_vehicle_scalar
+from ..model import ObjectParams, PlanarMotion, contact_vehicle_scalar_fn
 from ..optimize import brent_bounded
 from ..platform import PlatformLimits
 from .base import Planner, VehicleInput
@@ -54,8 +54,8 @@ class FmpaParams:
     """
 
     horizon_points_s: tuple[float, ...] = (0.13, 0.17, 0.21)
-    max_evaluations: int = 14
-    xtol_rad_s2: float = 1e-3
+    max_evaluations: int = 8
+    xtol_rad_s2: float = 1e-2
     tilt_jerk_max_rad_s3: float = 600.0
     smoothing_weight: float = 1e-5
     rate_filter_hz: float = 40.0
@@ -100,6 +100,8 @@ class FmpaCore:
 
     def __init__(self, params: FmpaParams, model: ObjectParams, cost: CostParams, limits: PlatformLimits):
         self.p, self.model, self.cost, self.limits = params, model, cost, limits
+        self._contact = contact_vehicle_scalar_fn(model)
+        self._cost = performance_scalar_fn(cost, model.mu_s)
         self.alpha_prev = 0.0
         self.evaluations_max = 0
         self.evaluations_total = 0
@@ -123,8 +125,9 @@ class FmpaCore:
         ``rotate_about_m``: the tray turns about a point this far above its surface; the platform adds
         the translation r (sin theta2, 1 - cos theta2) that this takes (0: about the tray's centre).
         """
-        p, model, cp = self.p, self.model, self.cost
-        mu_s = model.mu_s
+        p = self.p
+        contact, point_cost = self._contact, self._cost
+        cos, sin = math.cos, math.sin
         y2, z2, y2_d, z2_d, y2_dd, z2_dd = translation
         points = []
         for tau in p.horizon_points_s:
@@ -148,14 +151,13 @@ class FmpaCore:
                 th_d = theta2_d + alpha * tau
                 ydd, zdd = y2_dd, z2_dd
                 if r:
-                    c, s_ = math.cos(th), math.sin(th)
+                    c, s_ = cos(th), sin(th)
                     y, z = y + r * s_, z + r * (1.0 - c)
                     yd, zd = yd + r * c * th_d, zd + r * s_ * th_d
                     ydd, zdd = ydd + r * (c * alpha - s_ * th_d * th_d), zdd + r * (s_ * alpha + c * th_d * th_d)
-                f_t, f_n, _m_r, _mu, n_min = contact_vehicle_scalar(
-                    fy, fz, w1, a1, y, z, th, yd, zd, th_d, ydd, zdd, alpha, model)
-                stroke = abs(y) if abs(y) > abs(z) else abs(z)
-                total += performance_scalar(f_t, f_n, n_min, th, th_d, mu_s, cp, stroke)
+                f_t, f_n, _m_r, _mu, n_min = contact(fy, fz, w1, a1, y, z, th, yd, zd, th_d, ydd, zdd, alpha)
+                ay, az = (y if y >= 0.0 else -y), (z if z >= 0.0 else -z)
+                total += point_cost(f_t, f_n, n_min, th, th_d, ay if ay > az else az)
             return total
 
         a_max = self.limits.theta2_acc_max_rad_s2
