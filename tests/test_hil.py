@@ -462,7 +462,7 @@ def test_aac_hil_horizontal_fmpa3_writes_every_file(hil_runs):
     print(f"HIL horizontal fmpa3: mu_peak {m['mu_peak']:.4f} (ideal {h['gap_to_ideal']['mu_peak_ideal']:.4f}), "
           f"{h['speed_x_realtime']:.2f}x real time")
     assert summary["diagnostics"]["bringup_complete"]
-    assert m["mu_peak"] is not None and m["mu_peak"] < 0.2  # the lead sets the final threshold
+    assert m["mu_peak"] is not None and m["mu_peak"] <= 0.05  # issue 4: 3 Hz drives, datasheet noise
 
 
 @needs_firmware
