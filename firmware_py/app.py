@@ -144,8 +144,11 @@ class FirmwareParams:
     """CANopen node ids of the six legs, in leg order."""
     status_period_s: float = 0.1
     """FW_STATUS period [s] (its table cycle time)."""
-    max_frames_per_cycle: int = 32
-    """Bound on frames drained per cycle (a flood cannot stall the loop)."""
+    max_frames_per_cycle: int = 256
+    """Bound on frames drained per cycle (a flood cannot stall the loop). 256 keeps up with ten
+    times the bus's normal load (~160 frames per cycle at 200 Hz) while bounding the drain to
+    well under a period; a smaller bound lets a flood back the queue up until the drives'
+    feedback is late and the firmware goes safe (``aac faults`` shows both)."""
     stop_ramp_hz: float = 0.5
     """Natural frequency of the critically damped ramp to neutral (stop, stale IMU) [Hz]."""
     stop_timeout_s: float = 10.0

@@ -241,10 +241,10 @@ def test_unknown_and_malformed_frames_are_ignored_and_counted(runs):
     assert_within_limits(r)
 
 
-def test_a_flood_of_ten_times_the_load_keeps_the_rate(runs):
-    """The default drain budget (32 frames per cycle) is below the flood's 162 frames per cycle:
-    the rate holds, the backlog delays the drives' feedback and the firmware goes safe."""
-    r = runs["flood_10x"]
+def test_a_flood_beyond_the_drain_budget_keeps_the_rate_and_goes_safe(runs):
+    """A drain budget of 32 frames per cycle is below the flood's 162 frames per cycle: the rate
+    holds, the backlog delays the drives' feedback and the firmware goes safe."""
+    r = runs["flood_10x_small_budget"]
     assert_rate_held(r)
     assert r.counters_delta()["drain_limit_hits"] >= 100
     assert r.states[-1] in (FirmwareState.ACTIVE, FirmwareState.FAULT)
@@ -254,8 +254,9 @@ def test_a_flood_of_ten_times_the_load_keeps_the_rate(runs):
     assert_within_limits(r)
 
 
-def test_a_flood_within_the_drain_budget_changes_nothing(runs):
-    r, b = runs["flood_10x_budget"], runs["baseline"]
+def test_a_flood_of_ten_times_the_load_keeps_the_rate_and_changes_nothing(runs):
+    """With the default drain budget (256 frames per cycle) the loop keeps its rate and its output."""
+    r, b = runs["flood_10x"], runs["baseline"]
     assert_rate_held(r)
     assert r.counters_delta()["unknown_frames"] == 154 * 200
     assert r.states[-1] is FirmwareState.ACTIVE and set(modes_after(r)) <= {"track", "stopping"}

@@ -357,11 +357,11 @@ def test_unknown_and_malformed_frames_are_counted_not_raised(rig):
 
 def test_a_flood_does_not_stall_the_loop(rig):
     rig.activate()
-    for _ in range(200):
+    for _ in range(2000):  # ~8 cycles' worth of the default drain bound (256)
         rig.peer.send(can.Message(arbitration_id=0x7E5, data=b"", is_extended_id=False))
     rig.step(20)
     c = rig.fw.counters
-    assert c["drain_limit_hits"] >= 5 and c["unknown_frames"] == 200
+    assert c["drain_limit_hits"] >= 5 and c["unknown_frames"] == 2000
     assert rig.fw.state is FirmwareState.ACTIVE
 
 

@@ -430,10 +430,10 @@ FAULTS: tuple[FaultSpec, ...] = (
               "the cycle at t takes 7.5 ms, the one at t + 0.5 s 16 ms (run_fixed_rate loop)"),
     FaultSpec("junk_frames", "unknown and malformed frames for 0.5 s", "tolerated", _junk(0.5),
               "12 frames/cycle: unknown 11/29-bit ids, wrong DLC, remote, error, bad values"),
-    FaultSpec("flood_10x", "flood 10x normal load for 1 s (drain 32/cycle)", "tolerated",
-              _flood(1.0), "unrelated 11/29-bit frames; default max_frames_per_cycle 32"),
-    FaultSpec("flood_10x_budget", "flood 10x normal load for 1 s (drain 256/cycle)", "tolerated",
-              _flood(1.0, budget=256), "the same flood; max_frames_per_cycle 256"),
+    FaultSpec("flood_10x", "flood 10x normal load for 1 s (drain 256/cycle, the default)", "tolerated",
+              _flood(1.0), "unrelated 11/29-bit frames; default max_frames_per_cycle 256"),
+    FaultSpec("flood_10x_small_budget", "flood 10x normal load for 1 s (drain 32/cycle)", "safe",
+              _flood(1.0, budget=32), "the same flood; max_frames_per_cycle 32: the backlog delays the feedback"),
 )
 FAULT_NAMES = tuple(f.name for f in FAULTS)
 _BY_NAME = {f.name: f for f in FAULTS}
