@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from firmware_py import model as model_mod  # noqa: E402
-from firmware_py.model import PlanarMotion, contact_vehicle, contact_world, specific_force_vehicle  # noqa: E402
+from firmware_py.model import contact_vehicle, contact_world, specific_force_vehicle  # noqa: E402
 from hil.vehicle import load_scenario  # noqa: E402
 from tools.config import config_from_dict  # noqa: E402
 from tools.simulate import simulate  # noqa: E402

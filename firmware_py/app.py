@@ -45,7 +45,7 @@ import can
 import numpy as np
 
 from bus.codec import DEFAULT_CODEC, Codec
-from bus.messages import DriveState, FirmwareState
+from bus.messages import FirmwareState
 from hal.actuators import ActuatorArray, ActuatorParams, DriveMode, HealthCode
 from hal.dispatch import FrameDispatcher
 from hal.imu import ImuParams, ImuSource

@@ -94,3 +94,18 @@ class SimulatedClock:
         if dt < 0.0:
             raise ValueError(f"SimulatedClock cannot go backwards: advance({dt!r})")
         self._t += dt
+
+
+class ZeroedMonotonicClock:
+    """A :class:`MonotonicClock` whose time reads 0 when it is built (HIL time and bus stamps then
+    start at 0, as on the simulated clock)."""
+
+    def __init__(self, spin_s: float = 0.0) -> None:
+        self._clock = MonotonicClock(spin_s)
+        self._t0 = self._clock.now()
+
+    def now(self) -> float:
+        return self._clock.now() - self._t0
+
+    def sleep_until(self, t: float) -> None:
+        self._clock.sleep_until(t + self._t0)

@@ -41,7 +41,7 @@ import numpy as np
 from bus.codec import DEFAULT_CODEC
 from firmware_py.kinematics import inverse_kinematics, neutral_pose
 from firmware_py.model import PlanarMotion
-from hal.clock import MonotonicClock, SimulatedClock
+from hal.clock import SimulatedClock, ZeroedMonotonicClock
 from hil.drive_model import DriveModelParams
 from hil.drive_node import DriveBank, DriveNodeParams, Outbox
 from hil.imu_model import ImuModelParams
@@ -318,20 +318,6 @@ class HilResult:
         return cols
 
 
-class _OffsetMonotonicClock:
-    """MonotonicClock whose time starts at 0 when built (so HIL time and bus stamps start at 0)."""
-
-    def __init__(self, spin_s: float) -> None:
-        self._clock = MonotonicClock(spin_s)
-        self._t0 = self._clock.now()
-
-    def now(self) -> float:
-        return self._clock.now() - self._t0
-
-    def sleep_until(self, t: float) -> None:
-        self._clock.sleep_until(t + self._t0)
-
-
 FirmwareFactory = Callable[[Any, str, can.BusABC, Any], Any]
 
 
@@ -403,7 +389,7 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
     fw_bus, hil_bus = buses[:2]
     capture = (BusCapture(buses[2], Path(bus_log), params.log_channel, period)
                if bus_log is not None else None)
-    clock = _OffsetMonotonicClock(params.realtime_spin_s) if realtime else SimulatedClock(0.0)
+    clock = ZeroedMonotonicClock(params.realtime_spin_s) if realtime else SimulatedClock(0.0)
     try:
         world = HilWorld(scenario, config, params, seed, hil_bus)
         firmware = factory(config, planner_name, fw_bus, clock)

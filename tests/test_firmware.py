@@ -6,7 +6,6 @@ Setpoints are checked from the RPDO1 frames the drives actually received.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import can

@@ -23,7 +23,6 @@ import math
 
 import can
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 

@@ -13,9 +13,8 @@ import numpy as np
 import pytest
 
 from bus.codec import encode, try_decode
-from bus.messages import (Controlword, DriveState, NmtCommand, NmtState, drive_state_from_statusword,
-                          statusword_for_state)
-from hal.actuators import ActuatorArray, ActuatorParams, DriveMode, HealthCode
+from bus.messages import Controlword, DriveState, NmtCommand, NmtState, statusword_for_state
+from hal.actuators import ActuatorArray, ActuatorParams, HealthCode
 from hal.clock import SimulatedClock
 from hal.dispatch import FrameDispatcher
 from hal.imu import ImuParams, ImuReading, ImuSource, Stamped, StaleValueError

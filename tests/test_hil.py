@@ -11,7 +11,6 @@ import importlib.util
 import json
 import math
 import time
-from pathlib import Path
 
 import can
 import cantools

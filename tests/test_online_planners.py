@@ -10,11 +10,11 @@ from scipy.optimize import fminbound
 
 from firmware_py.model import ObjectParams, PlanarMotion, contact_vehicle, contact_vehicle_scalar
 from firmware_py.optimize import brent_bounded
-from firmware_py.planners import PLANNER_NAMES, PlannerError, make_planner
+from firmware_py.planners import PlannerError, make_planner
 from firmware_py.planners.base import VehicleInputSeries
-from hil.vehicle import CsvTrajectory, HorizontalScenario, WaveScenario, load_scenario
-from tools.config import Config, load_config
-from tools.simulate import run_simulation, simulate
+from hil.vehicle import HorizontalScenario, load_scenario
+from tools.config import load_config
+from tools.simulate import simulate
 
 CFG = load_config()
 ONLINE = ("unactuated", "washout", "fmpa", "pendulum", "fmpa3")

@@ -34,7 +34,6 @@ opened; 4 the drives were never enabled (outputs are still written).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import math
 import signal
@@ -72,22 +71,6 @@ def add_emulate_arguments(p: argparse.ArgumentParser) -> None:
                    help="after the scenario, wait at most S seconds for the firmware to disable "
                         "the drives (default 20)")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
-
-
-class _HilClock:
-    """MonotonicClock offset so that HIL time starts at 0."""
-
-    def __init__(self, spin_s: float) -> None:
-        from hal.clock import MonotonicClock
-
-        self._clock = MonotonicClock(spin_s)
-        self._t0 = self._clock.now()
-
-    def now(self) -> float:
-        return self._clock.now() - self._t0
-
-    def sleep_until(self, t: float) -> None:
-        self._clock.sleep_until(t + self._t0)
 
 
 class Emulator:
@@ -263,13 +246,13 @@ def _run(args: argparse.Namespace) -> int:
     from hil.harness import HilResult, HilWorld, hil_metrics, percentiles_us
     from hil.vehicle import ScenarioError, load_scenario
 
+    from .args import bad_seconds_option
     from .config import ConfigError, load_config
 
-    for name in ("duration", "wait_enable", "tail"):
-        value = getattr(args, name, None)
-        if value is not None and not (math.isfinite(value) and value > 0):
-            log.error("--%s must be a number of seconds > 0, got %r", name.replace("_", "-"), value)
-            return EXIT_BAD_CONFIG
+    bad = bad_seconds_option(args, ("duration", "wait_enable", "tail"))
+    if bad is not None:
+        log.error("%s", bad)
+        return EXIT_BAD_CONFIG
     try:
         config = load_config(args.config)
         scenario = load_scenario(args.scenario, config.scenario)
@@ -307,7 +290,9 @@ def _run(args: argparse.Namespace) -> int:
         if staging is not None:
             log_file = open(staging / "bus.log", "w", encoding="ascii", newline="\n")
             writer = can.io.CanutilsLogWriter(log_file, channel=params.log_channel)
-        clock = _HilClock(params.realtime_spin_s)
+        from hal.clock import ZeroedMonotonicClock
+
+        clock = ZeroedMonotonicClock(params.realtime_spin_s)
         world = HilWorld(scenario, config, params, seed, _StampingBus(bus, clock, None))
         emu = Emulator(world, bus, clock, duration, args.wait_enable, args.tail, writer)
         world.bus.emulator = emu

@@ -41,7 +41,6 @@ import logging
 import math
 import signal
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -285,13 +284,13 @@ def _run(args: argparse.Namespace, holder: dict) -> int:
     from hal.canbus import BusOpenError, open_bus
     from hal.clock import MonotonicClock
 
+    from .args import bad_seconds_option
     from .config import ConfigError, load_config
 
-    for name in ("duration", "bringup_timeout"):
-        value = getattr(args, name, None)
-        if value is not None and not (math.isfinite(value) and value > 0):
-            log.error("--%s must be a number of seconds > 0, got %r", name.replace("_", "-"), value)
-            return EXIT_BAD_CONFIG
+    bad = bad_seconds_option(args, ("duration", "bringup_timeout"))
+    if bad is not None:
+        log.error("%s", bad)
+        return EXIT_BAD_CONFIG
     try:
         config = load_config(args.config)
         fw_config = FirmwareConfig.from_config(config)
