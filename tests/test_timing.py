@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
+
 import pytest
 
 from bus.messages import DEFAULT_TABLE
@@ -198,3 +200,129 @@ def test_find_max_rate_simulated(tmp_path):
     assert data["max_rate_hz"] in (200.0, 250.0)
     assert all(not t["fits"] for t in trials if t["rate_hz"] > 300)
     assert not math.isnan(data["max_rate"]["bus_bound_hz"])
+
+
+# ---------------------------------------------------------------------------------------------
+# Compute alone: record the firmware's bus input in the HIL, replay it on a ReplayBus
+# ---------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def recorded():
+    from hil.vehicle import load_scenario
+    from tools.config import load_config
+    from tools.timing import _run_config, record_hil
+
+    config = load_config(None)
+    cfg = _run_config(config, 200.0, 0.3)
+    return record_hil(load_scenario("horizontal", config.scenario), "fmpa3", cfg)
+
+
+def _rpdo_targets(sent):
+    """[(node, raw target bytes, target_position)] of the RPDO1 frames in (id, bytes) pairs."""
+    import can
+
+    from bus.codec import DEFAULT_CODEC
+
+    out = []
+    for fid, data in sent:
+        d = DEFAULT_CODEC.try_decode(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        if d.ok and d.name == "RPDO1":
+            out.append((d.node, data[:4], d.values["target_position"]))
+    return out
+
+
+def test_replay_reexecutes_the_hil_runs_computation(recorded):
+    from firmware_py.app import Firmware
+    from tools.timing import replay
+
+    r = replay(recorded, keep_sent=True)
+    n_cycles = sum(1 for name, _, _ in recorded.events if name == "cycle")
+    assert r["cycles_compared"] == n_cycles == len(recorded.setpoints) > 0
+    assert r["setpoint_mismatches"] == 0 and r["first_mismatch_cycle"] is None
+    assert isinstance(r["timed"]._fw, Firmware)
+    assert r["timed"].first_active == recorded.timed.first_active is not None
+    # the same frames, step by step (NMT, RPDO1, SYNC, FW_STATUS: ids and bytes)
+    assert r["frames_sent"] == recorded.frames_sent
+    assert r["frames_received"] == recorded.frames_received > 0
+    assert [list(s) for s in r["sent_per_step"]] == [sent for _, sent in recorded.steps]
+    # ... in particular the commanded RPDO1 target positions, bit-identical, and the run moved
+    hil_targets = _rpdo_targets(x for _, sent in recorded.steps for x in sent)
+    replay_targets = _rpdo_targets(x for sent in r["sent_per_step"] for x in sent)
+    assert len(hil_targets) > 6 * 40 and replay_targets == hil_targets
+    assert len({t for _, _, t in hil_targets}) > 6
+    setpoints = [np.frombuffer(b) for b in recorded.setpoints if b is not None]
+    assert len(setpoints) > 40 and np.ptp(np.array(setpoints), axis=0).max() > 0
+    # the replay's stage times cover the same ACTIVE cycles as the HIL run's
+    assert len(r["timed"]._fw.stage_times()["total"]) == len(recorded.timed._fw.stage_times()["total"])
+
+
+def test_replay_detects_a_divergence(recorded):
+    import dataclasses
+
+    from tools.timing import replay
+
+    setpoints = list(recorded.setpoints)
+    k = max(i for i, b in enumerate(setpoints) if b is not None)
+    setpoints[k] = (np.frombuffer(setpoints[k]) + 1e-12).tobytes()
+    r = replay(dataclasses.replace(recorded, setpoints=setpoints))
+    assert r["setpoint_mismatches"] == 1 and r["first_mismatch_cycle"] == k
+
+
+def test_replay_bus_returns_the_frames_then_none_and_counts_sends():
+    import can
+
+    from hal.replay_bus import ReplayBus
+
+    bus = ReplayBus()
+    frames = [can.Message(arbitration_id=i, data=bytes([i]), timestamp=0.1 * i) for i in (1, 2)]
+    bus.load(frames)
+    assert bus.recv(timeout=0) is frames[0] and bus.recv(0) is frames[1]
+    assert bus.recv(timeout=0) is None and bus.recv(0) is None
+    msg = can.Message(arbitration_id=0x80, data=b"")
+    bus.send(msg)
+    bus.send(msg, timeout=0)
+    assert bus.frames_sent == 2 and bus.sent is None and bus.frames_received == 2
+    bus.load([])
+    assert bus.recv(0) is None
+    bus.shutdown()
+
+
+def test_simulated_clock_is_the_replay_and_gates_on_it(sim_run):
+    rc, out = sim_run
+    data = json.loads((out / "timing.json").read_text())
+    assert data["simulated_clock_mode"] == "replay"
+    rp = data["replay"]
+    assert rp["verified"] is True and rp["setpoint_mismatches"] == 0 and rp["cycles_compared"] > 0
+    assert len(rp["runs"]) == rp["runs_count"] >= 1
+    best = rp["runs"][rp["best_run"] - 1]
+    assert best["cycle"]["p99_us"] == data["cycle"]["p99_us"]
+    assert best["cycle"]["p99_us"] == min(x["cycle"]["p99_us"] for x in rp["runs"])
+    line = {x["line"]: x for x in data["budget"]["lines"]}["cycle.p99_us"]
+    assert line["value"] == data["cycle"]["p99_us"]
+    ih = data["in_hil"]
+    assert set(ih["stages"]) == set(STAGES) and STAT_KEYS <= set(ih["cycle"])
+    assert ih["cycles"] == data["cycles"]
+    md = (out / "timing.md").read_text()
+    assert "Compute alone (replay) vs inside the HIL run" in md
+
+
+def test_in_hil_keeps_the_old_figures(tmp_path):
+    budget = tmp_path / "lenient.toml"
+    budget.write_text(LENIENT)
+    out = tmp_path / "inhil"
+    rc = main(["timing", "--rate", "200", "--duration", "0.2", "--simulated-clock", "--in-hil",
+               "--quiet", "--budget", str(budget), "--report", str(out)])
+    assert rc == 0
+    data = json.loads((out / "timing.json").read_text())
+    assert data["mode"] == "simulated" and data["simulated_clock_mode"] == "in_hil"
+    assert "replay" not in data and "in_hil" not in data
+    for key in ("rate_hz", "cycle", "stages", "deadline_misses", "bus_load", "max_rate_hz"):
+        assert key in data
+    for stats in list(data["stages"].values()) + [data["cycle"]]:
+        assert STAT_KEYS <= set(stats)
+
+
+def test_in_hil_needs_the_simulated_clock(capsys):
+    rc = main(["timing", "--rate", "200", "--duration", "0.2", "--in-hil", "--quiet"])
+    assert rc == 2
+    assert "--in-hil" in capsys.readouterr().err

@@ -2,9 +2,33 @@
 
 One run of the firmware against the HIL (:func:`hil.harness.run_hil`) at ``--rate`` for
 ``--duration`` seconds of scenario time, in real time (a :class:`hal.clock.MonotonicClock` with
-absolute deadlines) or, with ``--simulated-clock``, on the simulated clock (no sleeping, the loop
-as fast as it goes: compute alone). Measured, over the cycles from the firmware's first ACTIVE
-cycle on (the bring-up handshake is left out):
+absolute deadlines) or, with ``--simulated-clock``, compute alone:
+
+1. record: the HIL runs once on the simulated clock with the firmware's bus wrapped in a
+   :class:`hal.replay_bus.RecordingBus`, which keeps, per firmware call (configure, activate,
+   request_stop, cycle, each with its clock time), exactly the frames ``recv(timeout=0)``
+   returned, timestamps included. The firmware's behaviour depends only on those frames and the
+   clock, so this is its whole input (:func:`record_hil`);
+2. replay: a fresh firmware, built the same way (same configuration and planner, a
+   SimulatedClock set to each call's time), on a :class:`hal.replay_bus.ReplayBus` (``recv``
+   returns the call's recorded frames, then None; ``send`` counts a frame without copying it)
+   gets the same calls at the same times (:func:`replay`). Nothing runs between its cycles, so
+   its ``stage_times()`` are the firmware's compute alone. Every replay checks each cycle's
+   commanded setpoint (bit for bit) and the number of frames sent against the HIL run; a
+   divergence is an error, not a figure;
+3. the replay is run ``--replay-runs`` times (default 3); every reported figure (``cycle``,
+   ``cycle_cpu``, ``stages``, ``deadline_misses``, the budget lines, the compute bound) is that
+   of the ONE full run with the lowest cycle p99 (best-of-N, never mixed across runs); each
+   run's cycle statistics are listed under ``replay.runs``.
+
+The rule: ``--simulated-clock`` gates on the replay. Inside the HIL the emulated world (drive
+models, FK, plant: numpy-heavy) runs in the firmware's thread between its cycles and evicts its
+working set from the caches, and python-can's virtual bus deep-copies each sent frame for every
+other bus on the channel; both are charged to the firmware's stages there. Those in-HIL figures
+(of the recording run, whose proxy adds a list append per frame) are reported next to the
+replay's (``in_hil``), and ``--simulated-clock --in-hil`` measures inside the HIL as before (no
+recording, no replay; its figures then gate). Measured, over the cycles from the firmware's first
+ACTIVE cycle on (the bring-up handshake is left out):
 
 - compute time per stage (:data:`firmware_py.app.STAGES`, from ``Firmware.stage_times()``) and of
   the whole cycle: p50 / p99 / p99.9 / max [us]; also the cycle's thread CPU time
@@ -30,8 +54,9 @@ Highest rate (``max_rate_hz``), the rule:
   bound is the rate at which this run's cycle CPU-time p99 is ``cycle.p99_period_fraction`` (0.5) of the
   period and the bus bound the rate at which the bus load reaches ``bus.max_load``;
 - with ``--find-max-rate``: each of :data:`CANDIDATE_RATES_HZ` is run for ``--trial-duration``
-  on the simulated clock (and, unless ``--simulated-clock``, also in real time); ``max_rate_hz``
-  is the highest candidate whose simulated-clock run meets ``cycle.p99_period_fraction`` (by the
+  on the simulated clock (recorded and replayed as above, or in the HIL under ``--in-hil``; and,
+  unless ``--simulated-clock``, also in real time); ``max_rate_hz`` is the highest candidate
+  whose simulated-clock run meets ``cycle.p99_period_fraction`` (by the
   cycle's thread CPU time: on the shared machines the wall-clock p99 is the neighbours' 4 ms
   scheduler slices, not the firmware) and
   ``deadlines.max_misses`` and whose bus load meets ``bus.max_load``. The real-time trials are
@@ -70,7 +95,7 @@ else:  # pragma: no cover
 __all__ = ["TimingBudget", "load_budget", "DEFAULT_BUDGET_PATH", "DEFAULT_BITRATE",
            "CANDIDATE_RATES_HZ", "cyclic_frame_rates", "bus_load_report", "latency_budget",
            "frame_bits_nominal", "measure", "timing_command", "add_timing_arguments",
-           "run_timing", "stats_us"]
+           "run_timing", "stats_us", "record_hil", "replay", "Recording", "DEFAULT_REPLAY_RUNS"]
 
 DEFAULT_BUDGET_PATH = Path(__file__).resolve().parents[1] / "deploy" / "timing_budget.toml"
 DEFAULT_BITRATE = 1_000_000
@@ -79,6 +104,8 @@ DEFAULT_BITRATE = 1_000_000
 CANDIDATE_RATES_HZ = (200.0, 250.0, 1000.0 / 3.0, 500.0, 1000.0)
 """Rates tried by ``--find-max-rate`` (periods 5, 4, 3, 2, 1 ms)."""
 PERCENTILES = (("p50_us", 50.0), ("p99_us", 99.0), ("p999_us", 99.9))
+DEFAULT_REPLAY_RUNS = 3
+"""Replays per simulated-clock measurement (``--replay-runs``); the figures are the best run's."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -318,6 +345,43 @@ class _TimedFirmware:
         return result
 
 
+class _Recorder:
+    """Wraps the (timed) firmware in the recording HIL run: every call the harness makes on it
+    (configure, activate, request_stop, cycle) is an event ``(name, clock time, step)``, the
+    step being the :class:`hal.replay_bus.RecordingBus` step that holds the frames ``recv``
+    returned during that call; and each cycle's commanded setpoint (float64 bytes, None when
+    no RPDO1 was sent). Nothing is recorded inside the firmware's timed section except the
+    proxy's list appends in recv/send."""
+
+    _CALLS = ("configure", "activate", "request_stop")
+
+    def __init__(self, firmware, bus, clock) -> None:
+        self._fw = firmware
+        self.bus = bus
+        self._clock = clock
+        self.events: list[tuple[str, float, int]] = []
+        self.setpoints: list[bytes | None] = []
+
+    def __getattr__(self, name):
+        if name in _Recorder._CALLS:
+            method = getattr(self._fw, name)
+
+            def call(*args, **kwargs):
+                if args or kwargs:
+                    raise TypeError(f"the recorder replays {name}() without arguments")
+                self.events.append((name, self._clock.now(), self.bus.begin()))
+                return method()
+            return call
+        return getattr(self._fw, name)
+
+    def cycle(self):
+        self.events.append(("cycle", self._clock.now(), self.bus.begin()))
+        result = self._fw.cycle()
+        sp = result.setpoint_m
+        self.setpoints.append(None if sp is None else np.asarray(sp, dtype=np.float64).tobytes())
+        return result
+
+
 def _run_config(config: Config, rate_hz: float, duration_s: float) -> Config:
     try:
         hil = dataclasses.replace(config.hil, control_rate_hz=float(rate_hz),
@@ -331,14 +395,127 @@ def _run_config(config: Config, rate_hz: float, duration_s: float) -> Config:
     return dataclasses.replace(config, hil=hil, firmware=firmware)
 
 
+def _compute_figures(fw: _TimedFirmware, period_us: float) -> dict:
+    """Stage / cycle / CPU-time statistics of a timed firmware's cycles since its first ACTIVE."""
+    times = fw._fw.stage_times()
+    n = len(times["total"])
+    total = np.asarray(times["total"], dtype=float)
+    cpu_us = np.asarray(fw.cpu_ns[-n:], dtype=float) / 1e3 if n else np.zeros(0)
+    return {"n": n, "times": times, "total": total, "cpu_us": cpu_us,
+            "cycle": stats_us(total), "cycle_cpu": stats_us(cpu_us),
+            "stages": {name: stats_us(times[name]) for name in STAGES},
+            "misses_cpu": int(np.count_nonzero(cpu_us > period_us)),
+            "wall_over_period": int(np.count_nonzero(total > period_us))}
+
+
+@dataclass
+class Recording:
+    """One HIL run's complete input to the firmware (see :func:`record_hil`)."""
+
+    config: Config
+    planner: str
+    events: list          # (name, clock time, step) per firmware call, in order
+    steps: list           # RecordingBus.steps: (received messages, sent (id, bytes)) per step
+    setpoints: list       # per cycle: commanded setpoint float64 bytes or None
+    timed: Any            # the HIL run's _TimedFirmware (its in-HIL stage times)
+    result: Any           # the HilResult
+
+    @property
+    def frames_sent(self) -> int:
+        return sum(len(sent) for _, sent in self.steps)
+
+    @property
+    def frames_received(self) -> int:
+        return sum(len(received) for received, _ in self.steps)
+
+
+def record_hil(scenario, planner: str, cfg: Config, *, seed: int | None = None,
+               progress=None) -> Recording:
+    """Run the HIL once on the simulated clock with the firmware's bus wrapped in a
+    :class:`hal.replay_bus.RecordingBus`: the firmware's whole input (frames received per call,
+    and the clock times of the calls) is captured, with its in-HIL stage times."""
+    from hal.replay_bus import RecordingBus
+    from hil.harness import default_firmware_factory, run_hil
+
+    holder: dict = {}
+
+    def factory(c, planner_name, bus, clock):
+        rec_bus = RecordingBus(bus)
+        timed = _TimedFirmware(default_firmware_factory(c, planner_name, rec_bus, clock))
+        holder["rec"] = _Recorder(timed, rec_bus, clock)
+        return holder["rec"]
+
+    result = run_hil(scenario, planner, cfg, seed=seed, realtime=False, progress=progress,
+                     firmware_factory=factory)
+    rec: _Recorder = holder["rec"]
+    rec.bus.shutdown()
+    return Recording(cfg, planner, rec.events, rec.bus.steps, rec.setpoints, rec._fw, result)
+
+
+def replay(recording: Recording, *, keep_sent: bool = False) -> dict:
+    """A fresh firmware (same configuration and planner as the recording, a SimulatedClock set to
+    each call's recorded time) on a :class:`hal.replay_bus.ReplayBus` fed the recorded frames;
+    the same calls at the same times. Returns its timed firmware, the per-cycle setpoint check
+    against the recording, the frames sent (``keep_sent``: their (id, bytes) too) and its CPU."""
+    import gc
+
+    from hal.clock import SimulatedClock
+    from hal.replay_bus import ReplayBus
+    from hil.harness import default_firmware_factory
+
+    clock = SimulatedClock(0.0)
+    bus = ReplayBus(keep_sent=keep_sent)
+    fw = _TimedFirmware(default_firmware_factory(recording.config, recording.planner, bus, clock))
+    steps, expected = recording.steps, recording.setpoints
+    mismatches, first_mismatch, j = 0, None, 0
+    sent_per_step = [] if keep_sent else None
+    gc.collect()
+    usage0 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    try:
+        for name, t, k in recording.events:
+            if t != clock.now():
+                clock.sleep_until(t)
+            bus.load(steps[k][0])
+            n_sent = len(bus.sent) if keep_sent else 0
+            if name == "cycle":
+                sp = fw.cycle().setpoint_m
+                got = None if sp is None else np.asarray(sp, dtype=np.float64).tobytes()
+                if got != expected[j]:
+                    mismatches += 1
+                    if first_mismatch is None:
+                        first_mismatch = j
+                j += 1
+            else:
+                getattr(fw, name)()
+            if keep_sent:
+                sent_per_step.append(bus.sent[n_sent:])
+    finally:
+        cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
+        usage1 = resource.getrusage(resource.RUSAGE_SELF)
+        bus.shutdown()
+    return {"timed": fw, "cycles_compared": j, "setpoint_mismatches": mismatches,
+            "first_mismatch_cycle": first_mismatch, "frames_sent": bus.frames_sent,
+            "frames_received": bus.frames_received, "sent_per_step": sent_per_step,
+            "cpu": {"process_cpu_s": cpu_s, "wall_s": wall_s,
+                    "voluntary_context_switches": usage1.ru_nvcsw - usage0.ru_nvcsw,
+                    "involuntary_context_switches": usage1.ru_nivcsw - usage0.ru_nivcsw}}
+
+
 def measure(scenario, planner: str, config: Config, rate_hz: float, duration_s: float, *,
-            realtime: bool, seed: int | None = None, progress=None) -> dict:
-    """One HIL run at ``rate_hz``; the raw timing figures (see the module docstring)."""
+            realtime: bool, seed: int | None = None, progress=None, in_hil: bool = False,
+            replay_runs: int = DEFAULT_REPLAY_RUNS) -> dict:
+    """One HIL run at ``rate_hz``; the raw timing figures (see the module docstring). On the
+    simulated clock without ``in_hil`` the figures are those of the best of ``replay_runs``
+    replays of the run (compute alone), the HIL run's own under ``in_hil``."""
     from hil.harness import default_firmware_factory, run_hil
 
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ConfigError(f"--duration must be > 0 s, got {duration_s!r}")
+    if isinstance(replay_runs, bool) or not isinstance(replay_runs, int) or replay_runs < 1:
+        raise ConfigError(f"--replay-runs must be an integer >= 1, got {replay_runs!r}")
     cfg = _run_config(config, rate_hz, duration_s)
+    use_replay = not realtime and not in_hil
     holder: dict = {}
 
     def factory(c, planner_name, bus, clock):
@@ -347,21 +524,54 @@ def measure(scenario, planner: str, config: Config, rate_hz: float, duration_s: 
 
     usage0 = resource.getrusage(resource.RUSAGE_SELF)
     cpu0, wall0 = time.process_time(), time.perf_counter()
-    result = run_hil(scenario, planner, cfg, seed=seed, realtime=realtime, progress=progress,
-                     firmware_factory=factory)
+    if use_replay:
+        recording = record_hil(scenario, planner, cfg, seed=seed, progress=progress)
+        result, hil_fw = recording.result, recording.timed
+    else:
+        result = run_hil(scenario, planner, cfg, seed=seed, realtime=realtime, progress=progress,
+                         firmware_factory=factory)
+        hil_fw = holder["fw"]
     cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
     usage1 = resource.getrusage(resource.RUSAGE_SELF)
-    fw: _TimedFirmware = holder["fw"]
-    i0 = fw.first_active if fw.first_active is not None else 0
+    i0 = hil_fw.first_active if hil_fw.first_active is not None else 0
     period_us = 1e6 / rate_hz
-    times = fw._fw.stage_times()
-    n = len(times["total"])
-    stages = {name: stats_us(times[name]) for name in STAGES}
-    total = np.asarray(times["total"], dtype=float)
-    cpu_us = np.asarray(fw.cpu_ns[-n:], dtype=float) / 1e3 if n else np.zeros(0)
+    hil_fig = _compute_figures(hil_fw, period_us)
+    counters = result.firmware_counters
+    replay_section = None
+    if use_replay:
+        runs = [replay(recording) for _ in range(replay_runs)]
+        figs = [_compute_figures(r["timed"], period_us) for r in runs]
+        best = min(range(len(runs)), key=lambda i: (figs[i]["cycle"]["p99_us"] or 0.0))
+        fig, fw = figs[best], runs[best]["timed"]
+        fw_counters = fw._fw.counters
+        bad = [i for i, r in enumerate(runs) if r["setpoint_mismatches"]
+               or r["frames_sent"] != recording.frames_sent]
+        if bad:
+            r = runs[bad[0]]
+            raise RuntimeError(
+                f"aac timing: the replay diverged from the HIL run (run {bad[0] + 1}: "
+                f"{r['setpoint_mismatches']} of {r['cycles_compared']} setpoints differ, first at "
+                f"cycle {r['first_mismatch_cycle']}; frames sent {r['frames_sent']} vs "
+                f"{recording.frames_sent}): its figures would not be the HIL run's computation")
+        replay_section = {
+            "rule": f"best of {replay_runs} full replays by cycle p99, every figure from that "
+                    "one run",
+            "runs_count": replay_runs, "best_run": best + 1,
+            "verified": True,
+            "cycles_compared": runs[best]["cycles_compared"],
+            "setpoint_mismatches": 0,
+            "frames_received": recording.frames_received,
+            "frames_sent": recording.frames_sent,
+            "runs": [{"run": i + 1, "cycle": {k: f["cycle"][k] for k in ("p50_us", "p99_us", "p999_us", "max_us")},
+                      "cycle_cpu_p99_us": f["cycle_cpu"]["p99_us"],
+                      "deadline_misses": f["misses_cpu"], **r["cpu"]}
+                     for i, (f, r) in enumerate(zip(figs, runs))],
+        }
+    else:
+        fig, fw, fw_counters = hil_fig, hil_fw, counters
+    n, total, times = fig["n"], fig["total"], fig["times"]
     samples = getattr(result, "step_samples", {}) or {}
     lateness = np.asarray(samples.get("lateness_s", []), dtype=float)[i0:][-n:] * 1e6
-    counters = result.firmware_counters
     detail: dict[str, Any] = {"cycles": n}
     if realtime and lateness.size == n and n:
         missed = lateness + total > period_us
@@ -371,11 +581,12 @@ def measure(scenario, planner: str, config: Config, rate_hz: float, duration_s: 
                        "harness_overruns": result.timing.get("overruns"),
                        "firmware_overrun_counter": counters.get("overruns")})
     else:
-        misses = int(np.count_nonzero(cpu_us > period_us))
+        misses = fig["misses_cpu"]
         jitter = None
-        detail.update({"rule": "cycle thread CPU time > period (simulated clock)",
-                       "wall_compute_over_period": int(np.count_nonzero(total > period_us)),
-                       "firmware_overrun_counter": counters.get("overruns")})
+        where = "replay, compute alone" if use_replay else "simulated clock, in the HIL"
+        detail.update({"rule": f"cycle thread CPU time > period ({where})",
+                       "wall_compute_over_period": fig["wall_over_period"],
+                       "firmware_overrun_counter": fw_counters.get("overruns")})
     detail["fraction"] = misses / n if n else 0.0
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     fw_wall_s = float(np.sum(result.step_samples.get("cycle_s", []))) if samples else float("nan")
@@ -384,14 +595,25 @@ def measure(scenario, planner: str, config: Config, rate_hz: float, duration_s: 
            "firmware_share": fw_wall_s / wall_s if wall_s > 0 else None,
            "voluntary_context_switches": usage1.ru_nvcsw - usage0.ru_nvcsw,
            "involuntary_context_switches": usage1.ru_nivcsw - usage0.ru_nivcsw}
-    return {"mode": "realtime" if realtime else "simulated", "rate_hz": float(rate_hz),
-            "period_us": period_us, "duration_s": float(duration_s), "cycles": n,
-            "first_active_cycle": fw.first_active,
-            "cycle": stats_us(total), "cycle_cpu": stats_us(cpu_us), "stages": stages,
-            "jitter": jitter, "deadline_misses": misses, "deadline_detail": detail, "cpu": cpu,
-            "firmware_state_final": result.diagnostics.get("firmware_state_final"),
-            "speed_x_realtime": result.timing.get("speed_x_realtime"),
-            "_samples": {"stages": {k: np.asarray(v) for k, v in times.items()}}}
+    out = {"mode": "realtime" if realtime else "simulated", "rate_hz": float(rate_hz),
+           "period_us": period_us, "duration_s": float(duration_s), "cycles": n,
+           "first_active_cycle": fw.first_active,
+           "cycle": fig["cycle"], "cycle_cpu": fig["cycle_cpu"], "stages": fig["stages"],
+           "jitter": jitter, "deadline_misses": misses, "deadline_detail": detail, "cpu": cpu,
+           "firmware_state_final": result.diagnostics.get("firmware_state_final"),
+           "speed_x_realtime": result.timing.get("speed_x_realtime"),
+           "_samples": {"stages": {k: np.asarray(v) for k, v in times.items()}}}
+    if not realtime:
+        out["simulated_clock_mode"] = "replay" if use_replay else "in_hil"
+    if use_replay:
+        out["replay"] = replay_section
+        out["in_hil"] = {"note": "the recording HIL run (its firmware bus wrapped by the "
+                                 "recording proxy): the emulated world and python-can's virtual "
+                                 "bus run in the firmware's thread between its cycles",
+                         "cycles": hil_fig["n"], "cycle": hil_fig["cycle"],
+                         "cycle_cpu": hil_fig["cycle_cpu"], "stages": hil_fig["stages"],
+                         "deadline_misses": hil_fig["misses_cpu"]}
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -484,18 +706,23 @@ def _rate_label(rate_hz: float) -> str:
 
 
 def find_max_rate(scenario, planner: str, config: Config, ctx: _Context, budget: TimingBudget,
-                  trial_duration_s: float, realtime_trials: bool, seed, quiet: bool) -> dict:
+                  trial_duration_s: float, realtime_trials: bool, seed, quiet: bool,
+                  in_hil: bool = False, replay_runs: int = DEFAULT_REPLAY_RUNS) -> dict:
     """Runs the candidate rates (see the module docstring for the rule)."""
     trials = []
     for rate in CANDIDATE_RATES_HZ:
         row: dict[str, Any] = {"rate_hz": rate}
         sim = ctx.complete(measure(scenario, planner, config, rate, trial_duration_s,
-                                   realtime=False, seed=seed))
+                                   realtime=False, seed=seed, in_hil=in_hil,
+                                   replay_runs=replay_runs))
         sim_lines = check_budget(sim, budget, compute_only=True)
         row["simulated"] = {"cycle_p99_us": sim["cycle"]["p99_us"],
                             "cycle_cpu_p99_us": sim["cycle_cpu"]["p99_us"],
                             "deadline_misses": sim["deadline_misses"],
                             "over": [x["line"] for x in sim_lines if not x["ok"]]}
+        if "in_hil" in sim:
+            row["simulated"]["in_hil_cycle_p99_us"] = sim["in_hil"]["cycle"]["p99_us"]
+            row["simulated"]["in_hil_cycle_cpu_p99_us"] = sim["in_hil"]["cycle_cpu"]["p99_us"]
         row["bus_load"] = sim["bus_load"]
         row["fits"] = all(x["ok"] for x in sim_lines)
         if realtime_trials:
@@ -538,8 +765,15 @@ def _f(value, digits: int = 1) -> str:
 
 def render_markdown(r: dict) -> str:
     out = []
-    mode = "real time (monotonic clock, absolute deadlines)" if r["mode"] == "realtime" \
-        else "simulated clock (compute only, no sleeping)"
+    if r["mode"] == "realtime":
+        mode = "real time (monotonic clock, absolute deadlines)"
+    elif r.get("simulated_clock_mode") == "replay":
+        mode = ("simulated clock, compute alone: the firmware replayed on the bus input recorded "
+                "from one HIL run, no emulated world and no virtual bus between its cycles "
+                f"({r['replay']['rule']}; run {r['replay']['best_run']} shown)")
+    else:
+        mode = ("simulated clock inside the HIL run (no sleeping; the emulated world and "
+                "python-can's virtual bus run in the firmware's thread between its cycles)")
     out.append(f"# Timing budget: {r['planner']} on {r['scenario']} at {_rate_label(r['rate_hz'])} Hz\n")
     out.append(f"Mode: {mode}; {r['duration_s']:g} s of scenario, {r['cycles']} cycles measured "
                f"from the firmware's first ACTIVE cycle; period {r['period_us']:.0f} us. "
@@ -552,6 +786,35 @@ def render_markdown(r: dict) -> str:
         out.append(f"| {name} | {_f(s['p50_us'])} | {_f(s['p99_us'])} | {_f(s['p999_us'])} | "
                    f"{_f(s['max_us'])} |")
     out.append("")
+    if r.get("replay") and r.get("in_hil"):
+        rp, ih = r["replay"], r["in_hil"]
+        out.append("### Compute alone (replay) vs inside the HIL run [us]\n")
+        out.append(f"The replay re-executed the HIL run's computation: {rp['cycles_compared']} "
+                   f"cycles (bring-up included), every commanded setpoint bit-identical to the HIL run's "
+                   f"({rp['setpoint_mismatches']} mismatches), {rp['frames_sent']} frames sent as "
+                   f"in the HIL run, {rp['frames_received']} frames received.\n")
+        out.append("| stage | replay p50 | replay p99 | in HIL p50 | in HIL p99 |\n|---|---|---|---|---|")
+        rows = [(name, r["stages"][name], ih["stages"][name]) for name in STAGES]
+        rows += [("**cycle**", r["cycle"], ih["cycle"]),
+                 ("cycle (thread CPU time)", r["cycle_cpu"], ih["cycle_cpu"])]
+        for name, a, b in rows:
+            out.append(f"| {name} | {_f(a['p50_us'])} | {_f(a['p99_us'])} | {_f(b['p50_us'])} | "
+                       f"{_f(b['p99_us'])} |")
+        out.append("")
+        out.append("| replay run | cycle p50 | p99 | p99.9 | max | CPU-time p99 | misses | "
+                   "involuntary ctx switches |\n|---|---|---|---|---|---|---|---|")
+        for run in rp["runs"]:
+            c = run["cycle"]
+            mark = " (shown)" if run["run"] == rp["best_run"] else ""
+            out.append(f"| {run['run']}{mark} | {_f(c['p50_us'])} | {_f(c['p99_us'])} | "
+                       f"{_f(c['p999_us'])} | {_f(c['max_us'])} | {_f(run['cycle_cpu_p99_us'])} | "
+                       f"{run['deadline_misses']} | {run['involuntary_context_switches']} |")
+        out.append("")
+        out.append("Rule: `--simulated-clock` measures compute alone (the replay) and its budget "
+                   "lines use the replay's figures; the in-HIL figures (also with "
+                   "`--simulated-clock --in-hil`) include what the emulated world and the virtual "
+                   "bus cost the firmware (evicted caches, per-frame deep copies) and are reported, "
+                   "not gating.\n")
     j = r.get("jitter")
     if j:
         out.append(f"Period jitter (wake-up minus deadline): p50 {_f(j['p50_us'])} us, p99 "
@@ -563,7 +826,8 @@ def render_markdown(r: dict) -> str:
     out.append(f"Deadline misses: {r['deadline_misses']} of {r['cycles']} cycles "
                f"({100 * d['fraction']:.2f} %; {d['rule']}; {extra}).\n")
     c = r["cpu"]
-    out.append(f"CPU: process {_f(c['process_cpu_s'], 2)} s CPU in {_f(c['wall_s'], 2)} s wall = "
+    out.append(("CPU (the recording HIL run): " if r.get("replay") else "CPU: ") +
+               f"process {_f(c['process_cpu_s'], 2)} s CPU in {_f(c['wall_s'], 2)} s wall = "
                f"load {_f(c['load'], 2)} ({_f(100 * c['per_core_share'] if c['per_core_share'] is not None else None)} % "
                f"of {c['cores']} cores); the firmware's cycles {_f(100 * c['firmware_share'] if c['firmware_share'] is not None else None)} % "
                f"of one core (the rest is the emulated world and the bus); context switches "
@@ -592,8 +856,12 @@ def render_markdown(r: dict) -> str:
                f"load {r['budget']['max_bus_load']}): {_f(mr['bus_bound_hz'], 0)} Hz.\n")
     if mr.get("trials"):
         rt = any("realtime" in t for t in mr["trials"])
+        ih = any("in_hil_cycle_p99_us" in t["simulated"] for t in mr["trials"])
         head = "| rate [Hz] | sim. cycle p99 (wall) [us] | sim. CPU p99 [us] | sim. misses | bus load | fits |"
         sep = "|---|---|---|---|---|---|"
+        if ih:
+            head += " in-HIL cycle p99 [us] | in-HIL CPU p99 [us] |"
+            sep += "---|---|"
         if rt:
             head += " real-time p99 [us] | jitter p99 [us] | RT miss % | fits in real time |"
             sep += "---|---|---|---|"
@@ -604,6 +872,8 @@ def render_markdown(r: dict) -> str:
             line = (f"| {_rate_label(t['rate_hz'])} | {_f(s['cycle_p99_us'])} | {_f(s['cycle_cpu_p99_us'])} | "
                     f"{s['deadline_misses']} | {100 * t['bus_load']:.1f} % | "
                     f"{'yes' if t['fits'] else 'no: ' + ', '.join(s['over'])} |")
+            if ih:
+                line += f" {_f(s.get('in_hil_cycle_p99_us'))} | {_f(s.get('in_hil_cycle_cpu_p99_us'))} |"
             if rt:
                 q = t["realtime"]
                 line += (f" {_f(q['cycle_p99_us'])} | {_f(q['jitter_p99_us'])} | "
@@ -691,7 +961,15 @@ def add_timing_arguments(p) -> None:
     p.add_argument("--report", type=Path, metavar="DIR",
                    help="write DIR/timing.md, DIR/timing.json, DIR/timing.png")
     p.add_argument("--simulated-clock", action="store_true",
-                   help="compute only: the simulated clock, no sleeping, the loop as fast as it goes")
+                   help="compute alone: record one HIL run on the simulated clock, then replay "
+                        "the firmware on its recorded bus input (no emulated world, no virtual "
+                        "bus) and measure that")
+    p.add_argument("--in-hil", action="store_true",
+                   help="with --simulated-clock: measure inside the HIL run instead (the emulated "
+                        "world and the virtual bus run between the cycles; the old figures)")
+    p.add_argument("--replay-runs", type=int, default=DEFAULT_REPLAY_RUNS, metavar="N",
+                   help=f"replays per simulated-clock measurement, the best by cycle p99 is "
+                        f"reported (default {DEFAULT_REPLAY_RUNS})")
     p.add_argument("--config", type=Path, metavar="FILE.toml", help="configuration file")
     p.add_argument("--scenario", default="horizontal", metavar="S",
                    help="horizontal (default), wave, or a trajectory CSV file")
@@ -710,7 +988,8 @@ def add_timing_arguments(p) -> None:
 def run_timing(*, rate_hz: float, duration_s: float, config: Config, budget: TimingBudget,
                scenario_spec: str = "horizontal", planner: str = "fmpa3", realtime: bool = True,
                bitrate: int | None = None, find_rate: bool = False, trial_duration_s: float = 2.0,
-               seed: int | None = None, quiet: bool = True) -> tuple[dict, dict]:
+               seed: int | None = None, quiet: bool = True, in_hil: bool = False,
+               replay_runs: int = DEFAULT_REPLAY_RUNS) -> tuple[dict, dict]:
     """The whole check; returns (report dict for timing.json, stage samples for the plot)."""
     from hil.vehicle import load_scenario
 
@@ -720,10 +999,13 @@ def run_timing(*, rate_hz: float, duration_s: float, config: Config, budget: Tim
         raise ConfigError(f"--rate must be > 0 Hz, got {rate_hz!r}")
     if bitrate is not None and bitrate <= 0:
         raise ConfigError(f"--bitrate must be > 0 bit/s, got {bitrate!r}")
+    if in_hil and realtime:
+        raise ConfigError("--in-hil goes with --simulated-clock (real time is always in the HIL)")
     scenario = load_scenario(scenario_spec, config.scenario)
     ctx = _Context(config, bitrate)
     m = measure(scenario, planner, config, rate_hz, duration_s, realtime=realtime, seed=seed,
-                progress=Progress("timing", enabled=not quiet))
+                progress=Progress("timing", enabled=not quiet), in_hil=in_hil,
+                replay_runs=replay_runs)
     samples = m.pop("_samples")["stages"]
     ctx.complete(m)
     frac = budget.cycle_p99_period_fraction
@@ -739,9 +1021,13 @@ def run_timing(*, rate_hz: float, duration_s: float, config: Config, budget: Tim
         if not (math.isfinite(trial_duration_s) and trial_duration_s > 0):
             raise ConfigError(f"--trial-duration must be > 0 s, got {trial_duration_s!r}")
         found = find_max_rate(scenario, planner, config, ctx, budget, trial_duration_s,
-                              realtime_trials=realtime, seed=seed, quiet=quiet)
+                              realtime_trials=realtime, seed=seed, quiet=quiet, in_hil=in_hil,
+                              replay_runs=replay_runs)
         max_rate.update(found)
+        trial_kind = ("inside the HIL run (--in-hil)" if in_hil else
+                      f"compute alone: the best of {replay_runs} replays of the trial's HIL run")
         max_rate["rule"] = ("the highest of 200, 250, 333, 500, 1000 Hz whose simulated-clock trial "
+                            f"({trial_kind}) "
                             f"has cycle thread-CPU-time p99 <= {frac:g} x period and at most "
                             f"{budget.max_misses} cycles with CPU time > period, and whose bus "
                             f"load is <= {budget.max_bus_load:g}; real-time trials are reported, "
@@ -778,7 +1064,8 @@ def timing_command(args) -> int:
         rate_hz=args.rate, duration_s=args.duration, config=config, budget=budget,
         scenario_spec=args.scenario, planner=args.planner, realtime=not args.simulated_clock,
         bitrate=args.bitrate, find_rate=args.find_max_rate,
-        trial_duration_s=args.trial_duration, seed=args.seed, quiet=args.quiet)
+        trial_duration_s=args.trial_duration, seed=args.seed, quiet=args.quiet,
+        in_hil=args.in_hil, replay_runs=args.replay_runs)
     md = render_markdown(report)
     if args.report is not None:
         with staged_output(args.report) as staging:
