@@ -33,7 +33,6 @@ __all__ = [
     "contact_world",
     "contact_vehicle",
     "contact_from_tray_force",
-    "contact_from_tray_force_scalar",
     "contact_vehicle_scalar",
     "contact_vehicle_scalar_fn",
     "object_position_world",
@@ -158,16 +157,6 @@ def contact_from_tray_force(f_t, f_n, phi_dd, p: ObjectParams) -> ContactForces:
         mu = np.where(f_n > 0.0, np.abs(f_t) / np.where(f_n > 0.0, f_n, 1.0), np.inf)
     n_min = f_n / 2.0 - np.abs(m_r) / p.b
     return ContactForces(f_t, f_n, m_r, mu, n_min)
-
-
-def contact_from_tray_force_scalar(f_t: float, f_n: float, phi_dd: float, p: ObjectParams):
-    """Scalar twin of :func:`contact_from_tray_force` for the planners' inner loops.
-
-    Returns ``(f_t, f_n, m_r, mu, n_min)`` as floats; the test suite checks it against the array form.
-    """
-    m_r = p.k2 * phi_dd - f_t * p.dz
-    mu = abs(f_t) / f_n if f_n > 0.0 else math.inf
-    return f_t, f_n, m_r, mu, f_n * 0.5 - abs(m_r) / p.b
 
 
 def _tray_offset(q2: np.ndarray, p: ObjectParams) -> np.ndarray:

@@ -19,7 +19,6 @@ from firmware_py.model import (
     PlanarMotion,
     base_specific_force,
     contact_from_tray_force,
-    contact_from_tray_force_scalar,
     contact_vehicle,
     contact_world,
     object_position_world,
@@ -113,7 +112,6 @@ def test_lever_arm_matters():
     assert float(right.f_t) == pytest.approx(float(contact_world(vehicle, platform, P).f_t), abs=1e-12)
 
 
-@pytest.mark.skipif(not hasattr(model_mod, "contact_vehicle_scalar"), reason="no scalar vehicle form")
 @HYP
 @given(vehicle=vehicle_motions, platform=platform_motions, p=object_params)
 def test_scalar_vehicle_form_equals_array_form(vehicle, platform, p):
@@ -272,19 +270,6 @@ def test_tray_rotation_pushes_object_sideways():
 # ---------------------------------------------------------------------------------------------
 
 tray_values = st.floats(-30.0, 30.0)
-
-
-@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # f_n subnormal: mu = inf
-@HYP
-@given(f_t=tray_values, f_n=tray_values, phi_dd=st.floats(-50.0, 50.0), p=object_params)
-def test_scalar_contact_equals_array_form(f_t, f_n, phi_dd, p):
-    arr = contact_from_tray_force(f_t, f_n, phi_dd, p)
-    sc = contact_from_tray_force_scalar(f_t, f_n, phi_dd, p)
-    for got, want in zip(sc, arr):
-        if math.isinf(float(want)):
-            assert math.isinf(got) and got > 0
-        else:
-            assert got == pytest.approx(float(want), rel=1e-12, abs=1e-12)
 
 
 @HYP
