@@ -218,18 +218,23 @@ def config_from_dict(table: dict) -> Config:
     return _build(Config, table, "")
 
 
+def read_toml(path: Path, what: str) -> dict:
+    """Parse a TOML file; a ConfigError names the file when it cannot be read or parsed."""
+    try:
+        with open(path, "rb") as handle:
+            return tomllib.load(handle)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read {what}: {exc.strerror or exc}") from exc
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:  # TOML is UTF-8 only
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+
+
 def load_config(path: str | Path | None = None) -> Config:
     """Read a TOML file (``None``: all defaults). Errors name the file and the key."""
     if path is None:
         return Config()
     path = Path(path)
-    try:
-        with open(path, "rb") as handle:
-            table = tomllib.load(handle)
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read configuration: {exc.strerror or exc}") from exc
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:  # TOML is UTF-8 only
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    table = read_toml(path, "configuration")
     try:
         return config_from_dict(table)
     except ConfigError as exc:

@@ -85,12 +85,7 @@ from bus.messages import MessageTable, build_table
 from firmware_py.app import STAGES
 from bus.messages import FirmwareState
 
-from .config import Config, ConfigError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from .config import Config, ConfigError, read_toml
 
 __all__ = ["TimingBudget", "load_budget", "DEFAULT_BUDGET_PATH", "DEFAULT_BITRATE",
            "CANDIDATE_RATES_HZ", "cyclic_frame_rates", "bus_load_report", "latency_budget",
@@ -194,13 +189,7 @@ def load_budget(path: str | Path | None) -> TimingBudget:
             return TimingBudget()
         path = DEFAULT_BUDGET_PATH
     path = Path(path)
-    try:
-        with open(path, "rb") as handle:
-            table = tomllib.load(handle)
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read the budget: {exc.strerror or exc}") from exc
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    table = read_toml(path, "the budget")
     return budget_from_dict(table, str(path))
 
 
