@@ -28,7 +28,7 @@ the drives' feedback timeout); an overrun (cycles whose compute time is made lon
 period by advancing the simulated clock inside the cycle); unknown and malformed frames (wrong
 DLC, unknown 11- and 29-bit ids, remote and error frames, "not available" and out-of-range IMU
 values, a drive that is not ours); a flood of unrelated frames at ten times the normal load (once
-with the default drain budget of 32 frames per cycle, once with a budget above the flood's rate).
+with the default drain budget of 256 frames per cycle, above the flood's rate, once with 32).
 
 The overrun needs a scheduler that notices a late cycle: the harness's simulated loop steps on a
 fixed grid, so that run drives the same world with the firmware's own :func:`run_fixed_rate`
