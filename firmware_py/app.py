@@ -835,6 +835,8 @@ class Firmware:
         elif fresh:
             if not self._was_tracking:
                 self.planner.reset(dt)
+                for lead_filter in self._lead_filters or ():
+                    lead_filter.reset(0.0)  # forget the hold or ramp motion: tracking starts afresh
                 self._was_tracking = True
             self._t_stale_since = None
             self._mode = "track"
