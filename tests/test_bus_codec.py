@@ -10,6 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from bus_strategies import values_strategy
 from bus import codec
 from bus.codec import (Codec, DecodeError, Decoded, DecodeFailure, DecodeFailureReason,
                        EncodeError, decode, encode, try_decode)
@@ -25,19 +26,6 @@ SIGNALS = [(m, s) for m in MESSAGES for s in m.signals]
 SIGNAL_IDS = [f"{m.name}.{s.name}" for m, s in SIGNALS]
 HYPOTHESIS = settings(derandomize=True, deadline=None, max_examples=60,
                       suppress_health_check=[HealthCheck.too_slow])
-
-
-def value_strategy(sig: Signal) -> st.SearchStrategy:
-    """Valid physical values of one signal (None too where "not available" exists)."""
-    if sig.is_integer:
-        values = st.integers(*sig.raw_limits)
-    else:
-        values = st.floats(sig.minimum, sig.maximum, allow_nan=False, allow_infinity=False)
-    return st.one_of(values, st.none()) if sig.invalid_raw else values
-
-
-def values_strategy(message: MessageDef) -> st.SearchStrategy:
-    return st.fixed_dictionaries({s.name: value_strategy(s) for s in message.signals})
 
 
 def some_valid_values(message: MessageDef) -> dict:

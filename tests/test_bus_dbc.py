@@ -9,10 +9,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from bus_strategies import value_strategy
 from bus.codec import Codec, decode, encode
 from bus.dbc import (DEFAULT_DBC_PATH, add_dbc_arguments, generate_dbc, main, run_dbc,
                      write_dbc)
-from bus.messages import DEFAULT_TABLE, MessageDef, Signal, build_table
+from bus.messages import DEFAULT_TABLE, MessageDef, build_table
 
 MESSAGES = list(DEFAULT_TABLE)
 MESSAGE_IDS = [m.name for m in MESSAGES]
@@ -21,14 +22,6 @@ MESSAGE_IDS = [m.name for m in MESSAGES]
 @pytest.fixture(scope="module")
 def database() -> cantools.database.can.Database:
     return cantools.database.load_string(generate_dbc(), database_format="dbc", strict=True)
-
-
-def value_strategy(sig: Signal) -> st.SearchStrategy:
-    if sig.is_integer:
-        values = st.integers(*sig.raw_limits)
-    else:
-        values = st.floats(sig.minimum, sig.maximum, allow_nan=False, allow_infinity=False)
-    return st.one_of(values, st.none()) if sig.invalid_raw else values
 
 
 def encode_def(message: MessageDef, values: dict):
