@@ -68,7 +68,8 @@ class Fmpa3Params:
 
 
 class Fmpa3Planner(Planner):
-    """Tilt by FMPA on the low band, translation by the pendulum (see the module docstring)."""
+    """Tilt by FMPA (on the input itself, with the mid-band rotation negated), translation by the
+    pendulum (see the module docstring)."""
 
     name = "fmpa3"
     translates = True
@@ -119,7 +120,7 @@ class Fmpa3Planner(Planner):
             state, extra_acc=(0.0, heave_acc), extra_pos=(pivot_pos[0], self.heave[0] + pivot_pos[1]),
             extra_vel=(pivot_vel[0], self.heave[1] + pivot_vel[1]))
         self.heave += dt * np.array([self.heave[1] + 0.5 * heave_acc * dt, heave_acc])
-        # Tilt: FMPA on the band the platform can follow, with the translation and the mid-band
+        # Tilt: FMPA on the input itself (see the module docstring), with the translation and the mid-band
         # feedforward held over its look-ahead. The negated mid-band pitch acceleration cancels the
         # vehicle's mid-band rotation, so the search sees the vehicle's pitch acceleration as is.
         fy_rate, fz_rate, a1_rate = self.predictor.rates(u)
