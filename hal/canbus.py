@@ -1,6 +1,7 @@
 """Opening a CAN bus by python-can's conventions.
 
-Resolution order for every setting: explicit arguments, then the given ``config`` mapping (e.g.
+Resolution order for every setting: explicit arguments (on the command line: the options of
+python-can's own tools, :func:`add_bus_arguments`), then the given ``config`` mapping (e.g.
 the ``[bus]`` table of the project's TOML), then python-can's :func:`can.util.load_config`
 (``can.rc``, the environment CAN_INTERFACE / CAN_CHANNEL / CAN_BITRATE / CAN_CONFIG, then
 ``/etc/can.conf``, ``~/.can``, ``~/.canrc``). Typical choices: ``socketcan`` / ``can0`` on the
@@ -21,7 +22,7 @@ import can
 import can.util
 
 __all__ = ["BusOpenError", "BusParams", "resolve_bus_config", "open_bus", "add_bus_arguments",
-           "open_bus_from_args"]
+           "open_bus_from_args", "bus_options_from_args", "BUS_OPTION_KEYS"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +37,9 @@ class BusParams:
     bitrate: int | None = None
 
     def __post_init__(self) -> None:
+        if self.interface is not None and self.interface not in can.VALID_INTERFACES:
+            raise ValueError(f"bus.interface {self.interface!r} is not a python-can interface; "
+                             f"one of: {', '.join(sorted(can.VALID_INTERFACES))}")
         if self.bitrate is not None and (isinstance(self.bitrate, bool)
                                          or not isinstance(self.bitrate, int) or self.bitrate <= 0):
             raise ValueError(f"bus.bitrate must be a positive integer (bit/s), got {self.bitrate!r}")
@@ -113,21 +117,69 @@ def open_bus(interface: str | None = None, channel: Any = None, bitrate: int | N
                            _hint(exc, resolved.get("interface"))) from exc
 
 
+BUS_OPTION_KEYS = ("interface", "channel", "bitrate", "fd", "data_bitrate", "can_filters", "timing")
+"""The settings :func:`can.cli.add_bus_arguments` can set (``--bus-kwargs`` adds any others)."""
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of bit/s, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number of bit/s, got {value}")
+    return value
+
+
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
-    """``-i/--interface``, ``-c/--channel``, ``-b/--bitrate`` as python-can's scripts have them
-    (unset options default to None, so configuration files and the environment apply)."""
-    group = parser.add_argument_group("bus arguments")
-    group.add_argument("-i", "--interface", default=None, choices=sorted(can.VALID_INTERFACES),
-                       help="python-can interface (default: can.conf / CAN_INTERFACE)")
-    group.add_argument("-c", "--channel", default=None,
-                       help='channel, e.g. "can0" (socketcan), "/dev/ttyACM0" (slcan), '
-                            '"ws://127.0.0.1:54701/" (remote)')
-    group.add_argument("-b", "--bitrate", type=int, default=None, metavar="BITRATE",
-                       help="bit rate in bit/s, e.g. 500000")
+    """The bus options of python-can's own tools (:func:`can.cli.add_bus_arguments`):
+    ``-i/-c/-b``, ``--fd``, ``--data-bitrate``, ``--timing``, ``--filter``, ``--bus-kwargs``.
+
+    An option not given is absent from the namespace, so the configuration's ``[bus]`` and then
+    can.conf / CAN_* apply (:func:`open_bus_from_args`). Adjusted here: ``-i`` shows its choices
+    once (in the help text, not in both option spellings), bit rates must be positive.
+    """
+    import can.cli
+
+    can.cli.add_bus_arguments(parser, filter_arg=True)
+    options = parser._option_string_actions  # noqa: SLF001 - argparse has no public lookup
+    interface = options["--interface"]
+    interface.metavar = "INTERFACE"
+    interface.help = ("python-can interface, one of: " + ", ".join(interface.choices)
+                      + " (default: the configuration's [bus], then can.conf / CAN_INTERFACE)")
+    options["--channel"].help = ('channel, e.g. "can0" (socketcan), "/dev/ttyACM0@1000000" '
+                                 '(slcan), "ws://127.0.0.1:54701/" (remote)')
+    for flag in ("--bitrate", "--data-bitrate"):
+        options[flag].type = _positive_int
+    options["--bitrate"].help = "bit rate in bit/s, e.g. 1000000 (default: [bus], then can.conf)"
+    options["--filter"].metavar = "ID:MASK"
+    options["--filter"].help = ("receive filters, hex: ID:MASK passes ids with id & MASK == ID & "
+                                "MASK, ID~MASK the others (e.g. --filter 180:780 701:7FF)")
+
+
+def bus_options_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The bus settings given on the command line (only those given), ``--bus-kwargs`` merged."""
+    given = {key: getattr(args, key) for key in BUS_OPTION_KEYS if key in args}
+    given.update(getattr(args, "bus_kwargs", None) or {})
+    return given
 
 
 def open_bus_from_args(args: argparse.Namespace, *, config: Mapping[str, Any] | Any | None = None,
                        **kwargs: Any) -> can.BusABC:
-    """:func:`open_bus` with the options that :func:`add_bus_arguments` added."""
-    return open_bus(getattr(args, "interface", None), getattr(args, "channel", None),
-                    getattr(args, "bitrate", None), config=config, **kwargs)
+    """Open the bus from :func:`add_bus_arguments`' options; order: the command line, then
+    ``config`` (the ``[bus]`` section), then python-can's can.conf / CAN_* (:func:`open_bus`).
+
+    The merged settings go through :func:`can.cli.create_bus_from_namespace`, as in python-can's
+    own tools; any failure is a :class:`BusOpenError` naming interface and channel.
+    """
+    import can.cli
+
+    resolved = resolve_bus_config(config=config, **{**bus_options_from_args(args), **kwargs})
+    known = {key: resolved.pop(key) for key in BUS_OPTION_KEYS if key in resolved}
+    namespace = argparse.Namespace(**known, bus_kwargs=resolved)
+    try:
+        return can.cli.create_bus_from_namespace(namespace)
+    except argparse.ArgumentError as exc:
+        cause = exc.__cause__ or exc
+        raise BusOpenError(known.get("interface"), known.get("channel"),
+                           _hint(cause, known.get("interface"))) from cause

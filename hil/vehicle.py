@@ -309,7 +309,7 @@ class CsvTrajectory(VehicleTrajectory):
         bad = np.nonzero(np.diff(t) <= 0.0)[0]
         if bad.size:
             i = int(bad[0]) + 1
-            raise fail(f"line {line_of[i + 1]}, column 't': time must be strictly increasing ({t[i - 1]!r} then {t[i]!r})")
+            raise fail(f"line {line_of[i + 1]}, column 't': time must be strictly increasing ({float(t[i - 1]):.10g} then {float(t[i]):.10g})")
         return {name: values[:, j] for j, name in enumerate(header)}
 
     def _build(self, columns: dict[str, np.ndarray]) -> None:

@@ -11,7 +11,7 @@ import can.util
 import pytest
 
 from bus.codec import decode, encode
-from hal.canbus import (BusOpenError, add_bus_arguments, open_bus, open_bus_from_args,
+from hal.canbus import (BusOpenError, BusParams, add_bus_arguments, open_bus, open_bus_from_args,
                         resolve_bus_config)
 
 
@@ -104,11 +104,57 @@ def test_bus_arguments_like_python_can_scripts(channel):
     add_bus_arguments(parser)
     args = parser.parse_args(["-i", "virtual", "-c", channel, "-b", "500000"])
     assert (args.interface, args.channel, args.bitrate) == ("virtual", channel, 500000)
-    assert vars(parser.parse_args([])) == {"interface": None, "channel": None, "bitrate": None}
+    assert vars(parser.parse_args([])) == {}  # unset: the configuration and can.conf apply
     with open_bus_from_args(args) as bus:
         assert bus.channel_id == channel
-    with pytest.raises(SystemExit):
-        parser.parse_args(["-i", "no_such_bus"])
+    for bad in (["-i", "no_such_bus"], ["-b", "-5"], ["-b", "0"], ["-b", "fast"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args(bad)
+
+
+def test_bus_arguments_are_python_cans_own(channel):
+    """--bus-kwargs, --filter, --fd, --timing come from can.cli; -i lists its choices once."""
+    parser = argparse.ArgumentParser()
+    add_bus_arguments(parser)
+    args = parser.parse_args(["-i", "virtual", "-c", channel, "--bus-kwargs",
+                              "receive_own_messages=True", "--filter", "701:7FF"])
+    assert args.can_filters == [{"can_id": 0x701, "can_mask": 0x7FF}]
+    assert parser.parse_args(["--fd", "--data-bitrate", "2000000"]).fd is True
+    with open_bus_from_args(args) as bus:
+        assert bus.receive_own_messages is True  # --bus-kwargs reached the backend
+        bus.send(can.Message(arbitration_id=0x701, data=b"\x05", is_extended_id=False))
+        bus.send(can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False))
+        got = [bus.recv(0.5), bus.recv(0.05)]
+        assert got[0] is not None and got[0].arbitration_id == 0x701
+        assert got[1] is None  # 0x181 did not pass the --filter
+    text = parser.format_help()
+    assert text.count("udp_multicast") == 1, text
+
+
+def test_command_line_wins_over_bus_section_which_wins_over_can_conf(monkeypatch, channel):
+    monkeypatch.setattr(can, "rc", {"interface": "virtual", "channel": "from-can-conf"})
+    parser = argparse.ArgumentParser()
+    add_bus_arguments(parser)
+    section = BusParams(channel=channel + "-section")
+    with open_bus_from_args(parser.parse_args([])) as bus:
+        assert bus.channel_id == "from-can-conf"
+    with open_bus_from_args(parser.parse_args([]), config=section) as bus:
+        assert bus.channel_id == channel + "-section"
+    with open_bus_from_args(parser.parse_args(["-c", channel]), config=section) as bus:
+        assert bus.channel_id == channel
+    with pytest.raises(BusOpenError, match=r"interface='remote' channel='ws://127.0.0.1:1/'"):
+        open_bus_from_args(parser.parse_args(["-i", "remote", "-c", "ws://127.0.0.1:1/"]))
+
+
+@pytest.mark.parametrize("table, key", [({"interface": "nope"}, "bus.interface"),
+                                        ({"bitrate": -5}, "bus.bitrate"),
+                                        ({"bitrate": 0}, "bus.bitrate")])
+def test_bad_bus_section_is_refused_at_load(table, key):
+    from tools.config import ConfigError, config_from_dict
+
+    with pytest.raises(ConfigError, match=key) as info:
+        config_from_dict({"bus": table})
+    assert "bus: bus." not in str(info.value)  # the key named once, not twice
 
 
 def test_remote_bus_server_address_is_passed_through():

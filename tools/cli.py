@@ -1,17 +1,53 @@
 """The ``aac`` command line: one console script, a subcommand per job (each with --help).
 
-Exit status: 0 success, 1 the job ran but failed a check it was asked to make, 2 bad input
-(command line, configuration, scenario file), 3 a runtime failure (bus, solver, ...).
+Exit statuses: one table for every command, :mod:`tools.exit_codes` (0 success, 1 a check failed,
+2 bad input, 3 runtime failure, 4..7 the firmware's drive outcomes, 70 internal error, 130
+interrupted); each command's --help lists its own. Output folders (``--out``, ``--report``) are
+checked before any work starts (:func:`tools.report.check_output_dir`).
 """
 from __future__ import annotations
 
 import argparse
 import sys
+import traceback
 from pathlib import Path
 
-EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_RUNTIME = 0, 1, 2, 3
+from .exit_codes import (EXIT_BAD_INPUT, EXIT_CHECK_FAILED, EXIT_DRIVES_DOWN, EXIT_FAULT,
+                         EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED_ENABLE,
+                         EXIT_RUNTIME, EXIT_STOP_TIMEOUT, epilog)
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "nonnegative_int"]
+
+_RUN_CODES = (EXIT_OK, EXIT_BAD_INPUT, EXIT_RUNTIME, EXIT_INTERNAL, EXIT_INTERRUPTED)
+
+
+class _Formatter(argparse.HelpFormatter):
+    """Wraps descriptions as usual; keeps the line breaks of texts that have them (epilogs)."""
+
+    def _fill_text(self, text, width, indent):
+        if "\n" in text:
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+        return super()._fill_text(text, width, indent)
+
+
+def nonnegative_int(text: str) -> int:
+    """argparse type: an integer >= 0 (seeds)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}")
+    return value
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("aac-stewart")
+    except PackageNotFoundError:  # pragma: no cover - running from a tree that is not installed
+        return "unknown (not installed)"
 
 
 def _scenario_help() -> str:
@@ -27,6 +63,20 @@ def _add_common_run_args(p: argparse.ArgumentParser, default_planner: str) -> No
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created)")
     p.add_argument("--config", type=Path, metavar="FILE.toml", help="configuration file (default: built-in defaults)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _check_outputs(args) -> None:
+    """Fail fast (exit 2) on an output path that cannot be written, before any work."""
+    from .report import check_output_dir, check_output_file
+
+    if args.command == "dbc":
+        if not args.check:
+            check_output_file(args.out, "--out")
+        return
+    for dest, option in (("out", "--out"), ("report", "--report")):
+        value = getattr(args, dest, None)
+        if value is not None:
+            check_output_dir(value, option)
 
 
 def cmd_simulate(args) -> int:
@@ -83,14 +133,20 @@ def cmd_faults(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="aac",
+        prog="aac", formatter_class=_Formatter,
         description="Active acceleration compensation: a Stewart platform that keeps loose loads still on a moving AGV.",
+        epilog=epilog(EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_RUNTIME, EXIT_DRIVES_DOWN,
+                      EXIT_FAULT, EXIT_STOP_TIMEOUT, EXIT_REFUSED_ENABLE, EXIT_INTERNAL,
+                      EXIT_INTERRUPTED) + "\n(each command's --help lists the statuses it returns)",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    run_epilog = epilog(*_RUN_CODES)
 
     p = sub.add_parser("simulate", help="run the model alone (ideal sensing and actuation)",
                        description="Run a planner against a scenario with ideal sensing and actuation; writes "
-                                   "DIR/trajectory.csv, DIR/summary.json and DIR/plot.png.")
+                                   "DIR/trajectory.csv, DIR/summary.json and DIR/plot.png.",
+                       epilog=run_epilog, formatter_class=_Formatter)
     _add_common_run_args(p, "washout")
     p.set_defaults(func=cmd_simulate)
 
@@ -98,9 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Hardware in the loop: the firmware against the emulated IMU and "
                                    "six CiA 402 drives on a python-can virtual bus; writes "
                                    "DIR/trajectory.csv, DIR/summary.json, DIR/bus.log (candump), "
-                                   "DIR/plot.png and DIR/legs.png.")
+                                   "DIR/plot.png and DIR/legs.png.",
+                       epilog=run_epilog, formatter_class=_Formatter)
     _add_common_run_args(p, "fmpa3")
-    p.add_argument("--seed", type=int, default=None, metavar="N",
+    p.add_argument("--seed", type=nonnegative_int, default=None, metavar="N",
                    help="seed of the emulated sensor noise (default: hil.seed of the configuration)")
     p.add_argument("--realtime", action="store_true",
                    help="run on the monotonic clock with absolute deadlines (jitter is reported)")
@@ -110,10 +167,11 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run the HIL (horizontal, fmpa3) once without and once per fault "
                                    "(IMU stale/lost/implausible, drive faults, send failures, full bus, "
                                    "overrun, unknown/malformed frames, a flood), injected at t = 2 s; "
-                                   "writes DIR/faults.md (the table) and DIR/faults.json.")
+                                   "writes DIR/faults.md (the table) and DIR/faults.json.",
+                       epilog=run_epilog, formatter_class=_Formatter)
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created)")
     p.add_argument("--config", type=Path, metavar="FILE.toml", help="configuration file")
-    p.add_argument("--seed", type=int, default=None, metavar="N",
+    p.add_argument("--seed", type=nonnegative_int, default=None, metavar="N",
                    help="seed of the emulated sensor noise (default: hil.seed of the configuration)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_faults)
@@ -122,13 +180,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("dbc", help="write the DBC file generated from the message table",
                        description="Generate the DBC from bus/messages.py (the single source of truth); "
-                                   "--check exits 1 when the file on disk is out of date.")
+                                   "--check exits 1 when the file on disk is out of date.",
+                       epilog=epilog(EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL,
+                                     notes={EXIT_CHECK_FAILED: "--check: the file is missing or "
+                                                               "out of date"}),
+                       formatter_class=_Formatter)
     add_dbc_arguments(p)
     p.set_defaults(func=run_dbc)
 
     p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 9 and 10 and a results table",
                        description="Run every planner on the horizontal and wave scenarios (ideal sensing and "
-                                   "actuation); writes DIR/figure9.png, DIR/figure10.png, DIR/results.md.")
+                                   "actuation); writes DIR/figure9.png, DIR/figure10.png, DIR/results.md.",
+                       epilog=run_epilog, formatter_class=_Formatter)
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created)")
     p.add_argument("--config", type=Path, metavar="FILE.toml", help="configuration file")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -142,10 +205,17 @@ def build_parser() -> argparse.ArgumentParser:
                                    "tools choose it (-i/-c/-b, the config's [bus], can.conf, "
                                    "CAN_INTERFACE / CAN_CHANNEL): brings the drives up, runs at "
                                    "firmware.rate_hz, and on SIGINT / SIGTERM, --duration or a "
-                                   "fault ramps the legs to neutral and disables the drives. Exit "
-                                   "status: 0 clean stop, 1 unexpected error, 2 bad configuration, "
-                                   "3 bus could not be opened, 4 drives failed to come up / enable, "
-                                   "5 stopped on a fault, 6 safe stop did not finish in time.")
+                                   "fault ramps the legs to neutral and disables the drives.",
+                       epilog=epilog(EXIT_OK, EXIT_BAD_INPUT, EXIT_RUNTIME, EXIT_DRIVES_DOWN,
+                                     EXIT_FAULT, EXIT_STOP_TIMEOUT, EXIT_REFUSED_ENABLE,
+                                     EXIT_INTERNAL, notes={
+                                         EXIT_OK: "clean stop: SIGINT / SIGTERM or --duration; "
+                                                  "legs at neutral, drives disabled",
+                                         EXIT_RUNTIME: "the CAN bus could not be opened (the "
+                                                       "message names interface and channel)",
+                                         EXIT_INTERNAL: "internal error (traceback logged); "
+                                                        "drives disabled"}),
+                       formatter_class=_Formatter)
     add_firmware_arguments(p)
     p.set_defaults(func=cmd_firmware)
 
@@ -154,9 +224,17 @@ def build_parser() -> argparse.ArgumentParser:
                                    "scenario in real time on a CAN bus, for a firmware in another "
                                    "process (aac firmware). The motion starts hil.bringup_s after "
                                    "the firmware enabled the drives (or after --wait-enable). "
-                                   "--out DIR writes what aac hil writes. Exit status: 0 scenario "
-                                   "complete, 1 interrupted, 2 bad input, 3 bus could not be "
-                                   "opened, 4 drives never enabled.")
+                                   "--out DIR writes what aac hil writes.",
+                       epilog=epilog(EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_RUNTIME,
+                                     EXIT_DRIVES_DOWN, EXIT_INTERNAL, notes={
+                                         EXIT_OK: "scenario complete",
+                                         EXIT_CHECK_FAILED: "stopped by SIGINT / SIGTERM before "
+                                                            "the scenario completed (the rows so "
+                                                            "far are written)",
+                                         EXIT_RUNTIME: "the CAN bus could not be opened",
+                                         EXIT_DRIVES_DOWN: "the drives were never enabled "
+                                                           "(outputs still written)"}),
+                       formatter_class=_Formatter)
     add_emulate_arguments(p)
     p.set_defaults(func=cmd_emulate)
 
@@ -166,33 +244,53 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run the firmware against the HIL at --rate (real time, or "
                                    "--simulated-clock: compute only) and compare per-stage compute "
                                    "time, jitter, deadline misses, CPU load, CAN bus load and the "
-                                   "end-to-end latency with a budget file; exit 1 when a line is "
-                                   "over (named), 2 for a bad budget file. --report DIR writes "
-                                   "DIR/timing.md, DIR/timing.json and DIR/timing.png.")
+                                   "end-to-end latency with a budget file. --report DIR writes "
+                                   "DIR/timing.md, DIR/timing.json and DIR/timing.png.",
+                       epilog=epilog(EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_RUNTIME,
+                                     EXIT_INTERNAL, EXIT_INTERRUPTED, notes={
+                                         EXIT_CHECK_FAILED: "over budget (each line over is "
+                                                            "named on stderr)",
+                                         EXIT_BAD_INPUT: "bad option, configuration or budget "
+                                                         "file (the key named), --report not "
+                                                         "writable"}),
+                       formatter_class=_Formatter)
     add_timing_arguments(p)
     p.set_defaults(func=cmd_timing)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; returns its exit status (:mod:`tools.exit_codes`). Anything not foreseen
+    is an internal error: one short line, then the traceback, on stderr, status 70."""
     from firmware_py.planners import PlannerError
+    from hal.canbus import BusOpenError
     from hil.vehicle import ScenarioError
 
     from .config import ConfigError
+    from .report import OutputPathError
 
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        _check_outputs(args)
         return int(args.func(args) or 0)
-    except (ConfigError, ScenarioError) as exc:
+    except (ConfigError, ScenarioError, OutputPathError) as exc:
         print(f"aac {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except PlannerError as exc:
         print(f"aac {args.command}: planner failed: {exc}", file=sys.stderr)
         return EXIT_RUNTIME
+    except BusOpenError as exc:
+        print(f"aac {args.command}: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
     except KeyboardInterrupt:
         print(f"aac {args.command}: interrupted; nothing written", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # noqa: BLE001 - a bug: say so plainly, with the traceback
+        print(f"aac {args.command}: internal error: {type(exc).__name__}: {exc} (a bug; the "
+              "traceback follows)", file=sys.stderr)
+        traceback.print_exc(file=sys.stderr)
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":  # pragma: no cover

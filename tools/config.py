@@ -210,7 +210,8 @@ def _build(cls, table: dict, prefix: str):
         raise
     except (ValueError, TypeError) as exc:
         where = prefix or "config"
-        raise ConfigError(f"{where}: {exc}") from exc
+        text = str(exc)  # the dataclasses' own messages usually name the dotted key already
+        raise ConfigError(text if text.startswith(f"{where}.") else f"{where}: {text}") from exc
 
 
 def config_from_dict(table: dict) -> Config:

@@ -48,7 +48,7 @@ __all__ = ["add_emulate_arguments", "emulate_command", "Emulator"]
 
 log = logging.getLogger("aac.emulate")
 
-EXIT_DONE, EXIT_INTERRUPTED, EXIT_BAD_CONFIG, EXIT_BUS, EXIT_NOT_ENABLED = 0, 1, 2, 3, 4
+from .exit_codes import EXIT_OK as EXIT_DONE, EXIT_CHECK_FAILED as EXIT_INTERRUPTED, EXIT_BAD_INPUT as EXIT_BAD_CONFIG, EXIT_RUNTIME as EXIT_BUS, EXIT_DRIVES_DOWN as EXIT_NOT_ENABLED  # noqa: E501
 
 
 def add_emulate_arguments(p: argparse.ArgumentParser) -> None:
@@ -242,7 +242,7 @@ def emulate_command(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from hal.canbus import BusOpenError, open_bus
+    from hal.canbus import BusOpenError, open_bus_from_args
     from hil.harness import HilResult, HilWorld, hil_metrics, percentiles_us
     from hil.vehicle import ScenarioError, load_scenario
 
@@ -268,7 +268,7 @@ def _run(args: argparse.Namespace) -> int:
         params.duration_s if params.duration_s > 0 else scenario.duration_s)
     planner = config.firmware.planner
     try:
-        bus = open_bus(args.interface, args.channel, args.bitrate, config=config.bus)
+        bus = open_bus_from_args(args, config=config.bus)
     except BusOpenError as exc:
         log.error("%s", exc)
         return EXIT_BUS

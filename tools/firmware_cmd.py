@@ -20,7 +20,7 @@ Exit status (:data:`EXIT_CODES`):
 
 ====  ======================================================================================
 0     clean stop: SIGINT / SIGTERM or ``--duration`` (also during bring-up), drives disabled
-1     an unexpected error in this command (logged with its traceback); drives disabled
+70    an unexpected error in this command (logged with its traceback); drives disabled
 2     bad configuration or command line (the message names the key)
 3     the CAN bus could not be opened (the message names interface and channel)
 4     the drives did not come up: no operational heartbeat / feedback within
@@ -50,8 +50,8 @@ __all__ = ["EXIT_CODES", "add_firmware_arguments", "firmware_command", "Firmware
 
 log = logging.getLogger("aac.firmware")
 
-EXIT_CLEAN, EXIT_ERROR, EXIT_BAD_CONFIG, EXIT_BUS, EXIT_ENABLE, EXIT_FAULT, EXIT_STOP_TIMEOUT = \
-    0, 1, 2, 3, 4, 5, 6
+from .exit_codes import (EXIT_OK as EXIT_CLEAN, EXIT_INTERNAL as EXIT_ERROR, EXIT_BAD_INPUT as EXIT_BAD_CONFIG,  # noqa: E501
+                         EXIT_RUNTIME as EXIT_BUS, EXIT_DRIVES_DOWN as EXIT_ENABLE, EXIT_FAULT, EXIT_STOP_TIMEOUT)
 EXIT_CODES = {
     EXIT_CLEAN: "clean stop (signal or --duration)",
     EXIT_ERROR: "unexpected error",
@@ -281,7 +281,7 @@ def firmware_command(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace, holder: dict) -> int:
     from firmware_py.app import Firmware, FirmwareConfig, run_fixed_rate
-    from hal.canbus import BusOpenError, open_bus
+    from hal.canbus import BusOpenError, open_bus_from_args
     from hal.clock import MonotonicClock
 
     from .args import bad_seconds_option
@@ -301,7 +301,7 @@ def _run(args: argparse.Namespace, holder: dict) -> int:
     log.info("aac firmware: planner %s at %.0f Hz, drives %s, config %s", p.planner, p.rate_hz,
              list(p.node_ids), args.config or "(built-in defaults)")
     try:
-        bus = open_bus(args.interface, args.channel, args.bitrate, config=config.bus)
+        bus = open_bus_from_args(args, config=config.bus)
     except BusOpenError as exc:
         log.error("%s", exc)
         return EXIT_BUS

@@ -16,7 +16,8 @@ from typing import Iterator
 
 import numpy as np
 
-__all__ = ["write_csv", "write_json", "staged_output", "plot_run", "json_safe"]
+__all__ = ["write_csv", "write_json", "staged_output", "plot_run", "json_safe", "OutputPathError",
+           "check_output_dir", "check_output_file"]
 
 
 def json_safe(value):
@@ -115,3 +116,58 @@ def plot_run(path: Path, cols: dict[str, np.ndarray], title: str, mu_s: float,
     ax.legend(loc="upper right")
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+class OutputPathError(ValueError):
+    """An output path that cannot be written; the message names the option and the path."""
+
+
+def _probe_writable(folder: Path, option: str, shown: Path) -> None:
+    """Create and remove a file in ``folder``: the only test that also holds for root, read-only
+    file systems and odd mounts (os.access says yes to root everywhere)."""
+    try:
+        handle, name = tempfile.mkstemp(prefix=".aac-probe-", dir=folder)
+    except OSError as exc:
+        raise OutputPathError(f"{option} {shown}: cannot write in {folder}: "
+                              f"{exc.strerror or exc}") from exc
+    os.close(handle)
+    os.unlink(name)
+
+
+def _existing_ancestor(path: Path, option: str, shown: Path) -> Path:
+    base = path.parent
+    while not base.exists():
+        if base == base.parent:  # pragma: no cover - the root always exists
+            break
+        base = base.parent
+    if not base.is_dir():
+        raise OutputPathError(f"{option} {shown}: {base} is not a folder")
+    return base
+
+
+def check_output_dir(out_dir: str | Path, option: str = "--out") -> None:
+    """Before a run: raise :class:`OutputPathError` when ``out_dir`` is an existing file or
+    when neither it nor the folder the staging goes to (its parent, or the nearest existing
+    ancestor) can be written. Creates nothing that stays."""
+    shown = Path(out_dir)
+    path = shown.resolve()
+    if path.exists():
+        if not path.is_dir():
+            raise OutputPathError(f"{option} {shown}: exists and is not a folder")
+        _probe_writable(path, option, shown)
+        _probe_writable(path.parent, option, shown)
+    else:
+        _probe_writable(_existing_ancestor(path, option, shown), option, shown)
+
+
+def check_output_file(path: str | Path, option: str = "--out") -> None:
+    """Before writing one file: raise :class:`OutputPathError` when ``path`` is a folder or its
+    folder (or the nearest existing ancestor) cannot be written."""
+    shown = Path(path)
+    path = shown.resolve()
+    if path.is_dir():
+        raise OutputPathError(f"{option} {shown}: is a folder, not a file")
+    folder = path.parent if path.parent.exists() else _existing_ancestor(path, option, shown)
+    if not folder.is_dir():
+        raise OutputPathError(f"{option} {shown}: {folder} is not a folder")
+    _probe_writable(folder, option, shown)
