@@ -296,9 +296,12 @@ def test_simulated_clock_is_the_replay_and_gates_on_it(sim_run):
     assert len(rp["runs"]) == rp["runs_count"] >= 1
     best = rp["runs"][rp["best_run"] - 1]
     assert best["cycle"]["p99_us"] == data["cycle"]["p99_us"]
-    assert best["cycle"]["p99_us"] == min(x["cycle"]["p99_us"] for x in rp["runs"])
-    line = {x["line"]: x for x in data["budget"]["lines"]}["cycle.p99_us"]
-    assert line["value"] == data["cycle"]["p99_us"]
+    assert best["cycle_cpu_p99_us"] == data["cycle_cpu"]["p99_us"]
+    assert best["cycle_cpu_p99_us"] == min(x["cycle_cpu_p99_us"] for x in rp["runs"])
+    lines = {x["line"]: x for x in data["budget"]["lines"]}
+    assert lines["cycle.p99_us"]["value"] == data["cycle_cpu"]["p99_us"]  # gates on CPU time
+    assert "CPU time" in lines["cycle.p99_us"]["what"]
+    assert data["cycle"]["p99_us"] is not None  # the wall clock is reported beside it
     ih = data["in_hil"]
     assert set(ih["stages"]) == set(STAGES) and STAT_KEYS <= set(ih["cycle"])
     assert ih["cycles"] == data["cycles"]
@@ -326,3 +329,27 @@ def test_in_hil_needs_the_simulated_clock(capsys):
     rc = main(["timing", "--rate", "200", "--duration", "0.2", "--in-hil", "--quiet"])
     assert rc == 2
     assert "--in-hil" in capsys.readouterr().err
+
+
+def _measurement(mode: str, wall_p99_us: float, cpu_p99_us: float) -> dict:
+    stats = {"n": 100, "p50_us": 100.0, "p999_us": 0.0, "max_us": 0.0}
+    return {"mode": mode, "period_us": 5000.0,
+            "cycle": {**stats, "p99_us": wall_p99_us, "max_us": wall_p99_us},
+            "cycle_cpu": {**stats, "p99_us": cpu_p99_us, "max_us": cpu_p99_us},
+            "stages": {name: {**stats, "p99_us": 10.0} for name in STAGES},
+            "deadline_misses": 0, "deadline_detail": {"fraction": 0.0}}
+
+
+def test_compute_alone_gates_on_cpu_time_real_time_on_the_wall_clock():
+    """Issue 12: a busy machine's 4.3 ms wall-clock p99 (CPU time 0.39 ms) must not fail the
+    compute-alone check; in real time the same wall clock is over the 500 us budget."""
+    from tools.timing import check_budget
+
+    budget = TimingBudget(cycle_max_us=1000.0)
+    sim = {x["line"]: x for x in check_budget(_measurement("simulated", 4300.0, 390.0), budget)}
+    assert sim["cycle.p99_us"]["ok"] and sim["cycle.p99_us"]["value"] == 390.0
+    assert sim["cycle.p99_period_fraction"]["ok"] and sim["cycle.max_us"]["ok"]
+    sim = {x["line"]: x for x in check_budget(_measurement("simulated", 300.0, 600.0), budget)}
+    assert not sim["cycle.p99_us"]["ok"]  # CPU time over the budget fails, whatever the wall
+    rt = {x["line"]: x for x in check_budget(_measurement("realtime", 4300.0, 390.0), budget)}
+    assert not rt["cycle.p99_us"]["ok"] and rt["cycle.p99_us"]["value"] == 4300.0

@@ -18,10 +18,14 @@ absolute deadlines) or, with ``--simulated-clock``, compute alone:
    divergence is an error, not a figure;
 3. the replay is run ``--replay-runs`` times (default 3); every reported figure (``cycle``,
    ``cycle_cpu``, ``stages``, ``deadline_misses``, the budget lines, the compute bound) is that
-   of the ONE full run with the lowest cycle p99 (best-of-N, never mixed across runs); each
+   of the ONE full run with the lowest cycle CPU-time p99 (best-of-N, never mixed across runs); each
    run's cycle statistics are listed under ``replay.runs``.
 
-The rule: ``--simulated-clock`` gates on the replay. Inside the HIL the emulated world (drive
+The rule: ``--simulated-clock`` gates on the replay, and there on each cycle's thread CPU time
+(``time.thread_time_ns``: cycle p99, p99 / period, max; the stage lines stay wall-clock, the only
+per-stage figure): on a busy machine the wall-clock p99 is the neighbours' scheduler slices
+(4.3 ms measured where the CPU-time p99 was 0.39 ms). Both are reported. Real time gates on the
+wall clock, which is what a deadline sees. Inside the HIL the emulated world (drive
 models, FK, plant: numpy-heavy) runs in the firmware's thread between its cycles and evicts its
 working set from the caches, and python-can's virtual bus deep-copies each sent frame for every
 other bus on the channel; both are charged to the firmware's stages there. Those in-HIL figures
@@ -530,7 +534,7 @@ def measure(scenario, planner: str, config: Config, rate_hz: float, duration_s: 
     if use_replay:
         runs = [replay(recording) for _ in range(replay_runs)]
         figs = [_compute_figures(r["timed"], period_us) for r in runs]
-        best = min(range(len(runs)), key=lambda i: (figs[i]["cycle"]["p99_us"] or 0.0))
+        best = min(range(len(runs)), key=lambda i: (figs[i]["cycle_cpu"]["p99_us"] or 0.0))
         fig, fw = figs[best], runs[best]["timed"]
         fw_counters = fw._fw.counters
         bad = [i for i, r in enumerate(runs) if r["setpoint_mismatches"]
@@ -543,7 +547,7 @@ def measure(scenario, planner: str, config: Config, rate_hz: float, duration_s: 
                 f"cycle {r['first_mismatch_cycle']}; frames sent {r['frames_sent']} vs "
                 f"{recording.frames_sent}): its figures would not be the HIL run's computation")
         replay_section = {
-            "rule": f"best of {replay_runs} full replays by cycle p99, every figure from that "
+            "rule": f"best of {replay_runs} full replays by cycle CPU-time p99, every figure from that "
                     "one run",
             "runs_count": replay_runs, "best_run": best + 1,
             "verified": True,
@@ -618,19 +622,19 @@ def check_budget(m: dict, budget: TimingBudget, *, compute_only: bool = False) -
     """Budget lines of one measurement (``compute_only``: the lines a rate trial is judged on
     without the absolute p99 and the latency)."""
     lines = []
-    p99 = m["cycle"]["p99_us"]
+    # Simulated clock (compute alone) and rate trials gate on the cycle's thread CPU time: a
+    # neighbour's preemption inflates the wall-clock figures (both are reported). Real time
+    # gates on the wall clock, since that is what the deadline sees.
+    cpu_gate = compute_only or m["mode"] != "realtime"
+    cyc, kind = (m["cycle_cpu"], "cycle CPU time") if cpu_gate else (m["cycle"], "cycle compute")
     if not compute_only:
-        lines.append(_line("cycle.p99_us", p99, budget.cycle_p99_us, "us", "cycle compute p99"))
-    if compute_only:  # rate trials: the firmware's own CPU time (preemption left out)
-        p99_frac, what = m["cycle_cpu"]["p99_us"], "cycle CPU-time p99 / period"
-    else:
-        p99_frac, what = p99, "cycle p99 / period"
+        lines.append(_line("cycle.p99_us", cyc["p99_us"], budget.cycle_p99_us, "us", f"{kind} p99"))
     lines.append(_line("cycle.p99_period_fraction",
-                       None if p99_frac is None else p99_frac / m["period_us"],
-                       budget.cycle_p99_period_fraction, "of the period", what))
+                       None if cyc["p99_us"] is None else cyc["p99_us"] / m["period_us"],
+                       budget.cycle_p99_period_fraction, "of the period", f"{kind} p99 / period"))
     if budget.cycle_max_us is not None and not compute_only:
-        lines.append(_line("cycle.max_us", m["cycle"]["max_us"], budget.cycle_max_us, "us",
-                           "cycle compute max"))
+        lines.append(_line("cycle.max_us", cyc["max_us"], budget.cycle_max_us, "us",
+                           f"{kind} max"))
     if not compute_only:
         for name, limit in budget.stage_p99_us.items():
             lines.append(_line(f"stages.{name}", m["stages"][name]["p99_us"], limit, "us",
