@@ -24,7 +24,7 @@ from hil.vehicle import load_scenario
 from .config import Config, config_to_dict
 from .progress import Progress
 from .report import plot_run, staged_output, write_csv, write_json
-from .simulate import SimulationResult, simulate
+from .simulate import SimulationResult, SolveProgressBar, simulate
 
 __all__ = ["hil_command", "hil_summary", "gap_to_ideal", "plot_legs", "write_hil_run"]
 
@@ -125,7 +125,8 @@ def hil_command(scenario_spec: str, planner_name: str, out_dir: Path, config: Co
                 seed: int | None = None, realtime: bool = False, quiet: bool = False,
                 ideal: bool = True) -> int:
     scenario = load_scenario(scenario_spec, config.scenario)
-    reference = simulate(scenario, planner_name, config) if ideal else None
+    reference = simulate(scenario, planner_name, config, solve_progress=SolveProgressBar(
+        f"{planner_name} solve (ideal reference)", enabled=not quiet)) if ideal else None
     with staged_output(out_dir) as staging:
         bus_log = staging / "bus.log"
         result = run_hil(scenario, planner_name, config, seed=seed, realtime=realtime,

@@ -9,7 +9,7 @@ from hil.vehicle import load_scenario
 from .config import Config, config_to_dict
 from .progress import Progress
 from .report import plot_run, staged_output, write_csv, write_json
-from .simulate import SimulationResult, simulate
+from .simulate import SimulationResult, SolveProgressBar, simulate
 
 __all__ = ["simulate_command", "summary_of", "write_run"]
 
@@ -39,7 +39,8 @@ def write_run(out_dir: Path, result: SimulationResult, summary: dict, title: str
 
 def simulate_command(scenario_spec: str, planner_name: str, out_dir: Path, config: Config, quiet: bool = False) -> int:
     scenario = load_scenario(scenario_spec, config.scenario)
-    result = simulate(scenario, planner_name, config, progress=Progress("simulate", enabled=not quiet))
+    result = simulate(scenario, planner_name, config, progress=Progress("simulate", enabled=not quiet),
+                      solve_progress=SolveProgressBar(f"{planner_name} solve", enabled=not quiet))
     write_run(out_dir, result, summary_of(result, "simulate"), f"{planner_name} on {scenario.name} (ideal)")
     m = result.metrics
     if not quiet:

@@ -6,6 +6,7 @@ centre: the specific force, the pitch rate and its derivative.
 """
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -20,7 +21,7 @@ from hil.vehicle import VehicleTrajectory
 
 from .config import Config
 
-__all__ = ["SimulationResult", "vehicle_inputs", "run_simulation", "simulate"]
+__all__ = ["SimulationResult", "vehicle_inputs", "run_simulation", "simulate", "SolveProgressBar"]
 
 
 @dataclass
@@ -40,7 +41,7 @@ class SimulationResult:
     diagnostics: dict = field(default_factory=dict)
 
     def columns(self) -> dict[str, np.ndarray]:
-        """The trajectory.csv columns (DESIGN.md section 6), SI units and radians."""
+        """The trajectory.csv columns (docs/CONTRACTS.md), SI units and radians."""
         return trajectory_columns(self.t_s, self.vehicle, self.platform, self.contact, self.cost, self.legs_m)
 
 
@@ -50,8 +51,44 @@ def vehicle_inputs(vehicle: PlanarMotion, t_s: np.ndarray, config: Config) -> Ve
     return VehicleInputSeries(t_s, f_base, vehicle.qd[:, 2].copy(), vehicle.qdd[:, 2].copy())
 
 
-def run_simulation(scenario: VehicleTrajectory, planner: Planner, config: Config, progress=None) -> SimulationResult:
-    """Run ``planner`` over ``scenario`` at the configured step; returns arrays and metrics."""
+class SolveProgressBar:
+    """An offline planner's solve on stderr (tqdm): phase, iterations of its cap, evaluations of
+    L. Pass it as ``solve_progress``; the planner calls it (:data:`firmware_py.planners.oca.
+    SolveProgress`). Silent when disabled or when the stream is not a terminal (logs, CI)."""
+
+    def __init__(self, label: str, enabled: bool = True, stream=None) -> None:
+        self.label = label
+        self.stream = stream if stream is not None else sys.stderr
+        self.enabled = enabled and bool(getattr(self.stream, "isatty", lambda: False)())
+        self._bar = None
+        self._phase: str | None = None
+
+    def __call__(self, phase: str, iteration: int, max_iterations: int, evaluations: int) -> None:
+        if not self.enabled:
+            return
+        if phase != self._phase:
+            from tqdm import tqdm
+
+            self.close()
+            self._phase = phase
+            self._bar = tqdm(total=max(1, max_iterations), desc=f"{self.label}: {phase}",
+                             unit="it", file=self.stream, leave=False, dynamic_ncols=True)
+        self._bar.n = min(iteration, self._bar.total)
+        self._bar.set_postfix_str(f"{evaluations} evaluations of L", refresh=False)
+        self._bar.refresh()
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+
+def run_simulation(scenario: VehicleTrajectory, planner: Planner, config: Config, progress=None,
+                   solve_progress=None) -> SimulationResult:
+    """Run ``planner`` over ``scenario`` at the configured step; returns arrays and metrics.
+
+    ``progress(done, total)`` hears of the steps; ``solve_progress`` (e.g. a
+    :class:`SolveProgressBar`) of an offline planner's solve."""
     dt = config.simulation.dt_s
     n = int(np.floor(scenario.duration_s / dt + 1e-9)) + 1
     t = scenario.t_start_s + dt * np.arange(n)
@@ -65,7 +102,13 @@ def run_simulation(scenario: VehicleTrajectory, planner: Planner, config: Config
     diagnostics: dict = {}
     if not planner.online:
         started = time.perf_counter()
-        planner.prepare(series)
+        if solve_progress is None:
+            planner.prepare(series)
+        else:
+            try:
+                planner.prepare(series, progress=solve_progress)
+            finally:
+                getattr(solve_progress, "close", lambda: None)()
         diagnostics["offline_solve_s"] = time.perf_counter() - started
     q = np.empty((n, 3)); qd = np.empty((n, 3)); qdd = np.empty((n, 3))
     step_s = np.empty(n)
@@ -106,7 +149,8 @@ def run_simulation(scenario: VehicleTrajectory, planner: Planner, config: Config
     return SimulationResult(scenario, planner, config, t, vehicle, platform, legs, contact, cost, metrics, diagnostics)
 
 
-def simulate(scenario: VehicleTrajectory, planner_name: str, config: Config, progress=None) -> SimulationResult:
+def simulate(scenario: VehicleTrajectory, planner_name: str, config: Config, progress=None,
+             solve_progress=None) -> SimulationResult:
     """Build the named planner from the configuration and run it."""
     planner = make_planner(planner_name, config.planner, config.model_params(), config.cost, config.platform.limits)
-    return run_simulation(scenario, planner, config, progress)
+    return run_simulation(scenario, planner, config, progress, solve_progress)

@@ -146,6 +146,7 @@ class GmaPlanner(OfflineTiltPlanner):
         sig = p.sigma
 
         def cost_of(b, grad=False):
+            self.evaluations += 1
             theta, rate, u = Th @ b, W @ b, U @ b
             return problem.pointwise(theta, rate, u, grad, smooth=p.smooth_abs)
 
@@ -171,8 +172,14 @@ class GmaPlanner(OfflineTiltPlanner):
         ]
         grad_s = np.zeros(m + 1)
         grad_s[-1] = 1.0
+        iterations = [0]
+
+        def iterated(_xk):
+            iterations[0] += 1
+            self._report("slsqp", iterations[0], p.max_iter)
+
         res = minimize(lambda x: x[-1], x0, jac=lambda x: grad_s, method="SLSQP", constraints=constraints,
-                       options={"maxiter": p.max_iter, "ftol": p.ftol})
+                       options={"maxiter": p.max_iter, "ftol": p.ftol}, callback=iterated)
         if not np.all(np.isfinite(res.x)):
             raise PlannerError(f"GMA solve failed: {res.message}")
         b = res.x[:-1]
@@ -187,6 +194,6 @@ class GmaPlanner(OfflineTiltPlanner):
                            "start_L_max": float(np.max(L0) * sig)})
         return u
 
-    def prepare(self, series) -> None:
+    def prepare(self, series, progress=None) -> None:
         self._series_t = np.asarray(series.t_s, dtype=float)
-        super().prepare(series)
+        super().prepare(series, progress)

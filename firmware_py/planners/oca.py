@@ -46,6 +46,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.linalg import solve_banded
@@ -56,9 +57,16 @@ from ..model import ContactForces, ObjectParams, PlanarMotion, contact_from_tray
 from ..platform import PlatformLimiter, PlatformLimits
 from .base import Planner, PlannerError, VehicleInput, VehicleInputSeries
 
-__all__ = ["OcaParams", "OcaPlanner", "TiltProblem", "OfflineTiltPlanner", "tilt_ahead_guess", "accelerations_for"]
+__all__ = ["OcaParams", "OcaPlanner", "TiltProblem", "OfflineTiltPlanner", "tilt_ahead_guess", "accelerations_for",
+           "SolveProgress"]
 
 _F_N_FLOOR = 1e-3  # the same floor as firmware_py.cost (f_t / f_n finite at lift-off)
+
+SolveProgress = Callable[[str, int, int, int], None]
+"""``progress(phase, iteration, max_iterations, evaluations)``: called by an offline solve after
+each iteration of its current phase (e.g. "gauss-newton", "l-bfgs-b", "slsqp"); evaluations of
+L along the run so far, all phases. The caller shows it; the solver holds no I/O and its result
+does not depend on the callback."""
 
 
 @dataclass(frozen=True)
@@ -363,13 +371,22 @@ class OfflineTiltPlanner(Planner):
         self.tracking_hz, self.tracking_zeta = tracking_hz, tracking_zeta
         self._plan = None
         self._diag: dict = {}
+        self._progress: SolveProgress | None = None
+        self.evaluations = 0
+
+    def _report(self, phase: str, iteration: int, max_iterations: int) -> None:
+        """Hand the solve's progress to the caller's callback, if any."""
+        if self._progress is not None:
+            self._progress(phase, iteration, max_iterations, self.evaluations)
 
     def reset(self, dt_s: float) -> None:
         super().reset(dt_s)
         self._plan = None
         self._diag = {}
 
-    def prepare(self, series: VehicleInputSeries) -> None:
+    def prepare(self, series: VehicleInputSeries, progress: SolveProgress | None = None) -> None:
+        """Solve for the plan; ``progress`` (optional, :data:`SolveProgress`) hears of each
+        iteration."""
         if not hasattr(self, "dt_s"):
             raise PlannerError(f"planner {self.name!r}: call reset(dt_s) before prepare()")
         t = np.asarray(series.t_s, dtype=float)
@@ -378,7 +395,11 @@ class OfflineTiltPlanner(Planner):
                                f"dt_s = {self.dt_s} s")
         problem = TiltProblem(series, self.dt_s, self.model, self.cost)
         started = time.perf_counter()
-        u = self._solve(problem)
+        self._progress, self.evaluations = progress, 0
+        try:
+            u = self._solve(problem)
+        finally:
+            self._progress = None
         theta, rate = problem.integrate(u)
         contact = problem.contact(theta, rate, u)
         lo, hi = _limiter_bounds(self.limits, theta, rate, self.dt_s)
@@ -446,6 +467,7 @@ class OcaPlanner(OfflineTiltPlanner):
         th_cap = lim.theta2_max_rad * (1.0 - p.limit_margin)
         w_cap = lim.theta2_rate_max_rad_s * (1.0 - p.limit_margin)
         scale = 1.0 / (problem.n * p.objective_scale)  # mean over the run, in units of objective_scale
+        self.evaluations += 1
         theta, rate = problem.integrate(u)
         out = problem.pointwise(theta, rate, u, True, p.lp_exponent, p.mu_ref, p.smooth_abs, gauss_newton)
         L, g_th, g_w, g_u = out[:4]
@@ -501,9 +523,15 @@ class OcaPlanner(OfflineTiltPlanner):
             value, grad = fun(x)
             return value - f0, grad
 
+        iterations = [0]
+
+        def polished(_xk):
+            iterations[0] += 1
+            self._report("l-bfgs-b", iterations[0], p.max_iter)
+
         res = minimize(shifted, u, jac=True, method="L-BFGS-B", bounds=[(-a_max, a_max)] * problem.n,
                        options={"maxiter": p.max_iter, "maxfun": 2 * p.max_iter, "gtol": p.gtol,
-                                "ftol": 1e-15, "maxcor": 20})
+                                "ftol": 1e-15, "maxcor": 20}, callback=polished)
         if not np.all(np.isfinite(res.x)):
             raise PlannerError(f"OCA solve failed: {res.message}")
         if res.fun <= 0.0:
@@ -543,6 +571,7 @@ class OcaPlanner(OfflineTiltPlanner):
             decrease = value - trial_value
             u = trial
             value, g_th, g_w, g_u, blocks = self._terms(problem, u, True)
+            self._report("gauss-newton", iterations, p.newton_max_iter)
             lam = max(lam / 10.0, 1e-12) if step == 1.0 else lam * 10.0
             if decrease < p.newton_tol:
                 break
