@@ -23,10 +23,10 @@ from hil.vehicle import load_scenario
 
 from .config import Config, config_to_dict
 from .progress import Progress
-from .report import plot_run, staged_output, write_csv, write_json
+from .report import plot_run, staged_output, unactuated_reference, write_csv, write_json
 from .simulate import SimulationResult, SolveProgressBar, simulate
 
-__all__ = ["hil_command", "hil_summary", "gap_to_ideal", "plot_legs", "write_hil_run"]
+__all__ = ["hil_command", "hil_summary", "gap_to_ideal", "plot_legs", "legs_figure", "write_hil_run"]
 
 
 def gap_to_ideal(hil: HilResult, ideal: SimulationResult | None) -> dict | None:
@@ -76,8 +76,26 @@ def hil_summary(result: HilResult, ideal: SimulationResult | None) -> dict:
     }
 
 
+LEG_STYLES = ({"color": "C0", "lw": 3.0, "alpha": 0.45}, {"color": "C1", "lw": 3.0, "alpha": 0.45},
+              {"color": "C2", "lw": 3.0, "alpha": 0.45}, {"color": "C3", "lw": 1.1, "ls": "--"},
+              {"color": "C4", "lw": 1.1, "ls": (0, (5, 1.5))}, {"color": "C5", "lw": 1.1, "ls": ":"})
+"""Per leg in the difference panel: legs 1-3 thick and pale, legs 4-6 thin and dashed on top, six
+colours. In planar motion the mirror legs (1, 6), (2, 5), (3, 4) move alike, and their lines
+coincide: each pair then shows as a thin dashed line on a thick pale one, not as one line."""
+
+
 def plot_legs(path: Path, cols: dict, title: str) -> None:
-    """Commanded (latched at SYNC) vs actual leg lengths, one panel per leg, and the error."""
+    """One PNG of :func:`legs_figure`."""
+    import matplotlib.pyplot as plt
+
+    fig = legs_figure(cols, title)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def legs_figure(cols: dict, title: str):
+    """Commanded (latched at SYNC) vs actual leg lengths, one panel per leg (3 x 2), and below,
+    across the width, the six differences actual - commanded, each leg its colour and style."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -85,27 +103,29 @@ def plot_legs(path: Path, cols: dict, title: str) -> None:
 
     t = cols["t"]
     n = sum(1 for k in cols if k.startswith("cmd_leg"))
-    fig, axes = plt.subplots(n // 2 + 1, 2, figsize=(10, 2.2 * (n // 2 + 1)), sharex=True,
-                             constrained_layout=True)
-    axes = axes.ravel()
+    rows = (n + 1) // 2
+    fig = plt.figure(figsize=(11, 2.1 * rows + 3.0), constrained_layout=True)
+    grid = fig.add_gridspec(rows + 1, 2, height_ratios=[1.0] * rows + [1.4])
+    first = None
     for i in range(n):
-        ax = axes[i]
+        ax = fig.add_subplot(grid[i // 2, i % 2], sharex=first)
+        first = first or ax
         ax.plot(t, 1000 * cols[f"cmd_leg{i + 1}"], "k:", lw=1.0, label="commanded")
         ax.plot(t, 1000 * cols[f"leg{i + 1}"], "C0", lw=1.0, label="actual")
         ax.set_ylabel(f"leg {i + 1} [mm]")
-        ax.legend(loc="upper right", fontsize=7)
-    ax = axes[n]
+        ax.tick_params(labelbottom=False)
+        if i == 0:
+            ax.legend(loc="best", fontsize=7)
+    ax = fig.add_subplot(grid[rows, :], sharex=first)
     for i in range(n):
-        ax.plot(t, 1000 * (cols[f"leg{i + 1}"] - cols[f"cmd_leg{i + 1}"]), lw=0.8, label=f"leg {i + 1}")
-    ax.set_ylabel("actual - cmd [mm]")
-    ax.legend(loc="upper right", fontsize=6, ncol=3)
-    for ax in axes[n + 1:]:
-        ax.set_visible(False)
-    for ax in axes[-2:]:
-        ax.set_xlabel("t [s]")
+        ax.plot(t, 1000 * (cols[f"leg{i + 1}"] - cols[f"cmd_leg{i + 1}"]),
+                label=f"leg {i + 1}", **LEG_STYLES[i % len(LEG_STYLES)])
+    ax.axhline(0.0, color="0.6", lw=0.6)
+    ax.set_ylabel("actual - commanded [mm]")
+    ax.set_xlabel("t [s]")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0.0)
     fig.suptitle(title)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return fig
 
 
 def write_hil_run(out_dir: Path, result: HilResult, ideal: SimulationResult | None, bus_log: Path,
@@ -117,7 +137,8 @@ def write_hil_run(out_dir: Path, result: HilResult, ideal: SimulationResult | No
     title = f"{result.planner_name} on {result.scenario.name} (HIL)"
     plot_run(staging / "plot.png", cols, title, result.config.model_params().mu_s,
              reference=ideal.columns() if ideal is not None else None,
-             reference_label="ideal simulation")
+             reference_label="ideal simulation",
+             unactuated=unactuated_reference(result.scenario, result.t_s, result.config.model_params()))
     plot_legs(staging / "legs.png", cols, title + ": legs")
 
 

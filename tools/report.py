@@ -17,6 +17,7 @@ from typing import Iterator
 import numpy as np
 
 __all__ = ["write_csv", "write_json", "staged_output", "plot_run", "json_safe", "OutputPathError",
+           "fmt_mu", "unactuated_reference", "run_figure",
            "check_output_dir", "check_output_file"]
 
 
@@ -70,52 +71,115 @@ def staged_output(out_dir: str | Path) -> Iterator[Path]:
         shutil.rmtree(staging, ignore_errors=True)
 
 
-def _mu_for_plot(mu: np.ndarray, cap: float = 1.0) -> np.ndarray:
-    return np.minimum(np.where(np.isfinite(mu), mu, cap), cap)
+def fmt_mu(value) -> str:
+    """A friction coefficient for labels and messages: 3 significant digits (0.000415, 0.0349,
+    0.408), 'inf' for lift-off, '-' when unknown."""
+    if value is None:
+        return "-"
+    value = float(value)
+    return "inf" if math.isinf(value) else f"{value:.3g}"
+
+
+def unactuated_reference(scenario, t_s: np.ndarray, model) -> dict[str, np.ndarray]:
+    """The unactuated run's mu (flat tray at neutral), from the vehicle's motion alone: the world
+    form with the platform at rest, no planner, no simulation (about a millisecond per run)."""
+    from firmware_py.model import PlanarMotion, contact_world
+
+    t_s = np.asarray(t_s, dtype=float)
+    contact = contact_world(scenario.sample(t_s), PlanarMotion.zeros((t_s.size,)), model)
+    return {"t": t_s, "mu": np.asarray(contact.mu, dtype=float)}
+
+
+def _peak(mu: np.ndarray) -> float:
+    mu = np.asarray(mu, dtype=float)
+    return float(np.max(mu)) if mu.size else math.nan
+
+
+def _legend_outside(ax, *axes) -> None:
+    """One legend for ``ax`` and its twins, right of the plot, so it never covers a curve."""
+    handles, labels = [], []
+    for a in (ax,) + axes:
+        h, lab = a.get_legend_handles_labels()
+        handles += h
+        labels += lab
+    ax.legend(handles, labels, loc="upper left", bbox_to_anchor=(1.14 if axes else 1.01, 1.0),
+              fontsize=8, borderaxespad=0.0)
+
+
+def _mu_axis(ax, curves: list[tuple[np.ndarray, np.ndarray, str, dict]], mu_s: float) -> None:
+    """mu on a log scale fitted to the curves (so 0.0004 and 0.4 are both legible), mu_s a
+    dashed mark; mu = 0 and lift-off (inf) are drawn at the axis' ends."""
+    peaks = [p for p in (_peak(np.where(np.isfinite(c[1]), c[1], 0.0)) for c in curves) if p > 0]
+    top = 2.0 * max(peaks + [mu_s])
+    bottom = 10.0 ** math.floor(math.log10(min(peaks) / 20.0)) if peaks else 1e-4
+    for t, mu, label, style in curves:
+        shown = np.clip(np.where(np.isfinite(mu), mu, top), bottom, top)
+        ax.plot(t, shown, label=label, **style)
+    ax.axhline(mu_s, color="r", lw=0.9, ls="--", label=f"mu_s = {mu_s:g} (slides above)")
+    ax.set_yscale("log")
+    ax.set_ylim(bottom, top)
+    ax.set_ylabel("required friction mu [-]")
+    ax.grid(True, which="major", axis="y", lw=0.4, alpha=0.5)
 
 
 def plot_run(path: Path, cols: dict[str, np.ndarray], title: str, mu_s: float,
-             reference: dict[str, np.ndarray] | None = None, reference_label: str = "ideal simulation") -> None:
-    """mu(t) with the vehicle's input, theta2(t), and the translation, as one PNG."""
+             reference: dict[str, np.ndarray] | None = None, reference_label: str = "ideal simulation",
+             unactuated: dict[str, np.ndarray] | None = None) -> None:
+    """One PNG of :func:`run_figure`."""
+    import matplotlib.pyplot as plt
+
+    fig = run_figure(cols, title, mu_s, reference, reference_label, unactuated)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_figure(cols: dict[str, np.ndarray], title: str, mu_s: float,
+               reference: dict[str, np.ndarray] | None = None, reference_label: str = "ideal simulation",
+               unactuated: dict[str, np.ndarray] | None = None):
+    """The vehicle's input; mu(t) with the unactuated run (and ``reference``, e.g. the ideal
+    simulation of a HIL run) as reference curves, peaks in the legend; the tilt and its rate;
+    the translation. Legends sit outside the plots. Returns the matplotlib figure."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     t = cols["t"]
-    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True, constrained_layout=True)
+    fig, axes = plt.subplots(4, 1, figsize=(11, 10.5), sharex=True, constrained_layout=True)
     ax = axes[0]
-    ax.plot(t, cols["ay1"], label="y1'' [m/s^2]")
-    ax.plot(t, cols["az1"], label="z1'' [m/s^2]")
-    ax.set_ylabel("vehicle acc.")
+    ax.plot(t, cols["ay1"], label="y1'' (forward)")
+    ax.plot(t, cols["az1"], label="z1'' (up)")
+    ax.set_ylabel("vehicle acc. [m/s^2]")
     ax2 = ax.twinx()
-    ax2.plot(t, np.degrees(cols["theta1"]), "C2--", label="theta1 [deg]")
-    ax2.set_ylabel("theta1 [deg]")
-    ax.legend(loc="upper left"); ax2.legend(loc="upper right")
+    ax2.plot(t, np.degrees(cols["theta1"]), "C2--", label="theta1 (pitch) [deg]")
+    ax2.set_ylabel("vehicle pitch theta1 [deg]")
+    _legend_outside(ax, ax2)
     ax.set_title(title)
-    ax = axes[1]
-    ax.plot(t, _mu_for_plot(cols["mu"]), label="mu required")
+    curves = [(t, cols["mu"], f"this run, peak {fmt_mu(_peak(cols['mu']))}", {"color": "C0", "lw": 1.3})]
     if reference is not None:
-        ax.plot(reference["t"], _mu_for_plot(reference["mu"]), "k:", label=f"mu, {reference_label}")
-    ax.axhline(mu_s, color="r", lw=0.8, ls="--", label=f"mu_s = {mu_s}")
-    ax.set_ylabel("required friction mu")
-    ax.set_ylim(bottom=0)
-    ax.legend(loc="upper right")
+        curves.append((reference["t"], reference["mu"],
+                       f"{reference_label}, peak {fmt_mu(_peak(reference['mu']))}",
+                       {"color": "k", "ls": ":", "lw": 1.2}))
+    if unactuated is not None:
+        curves.append((unactuated["t"], unactuated["mu"],
+                       f"unactuated (flat tray), peak {fmt_mu(_peak(unactuated['mu']))}",
+                       {"color": "0.55", "lw": 1.0}))
+    _mu_axis(axes[1], curves, mu_s)
+    _legend_outside(axes[1])
     ax = axes[2]
-    ax.plot(t, np.degrees(cols["theta2"]), label="theta2 [deg]")
-    ax.set_ylabel("tilt [deg]")
+    ax.plot(t, np.degrees(cols["theta2"]), label="theta2 (tilt) [deg]")
+    ax.set_ylabel("tray tilt theta2 [deg]")
     ax3 = ax.twinx()
-    ax3.plot(t, cols["theta2_d"], "C1", lw=0.8, label="theta2' [rad/s]")
-    ax3.set_ylabel("rate [rad/s]")
-    ax.legend(loc="upper left"); ax3.legend(loc="upper right")
+    ax3.plot(t, cols["theta2_d"], "C1", lw=0.8, label="theta2' (tilt rate) [rad/s]")
+    ax3.set_ylabel("tilt rate [rad/s]")
+    _legend_outside(ax, ax3)
     ax = axes[3]
-    ax.plot(t, 100 * cols["y2"], label="y2 [cm]")
-    ax.plot(t, 100 * cols["z2"], label="z2 [cm]")
-    ax.set_ylabel("translation [cm]")
+    ax.plot(t, 100 * cols["y2"], label="y2 (forward)")
+    ax.plot(t, 100 * cols["z2"], label="z2 (up)")
+    ax.set_ylabel("tray translation [cm]")
     ax.set_xlabel("t [s]")
-    ax.legend(loc="upper right")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _legend_outside(ax)
+    return fig
 
 
 class OutputPathError(ValueError):

@@ -15,7 +15,7 @@ import numpy as np
 from hil.vehicle import load_scenario
 
 from .config import Config
-from .report import json_safe, staged_output, write_json
+from .report import fmt_mu, json_safe, staged_output, write_json
 from .simulate import SimulationResult, simulate
 
 __all__ = ["FIGURE9_PLANNERS", "FIGURE10_PLANNERS", "ALL_PLANNERS", "reproduce", "results_table"]
@@ -57,7 +57,7 @@ def _figure(path: Path, runs: dict[str, SimulationResult], title: str) -> None:
     styles = {"unactuated": "k--"}
     for name, r in runs.items():
         mu = np.minimum(np.where(np.isfinite(r.contact.mu), r.contact.mu, 1.0), 1.0)
-        label = f"{name} (peak {_fmt(r.metrics['mu_peak'], 3)})"
+        label = f"{name} (peak {fmt_mu(r.metrics['mu_peak'])})"
         ax_mu.plot(r.t_s, mu, styles.get(name, "-"), lw=1.2, label=label)
         ax_th.plot(r.t_s, np.degrees(r.platform.q[:, 2]), styles.get(name, "-"), lw=1.0, label=name)
     ax_mu.set_ylabel("required friction coefficient |F/N|")

@@ -8,7 +8,7 @@ from hil.vehicle import load_scenario
 
 from .config import Config, config_to_dict
 from .progress import Progress
-from .report import plot_run, staged_output, write_csv, write_json
+from .report import plot_run, staged_output, unactuated_reference, write_csv, write_json
 from .simulate import SimulationResult, SolveProgressBar, simulate
 
 __all__ = ["simulate_command", "summary_of", "write_run"]
@@ -34,7 +34,8 @@ def write_run(out_dir: Path, result: SimulationResult, summary: dict, title: str
     with staged_output(out_dir) as staging:
         write_csv(staging / "trajectory.csv", cols)
         write_json(staging / "summary.json", summary)
-        plot_run(staging / "plot.png", cols, title, result.config.model_params().mu_s)
+        plot_run(staging / "plot.png", cols, title, result.config.model_params().mu_s,
+                 unactuated=unactuated_reference(result.scenario, result.t_s, result.config.model_params()))
 
 
 def simulate_command(scenario_spec: str, planner_name: str, out_dir: Path, config: Config, quiet: bool = False) -> int:
