@@ -187,6 +187,17 @@ def test_drive_stuck_following_error_goes_to_the_safe_state(runs):
     assert_safe_stop(runs["drive_stuck"], FaultCode.FOLLOWING_ERROR, 0.5)
 
 
+def test_drive_stuck_with_the_default_following_window(runs):
+    """The drive's default 5 cm window: stuck 1.0 s into the pulse (as ``aac faults`` injects
+    it), the seized leg's command has run 5 cm away only when the tilt returns, 1.2 s later
+    (README "Faults": 1.22 s); a longer scenario than the fixture's, so that the trip happens."""
+    assert DriveModelParams().following_error_limit_m == 0.05
+    r = run_fault("drive_stuck", short_config(3.6), seed=0, t_inject_s=1.5, window_s=2.0)
+    assert_safe_stop(r, FaultCode.FOLLOWING_ERROR, 1.5)
+    assert r.safe["fault_after_s"] > 0.8  # later than the 2 cm window, as the window is wider
+    assert r.safe["fault_after_s"] > runs["drive_stuck"].safe["fault_after_s"]
+
+
 # ---------------------------------------------------------------------------------------------
 # bus
 # ---------------------------------------------------------------------------------------------

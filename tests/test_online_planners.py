@@ -71,13 +71,17 @@ def test_fmpa_is_stable_and_smooth(runs, planner, scenario):
     assert np.max(np.abs(q[tail])) < math.radians(0.5)
     acc = r.platform.qdd[:, 2]
     jerk_bound = CFG.planner.fmpa.tilt_jerk_max_rad_s3 * CFG.simulation.dt_s
-    assert np.max(np.abs(np.diff(acc))) <= jerk_bound + 1e-9 + (10.0 if planner == "fmpa3" else 0.0)
+    # 3DOF-FMPA: its tilt adds the mid-range theta1'' term to the FMPA's jerk-limited output;
+    # measured max step 2.92 rad/s^2 (horizontal), 0.20 (wave) against the 3.0 jerk bound: a
+    # 20 % margin, not a free pass
+    allowance = 0.2 * jerk_bound if planner == "fmpa3" else 0.0
+    assert np.max(np.abs(np.diff(acc))) <= jerk_bound + 1e-9 + allowance
     significant = acc[np.abs(acc) > 0.05]
     assert np.count_nonzero(np.diff(np.sign(significant))) < 40
 
 
 def test_literal_one_step_fmpa_is_the_trap():
-    """With the look-ahead shortened to one 5 ms step the search is destabilising (DESIGN.md 4)."""
+    """With the look-ahead shortened to one 5 ms step the search is destabilising (docs/PHYSICS.md, "The one-step trap")."""
     cfg = replace(CFG, planner=replace(CFG.planner, fmpa=replace(CFG.planner.fmpa, horizon_points_s=(0.005,))))
     r = simulate(HorizontalScenario(CFG.scenario.horizontal), "fmpa", cfg)
     good = simulate(HorizontalScenario(CFG.scenario.horizontal), "fmpa", CFG)
