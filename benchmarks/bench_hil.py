@@ -8,7 +8,7 @@ runs the wave scenario (default 20 s) at 200 Hz through the HIL on the simulated
 - the firmware's compute per cycle per stage (median, p99, max in microseconds), from its own
   ``stage_times()`` (plus the harness's wall-clock measure of the whole ``cycle()`` call).
 
-Figures depend on the machine and its load (DESIGN.md section 7): they are reported, never asserted.
+Figures depend on the machine and its load (docs/CONTRACTS.md): they are reported, never asserted.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Bus-load budget from worst-case frame lengths (DESIGN.md section 9).
+"""Bus-load budget from worst-case frame lengths (docs/BUS.md, frame lengths).
 
 Worst-case bits on the wire, bit stuffing included, for n data bytes:
 

@@ -1,4 +1,4 @@
-"""Performance function L (paper eq. 5, DESIGN.md section 3).
+"""Performance function L (paper eq. 5, docs/PHYSICS.md).
 
     L = c1 (f_t/f_n)^2 - c2 f_n
         - c3 atan(c4 (f_n - f_n_limit))

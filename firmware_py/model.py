@@ -1,4 +1,4 @@
-"""Planar model of a loose object on the tray (paper section 2, DESIGN.md section 2).
+"""Planar model of a loose object on the tray (paper section 2, docs/PHYSICS.md).
 
 Frames: {1} world (y forward, z up, gravity along -z), {2} vehicle (origin at the centre of the
 platform's base), {3} tray (origin at the tray's centre of rotation in the tray surface). Angles are
@@ -46,7 +46,7 @@ __all__ = [
 class ObjectParams:
     """The object on the tray and the constants of the model.
 
-    Defaults: a 10 cm cube standing on the tray (DESIGN.md section 4).
+    Defaults: a 10 cm cube standing on the tray (docs/PHYSICS.md).
 
     Attributes:
         g: gravitational acceleration [m/s^2], along -z of the world frame.
@@ -247,7 +247,7 @@ def base_specific_force(f_imu_vehicle, omega1, alpha1, r_imu_vehicle) -> np.ndar
 def contact_vehicle(
     f_imu_vehicle, omega1, alpha1, r_imu_vehicle, platform: PlanarMotion, p: ObjectParams
 ) -> ContactForces:
-    """Vehicle form: contact forces from what the firmware measures (DESIGN.md section 2).
+    """Vehicle form: contact forces from what the firmware measures (docs/PHYSICS.md).
 
     Args:
         f_imu_vehicle: specific force at the IMU's mount point, vehicle frame [m/s^2], shape (..., 2).

@@ -22,7 +22,7 @@ __all__ = ["PlatformLimits", "PlatformLimiter", "LegChecker"]
 
 @dataclass(frozen=True)
 class PlatformLimits:
-    """Limits of the planar platform motion about its neutral pose (defaults: DESIGN.md section 4).
+    """Limits of the planar platform motion about its neutral pose (defaults: docs/PHYSICS.md).
 
     Attributes:
         theta2_max_rad, theta2_rate_max_rad_s, theta2_acc_max_rad_s2: tilt, tilt rate, tilt

@@ -3,7 +3,7 @@
 All times are seconds on a monotonic time base (not wall-clock time of day). The loop only ever
 asks two things: what time is it (`now`) and wait until a deadline (`sleep_until`). Tests and
 `aac simulate` use `SimulatedClock`, where waiting is instantaneous, so no test ever depends on
-the scheduling jitter of the machine (DESIGN.md section 7).
+the scheduling jitter of the machine (docs/CONTRACTS.md, machines here).
 """
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ class MonotonicClock:
     `sleep_until` sleeps with `time.sleep` until `spin_s` before the deadline and then polls
     (busy-waits) the remainder. Jitter: with `spin_s=0` the wake-up lateness is the OS timer
     slack plus scheduling delay — typically 0.05-0.2 ms on an idle Linux box, but on the shared
-    2-core machines here tens of ms at p99 (DESIGN.md section 7). A spin of ~0.3 ms removes the
+    2-core machines here tens of ms at p99 (docs/CONTRACTS.md). A spin of ~0.3 ms removes the
     timer slack at the cost of CPU; it cannot remove preemption. Lateness is therefore measured
     and reported by the loop, never asserted. An overrun deadline (t in the past) returns
     immediately; this is not an error on a real clock.

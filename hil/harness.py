@@ -23,7 +23,7 @@ enable) runs in it. The outputs drop the bring-up: their time axis is the scenar
 
 ``realtime=True`` runs the same loop on a :class:`MonotonicClock` (offset so that HIL time starts
 at 0) with absolute deadlines; the world still advances on the nominal grid, so physics stays
-the same, and the wake-up lateness of each cycle is reported (never asserted: DESIGN.md 7).
+the same, and the wake-up lateness of each cycle is reported (never asserted: docs/CONTRACTS.md).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Scoring a run by the forces on the object (DESIGN.md section 6: summary.json ``metrics``)."""
+"""Scoring a run by the forces on the object (docs/CONTRACTS.md: summary.json ``metrics``)."""
 from __future__ import annotations
 
 import math
@@ -40,7 +40,7 @@ def score(contact: ContactForces, theta2_rad: np.ndarray, p: ObjectParams) -> di
 
 
 def trajectory_columns(t_s, vehicle, platform, contact: ContactForces, cost, legs_m) -> dict[str, np.ndarray]:
-    """The trajectory.csv columns of a run (DESIGN.md section 6), SI units and radians: the
+    """The trajectory.csv columns of a run (docs/CONTRACTS.md), SI units and radians: the
     required ones first, then the six leg lengths and a few extras for plots."""
     v, p, c = vehicle, platform, contact
     cols = {

@@ -1,4 +1,4 @@
-"""The vehicle's motion: the paper's scenarios (section 5) and user trajectory files (DESIGN.md 5).
+"""The vehicle's motion: the paper's scenarios (section 5) and user trajectory files (docs/CONTRACTS.md).
 
 A :class:`VehicleTrajectory` gives the vehicle's planar pose ``q1 = (y1, z1, theta1)`` in the world
 frame and its first two derivatives at any time in ``[t_start_s, t_end_s]`` (vectorised).

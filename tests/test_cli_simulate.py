@@ -1,4 +1,4 @@
-"""End-to-end tests of ``aac simulate`` (DESIGN.md section 6: the command line and its files).
+"""End-to-end tests of ``aac simulate`` (docs/CONTRACTS.md: the command line and its files).
 
 The runs go through ``tools.cli.main`` in-process (fast); one subprocess run of the installed
 console script proves that ``aac`` itself works.

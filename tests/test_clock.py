@@ -61,7 +61,7 @@ def test_monotonic_clock_is_monotonic_and_sleeps_at_least_until_deadline():
     t0 = clock.now()
     deadline = t0 + 0.002
     clock.sleep_until(deadline)
-    # Only the lower bound is asserted; lateness (jitter) is not (DESIGN.md section 7).
+    # Only the lower bound is asserted; lateness (jitter) is not (docs/CONTRACTS.md).
     assert clock.now() >= deadline
     assert clock.now() >= t0
     assert abs(clock.now() - time.monotonic()) < 1.0

@@ -1,4 +1,4 @@
-"""Tests of firmware_py.cost: the performance function L (DESIGN.md section 3)."""
+"""Tests of firmware_py.cost: the performance function L (docs/PHYSICS.md)."""
 from __future__ import annotations
 
 import dataclasses

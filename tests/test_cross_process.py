@@ -7,7 +7,7 @@ the emulator's scenario is complete; the test checks its exit status and its log
 capture (every frame kind at its rate, every frame decodable by the DBC and by our codec) and the
 emulator's summary.json (tray within its limits, mu_peak).
 
-Real time on these shared 2-core machines has tens of ms of p99 jitter (DESIGN.md 7): nothing
+Real time on these shared 2-core machines has tens of ms of p99 jitter (docs/CONTRACTS.md): nothing
 here asserts a deadline; rates are checked within 30 %. Every subprocess is killed by a finalizer
 when a test fails. The same run on SocketCAN (vcan) is skipped where the kernel has no PF_CAN.
 """
@@ -55,7 +55,7 @@ def _has_socketcan_vcan() -> tuple[bool, str]:
     try:
         socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
     except OSError as exc:
-        return False, f"this kernel has no PF_CAN / vcan ({exc}); DESIGN.md section 7"
+        return False, f"this kernel has no PF_CAN / vcan ({exc}); docs/CONTRACTS.md"
     if not Path("/sys/class/net/vcan0").exists():
         return False, "no vcan0 interface (ip link add dev vcan0 type vcan; ip link set vcan0 up)"
     return True, ""
@@ -156,7 +156,7 @@ def _start_server(processes: Processes) -> list[str]:
 
 # The firmware's supervision timeouts assume a real-time onboard computer (heartbeat 0.35 s,
 # drive feedback 50 ms, IMU age 20 ms). Here four Python processes and a websocket bus server share two cores
-# with other jobs; stalls of several hundred ms were seen (DESIGN.md 7), which the firmware
+# with other jobs; stalls of several hundred ms were seen (docs/CONTRACTS.md), which the firmware
 # rightly treats as a lost drive. The test is about the processes working together, so it runs
 # the firmware with timeouts that such stalls do not trip.
 TOLERANT_CONFIG = """\

@@ -8,7 +8,7 @@ import pytest
 from firmware_py.estimator import EstimatorParams, VehicleMotionEstimate, VehicleMotionEstimator
 
 DT = 0.005
-T_PROFILE = 6 * math.pi / 8  # DESIGN.md section 5, horizontal scenario
+T_PROFILE = 6 * math.pi / 8  # docs/PHYSICS.md, scenarios: horizontal
 T0 = 1.0
 G = 9.81
 ACC_STEP = 0.01

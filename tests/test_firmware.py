@@ -458,7 +458,7 @@ def test_run_fixed_rate_drives_the_real_firmware(rig):
 
 def test_stage_times_are_recorded_and_reported(rig, capsys):
     """Per-stage compute times over 2000 tracking cycles (reported, never asserted: the
-    machines here are shared and preempted; DESIGN.md section 7)."""
+    machines here are shared and preempted; docs/CONTRACTS.md)."""
     rig.activate()
     rig.accel = lambda t: 3.0 * math.sin(2.0 * t)
     rig.fw.reset_stage_times()

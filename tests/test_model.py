@@ -1,8 +1,8 @@
-"""Tests of firmware_py.model: the planar object model (DESIGN.md section 2).
+"""Tests of firmware_py.model: the planar object model (docs/PHYSICS.md).
 
 The world form (the HIL's truth) and the vehicle form (what the firmware can compute from an IMU
 reading) are derived independently; they are checked against each other, against finite
-differences of the object's sampled position, and against the reference figures of DESIGN.md 4.
+differences of the object's sampled position, and against the reference figures of docs/PHYSICS.md.
 """
 from __future__ import annotations
 
@@ -177,7 +177,7 @@ def test_object_position_world_geometry():
 
 
 # ---------------------------------------------------------------------------------------------
-# Reference figures (DESIGN.md section 4) and sign conventions
+# Reference figures (docs/PHYSICS.md) and sign conventions
 # ---------------------------------------------------------------------------------------------
 
 def _horizontal(dt=1e-3):
@@ -257,7 +257,7 @@ def test_sign_conventions():
 
 def test_tray_rotation_pushes_object_sideways():
     """theta2'' > 0 about a centre dz below the centre of mass pushes the object backwards (the
-    -dz theta2'' term of DESIGN.md 4) and gives m_r = k2 theta2'' + dz^2 theta2''."""
+    -dz theta2'' term, docs/PHYSICS.md) and gives m_r = k2 theta2'' + dz^2 theta2''."""
     rest = PlanarMotion.zeros()
     spin = PlanarMotion(np.zeros(3), np.zeros(3), np.array([0.0, 0.0, 10.0]))
     c = contact_world(rest, spin, P)

@@ -1,4 +1,4 @@
-"""Tests of hil.vehicle: the built-in scenarios and trajectory files (DESIGN.md section 5)."""
+"""Tests of hil.vehicle: the built-in scenarios and trajectory files (docs/PHYSICS.md, scenarios; docs/CONTRACTS.md, trajectory files)."""
 from __future__ import annotations
 
 import math

@@ -2,7 +2,7 @@
 calculations, budget checks and exit codes.
 
 Runs are short and on the simulated clock; the one real-time run asserts nothing about wall-clock
-figures (DESIGN.md 7), only that it completes and writes its files.
+figures (docs/CONTRACTS.md), only that it completes and writes its files.
 """
 from __future__ import annotations
 
@@ -73,7 +73,7 @@ def test_report_files_keys_and_shapes(sim_run):
 
 
 def test_bus_load_matches_hand_calculation(sim_run):
-    # worst-case bits (DESIGN.md 9): RPDO1/TPDO1 6 B std 115, SYNC 55, ACC/ARI 8 B ext 160,
+    # worst-case bits (docs/BUS.md): RPDO1/TPDO1 6 B std 115, SYNC 55, ACC/ARI 8 B ext 160,
     # heartbeat 1 B 65, FW_STATUS 8 B std 135
     bits_per_s = (6 * 115 * 200 + 55 * 200 + 6 * 115 * 200 + 2 * 160 * 200
                   + 6 * 65 * 10 + 135 * 10)

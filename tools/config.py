@@ -1,4 +1,4 @@
-"""One TOML file configures everything (DESIGN.md section 6); every key has a default.
+"""One TOML file configures everything (docs/CONTRACTS.md); every key has a default.
 
 The sections map 1:1 onto the frozen parameter dataclasses that the algorithms own (each documents
 its keys, units and why its defaults are what they are). The loader is generic over dataclasses:
@@ -57,7 +57,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class ObjectSection:
-    """The ``[object]`` section: the object on the tray (defaults: a 10 cm cube, DESIGN.md 4).
+    """The ``[object]`` section: the object on the tray (defaults: a 10 cm cube, docs/PHYSICS.md).
 
     dz [m] centre of mass above the tray; b [m] base width; mu_s [-] static friction; k2 [m^2]
     I_xx / m (omit for a solid cube: (b^2 + (2 dz)^2) / 12).

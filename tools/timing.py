@@ -202,7 +202,7 @@ def load_budget(path: str | Path | None) -> TimingBudget:
 # ---------------------------------------------------------------------------------------------
 
 def frame_bits_nominal(dlc: int, extended: bool) -> int:
-    """Frame length without stuff bits (the first terms of DESIGN.md 9's formulas)."""
+    """Frame length without stuff bits (the first terms of docs/BUS.md's formulas)."""
     return 8 * dlc + (67 if extended else 47)
 
 

@@ -5,7 +5,7 @@ that minimises the performance function L, by Brent's bounded search (golden sec
 interpolation) with a hard cap on evaluations, so its cost per step is bounded. The platform's state
 (theta2, theta2') is fed back, and the input is predicted ahead from its measured rate.
 
-Why not the literal one-step version (DESIGN.md section 4, "a trap"): over one 5 ms step the direct
+Why not the literal one-step version (docs/PHYSICS.md, "The one-step trap"): over one 5 ms step the direct
 term -dz theta2'' of f_t dominates L, and a greedy one-step choice spins the tray up to cancel the
 sideways force now, which runs away. Physically, the transfer from theta2'' to f_t is
 g / s^2 - dz, with a right-half-plane zero at sqrt(g / dz) (14 rad/s for the 10 cm cube): any

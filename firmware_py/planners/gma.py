@@ -2,7 +2,7 @@
 
 theta2(t) is a finite sum of basis functions over the run's window [t_0, t_end] (T_w its length,
 tau = (t - t_0) / T_w), and the coefficients minimise the MAXIMUM of L over the run (paper section
-4.1.1, DESIGN.md section 4), not its integral; y2 = z2 = 0.
+4.1.1, docs/PHYSICS.md), not its integral; y2 = z2 = 0.
 
 - ``basis = "sine"``: sin(k pi tau), k = 1..K (theta2(t_0) = 0 built in);
 - ``basis = "poly"``: Chebyshev polynomials T_j(2 tau - 1), j = 0..K (well conditioned on the

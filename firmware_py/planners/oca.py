@@ -1,8 +1,8 @@
 """OCA: the paper's optimal-control planner (offline, tilting only), by direct transcription.
 
 With the whole input known, choose the tray's tilt acceleration theta2'' on the control grid to
-minimise the integral of the performance function L over the run (paper section 4.1.1, DESIGN.md
-section 4); y2 = z2 = 0.
+minimise the integral of the performance function L over the run (paper section 4.1.1,
+docs/PHYSICS.md); y2 = z2 = 0.
 
 Transcription. The decision variable is ``u_k = theta2''`` held over each control step
 ``[t_k, t_k + dt)``, on the control grid itself rather than a coarser knot grid: the optimum tilts
