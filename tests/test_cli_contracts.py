@@ -91,6 +91,7 @@ def test_dbc_output_checks(tmp_path, capsys):
 @pytest.mark.parametrize("argv", [
     ["hil", "--scenario", "horizontal", "--out", "x", "--seed", "-3"],
     ["faults", "--out", "x", "--seed", "-1"],
+    ["timing", "--seed", "-3"],
     ["hil", "--scenario", "horizontal", "--out", "x", "--seed", "two"],
     ["firmware", "-b", "-5"],
     ["emulate", "--scenario", "horizontal", "-b", "0"],

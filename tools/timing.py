@@ -974,7 +974,9 @@ def add_timing_arguments(p) -> None:
                    help="also try 200, 250, 333, 500, 1000 Hz and state the highest that fits")
     p.add_argument("--trial-duration", type=float, default=2.0, metavar="S",
                    help="scenario time per --find-max-rate trial [s] (default 2)")
-    p.add_argument("--seed", type=int, default=None, metavar="N", help="HIL noise seed")
+    from .cli import nonnegative_int
+
+    p.add_argument("--seed", type=nonnegative_int, default=None, metavar="N", help="HIL noise seed")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
