@@ -125,12 +125,27 @@ class WaveParams:
             raise ScenarioError(f"scenario.wave.n_waves must be an integer >= 1, got {self.n_waves!r}")
 
 
+# The generated families (hil/families.py) import VehicleTrajectory and ScenarioError from here, so
+# they are imported after those are defined (either module may be imported first).
+from hil.families import (FAMILY_NAMES, AccelParams, FamilyParams, RampParams,  # noqa: E402
+                          RoughParams, SillParams, VibrationParams)
+
+
 @dataclass(frozen=True)
 class ScenarioParams:
-    """The ``[scenario]`` section: parameters of the built-in scenarios."""
+    """The ``[scenario]`` section: parameters of the built-in scenarios and of the generated
+    families (``[scenario.rough]``, ``[scenario.sill]``, ... : see hil/families.py)."""
 
     horizontal: HorizontalParams = field(default_factory=HorizontalParams)
     wave: WaveParams = field(default_factory=WaveParams)
+    rough: RoughParams = field(default_factory=RoughParams)
+    sill: SillParams = field(default_factory=SillParams)
+    vibration: VibrationParams = field(default_factory=VibrationParams)
+    accel: AccelParams = field(default_factory=AccelParams)
+    ramp: RampParams = field(default_factory=RampParams)
+
+    def families(self) -> FamilyParams:
+        return FamilyParams(self.rough, self.sill, self.vibration, self.accel, self.ramp)
 
 
 class HorizontalScenario(VehicleTrajectory):
@@ -334,11 +349,19 @@ class CsvTrajectory(VehicleTrajectory):
 
 
 def load_scenario(spec: str, params: ScenarioParams = ScenarioParams()) -> VehicleTrajectory:
-    """``horizontal``, ``wave`` or the path of a trajectory CSV file."""
+    """``horizontal``, ``wave``, a generated family ``FAMILY:SEED`` (``rough:7``, ``sill:3``,
+    ``vibration:0``, ``accel:1``, ``ramp:2``; parameters from ``params``) or the path of a
+    trajectory CSV file. A ScenarioError names what is wrong."""
     if spec == "horizontal":
         return HorizontalScenario(params.horizontal)
     if spec == "wave":
         return WaveScenario(params.wave)
     if spec.lower().endswith(".csv") or Path(spec).exists():
         return CsvTrajectory(spec)
-    raise ScenarioError(f"unknown scenario {spec!r}: use one of {', '.join(SCENARIO_NAMES)} or a .csv file")
+    from hil.families import make_family, parse_family_spec
+
+    family = parse_family_spec(spec)
+    if family is not None:
+        return make_family(family[0], family[1], params.families())
+    raise ScenarioError(f"unknown scenario {spec!r}: use one of {', '.join(SCENARIO_NAMES)}, a family "
+                        f"FAMILY:SEED ({', '.join(FAMILY_NAMES)}; e.g. rough:7) or a .csv file")

@@ -15,7 +15,9 @@ __all__ = ["main", "build_parser"]
 
 
 def _scenario_help() -> str:
-    return "horizontal, wave, or a trajectory CSV file (columns t,y1,z1,theta1[,vy1,vz1,omega1,ay1,az1,alpha1])"
+    return ("horizontal, wave, a generated family FAMILY:SEED (rough, sill, vibration, accel, ramp; "
+            "e.g. rough:7; parameters in [scenario.FAMILY]), or a trajectory CSV file "
+            "(columns t,y1,z1,theta1[,vy1,vz1,omega1,ay1,az1,alpha1])")
 
 
 def _add_common_run_args(p: argparse.ArgumentParser, default_planner: str) -> None:
