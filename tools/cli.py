@@ -83,6 +83,12 @@ def cmd_faults(args) -> int:
     return faults_command(args.out, load_config(args.config), seed=args.seed, quiet=args.quiet)
 
 
+def cmd_campaign(args) -> int:
+    from .campaign import campaign_command
+
+    return campaign_command(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="aac",
@@ -119,6 +125,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seed of the emulated sensor noise (default: hil.seed of the configuration)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_faults)
+
+    from .campaign import add_campaign_arguments
+
+    p = sub.add_parser("campaign", help="many HIL runs over floors, seeds and hardware (local cores or Dask)",
+                       description="aac campaign SPEC.toml --out DIR [--workers N] [--scheduler tcp://HOST:PORT] "
+                                   "[--resume] [--quiet]: every run of the spec (factors x scenarios x "
+                                   "seeds x planners, each paired with its baseline) through the HIL of "
+                                   "aac hil; writes DIR/runs.parquet, DIR/runs.csv, DIR/configs/, "
+                                   "DIR/report.md and figures. aac campaign report DIR rebuilds the "
+                                   "report. Format: docs/CAMPAIGNS.md. Exit status: 0 done, 2 bad spec "
+                                   "or folder, 3 scheduler unreachable, 130 interrupted (finished runs kept).")
+    add_campaign_arguments(p)
+    p.set_defaults(func=cmd_campaign)
 
     from bus.dbc import add_dbc_arguments, run_dbc
 

@@ -26,7 +26,7 @@ from .progress import Progress
 from .report import plot_run, staged_output, write_csv, write_json
 from .simulate import SimulationResult, simulate
 
-__all__ = ["hil_command", "hil_summary", "gap_to_ideal", "plot_legs", "write_hil_run"]
+__all__ = ["hil_command", "run_hil_spec", "hil_summary", "gap_to_ideal", "plot_legs", "write_hil_run"]
 
 
 def gap_to_ideal(hil: HilResult, ideal: SimulationResult | None) -> dict | None:
@@ -121,15 +121,25 @@ def write_hil_run(out_dir: Path, result: HilResult, ideal: SimulationResult | No
     plot_legs(staging / "legs.png", cols, title + ": legs")
 
 
+def run_hil_spec(scenario_spec: str, planner_name: str, config: Config, seed: int | None = None,
+                 realtime: bool = False, progress=None, bus_log: Path | None = None) -> HilResult:
+    """The run behind ``aac hil`` (and each run of ``aac campaign``): the scenario named by
+    ``scenario_spec`` with the configuration's parameters, the firmware running ``planner_name``."""
+    scenario = load_scenario(scenario_spec, config.scenario)
+    return run_hil(scenario, planner_name, config, seed=seed, realtime=realtime, progress=progress,
+                   bus_log=bus_log)
+
+
 def hil_command(scenario_spec: str, planner_name: str, out_dir: Path, config: Config,
                 seed: int | None = None, realtime: bool = False, quiet: bool = False,
                 ideal: bool = True) -> int:
-    scenario = load_scenario(scenario_spec, config.scenario)
+    scenario = load_scenario(scenario_spec, config.scenario)  # bad input fails before any work
     reference = simulate(scenario, planner_name, config) if ideal else None
     with staged_output(out_dir) as staging:
         bus_log = staging / "bus.log"
-        result = run_hil(scenario, planner_name, config, seed=seed, realtime=realtime,
-                         progress=Progress("hil", enabled=not quiet), bus_log=bus_log)
+        result = run_hil_spec(scenario_spec, planner_name, config, seed=seed, realtime=realtime,
+                              progress=Progress("hil", enabled=not quiet), bus_log=bus_log)
+        scenario = result.scenario
         write_hil_run(out_dir, result, reference, bus_log, staging)
     if not quiet:
         m = result.metrics
