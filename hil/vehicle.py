@@ -248,6 +248,12 @@ class CsvTrajectory(VehicleTrajectory):
     ``make_smoothing_spline``, its smoothing chosen by generalised cross-validation) differentiated
     analytically; given ones are interpolated by cubic splines."""
 
+    #: The file's columns: required ones, and (position, velocity, acceleration) triples in the
+    #: order of ``sample``'s last axis (a subclass reads other columns, hil/scenarios3d.py).
+    _REQUIRED = _CSV_REQUIRED
+    _KNOWN = _CSV_REQUIRED + _CSV_VELOCITY + _CSV_ACCELERATION
+    _TRIPLES = tuple(zip(_CSV_REQUIRED[1:], _CSV_VELOCITY, _CSV_ACCELERATION))
+
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.name = str(self.path)
@@ -257,8 +263,8 @@ class CsvTrajectory(VehicleTrajectory):
     def params(self) -> dict:
         return {"file": str(self.path), "rows": int(self._t.size), "columns": sorted(self._given)}
 
-    @staticmethod
-    def _read(path: Path) -> dict[str, np.ndarray]:
+    @classmethod
+    def _read(cls, path: Path) -> dict[str, np.ndarray]:
         def fail(msg: str) -> ScenarioError:
             return ScenarioError(f"{path}: {msg}")
 
@@ -277,15 +283,15 @@ class CsvTrajectory(VehicleTrajectory):
             except (csv.Error, UnicodeDecodeError) as exc:
                 raise fail(f"not a readable CSV file: {exc}") from exc
         if not rows:
-            raise fail("empty file: expected a header line with columns " + ", ".join(_CSV_REQUIRED))
+            raise fail("empty file: expected a header line with columns " + ", ".join(cls._REQUIRED))
         header = [h.strip() for h in rows[0]]
-        known = set(_CSV_REQUIRED + _CSV_VELOCITY + _CSV_ACCELERATION)
+        known = set(cls._KNOWN)
         for name in header:
             if name not in known:
                 raise fail(f"unknown column {name!r} (known: {', '.join(sorted(known))})")
         if len(set(header)) != len(header):
             raise fail("a column name appears twice in the header")
-        for name in _CSV_REQUIRED:
+        for name in cls._REQUIRED:
             if name not in header:
                 raise fail(f"missing required column {name!r}")
         data = rows[1:]
@@ -321,7 +327,7 @@ class CsvTrajectory(VehicleTrajectory):
         self.t_start_s = float(t[0])
         self.t_end_s = float(t[-1])
         self._splines = []
-        for pos, vel, acc in zip(("y1", "z1", "theta1"), _CSV_VELOCITY, _CSV_ACCELERATION):
+        for pos, vel, acc in self._TRIPLES:
             pos_spline = make_smoothing_spline(t, columns[pos]) if vel not in columns else CubicSpline(t, columns[pos])
             vel_spline = CubicSpline(t, columns[vel]) if vel in columns else pos_spline.derivative()
             acc_spline = CubicSpline(t, columns[acc]) if acc in columns else vel_spline.derivative()
