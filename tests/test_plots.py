@@ -24,7 +24,7 @@ def test_unactuated_reference_is_the_unactuated_run(wave_runs):
     """Cross-check: the cheap reference (vehicle motion alone) against a full simulation with
     the unactuated planner."""
     cfg, scenario, run, flat = wave_runs
-    ref = unactuated_reference(scenario, run.t_s, cfg.model_params())
+    ref = unactuated_reference(run.t_s, run.vehicle, cfg.model_params())
     assert np.allclose(ref["mu"], flat.contact.mu, rtol=1e-9, atol=1e-12)
     assert not np.allclose(ref["mu"], run.contact.mu, atol=1e-3)
 
@@ -40,7 +40,7 @@ def test_run_figure(wave_runs):
 
     cfg, scenario, run, flat = wave_runs
     cols = run.columns()
-    unact = unactuated_reference(scenario, run.t_s, cfg.model_params())
+    unact = unactuated_reference(run.t_s, run.vehicle, cfg.model_params())
     fig = run_figure(cols, "fmpa3 on wave", 0.3, reference=flat.columns(), reference_label="other",
                      unactuated=unact)
     try:

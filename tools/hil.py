@@ -138,7 +138,7 @@ def write_hil_run(out_dir: Path, result: HilResult, ideal: SimulationResult | No
     plot_run(staging / "plot.png", cols, title, result.config.model_params().mu_s,
              reference=ideal.columns() if ideal is not None else None,
              reference_label="ideal simulation",
-             unactuated=unactuated_reference(result.scenario, result.t_s, result.config.model_params()))
+             unactuated=unactuated_reference(result.t_s, result.record.vehicle, result.config.model_params()))
     plot_legs(staging / "legs.png", cols, title + ": legs")
 
 

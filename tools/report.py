@@ -80,13 +80,14 @@ def fmt_mu(value) -> str:
     return "inf" if math.isinf(value) else f"{value:.3g}"
 
 
-def unactuated_reference(scenario, t_s: np.ndarray, model) -> dict[str, np.ndarray]:
-    """The unactuated run's mu (flat tray at neutral), from the vehicle's motion alone: the world
-    form with the platform at rest, no planner, no simulation (about a millisecond per run)."""
+def unactuated_reference(t_s: np.ndarray, vehicle, model) -> dict[str, np.ndarray]:
+    """The unactuated run's mu (flat tray at neutral) from the vehicle's motion alone
+    (``vehicle``: the run's :class:`firmware_py.model.PlanarMotion`): the world form with the
+    platform at rest; no planner, no simulation."""
     from firmware_py.model import PlanarMotion, contact_world
 
     t_s = np.asarray(t_s, dtype=float)
-    contact = contact_world(scenario.sample(t_s), PlanarMotion.zeros((t_s.size,)), model)
+    contact = contact_world(vehicle, PlanarMotion.zeros((t_s.size,)), model)
     return {"t": t_s, "mu": np.asarray(contact.mu, dtype=float)}
 
 

@@ -35,7 +35,7 @@ def write_run(out_dir: Path, result: SimulationResult, summary: dict, title: str
         write_csv(staging / "trajectory.csv", cols)
         write_json(staging / "summary.json", summary)
         plot_run(staging / "plot.png", cols, title, result.config.model_params().mu_s,
-                 unactuated=unactuated_reference(result.scenario, result.t_s, result.config.model_params()))
+                 unactuated=unactuated_reference(result.t_s, result.vehicle, result.config.model_params()))
 
 
 def simulate_command(scenario_spec: str, planner_name: str, out_dir: Path, config: Config, quiet: bool = False) -> int:
