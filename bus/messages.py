@@ -40,6 +40,11 @@ Drives (CANopen CiA 402, 11-bit ids, one template per message kind, instantiated
 ``NMT`` 0x000, ``SYNC`` 0x080, ``EMCY_<n>`` 0x080+n, ``TPDO1_<n>`` 0x180+n, ``RPDO1_<n>``
 0x200+n, ``HEARTBEAT_<n>`` 0x700+n. Positions are leg lengths, int32, 1e-6 m per bit.
 
+SDO (CiA 301, expedited / segmented, bring-up only): ``SDO_RX_<n>`` 0x600+n (client request to
+drive n), ``SDO_TX_<n>`` 0x580+n (its response); laid out as command byte, index, sub-index and
+4 data bytes (the expedited form). The firmware's own heartbeat ``FW_HEARTBEAT`` at 0x700 + its
+node id (``firmware_node_id``, default 127), which the drives consume (object 0x1016).
+
 Firmware status ``FW_STATUS`` at 0x680: the range 0x680-0x6DF is the one 11-bit range that
 CiA 301 neither restricts nor assigns in its predefined connection set, so the id collides with
 no node's EMCY, PDO, SDO or heartbeat for any node id 1..127.
@@ -47,6 +52,7 @@ no node's EMCY, PDO, SDO or heartbeat for any node id 1..127.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from collections.abc import Iterable, Iterator, Mapping
@@ -56,7 +62,7 @@ __all__ = [
     "Signal", "MessageDef", "NodeTemplate", "MessageTable", "build_table", "DEFAULT_TABLE",
     "j1939_frame_id", "j1939_split_id", "IMU_AXIS_MAP",
     "PGN_ACC", "PGN_ARI", "DEFAULT_IMU_SOURCE_ADDRESS", "DEFAULT_IMU_PRIORITY",
-    "DEFAULT_DRIVE_NODES", "FW_STATUS_FRAME_ID", "CONTROL_PERIOD_MS",
+    "DEFAULT_DRIVE_NODES", "FW_STATUS_FRAME_ID", "CONTROL_PERIOD_MS", "DEFAULT_FIRMWARE_NODE_ID",
     "NmtCommand", "NmtState", "Controlword", "DriveState", "FigureOfMerit", "FirmwareState",
     "StatuswordBit", "drive_state_from_statusword", "statusword_following_error",
     "statusword_for_state", "controlword_toward_operation_enabled",
@@ -301,6 +307,7 @@ class StatuswordBit(enum.IntFlag):
     REMOTE = 1 << 9
     TARGET_REACHED = 1 << 10
     INTERNAL_LIMIT_ACTIVE = 1 << 11
+    TARGET_FOLLOWED = 1 << 12  # in CSP: 1 = the drive follows the target position
     FOLLOWING_ERROR = 1 << 13  # in CSP
 
 
@@ -347,8 +354,12 @@ def statusword_following_error(statusword: int) -> bool:
 
 
 def statusword_for_state(state: DriveState, *, voltage_enabled: bool = True,
-                         target_reached: bool = False, following_error: bool = False) -> int:
-    """A statusword that a drive in ``state`` sends (for emulators and tests)."""
+                         target_reached: bool = False, following_error: bool = False,
+                         target_followed: bool = True) -> int:
+    """A statusword that a drive in ``state`` sends (for emulators and tests).
+
+    ``target_followed``: bit 12 in "operation enabled" (CSP: the drive follows the target
+    position; a drive in another mode or ignoring the target clears it)."""
     if state is DriveState.UNKNOWN:
         raise ValueError("no statusword encodes DriveState.UNKNOWN")
     word = _CANONICAL_STATUSWORD[state]
@@ -357,6 +368,8 @@ def statusword_for_state(state: DriveState, *, voltage_enabled: bool = True,
         word |= StatuswordBit.VOLTAGE_ENABLED
     if target_reached:
         word |= StatuswordBit.TARGET_REACHED
+    if target_followed and state is DriveState.OPERATION_ENABLED:
+        word |= StatuswordBit.TARGET_FOLLOWED
     if following_error:
         word |= StatuswordBit.FOLLOWING_ERROR
     return int(word)
@@ -403,6 +416,8 @@ _DEG = math.pi / 180.0
 CONTROL_PERIOD_MS = 5  # the firmware's control step (200 Hz): SYNC, RPDO1, TPDO1, IMU frames
 FW_STATUS_FRAME_ID = 0x680
 DEFAULT_DRIVE_NODES: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
+DEFAULT_FIRMWARE_NODE_ID = 127
+"""CANopen node id of the firmware's heartbeat (0x700 + id); must differ from every drive's."""
 
 IMU_AXIS_MAP: Mapping[str, str] = {
     "lateral_acceleration": "f_x",
@@ -547,7 +562,44 @@ EMCY = NodeTemplate(
         _uint("manufacturer_specific", 24, 40, "manufacturer-specific error field"),
     ))
 
-NODE_TEMPLATES: tuple[NodeTemplate, ...] = (EMCY, TPDO1, RPDO1, HEARTBEAT)
+def _sdo_signals() -> tuple[Signal, ...]:
+    return (_uint("command", 0, 8, "SDO command specifier (CiA 301)"),
+            _uint("index", 8, 16, "object index (initiate / abort frames)"),
+            _uint("subindex", 24, 8, "object sub-index (initiate / abort frames)"),
+            _uint("data", 32, 32, "expedited data or abort code (little-endian)"))
+
+
+SDO_RX = NodeTemplate(
+    kind="SDO_RX", base_id=0x600, dlc=8, cycle_time_ms=None,
+    senders=(FIRMWARE,), receivers=(_DRIVE,),
+    comment="CANopen SDO request to {drive} (bring-up only)", signals=_sdo_signals())
+
+SDO_TX = NodeTemplate(
+    kind="SDO_TX", base_id=0x580, dlc=8, cycle_time_ms=None,
+    senders=(_DRIVE,), receivers=(FIRMWARE,),
+    comment="CANopen SDO response of {drive} (bring-up only)", signals=_sdo_signals())
+
+NODE_TEMPLATES: tuple[NodeTemplate, ...] = (EMCY, TPDO1, SDO_TX, RPDO1, SDO_RX, HEARTBEAT)
+
+
+def tpdo1_with_layout(node: int, position_bit: int, statusword_bit: int, dlc: int) -> MessageDef:
+    """TPDO1 of ``node`` with its two signals where the drive's mapping puts them (other mapped
+    bytes carry no signal); overlaps or a signal beyond ``dlc`` raise ValueError."""
+    base = TPDO1.for_node(node)
+    position, statusword = base.signal("actual_position"), base.signal("statusword")
+    return dataclasses.replace(
+        base, dlc=dlc, signals=(dataclasses.replace(position, start_bit=position_bit),
+                                dataclasses.replace(statusword, start_bit=statusword_bit)))
+
+
+def _firmware_heartbeat(node: int, receivers: tuple[str, ...]) -> MessageDef:
+    if not 1 <= node <= 127:
+        raise ValueError(f"firmware node id {node} not in 1..127")
+    return MessageDef(
+        name="FW_HEARTBEAT", frame_id=0x700 + node, is_extended=False, dlc=1, cycle_time_ms=100,
+        senders=(FIRMWARE,), receivers=receivers,
+        comment=f"CANopen heartbeat of the firmware (node {node}); the drives consume it (0x1016)",
+        signals=(_uint("state", 0, 8, "NMT state", _choices(NmtState)),))
 
 MU_ESTIMATE_LSB = 0.001
 
@@ -643,17 +695,31 @@ class MessageTable:
 def build_table(*, drive_nodes: Iterable[int] = DEFAULT_DRIVE_NODES,
                 imu_source_address: int = DEFAULT_IMU_SOURCE_ADDRESS,
                 imu_priority: int = DEFAULT_IMU_PRIORITY,
-                firmware_status_id: int = FW_STATUS_FRAME_ID) -> MessageTable:
-    """The project's message table for the given drive node ids and IMU J1939 address."""
+                firmware_status_id: int = FW_STATUS_FRAME_ID,
+                firmware_node_id: int = DEFAULT_FIRMWARE_NODE_ID,
+                tpdo1_layouts: Mapping[int, tuple[int, int, int]] | None = None) -> MessageTable:
+    """The project's message table for the given drive node ids, IMU J1939 address and the
+    firmware's own CANopen node id (its heartbeat; must not be a drive's id).
+
+    ``tpdo1_layouts``: {node: (position bit, statusword bit, DLC)} for drives whose TPDO1
+    mapping (read back at bring-up) differs from the template's [position, statusword]."""
     nodes = tuple(drive_nodes)
     if len(set(nodes)) != len(nodes):
         raise ValueError(f"duplicate drive node ids in {nodes}")
+    if firmware_node_id in nodes:
+        raise ValueError(f"firmware node id {firmware_node_id} is also a drive's node id")
     messages = _imu_messages(imu_source_address, imu_priority)
     drives = tuple(drive_bus_node_name(node) for node in nodes)
     messages += [_nmt(drives), _sync(drives)]
+    layouts = dict(tpdo1_layouts or {})
     for template in NODE_TEMPLATES:
-        messages += [template.for_node(node) for node in nodes]
+        for node in nodes:
+            if template is TPDO1 and node in layouts:
+                messages.append(tpdo1_with_layout(node, *layouts[node]))
+            else:
+                messages.append(template.for_node(node))
     messages.append(_firmware_status(firmware_status_id))
+    messages.append(_firmware_heartbeat(firmware_node_id, drives))
     return MessageTable(messages)
 
 

@@ -45,13 +45,16 @@ import can
 import numpy as np
 
 from bus.codec import DEFAULT_CODEC, Codec
-from bus.messages import FirmwareState
+from bus.messages import DEFAULT_DRIVE_NODES, FirmwareState, build_table
 from hal.actuators import ActuatorArray, ActuatorParams, DriveMode, HealthCode
 from hal.dispatch import FrameDispatcher
+from hal.drive_bringup import (DriveBringup, DriveBringupError, DriveBringupParams, SdoSession,
+                               TpdoLayout)
 from hal.imu import ImuParams, ImuSource
 
 from .cost import CostParams
 from .estimator import EstimatorParams, VehicleMotionEstimator
+from .first_motion import first_motion_problems
 from .kinematics import (ForwardKinematicsError, GeometryParams, StewartGeometry,
                          forward_kinematics, inverse_kinematics, neutral_pose, pose6_to_planar)
 from .lifecycle import LegSafeStop, Lifecycle, LifecycleError
@@ -81,15 +84,24 @@ class FaultCode:
     FOLLOWING_ERROR = 5    # statusword bit 13
     ENABLE_TIMEOUT = 6     # the enable handshake did not finish in enable_timeout_s
     INTERNAL = 7           # an exception in the cycle (a bug): see Firmware.last_exception
+    DRIVES_REFUSED = 8     # bring-up: a drive failed its configuration / checks, or the legs
+                           # are not where the first motion may start (outside the stroke ...)
+    DRIVES_MISSING = 9     # bring-up: a drive never booted within drives.bringup_timeout_s
+    TARGET_IGNORED = 10    # ACTIVE: statusword bit 12 clear (CSP target ignored)
+    FOLLOWING_WINDOW = 11  # ACTIVE: actual outside the following window for too long
     NAMES = {0: "none", 1: "drive fault", 2: "emergency", 3: "heartbeat lost",
-             4: "feedback lost", 5: "following error", 6: "enable timeout", 7: "internal error"}
+             4: "feedback lost", 5: "following error", 6: "enable timeout", 7: "internal error",
+             8: "drives refused", 9: "drives missing", 10: "target ignored",
+             11: "following window"}
 
 
 _HEALTH_TO_FAULT = {HealthCode.FAULT_STATUSWORD: FaultCode.DRIVE_FAULT,
                     HealthCode.EMCY: FaultCode.EMCY,
                     HealthCode.HEARTBEAT_LOST: FaultCode.HEARTBEAT_LOST,
                     HealthCode.FEEDBACK_LOST: FaultCode.FEEDBACK_LOST,
-                    HealthCode.FOLLOWING_ERROR: FaultCode.FOLLOWING_ERROR}
+                    HealthCode.FOLLOWING_ERROR: FaultCode.FOLLOWING_ERROR,
+                    HealthCode.TARGET_IGNORED: FaultCode.TARGET_IGNORED,
+                    HealthCode.FOLLOWING_WINDOW: FaultCode.FOLLOWING_WINDOW}
 
 
 @dataclass(frozen=True)
@@ -159,6 +171,8 @@ class FirmwareParams:
     timing_capacity: int = 65536
     """Cycles kept in the stage-time ring."""
     imu: ImuParams = field(default_factory=ImuParams)
+    drives: DriveBringupParams = field(default_factory=DriveBringupParams)
+    """The ``[firmware.drives]`` section: the drives' bring-up (hal.drive_bringup)."""
 
     def __post_init__(self) -> None:
         positive = ("rate_hz", "imu_max_age_s", "imu_hold_s", "heartbeat_timeout_s",
@@ -182,6 +196,9 @@ class FirmwareParams:
         if len(self.node_ids) != 6 or len(set(self.node_ids)) != 6 \
                 or not all(isinstance(n, int) and 1 <= n <= 127 for n in self.node_ids):
             raise ValueError(f"firmware.node_ids must be 6 distinct ids in 1..127, got {self.node_ids!r}")
+        if self.drives.firmware_node_id in self.node_ids:
+            raise ValueError(f"firmware.drives.firmware_node_id {self.drives.firmware_node_id} is "
+                             f"also a drive's node id ({list(self.node_ids)})")
         for name in ("max_frames_per_cycle", "timing_capacity"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -464,12 +481,17 @@ class Firmware:
     platform, object/world), a :class:`FirmwareConfig`, or None (all defaults).
     """
 
-    def __init__(self, config: Any, bus: can.BusABC, clock: Any, *, codec: Codec = DEFAULT_CODEC):
+    def __init__(self, config: Any, bus: can.BusABC, clock: Any, *, codec: Codec | None = None,
+                 sdo_session: SdoSession | None = None):
         cfg = FirmwareConfig.from_config(config)
         self.config = cfg
         p = self.params = cfg.firmware
         self.bus = bus
         self.clock = clock
+        if codec is None:  # the message table of the configured node ids
+            codec = DEFAULT_CODEC if tuple(p.node_ids) == DEFAULT_DRIVE_NODES and \
+                p.drives.firmware_node_id == DriveBringupParams().firmware_node_id else \
+                Codec(build_table(drive_nodes=p.node_ids, firmware_node_id=p.drives.firmware_node_id))
         self.codec = codec
         self.dt_s = p.period_s
         self.lookahead_s = p.effective_lookahead_s
@@ -477,10 +499,26 @@ class Firmware:
         self.neutral_legs = inverse_kinematics(self.geometry, neutral_pose(self.geometry))
         self.dispatcher = FrameDispatcher(bus, clock, codec, p.max_frames_per_cycle)
         self.imu = ImuSource(self.dispatcher, clock, p.imu)
-        self.actuators = ActuatorArray(bus, p.node_ids, clock,
-                                       ActuatorParams(heartbeat_timeout_s=p.heartbeat_timeout_s,
-                                                      feedback_timeout_s=p.feedback_timeout_s),
-                                       codec)
+        d = p.drives
+        self.actuators = ActuatorArray(
+            bus, p.node_ids, clock,
+            ActuatorParams(heartbeat_timeout_s=p.heartbeat_timeout_s,
+                           feedback_timeout_s=p.feedback_timeout_s,
+                           following_window_m=d.following_error_window_m,
+                           following_window_timeout_s=max(d.following_error_timeout_ms, 1) * 1e-3,
+                           firmware_heartbeat_period_s=d.firmware_heartbeat_ms * 1e-3),
+            codec, stroke_m=(self.geometry.leg_min_m, self.geometry.leg_max_m))
+        # drive bring-up over SDO (None: no SDO link, e.g. scripted test drives: skipped; the
+        # safe-first-motion checks run in every case)
+        self.sdo_session = sdo_session
+        self.bringup = DriveBringup(d, p.node_ids, (self.geometry.leg_min_m, self.geometry.leg_max_m),
+                                    p.period_s)
+        self._bringup_pending: list[int] = []
+        self._t_bringup = math.nan
+        self._t_next_reset = math.inf
+        self._tpdo_layouts: dict[int, tuple[int, int, int]] = {}
+        self.bringup_warnings: list[str] = []
+        self._t_enable = math.nan
         self.dispatcher.attach(self.actuators)
         self.estimator = VehicleMotionEstimator(cfg.estimator)
         self.planner = make_planner(p.planner, cfg.planner, cfg.model, cfg.cost, cfg.limits)
@@ -560,11 +598,78 @@ class Firmware:
         return self._stop_requested
 
     def configure(self) -> None:
-        """UNCONFIGURED -> CONFIGURED: NMT start; from now on sensors are read, no commands."""
+        """UNCONFIGURED -> CONFIGURED: from now on sensors are read, no commands.
+
+        With an SDO link: NMT reset communication; each drive is brought up (hal.drive_bringup)
+        once its boot-up message arrives, then started (NMT start) -- in the cycles that follow,
+        before any command. Without one: NMT start at once."""
         now = self.clock.now()
         self.lifecycle.transition(FirmwareState.CONFIGURED, now, "configure")
-        self.actuators.start()
+        if self.sdo_session is None:
+            self.actuators.start()
+        else:
+            self._bringup_pending = list(self.params.node_ids)
+            self._t_bringup = now
+            self._t_next_reset = now + self.params.drives.boot_retry_s
+            self.actuators.reset_communication()
         self._mode = "configured"
+
+    @property
+    def bringup_complete(self) -> bool:
+        """Every drive has been configured, checked and started (or there is no SDO link)."""
+        return not self._bringup_pending
+
+    @property
+    def drives_not_heard(self) -> list[int]:
+        """Drives still waiting for bring-up that have sent no boot-up / heartbeat yet."""
+        return [n for n in self._bringup_pending if not self.actuators.heard_from(n, self._t_bringup)]
+
+    def _bringup_cycle(self, now: float) -> None:
+        """Bring up the drives heard from since configure(); NMT reset communication again to
+        the others every boot_retry_s; DRIVES_MISSING after bringup_timeout_s."""
+        act = self.actuators
+        d = self.params.drives
+        heard = [n for n in self._bringup_pending if act.heard_from(n, self._t_bringup)]
+        if heard:
+            import canopen
+
+            with self.sdo_session() as network:
+                for node in heard:
+                    try:
+                        report = self.bringup.bring_up(network, node)
+                    except DriveBringupError as exc:
+                        self._enter_fault(FaultCode.DRIVES_REFUSED, node, str(exc), now)
+                        return
+                    act.set_heartbeat_timeout(node, d.heartbeat_timeout_factor *
+                                              report.heartbeat_producer_ms * 1e-3)
+                    if report.tpdo_layout != TpdoLayout.standard():
+                        self._tpdo_layouts[node] = tuple(report.tpdo_layout)
+                        self._use_codec(Codec(build_table(
+                            drive_nodes=self.params.node_ids, firmware_node_id=d.firmware_node_id,
+                            tpdo1_layouts=self._tpdo_layouts)))
+                    self.bringup_warnings += report.warnings
+                    nmt = canopen.nmt.NmtMaster(node)
+                    nmt.network = network
+                    nmt.send_command(0x01)  # start: operational, PDOs flow
+                    self._bringup_pending.remove(node)
+            if not self._bringup_pending:
+                act.start_supervision(now)
+            return
+        if now - self._t_bringup > d.bringup_timeout_s:
+            missing = self.drives_not_heard
+            self._enter_fault(FaultCode.DRIVES_MISSING, missing[0] if missing else None,
+                              f"drives {missing} sent no boot-up or heartbeat within "
+                              f"{d.bringup_timeout_s:g} s (NMT reset communication every "
+                              f"{d.boot_retry_s:g} s)", now)
+            return
+        if now >= self._t_next_reset:
+            act.reset_communication(self.drives_not_heard)
+            self._t_next_reset = now + d.boot_retry_s
+
+    def _use_codec(self, codec: Codec) -> None:
+        self.codec = codec
+        self.dispatcher.codec = codec
+        self.actuators.codec = codec
 
     def activate(self) -> None:
         """Start the enable handshake; the state becomes ACTIVE when all drives are enabled."""
@@ -574,8 +679,8 @@ class Firmware:
             return
         self._activating = True
         self._t_activate = self.clock.now()
+        self._t_enable = math.nan  # the enable handshake starts once the first motion is safe
         self._stop_requested = False
-        self.actuators.enable()
         self._mode = "activating"
 
     def request_stop(self) -> None:
@@ -713,15 +818,19 @@ class Firmware:
         elif state is FirmwareState.CONFIGURED:
             if self._activating:
                 self._activation_cycle(now)
-            elif self.params.sync_when_configured:
-                self.actuators.sync()
+            else:
+                if self._bringup_pending:
+                    self._bringup_cycle(now)
+                if self.params.sync_when_configured and self.state is FirmwareState.CONFIGURED:
+                    self.actuators.sync()
             tk = [perf()] * 3
         elif state is FirmwareState.FAULT:
             setpoint = self._fault_cycle(now)
             tk = [perf()] * 3
-        if state is not FirmwareState.UNCONFIGURED and state is not FirmwareState.FINALIZED \
-                and now >= self._t_next_status:
-            self._send_status(now, fresh)
+        if state is not FirmwareState.UNCONFIGURED and state is not FirmwareState.FINALIZED:
+            if now >= self._t_next_status:
+                self._send_status(now, fresh)
+            self.actuators.produce_heartbeat(now)
         t6 = perf()
         self.cycles += 1
         j = self._n_timed % self._times.shape[1]
@@ -772,6 +881,31 @@ class Firmware:
 
     def _activation_cycle(self, now: float) -> None:
         act = self.actuators
+        if self._bringup_pending:
+            self._bringup_cycle(now)
+            if self.state is FirmwareState.CONFIGURED:
+                act.sync()
+            return
+        if self._t_enable != self._t_enable:  # nan: the first motion is not checked yet
+            if not act.has_feedback():
+                if now - self._t_enable > self.params.enable_timeout_s:
+                    silent = [n for n, x in zip(self.params.node_ids, act.positions_m) if x != x]
+                    self._enter_fault(FaultCode.ENABLE_TIMEOUT, silent[0] if silent else None,
+                                      f"no position from drives {silent} within "
+                                      f"{self.params.enable_timeout_s:g} s", now)
+                else:
+                    act.sync()
+                return
+            d = self.params.drives
+            problems = first_motion_problems(self.geometry, act.positions_m, self.params.node_ids,
+                                             d.max_start_distance_m, d.max_start_tilt_rad)
+            if problems:
+                bad = [n for n in self.params.node_ids if f"(node {n})" in problems[0]]
+                self._enter_fault(FaultCode.DRIVES_REFUSED, bad[0] if bad else None,
+                                  "refusing to enable: " + "; ".join(problems), now)
+                return
+            self._t_enable = now
+            act.enable()
         code, node = act.health_code(now, check_feedback=False, check_following_error=False)
         if code != HealthCode.OK and code != HealthCode.FAULT_STATUSWORD:
             # a faulted drive is what the handshake's fault reset is for; EMCY / heartbeat are not
@@ -781,7 +915,7 @@ class Firmware:
         if act.has_feedback() and act.all_operation_enabled():
             self._start_active(now)
             return
-        if now - self._t_activate > self.params.enable_timeout_s:
+        if now - self._t_enable > self.params.enable_timeout_s:
             self._enter_fault(FaultCode.ENABLE_TIMEOUT, None, "enable handshake timed out "
                               f"(states {[s.value for s in act.states]})", now)
             return
@@ -812,7 +946,7 @@ class Firmware:
         perf = time.perf_counter_ns
         p = self.params
         act = self.actuators
-        code, node = act.health_code(now, True, p.fault_on_following_error)
+        code, node = act.health_code(now, True, p.fault_on_following_error, True)
         if code == HealthCode.OK and self._backlog_cycles * self.dt_s > p.feedback_timeout_s:
             code = HealthCode.FEEDBACK_LOST   # a receive backlog: the feedback's age is unknown
         if code != HealthCode.OK:

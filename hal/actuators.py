@@ -13,11 +13,22 @@ follows the array's mode:
 
 ``disable()`` and ``quick_stop()`` also send one round at once (holding the last targets).
 
+No target outside the stroke is ever sent: with ``stroke_m`` every target (commanded or
+held) is clamped into [min, max] on the way out, whatever the drives report (counted in
+``clamped_targets``).
+
 Incoming (fed by :class:`hal.dispatch.FrameDispatcher`): TPDO1 (actual position and
 statusword after each SYNC), HEARTBEAT (NMT state) and EMCY. Health per node: heartbeat age
-(lost beyond ``heartbeat_timeout_s``; before the first heartbeat the age counts from
+(lost beyond the node's time-out, ``heartbeat_timeout_s`` or what :meth:`set_heartbeat_timeout`
+derived from the drive's producer time; before the first heartbeat the age counts from
 :meth:`start`), feedback age (TPDO1), EMCY latched (error code != 0; cleared by
-:meth:`clear_faults`), fault statusword, following-error bit (13).
+:meth:`clear_faults`), fault statusword, following-error bit (13); when asked
+(``check_target``, in ACTIVE): statusword bit 12 clear in "operation enabled" (CSP: the drive
+ignores the target) and the actual position outside ``following_window_m`` of the last target
+for longer than ``following_window_timeout_s``.
+
+The firmware's own heartbeat (``FW_HEARTBEAT``, the drives consume it) leaves from
+:meth:`produce_heartbeat` every ``firmware_heartbeat_period_s``.
 
 Send failures (``can.CanError``, e.g. a full transmit queue; ``OSError``) are counted in
 ``send_failures`` and never raise.
@@ -51,9 +62,16 @@ class ActuatorParams:
     """Timeout given to ``bus.send`` (0: never block; a full queue is a counted failure)."""
     nmt_broadcast: bool = False
     """NMT start as one broadcast (node 0) instead of one frame per node."""
+    following_window_m: float = 0.05
+    """|last target - actual| beyond this ... [m]"""
+    following_window_timeout_s: float = 0.1
+    """... for longer than this is a following-window fault (in ACTIVE) [s]."""
+    firmware_heartbeat_period_s: float = 0.1
+    """Period of the firmware's own heartbeat [s]."""
 
     def __post_init__(self) -> None:
-        for name in ("heartbeat_timeout_s", "feedback_timeout_s"):
+        for name in ("heartbeat_timeout_s", "feedback_timeout_s", "following_window_m",
+                     "following_window_timeout_s", "firmware_heartbeat_period_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"ActuatorParams.{name} must be a finite number > 0, got {value!r}")
@@ -81,8 +99,12 @@ class HealthCode:
     HEARTBEAT_LOST = 3
     FEEDBACK_LOST = 4
     FOLLOWING_ERROR = 5
+    TARGET_IGNORED = 6
+    FOLLOWING_WINDOW = 7
     NAMES = {0: "ok", 1: "fault statusword", 2: "emergency", 3: "heartbeat lost",
-             4: "feedback lost", 5: "following error"}
+             4: "feedback lost", 5: "following error",
+             6: "target ignored (statusword bit 12 clear in CSP)",
+             7: "actual position outside the following window"}
 
 
 class ActuatorFeedback(NamedTuple):
@@ -106,6 +128,7 @@ class ActuatorFeedback(NamedTuple):
 _FAULT_STATES = (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE)
 _ENABLE_OPERATION = int(Controlword.ENABLE_OPERATION)
 _FOLLOWING_ERROR = int(StatuswordBit.FOLLOWING_ERROR)
+_TARGET_FOLLOWED = int(StatuswordBit.TARGET_FOLLOWED)
 
 
 class ActuatorArray:
@@ -115,7 +138,7 @@ class ActuatorArray:
 
     def __init__(self, bus: can.BusABC, node_ids: Sequence[int] = (1, 2, 3, 4, 5, 6),
                  clock: Any = None, params: ActuatorParams | None = None,
-                 codec: Codec = DEFAULT_CODEC) -> None:
+                 codec: Codec = DEFAULT_CODEC, stroke_m: tuple[float, float] | None = None) -> None:
         self.bus = bus
         self.node_ids = tuple(int(n) for n in node_ids)
         if len(set(self.node_ids)) != len(self.node_ids) or not self.node_ids:
@@ -150,6 +173,18 @@ class ActuatorArray:
         self._emcy = [False] * n
         self._emcy_codes = [0] * n
         self._t_start = -math.inf
+        self._hb_timeouts = [self.params.heartbeat_timeout_s] * n
+        self._words = [0] * n
+        self._outside_since: list[float | None] = [None] * n
+        lo, hi = stroke_m if stroke_m is not None else (-math.inf, math.inf)
+        if not lo < hi:
+            raise ValueError(f"stroke_m must be (min, max) with min < max, got {stroke_m!r}")
+        self.stroke_m = (float(lo), float(hi))
+        self._t_next_heartbeat = -math.inf
+        self._heartbeat_msg = (codec.encode("FW_HEARTBEAT", {"state": int(NmtState.OPERATIONAL)})
+                               if "FW_HEARTBEAT" in codec.table else None)
+        self.clamped_targets = 0
+        self.heartbeats_sent = 0
         self.frames_sent = 0
         self.send_failures = 0
         self.encode_failures = 0
@@ -163,15 +198,51 @@ class ActuatorArray:
     def mode(self) -> str:
         return self._mode
 
-    def start(self) -> None:
-        """NMT start (operational) for every node; starts the heartbeat grace period."""
-        self._t_start = self.clock.now()
-        if self.params.nmt_broadcast:
+    def start(self, nodes: Sequence[int] | None = None) -> None:
+        """NMT start (operational) for every node (or ``nodes``); starts the heartbeat grace
+        period (every node's, when all are started)."""
+        if nodes is None:
+            self._t_start = self.clock.now()
+        if self.params.nmt_broadcast and nodes is None:
             self._send(self.codec.encode("NMT", {"command": int(NmtCommand.START), "target_node": 0}))
         else:
-            for node in self.node_ids:
+            for node in self.node_ids if nodes is None else nodes:
                 self._send(self.codec.encode("NMT", {"command": int(NmtCommand.START),
                                                      "target_node": node}))
+
+    def start_supervision(self, now: float) -> None:
+        """Heartbeat ages count from ``now`` at the latest (the drives were started one by one)."""
+        self._t_start = now
+
+    def reset_communication(self, nodes: Sequence[int] | None = None) -> None:
+        """NMT reset communication (every node, one broadcast; or ``nodes``): each drive answers
+        with its boot-up message, so a drive that sends no heartbeat (factory-fresh) is seen."""
+        for node in (0,) if nodes is None else nodes:
+            self._send(self.codec.encode("NMT", {"command": int(NmtCommand.RESET_COMMUNICATION),
+                                                 "target_node": node}))
+
+    def heard_from(self, node: int, since: float = -math.inf) -> bool:
+        """A boot-up message or a pre-operational heartbeat of ``node`` arrived after ``since``
+        (a drive that answers SDO: not operational, not stopped)."""
+        i = self._index[node]
+        return self._t_heartbeat[i] > since and self._nmt_states[i] in (
+            int(NmtState.BOOT_UP), int(NmtState.PRE_OPERATIONAL))
+
+    def set_heartbeat_timeout(self, node: int, timeout_s: float) -> None:
+        """The heartbeat time-out of ``node`` [s] (from its producer time read at bring-up)."""
+        if not (math.isfinite(timeout_s) and timeout_s > 0):
+            raise ValueError(f"heartbeat time-out of node {node} must be > 0, got {timeout_s!r}")
+        self._hb_timeouts[self._index[node]] = float(timeout_s)
+
+    def produce_heartbeat(self, now: float) -> None:
+        """The firmware's heartbeat when due (cheap when not)."""
+        if now < self._t_next_heartbeat or self._heartbeat_msg is None:
+            return
+        period = self.params.firmware_heartbeat_period_s
+        self._t_next_heartbeat = now + period if now - self._t_next_heartbeat > period \
+            else self._t_next_heartbeat + period
+        if self._send(self._heartbeat_msg):
+            self.heartbeats_sent += 1
 
     def enable(self) -> None:
         """Begin (or keep) the enable handshake; progress is made by each :meth:`write`."""
@@ -197,7 +268,8 @@ class ActuatorArray:
         self._emcy_codes = [0] * self.n
 
     def hold_targets(self, default_m: float | Sequence[float]) -> np.ndarray:
-        """Targets that hold each drive where it is: the actual position, else ``default_m``."""
+        """Targets that hold each drive where it is: the actual position, else ``default_m``
+        (clamped into the stroke on the way out, like every target)."""
         default = np.broadcast_to(np.asarray(default_m, dtype=float), (self.n,))
         return np.where(np.isfinite(self.positions_m), self.positions_m, default)
 
@@ -240,12 +312,16 @@ class ActuatorArray:
         fast = self._fast_rpdo
         send = self.bus.send
         timeout = self.params.send_timeout_s
+        lo, hi = self.stroke_m
         for i in range(self.n):
             target = targets[i]
             if target != target:  # nan: no target known yet, nothing to hold
                 target = float(self.positions_m[i])
                 if target != target:
                     continue
+            if target < lo or target > hi:  # whatever was asked or reported: never beyond
+                target = lo if target < lo else hi
+                self.clamped_targets += 1
             if fast:
                 raw = round(target * 1e6) if target == target else None
                 if raw is None or not -2147483648 <= raw <= 2147483647:
@@ -295,6 +371,7 @@ class ActuatorArray:
             self.positions_m[i] = values["actual_position"]
             word = values["statusword"]
             self.statuswords[i] = word
+            self._words[i] = word
             state = _STATE_OF_WORD.get(word)
             if state is None:
                 state = drive_state_from_statusword(word)
@@ -303,6 +380,13 @@ class ActuatorArray:
             self._states[i] = state
             self._following_error[i] = bool(word & _FOLLOWING_ERROR)
             self._t_feedback[i] = t_received_s
+            target = self._targets[i]
+            if state is DriveState.OPERATION_ENABLED and target == target \
+                    and abs(target - values["actual_position"]) > self.params.following_window_m:
+                if self._outside_since[i] is None:
+                    self._outside_since[i] = t_received_s
+            else:
+                self._outside_since[i] = None
             self.tpdo_received += 1
         elif name == "HEARTBEAT":
             self._t_heartbeat[i] = t_received_s
@@ -331,15 +415,20 @@ class ActuatorArray:
         return now - np.maximum(np.array(self._t_heartbeat), self._t_start)
 
     def health_code(self, now: float, check_feedback: bool = True,
-                    check_following_error: bool = True) -> tuple[int, int | None]:
+                    check_following_error: bool = True,
+                    check_target: bool = False) -> tuple[int, int | None]:
         """(HealthCode, node) of the first problem found, (0, None) when healthy. Cheap."""
         states, emcy, t_hb, t_fb = self._states, self._emcy, self._t_heartbeat, self._t_feedback
         following = self._following_error
         t_start = self._t_start
-        hb_timeout = self.params.heartbeat_timeout_s
+        hb_timeouts = self._hb_timeouts
         fb_timeout = self.params.feedback_timeout_s
         fault, reaction = DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE
+        enabled = DriveState.OPERATION_ENABLED
+        words, outside = self._words, self._outside_since
+        window_s = self.params.following_window_timeout_s
         for i in range(self.n):
+            hb_timeout = hb_timeouts[i]
             state = states[i]
             if state is fault or state is reaction:
                 return HealthCode.FAULT_STATUSWORD, self.node_ids[i]
@@ -352,6 +441,12 @@ class ActuatorArray:
                 return HealthCode.FEEDBACK_LOST, self.node_ids[i]
             if check_following_error and following[i]:
                 return HealthCode.FOLLOWING_ERROR, self.node_ids[i]
+            if check_target:
+                if state is enabled and not words[i] & _TARGET_FOLLOWED:
+                    return HealthCode.TARGET_IGNORED, self.node_ids[i]
+                since = outside[i]
+                if since is not None and now - since > window_s:
+                    return HealthCode.FOLLOWING_WINDOW, self.node_ids[i]
         return HealthCode.OK, None
 
     def feedback(self, now: float | None = None) -> ActuatorFeedback:
@@ -362,7 +457,7 @@ class ActuatorArray:
         return ActuatorFeedback(
             t_s=now, positions_m=self.positions_m.copy(), statuswords=words,
             states=tuple(self._states), feedback_age_s=now - np.array(self._t_feedback),
-            heartbeat_age_s=hb_age, heartbeat_lost=hb_age > self.params.heartbeat_timeout_s,
+            heartbeat_age_s=hb_age, heartbeat_lost=hb_age > np.array(self._hb_timeouts),
             nmt_states=tuple(self._nmt_states), emcy=np.array(self._emcy, dtype=bool),
             emcy_codes=np.array(self._emcy_codes, dtype=np.int64),
             fault=np.array([s in _FAULT_STATES for s in self._states]),
@@ -373,7 +468,8 @@ class ActuatorArray:
         return {"frames_sent": self.frames_sent, "send_failures": self.send_failures,
                 "encode_failures": self.encode_failures, "tpdo_received": self.tpdo_received,
                 "heartbeats_received": self.heartbeats_received,
-                "emcy_received": self.emcy_received}
+                "emcy_received": self.emcy_received, "clamped_targets": self.clamped_targets,
+                "firmware_heartbeats_sent": self.heartbeats_sent}
 
 
 _PACK_RPDO = struct.Struct("<iH").pack

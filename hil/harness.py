@@ -168,8 +168,10 @@ class HilWorld:
         self._grid: dict[float, PlanarMotion] = {}
         self.outbox = Outbox()
         legs0 = inverse_kinematics(self.geometry, neutral_pose(self.geometry))
+        firmware = getattr(config, "firmware", None)  # the same node ids as the firmware's
         self.drives = DriveBank(self.outbox, legs0, model_params=params.drive,
-                                node_params=params.drives)
+                                node_params=params.drives, control_period_s=self.period_s,
+                                nodes=firmware.node_ids if firmware is not None else (1, 2, 3, 4, 5, 6))
         self.imu = ImuNode(self.outbox, self.vehicle_at, self.model_params, imu_params=params.imu,
                            rng=np.random.default_rng(seed), lever_arm_m=params.imu_lever_arm_m)
         self.plant = Plant(self.geometry, self.model_params, config.cost)
@@ -247,6 +249,8 @@ class HilWorld:
         if decoded.ok and decoded.name == "FW_STATUS":
             self.fw_status.append((t, decoded.values))
             return True
+        if decoded.ok and decoded.name == "FW_HEARTBEAT" or 0x701 <= msg.arbitration_id <= 0x77F:
+            return True  # the firmware's heartbeat, no drive consuming it (yet)
         self.unknown_frames += 1
         return False
 
@@ -265,7 +269,7 @@ class HilWorld:
         are integrated only when a heartbeat is due (every call costs an RK4 substep; a SYNC
         and :meth:`advance` integrate them anyway)."""
         drives = self.drives
-        if any(st.next_heartbeat_s <= t + 1e-12 for st in drives.states.values()):
+        if drives.next_heartbeat_s() <= t + 1e-12:
             drives.advance(t)
         self.imu.advance(t)
         n = 0
@@ -282,7 +286,7 @@ class HilWorld:
         t_out = heap[0][0] if heap else math.inf
         imu = self.imu
         t_imu = imu._k_next / imu.params.rate_hz + imu.params.latency_s
-        t_hb = min((st.next_heartbeat_s for st in self.drives.states.values()), default=math.inf)
+        t_hb = self.drives.next_heartbeat_s()
         return min(t_out, t_imu, t_hb)
 
 
@@ -393,6 +397,9 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
     try:
         world = HilWorld(scenario, config, params, seed, hil_bus)
         firmware = factory(config, planner_name, fw_bus, clock)
+        if getattr(firmware, "sdo_session", False) is None:
+            # the real firmware: its bring-up SDOs reach the emulated drives synchronously
+            firmware.sdo_session = world.drives.sdo_session
         n_bringup = world.n_bringup
         n_shutdown = int(round(params.shutdown_s / period))
         n_total = n_bringup + n_rows + n_shutdown
