@@ -636,7 +636,8 @@ class Firmware:
             with self.sdo_session() as network:
                 for node in heard:
                     try:
-                        report = self.bringup.bring_up(network, node)
+                        report = self.bringup.bring_up(network, node, between=lambda: (
+                            act.produce_heartbeat(self.clock.now())))
                     except DriveBringupError as exc:
                         self._enter_fault(FaultCode.DRIVES_REFUSED, node, str(exc), now)
                         return

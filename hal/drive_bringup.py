@@ -301,6 +301,7 @@ class DriveBringup:
         self.period_s = float(period_s)
         self.interpolation = _interpolation_period(period_s)
         self._od_cache: dict[int, Any] = {}
+        self._between: Callable[[], None] | None = None
         self.reports: dict[int, DriveReport] = {}
 
     # ------------------------------------------------------------------ the DCF
@@ -362,6 +363,8 @@ class DriveBringup:
 
         var = self._variable(remote, index, sub, report)
         report.sdo_requests += 1
+        if self._between is not None:
+            self._between()
         try:
             raw = remote.sdo.upload(index, sub)
             value = var.decode_raw(raw)
@@ -384,6 +387,8 @@ class DriveBringup:
 
         var = self._variable(remote, entry.index, entry.subindex, report)
         report.sdo_requests += 1
+        if self._between is not None:
+            self._between()
         try:
             remote.sdo.download(entry.index, entry.subindex, var.encode_raw(entry.value))
         except SdoAbortedError as exc:
@@ -408,13 +413,16 @@ class DriveBringup:
                                     entry.index, entry.subindex)
 
     # ------------------------------------------------------------------ one drive
-    def bring_up(self, network, node: int) -> DriveReport:
+    def bring_up(self, network, node: int, between: Callable[[], None] | None = None) -> DriveReport:
         """Identity, configuration (unless ``configure`` is off) and checks of drive ``node`` on
-        a connected canopen ``network``; raises :class:`DriveBringupError`."""
+        a connected canopen ``network``; raises :class:`DriveBringupError`. ``between()`` is
+        called before every SDO request (the firmware keeps its heartbeat going with it, so
+        the drives already configured to watch it do not time out meanwhile)."""
         import canopen
 
         leg = self.node_ids.index(node) + 1
         report = DriveReport(node, leg)
+        self._between = between
         if node in network:
             del network[node]
         remote = canopen.RemoteNode(node, self._od(node))

@@ -50,7 +50,7 @@ from hil.plant import Plant, PlantRecord
 from hil.scoring import score, trajectory_columns
 
 __all__ = ["HilParams", "HilResult", "HilWorld", "run_hil", "hil_metrics", "percentiles_us",
-           "BusCapture"]
+           "BusCapture", "connect_sdo"]
 
 
 @dataclass(frozen=True)
@@ -337,6 +337,13 @@ def default_firmware_factory(config, planner_name: str, bus: can.BusABC, clock) 
     return Firmware(fw_config, bus, clock)
 
 
+def connect_sdo(firmware, world: HilWorld) -> None:
+    """Give a firmware that has no SDO link (``sdo_session is None``: the real firmware) the
+    emulated drives' in-process SDO session: its bring-up is answered synchronously."""
+    if getattr(firmware, "sdo_session", False) is None:
+        firmware.sdo_session = world.drives.sdo_session
+
+
 def _stats_of_stage_times(stage_times) -> dict:
     """{stage: {n, p50, p99, max}} in us of the firmware's ``stage_times()`` (given in us)."""
     if not stage_times:
@@ -397,9 +404,7 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
     try:
         world = HilWorld(scenario, config, params, seed, hil_bus)
         firmware = factory(config, planner_name, fw_bus, clock)
-        if getattr(firmware, "sdo_session", False) is None:
-            # the real firmware: its bring-up SDOs reach the emulated drives synchronously
-            firmware.sdo_session = world.drives.sdo_session
+        connect_sdo(firmware, world)
         n_bringup = world.n_bringup
         n_shutdown = int(round(params.shutdown_s / period))
         n_total = n_bringup + n_rows + n_shutdown

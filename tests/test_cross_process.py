@@ -357,7 +357,7 @@ def test_drives_that_never_come_up_exit_4(processes):
     assert processes.wait_exit("firmware", 30) == 4, processes.text("firmware")
     text = processes.text("firmware")
     assert "drives failed to come up: drives [1, 2, 3, 4, 5, 6] not operational" in text, text
-    assert "re-sending NMT start" in text
+    assert "NMT reset communication every" in text  # the bring-up asks them again
 
 
 def test_deploy_files_are_consistent():

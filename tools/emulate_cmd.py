@@ -27,6 +27,12 @@ summary.json (metrics; ``hil.firmware_counters`` from the FW_STATUS frames seen)
 (against the ideal simulation of ``firmware.planner``), legs.png and bus.log: every frame the
 emulator sent or received, candump format, stamped with HIL time at send / arrival.
 
+Drives: node ids ``firmware.node_ids`` (the firmware's configuration), CANopen slaves with the
+shipped EDS's dictionary (``hil.drive_node``); what they hold at power-on is ``hil.drives.profile``
+(``configured``, ``factory``, ``refuses_csp``, ``tpdo_swapped``, ``wrong_units``; or
+``node_profiles`` per node), with ``position_offset_m`` (unhomed), ``boot_delay_s`` and
+``absent_nodes``. Their SDO servers answer the firmware's bring-up over the bus.
+
 Exit status: 0 scenario complete; 1 stopped by SIGINT / SIGTERM before the scenario completed
 (the rows recorded so far are written); 2 bad configuration or scenario; 3 the bus could not be
 opened; 4 the drives were never enabled (outputs are still written).
@@ -274,7 +280,7 @@ def _run(args: argparse.Namespace) -> int:
         return EXIT_BUS
     log.info("aac emulate: scenario %s (%.2f s recorded), seed %d, IMU at %.0f Hz, drives %s, "
              "bus %s", scenario.name, duration, seed, params.imu.rate_hz,
-             list(range(1, 7)), getattr(bus, "channel_info", bus))
+             list(config.firmware.node_ids), getattr(bus, "channel_info", bus))
 
     staging_ctx = None
     staging = None

@@ -56,7 +56,7 @@ from bus.codec import DEFAULT_CODEC
 from bus.messages import FirmwareState
 from firmware_py.app import FaultCode, Firmware, FirmwareConfig, run_fixed_rate
 from hal.clock import SimulatedClock
-from hil.harness import HilParams, HilWorld, run_hil
+from hil.harness import HilParams, HilWorld, connect_sdo, run_hil
 from hil.scoring import score
 from hil.vehicle import HorizontalScenario, load_scenario
 
@@ -228,6 +228,7 @@ def run_fixed_rate_hil(scenario, planner_name: str, config, seed: int | None = N
         world.precompute((n_total + 1) * period)
         clock = _WorldClock(world, period, n_rows, on_step, scenario)
         firmware = firmware_factory(config, planner_name, fw_bus, clock)
+        connect_sdo(firmware, world)
         clock.firmware = firmware
         firmware.configure()
         clock.step_world_to(0.0)

@@ -5,10 +5,15 @@ What it does, in order (every step is logged with :mod:`logging`; nothing is log
 1. reads the configuration (``--config``; built-in defaults without it) and opens the bus the way
    python-can's own tools choose it: ``-i/-c/-b``, else the file's ``[bus]`` section, else
    ``can.conf`` / CAN_INTERFACE / CAN_CHANNEL / CAN_BITRATE (:func:`hal.canbus.open_bus`);
-2. ``configure()``: NMT start; SYNC every cycle, so the drives report; it waits until all six
-   drives have sent "operational" heartbeats and TPDO1s for 0.5 s (re-sending NMT start every
-   second, e.g. for a drive that booted late), at most ``--bringup-timeout`` seconds;
-3. ``activate()``: the CiA 402 enable handshake (``firmware.enable_timeout_s``);
+2. ``configure()``: NMT reset communication; each drive is brought up over SDO as its boot-up
+   message arrives (``hal.drive_bringup``: identity, the DCF writes with read-back unless
+   ``--no-configure`` / ``firmware.drives.configure = false``, the checks), then NMT start; a
+   drive not heard from is asked again every ``firmware.drives.boot_retry_s`` (e.g. one that
+   boots late). SYNC every cycle, so the drives report; it waits until all six drives have sent
+   "operational" heartbeats and TPDO1s for 0.5 s, at most ``--bringup-timeout`` seconds;
+3. ``activate()``: the measured positions are checked (inside the stroke, a pose near neutral:
+   ``firmware_py.first_motion``), then the CiA 402 enable handshake
+   (``firmware.enable_timeout_s``); the first targets are the measured positions;
 4. runs :func:`firmware_py.app.run_fixed_rate` on :class:`hal.clock.MonotonicClock` at
    ``firmware.rate_hz`` (absolute deadlines) until SIGINT / SIGTERM, ``--duration`` or a fault;
 5. stops safely: the legs ramp to neutral within their limits (``Firmware.request_stop``; after a
@@ -24,11 +29,16 @@ Exit status (:data:`EXIT_CODES`):
 2     bad configuration or command line (the message names the key)
 3     the CAN bus could not be opened (the message names interface and channel)
 4     the drives did not come up: no operational heartbeat / feedback within
-      ``--bringup-timeout``, or the enable handshake failed (timeout, a fault while enabling)
+      ``--bringup-timeout`` (a drive missing), or the enable handshake failed (timeout, a fault
+      while enabling)
 5     stopped on a fault while running (the log names it: drive fault, emergency, heartbeat
       lost, feedback lost, following error, internal error; and the node)
 6     the safe stop did not reach neutral within ``firmware.stop_timeout_s`` (drives disabled
-      anyway)
+      anyway), or the measured legs are not at neutral after it
+7     drives refused to enable: a drive failed its bring-up (wrong device / identity, no CSP,
+      a mapping or transmission type the firmware cannot use, no heartbeat, wrong position
+      units; the log names node, object index:sub and the SDO abort code's meaning), or a
+      measured position lies outside its stroke, or the legs form no pose near neutral
 ====  ======================================================================================
 
 A second SIGINT / SIGTERM during the safe stop is logged and ignored (the ramp is bounded by
@@ -52,6 +62,7 @@ log = logging.getLogger("aac.firmware")
 
 EXIT_CLEAN, EXIT_ERROR, EXIT_BAD_CONFIG, EXIT_BUS, EXIT_ENABLE, EXIT_FAULT, EXIT_STOP_TIMEOUT = \
     0, 1, 2, 3, 4, 5, 6
+EXIT_REFUSED = 7
 EXIT_CODES = {
     EXIT_CLEAN: "clean stop (signal or --duration)",
     EXIT_ERROR: "unexpected error",
@@ -60,7 +71,10 @@ EXIT_CODES = {
     EXIT_ENABLE: "drives failed to come up / enable",
     EXIT_FAULT: "stopped on a fault",
     EXIT_STOP_TIMEOUT: "safe stop did not finish in time",
+    EXIT_REFUSED: "drives refused to enable",
 }
+NEUTRAL_TOLERANCE_M = 0.002
+"""After the safe stop every measured leg must lie this close to neutral to say "at neutral"."""
 
 SPIN_S = 0.0003
 """Busy-wait before each deadline (removes the OS timer slack, costs ~6 % CPU at 200 Hz)."""
@@ -94,6 +108,10 @@ def add_firmware_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bringup-timeout", type=float, default=10.0, metavar="S",
                    help="seconds to wait for all six drives to report operational heartbeats and "
                         "feedback before the enable handshake (default 10; exit 4 when exceeded)")
+    p.add_argument("--no-configure", action="store_true",
+                   help="write nothing into the drives (configured by other means, e.g. the "
+                        "vendor's tool); identity and every read-back check still run "
+                        "(= firmware.drives.configure = false)")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
                    help="logging level (default: info)")
 
@@ -160,10 +178,11 @@ class FirmwareRunner:
         from bus.messages import NmtState
 
         fb = self.fw.actuators.feedback(now)
-        missing = [node for node, nmt, pos, hb in zip(self.fw.params.node_ids, fb.nmt_states,
-                                                      fb.positions_m, fb.heartbeat_age_s)
-                   if nmt != int(NmtState.OPERATIONAL) or not math.isfinite(pos)
-                   or hb > self.fw.params.heartbeat_timeout_s]
+        pending = self.fw._bringup_pending
+        missing = [node for node, nmt, pos, lost in zip(self.fw.params.node_ids, fb.nmt_states,
+                                                        fb.positions_m, fb.heartbeat_lost)
+                   if node in pending or nmt != int(NmtState.OPERATIONAL) or not math.isfinite(pos)
+                   or lost]
         return not missing, missing
 
     def __call__(self, fw) -> bool:
@@ -204,15 +223,39 @@ class FirmwareRunner:
                                f"{self.bringup_timeout_s:.1f} s (NMT states {states})")
                 return True
             elif not ready and now >= self.t_next_nmt:
-                log.info("drives %s not ready yet; re-sending NMT start", missing)
-                fw.actuators.start()
                 self.t_next_nmt = now + NMT_RETRY_S
+                if fw.bringup_complete:
+                    log.info("drives %s not ready yet; re-sending NMT start", missing)
+                    fw.actuators.start()
+                else:  # the firmware's bring-up asks them again (NMT reset communication)
+                    log.info("drives %s not brought up yet (not heard from: %s); NMT reset "
+                             "communication every %.1f s", [n for n in fw.params.node_ids
+                                                            if n in fw._bringup_pending],
+                             fw.drives_not_heard, fw.params.drives.boot_retry_s)
+            self.log_bringup()
         elif self.phase == "enabling":
             if state is FirmwareState.ACTIVE:
                 self.phase = "running"
                 self.t_active = now
                 log.info("ACTIVE: all drives operation enabled after %.2f s", now - self.t_start)
         return False
+
+    def log_bringup(self) -> None:
+        """Log each drive's bring-up report once (what was written, warnings)."""
+        done = getattr(self, "_logged_reports", set())
+        self._logged_reports = done
+        for node, report in self.fw.bringup.reports.items():
+            if node in done:
+                continue
+            done.add(node)
+            log.info("drive node %d (leg %d) brought up: %d objects written and read back, %d "
+                     "SDO requests, TPDO1 layout %s, heartbeat %d ms (time-out %.0f ms)", node,
+                     report.leg, len(report.written), report.sdo_requests,
+                     "standard" if tuple(report.tpdo_layout) == (0, 32, 6) else
+                     f"adapted {tuple(report.tpdo_layout)}", report.heartbeat_producer_ms,
+                     report.heartbeat_producer_ms * self.fw.params.drives.heartbeat_timeout_factor)
+            for warning in report.warnings:
+                log.warning("%s", warning)
 
     def fault_text(self) -> str:
         from firmware_py.app import FaultCode
@@ -294,6 +337,12 @@ def _run(args: argparse.Namespace, holder: dict) -> int:
     try:
         config = load_config(args.config)
         fw_config = FirmwareConfig.from_config(config)
+        if getattr(args, "no_configure", False):
+            import dataclasses
+
+            fw_config = dataclasses.replace(fw_config, firmware=dataclasses.replace(
+                fw_config.firmware, drives=dataclasses.replace(fw_config.firmware.drives,
+                                                               configure=False)))
     except (ConfigError, ValueError) as exc:
         log.error("bad configuration: %s", exc)
         return EXIT_BAD_CONFIG
@@ -315,7 +364,11 @@ def _run(args: argparse.Namespace, holder: dict) -> int:
     fw = None
     runner = None
     try:
-        fw = Firmware(fw_config, bus, clock)
+        from hal.drive_bringup import notifier_session
+
+        fw = Firmware(fw_config, bus, clock, sdo_session=lambda: notifier_session(bus))
+        log.info("drive bring-up: %s, EDS %s", "configure and check" if p.drives.configure else
+                 "check only (--no-configure)", p.drives.eds_path)
         t_start = clock.now()
         _log_lifecycle_transitions(fw, t_start)
         runner = FirmwareRunner(fw, clock, args.bringup_timeout, args.duration, t_start)
@@ -358,6 +411,11 @@ def _outcome_status(runner: FirmwareRunner) -> int:
         log.error("drives failed to come up: %s", detail)
         return EXIT_ENABLE
     if outcome == "fault":
+        from firmware_py.app import FaultCode
+
+        if runner.phase != "running" and int(runner.fw.fault_code) == FaultCode.DRIVES_REFUSED:
+            log.error("drives refused to enable: %s", detail)
+            return EXIT_REFUSED
         if runner.phase != "running":
             log.error("drives failed to enable: %s", detail)
             return EXIT_ENABLE
@@ -401,8 +459,17 @@ def _safe_stop(fw, runner: FirmwareRunner | None, clock, status: int) -> int:
             if status == EXIT_CLEAN:
                 status = EXIT_STOP_TIMEOUT
         else:
-            log.info("safe stop complete: legs at neutral after %.2f s, drives disabled",
-                     clock.now() - t0)
+            legs = fw.actuators.positions_m
+            off = np.abs(legs - fw.neutral_legs)
+            if np.all(np.isfinite(legs)) and float(off.max()) <= NEUTRAL_TOLERANCE_M:
+                log.info("safe stop complete: legs at neutral after %.2f s (measured within "
+                         "%.1f mm), drives disabled", clock.now() - t0, float(off.max()) * 1e3)
+            else:
+                log.error("safe stop ended but the legs are NOT at neutral: measured %s m, "
+                          "neutral %s m; drives disabled", np.round(legs, 4).tolist(),
+                          np.round(fw.neutral_legs, 4).tolist())
+                if status == EXIT_CLEAN:
+                    status = EXIT_STOP_TIMEOUT
     else:
         log.info("safe stop: drives disabled (they were not moving)")
     return status
