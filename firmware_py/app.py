@@ -641,8 +641,10 @@ class Firmware:
                     except DriveBringupError as exc:
                         self._enter_fault(FaultCode.DRIVES_REFUSED, node, str(exc), now)
                         return
-                    act.set_heartbeat_timeout(node, d.heartbeat_timeout_factor *
-                                              report.heartbeat_producer_ms * 1e-3)
+                    # derived from the drive's producer time, never below heartbeat_timeout_s
+                    act.set_heartbeat_timeout(node, max(self.params.heartbeat_timeout_s,
+                                                        d.heartbeat_timeout_factor *
+                                                        report.heartbeat_producer_ms * 1e-3))
                     if report.tpdo_layout != TpdoLayout.standard():
                         self._tpdo_layouts[node] = tuple(report.tpdo_layout)
                         self._use_codec(Codec(build_table(

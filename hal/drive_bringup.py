@@ -51,7 +51,7 @@ from bus.messages import DEFAULT_FIRMWARE_NODE_ID
 
 __all__ = ["DriveBringupParams", "DriveBringupError", "DriveReport", "DriveBringup", "TpdoLayout",
            "DcfEntry", "EDS_PATH", "POSITION_UNITS_PER_M", "abort_text", "notifier_session",
-           "SdoSession", "MODE_CSP", "OPTIONAL_OBJECTS"]
+           "SdoSession", "MODE_CSP", "OPTIONAL_OBJECTS", "load_object_dictionary"]
 
 EDS_PATH = Path(_bus_package.__file__).with_name("eds") / "aac_drive.eds"
 """The EDS of the emulated drive (CiA 402 objects the firmware uses, factory-fresh defaults)."""
@@ -274,6 +274,23 @@ def notifier_session(bus: can.BusABC, poll_s: float = 0.01) -> Iterator[Any]:
         notifier.stop(timeout=1.0)
 
 
+_OD_CACHE: dict[tuple[str, int], Any] = {}
+
+
+def load_object_dictionary(path: str | Path, node: int, private: bool = False):
+    """The object dictionary of the EDS at ``path`` for ``node`` (canopen.import_od, parsed once
+    per file and node; ``private``: a copy the caller may change, e.g. an emulated drive's)."""
+    import copy
+
+    import canopen
+
+    key = (str(path), int(node))
+    od = _OD_CACHE.get(key)
+    if od is None:
+        od = _OD_CACHE[key] = canopen.import_od(str(path), node)
+    return copy.deepcopy(od) if private else od
+
+
 def _interpolation_period(period_s: float) -> tuple[int, int]:
     """0x60C2 (value, index): period = value x 10^index s, value in 1..255."""
     for index in (-3, -4, -5, -6):
@@ -300,7 +317,6 @@ class DriveBringup:
         self.stroke_m = (float(stroke_m[0]), float(stroke_m[1]))
         self.period_s = float(period_s)
         self.interpolation = _interpolation_period(period_s)
-        self._od_cache: dict[int, Any] = {}
         self._between: Callable[[], None] | None = None
         self.reports: dict[int, DriveReport] = {}
 
@@ -343,13 +359,7 @@ class DriveBringup:
 
     # ------------------------------------------------------------------ SDO primitives
     def _od(self, node: int):
-        od = self._od_cache.get(node)
-        if od is None:
-            import canopen
-
-            od = canopen.import_od(str(self.params.eds_path), node)
-            self._od_cache[node] = od
-        return od
+        return load_object_dictionary(self.params.eds_path, node)
 
     def _variable(self, remote, index: int, sub: int, report: DriveReport):
         var = remote.object_dictionary.get_variable(index, sub)

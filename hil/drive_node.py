@@ -305,7 +305,7 @@ class DriveBank:
         import canopen
 
         from bus.messages import build_table
-        from hal.drive_bringup import EDS_PATH
+        from hal.drive_bringup import EDS_PATH, load_object_dictionary
 
         self.nodes = tuple(nodes)
         self.outbox = outbox
@@ -340,7 +340,7 @@ class DriveBank:
             st.profile, st.offset_m = profile, float(offset)
             st.next_heartbeat_s = math.inf  # until it boots
             st.boot_at_s = math.inf if node in p.absent_nodes else self._t + float(delay)
-            od = canopen.import_od(str(EDS_PATH), node)
+            od = load_object_dictionary(EDS_PATH, node, private=True)
             local = canopen.LocalNode(node, od)
             local._write_callbacks.clear()  # canopen's NmtSlave would start a heartbeat thread
             local.add_write_callback(self._on_write)
@@ -397,8 +397,11 @@ class DriveBank:
             data[index] = dict(subs)
         self._apply_dictionary(st)
 
-    def _raw(self, st: DriveNodeState, index: int, sub: int) -> int:
+    def _raw(self, st: DriveNodeState, index: int, sub: int, default: int = 0) -> int:
+        """The value of index:sub in the node's dictionary (``default`` if it lacks it)."""
         var = st.local.object_dictionary.get_variable(index, sub)
+        if var is None:
+            return default
         return int(var.decode_raw(st.local.data_store[index][sub]))
 
     def _apply_dictionary(self, st: DriveNodeState) -> None:
@@ -406,10 +409,10 @@ class DriveBank:
         raw = self._raw
         st.mode = raw(st, 0x6061, 0)
         st.heartbeat_period_s = raw(st, 0x1017, 0) / 1000.0
-        feed, revs = raw(st, 0x6092, 1), raw(st, 0x6092, 2)
+        feed, revs = raw(st, 0x6092, 1, 5000), raw(st, 0x6092, 2, 1)
         st.units_per_m = (feed / revs) / self.params.screw_lead_m if revs else 1e6
-        st.limits_m = (raw(st, 0x607D, 1) / st.units_per_m - st.offset_m,
-                       raw(st, 0x607D, 2) / st.units_per_m - st.offset_m)
+        st.limits_m = (raw(st, 0x607D, 1, -2 ** 31) / st.units_per_m - st.offset_m,
+                       raw(st, 0x607D, 2, 2 ** 31 - 1) / st.units_per_m - st.offset_m)
         consumer = raw(st, 0x1016, 1)
         for watchers in self._consumed.values():
             if st in watchers:
