@@ -566,3 +566,42 @@ def test_statusword_helper_sets_bit_12_only_in_operation_enabled():
     assert not statusword_for_state(DriveState.OPERATION_ENABLED, target_followed=False) & 0x1000
     assert not statusword_for_state(DriveState.SWITCHED_ON) & StatuswordBit.TARGET_FOLLOWED
     assert NmtState.PRE_OPERATIONAL == 0x7F
+
+
+# ---------------------------------------------------------------------------------------------
+# aac firmware + aac emulate in separate processes: configure over the bus, then refuse (exit 7)
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_firmware_configures_factory_drives_over_the_bus_and_refuses_an_unhomed_one_exit_7(
+        tmp_path, processes):
+    from test_cross_process import AAC, TOLERANT_CONFIG, _start_server
+
+    bus_args = _start_server(processes)
+    config = tmp_path / "aac.toml"
+    config.write_text(TOLERANT_CONFIG + '\n[hil.drives]\nprofile = "factory"\n'
+                      'position_offset_m = [0.0, -0.39, 0.0, 0.0, 0.0, 0.0]\n')
+    processes.start("firmware", [*AAC, "firmware", *bus_args, "--config", str(config),
+                                 "--bringup-timeout", "30"])
+    processes.wait_for_text("firmware", "waiting up to", 30)
+    processes.start("emulate", [*AAC, "emulate", "--scenario", "horizontal", "--duration", "1",
+                                *bus_args, "--config", str(config), "--wait-enable", "60"])
+    status = processes.wait_exit("firmware", 60)
+    text = processes.text("firmware")
+    print("\n".join(line for line in text.splitlines()
+                    if any(k in line for k in ("brought up", "refused", "exit", "overrun"))))
+    assert status == 7, text[-4000:]
+    assert text.count("objects written and read back") == 6, text[-4000:]  # all six configured
+    assert "drives refused to enable" in text
+    assert "leg 2 (node 2) reports 0.000" in text and "outside its stroke [0.270, 0.520] m" in text
+    assert "legs at neutral" not in text and "Traceback" not in text
+    assert "exit 7: drives refused to enable" in text
+
+
+@pytest.fixture
+def processes(tmp_path, request):
+    from test_cross_process import Processes
+
+    group = Processes(tmp_path)
+    request.addfinalizer(group.kill_all)
+    return group
