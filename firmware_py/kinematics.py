@@ -128,8 +128,29 @@ def _rotation_and_partials(angles):
     return R, dR
 
 
+def _rotation_second_order_single(angles, rates) -> np.ndarray:
+    """Fast path of _rotation_second_order for one pose (plain floats, 3x3 products): the HIL
+    plant calls it once per step, where the batched form's array building dominated."""
+    (cx, cy, cz), (sx, sy, sz) = np.cos(angles).tolist(), np.sin(angles).tolist()
+    X = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+    X1 = np.array([[0.0, 0.0, 0.0], [0.0, -sx, -cx], [0.0, cx, -sx]])
+    X2 = np.array([[0.0, 0.0, 0.0], [0.0, -cx, sx], [0.0, -sx, -cx]])
+    Y = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+    Y1 = np.array([[-sy, 0.0, cy], [0.0, 0.0, 0.0], [-cy, 0.0, -sy]])
+    Y2 = np.array([[-cy, 0.0, -sy], [0.0, 0.0, 0.0], [sy, 0.0, -cy]])
+    Z = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
+    Z1 = np.array([[-sz, -cz, 0.0], [cz, -sz, 0.0], [0.0, 0.0, 0.0]])
+    Z2 = np.array([[-cz, sz, 0.0], [-sz, -cz, 0.0], [0.0, 0.0, 0.0]])
+    wx, wy, wz = (float(w) for w in rates)
+    return (wx * wx * (Z @ Y @ X2) + wy * wy * (Z @ Y2 @ X) + wz * wz * (Z2 @ Y @ X)
+            + 2.0 * wx * wy * (Z @ Y1 @ X1) + 2.0 * wx * wz * (Z1 @ Y @ X1)
+            + 2.0 * wy * wz * (Z1 @ Y1 @ X))
+
+
 def _rotation_second_order(angles, rates):
     """sum_jk d2R/(da_j da_k) w_j w_k for Euler rates w (..., 3) -> (..., 3, 3)."""
+    if np.ndim(angles) == 1 and np.ndim(rates) == 1:
+        return _rotation_second_order_single(np.asarray(angles, dtype=float), rates)
     f = _factors(angles)
     X, Y, Z = f[(0, 0)], f[(1, 0)], f[(2, 0)]
     X1, Y1, Z1 = f[(0, 1)], f[(1, 1)], f[(2, 1)]
@@ -385,7 +406,7 @@ def jacobian(geom: StewartGeometry, pose6) -> np.ndarray:
     return _ik_jac(geom, _as_pose(pose6))[2]
 
 
-def leg_second_order_term(geom: StewartGeometry, pose6, pose6_rates) -> np.ndarray:
+def leg_second_order_term(geom: StewartGeometry, pose6, pose6_rates, _ik=None) -> np.ndarray:
     """h (..., 6) in m/s^2 with ``leg_accs = J @ pose6_accs + h``.
 
     Per leg ``h_i = qd^T H_i qd`` (H_i the Hessian of leg length i w.r.t. pose6): the
@@ -393,7 +414,7 @@ def leg_second_order_term(geom: StewartGeometry, pose6, pose6_rates) -> np.ndarr
     """
     q = _as_pose(pose6)
     qd = np.asarray(pose6_rates, dtype=float)
-    lengths, u, _, _, dv_dang = _ik_jac(geom, q)
+    lengths, u, _, _, dv_dang = _ik_jac(geom, q) if _ik is None else _ik  # _ik: _ik_jac at q
     vdot = qd[..., None, :3] + np.einsum("...ijm,...m->...ij", dv_dang, qd[..., 3:])
     rdd = _rotation_second_order(q[..., 3:], qd[..., 3:])
     vddot = np.einsum("...jk,ik->...ij", rdd, geom.platform_joints_m)
@@ -409,10 +430,11 @@ def pose_derivatives_from_legs(geom: StewartGeometry, pose6, leg_rates, leg_accs
     ForwardKinematicsError if the Jacobian is singular at pose6.
     """
     q = _as_pose(pose6)
-    jac = _ik_jac(geom, q)[2]
+    ik = _ik_jac(geom, q)
+    jac = ik[2]
     try:
         qd = np.linalg.solve(jac, np.asarray(leg_rates, dtype=float)[..., None])[..., 0]
-        rhs = np.asarray(leg_accs, dtype=float) - leg_second_order_term(geom, q, qd)
+        rhs = np.asarray(leg_accs, dtype=float) - leg_second_order_term(geom, q, qd, _ik=ik)
         qdd = np.linalg.solve(jac, rhs[..., None])[..., 0]
     except np.linalg.LinAlgError as exc:
         raise ForwardKinematicsError(f"singular Jacobian at pose {q}: {exc}") from exc

@@ -13,9 +13,13 @@ CSP interpolation: a target taken at SYNC time t_k is reached linearly over one 
 (t_k - t_{k-1}, or `nominal_cycle_s` for the first one), starting from wherever the demand is
 at t_k; after that the demand holds.
 
-Integration: RK4 with the saturations inside the derivative, at fixed substeps of at most
-`substep_s` between the times `advance` is asked for. The exposed `acceleration` is the
-model's x'' at the current state (with the saturations), as the HIL plant needs it.
+Integration, at fixed substeps of at most `substep_s` between the times `advance` is asked for:
+``integrator = "exact"`` (default) steps the linear loop exactly (the matrix exponential of the
+loop with the demand linear over the substep, which the CSP ramps are) while no saturation is
+active at either end of the substep, and falls back to the RK4 step otherwise; ``"rk4"`` always
+takes RK4 with the saturations inside the derivative. The two agree to ~1e-12 m (RK4's error at
+wn h = 0.019); the exact step costs a fifth. The exposed `acceleration` is the model's x'' at the
+current state (with the saturations), as the HIL plant needs it.
 """
 from __future__ import annotations
 
@@ -45,6 +49,7 @@ class DriveModelParams:
         (CiA 402 statusword bit 13 in CSP) [m].
     substep_s: longest integration substep [s] (1 kHz: wn * h = 0.019).
     nominal_cycle_s: interpolation period for the first target (before two SYNCs are seen).
+    integrator: "exact" (the linear loop's exact step, RK4 where a limit is reached) or "rk4".
     """
 
     bandwidth_hz: float = 3.0
@@ -57,8 +62,11 @@ class DriveModelParams:
     following_error_limit_m: float = 0.05
     substep_s: float = 0.001
     nominal_cycle_s: float = 0.005
+    integrator: str = "exact"
 
     def validate(self) -> "DriveModelParams":
+        if self.integrator not in ("exact", "rk4"):
+            raise ValueError(f"DriveModelParams.integrator must be 'exact' or 'rk4', got {self.integrator!r}")
         for name in ("bandwidth_hz", "damping", "v_max_m_s", "a_max_m_s2", "length_min_m",
                      "length_max_m", "following_error_limit_m", "substep_s", "nominal_cycle_s"):
             value = getattr(self, name)
@@ -96,6 +104,7 @@ class DriveModel:
         self._wn2 = p.omega_n_rad_s ** 2
         self._two_zeta_wn = 2.0 * p.damping * p.omega_n_rad_s
         self._initialised = False
+        self._exact_steps: dict[float, tuple] = {}
 
     # -------------------------------------------------------------- inputs
     def _lengths(self, name: str, value) -> np.ndarray:
@@ -188,9 +197,19 @@ class DriveModel:
         n = max(1, math.ceil(span / self.params.substep_s - 1e-9))
         h = span / n
         x, v, t0 = self._x, self._v, self._t
+        p = self.params
+        exact = self._exact_step(h) if p.integrator == "exact" else None
+        u1 = self._u(t0)
+        start_free = self._unsaturated(x, v, u1)
         for k in range(n):
             t = t0 + k * h
-            u0, um, u1 = self._u(t), self._u(t + h / 2), self._u(t + h)
+            u0, u1 = u1, self._u(t + h)
+            if exact is not None and start_free:
+                xn, vn = self._exact_substep(x, v, t, h, u0, u1, exact)
+                if self._unsaturated(xn, vn, u1):
+                    x, v = xn, vn
+                    continue
+            um = self._u(t + h / 2)
             a1 = self._derivative(x, v, u0)
             x2, v2 = x + h / 2 * v, v + h / 2 * a1
             a2 = self._derivative(x2, v2, um)
@@ -201,9 +220,61 @@ class DriveModel:
             x = x + h / 6 * (v + 2 * v2 + 2 * v3 + v4)
             v = v + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
             x, v = self._saturate(x, v)
+            start_free = self._unsaturated(x, v, u1)
         self._x, self._v, self._t = x, v, t_to
         self._a = self._derivative(x, v, self._u(t_to))
         self._prune()
+
+    def _unsaturated(self, x: np.ndarray, v: np.ndarray, u: np.ndarray) -> bool:
+        """No limit acts at this state: every leg inside the stroke, below v_max and a_max."""
+        p = self.params
+        a = self._wn2 * (u - x) - self._two_zeta_wn * v
+        return bool(np.abs(v).max() < p.v_max_m_s and np.abs(a).max() < p.a_max_m_s2
+                    and x.max() < p.length_max_m and x.min() > p.length_min_m)
+
+    def _exact_substep(self, x, v, t: float, h: float, u0, u1, coefficients):
+        """The exact step over [t, t + h]; split where the delayed demand has a knot inside (an
+        advance off the SYNC grid), so that the demand is linear over every piece."""
+        delay = self.params.transport_delay_s
+        times = self._knot_times
+        lo = bisect.bisect_right(times, t - delay + 1e-12)
+        hi = bisect.bisect_left(times, t + h - delay - 1e-12)
+        cuts = [times[i] + delay - t for i in range(lo, hi)]
+        if not cuts:
+            return self._apply(coefficients, x, v, u0, (u1 - u0) / h)
+        edges = [0.0] + cuts + [h]
+        ua = u0
+        for a, b in zip(edges, edges[1:]):
+            if b - a <= 0.0:
+                continue
+            ub = u1 if b == h else self._u(t + b)
+            x, v = self._apply(self._exact_step(b - a), x, v, ua, (ub - ua) / (b - a))
+            ua = ub
+        return x, v
+
+    @staticmethod
+    def _apply(c, x, v, u0, slope):
+        f00, f01, f10, f11, g0x, g0v, g1x, g1v = c
+        return (f00 * x + f01 * v + g0x * u0 + g1x * slope,
+                f10 * x + f11 * v + g0v * u0 + g1v * slope)
+
+    def _exact_step(self, h: float) -> tuple:
+        """Coefficients of the exact step of length h of x'' = wn^2 (u - x) - 2 zeta wn x' with
+        u(tau) = u0 + slope tau: (x, v)(h) = F (x, v)(0) + G0 u0 + G1 slope."""
+        cached = self._exact_steps.get(h)
+        if cached is None:
+            from scipy.linalg import expm
+
+            m = np.zeros((4, 4))
+            m[0, 1] = 1.0
+            m[1, 0], m[1, 1], m[1, 2] = -self._wn2, -self._two_zeta_wn, self._wn2
+            m[2, 3] = 1.0
+            e = expm(m * h)
+            cached = (e[0, 0], e[0, 1], e[1, 0], e[1, 1], e[0, 2], e[1, 2], e[0, 3], e[1, 3])
+            if len(self._exact_steps) > 256:  # split pieces have arbitrary lengths
+                self._exact_steps.clear()
+            self._exact_steps[h] = cached
+        return cached
 
     def _prune(self) -> None:
         """Forget knots the delayed demand can no longer reach."""

@@ -1,6 +1,7 @@
 """Hardware in the loop: the firmware against the emulated IMU, drives and plant, over a CAN bus.
 
-By default everything runs in ONE process on python-can's ``virtual`` interface: two (three) Bus
+By default everything runs in ONE process on an in-process lockstep bus (``hil.bus_interface``:
+``lockstep``, hil/lockstep_bus.py, or python-can's ``virtual`` interface): two (three) Bus
 objects on one unique channel, one for the firmware, one for the HIL world, and one that captures
 every frame for ``bus.log``. All buses keep the timestamps the sender gave
 (``preserve_timestamps=True``) and every frame is stamped with simulated time, so a run is
@@ -46,6 +47,7 @@ from hil.drive_model import DriveModelParams
 from hil.drive_node import DriveBank, DriveNodeParams, Outbox
 from hil.imu_model import ImuModelParams
 from hil.imu_node import ImuNode
+from hil.lockstep_bus import LockstepChannel
 from hil.plant import Plant, PlantRecord
 from hil.scoring import score, trajectory_columns
 
@@ -67,6 +69,8 @@ class HilParams:
     imu / drive / drives: the sensor model, the actuator mechanics and the drives' bus behaviour.
     log_channel: the channel name that bus.log gives every frame (candump style).
     realtime_spin_s: busy-wait before each deadline with ``--realtime`` [s].
+    bus_interface: "lockstep" (hil/lockstep_bus.py: the same frames in the same order, without
+        the thread-safe queues and deep copies of python-can's virtual bus) or "virtual".
     """
 
     seed: int = 0
@@ -80,6 +84,7 @@ class HilParams:
     drives: DriveNodeParams = field(default_factory=DriveNodeParams)
     log_channel: str = "vcan0"
     realtime_spin_s: float = 0.0003
+    bus_interface: str = "lockstep"
 
     def __post_init__(self) -> None:
         self.validate()
@@ -101,6 +106,8 @@ class HilParams:
         self.drives.validate()
         if self.drives.tpdo_delay_s + 6 * self.drives.tpdo_stagger_s >= 1.0 / r:
             raise ValueError("hil.drives.tpdo_delay_s (+ stagger) must stay below the control period")
+        if self.bus_interface not in ("lockstep", "virtual"):
+            raise ValueError(f"hil.bus_interface must be 'lockstep' or 'virtual', got {self.bus_interface!r}")
         if not self.log_channel or any(c.isspace() for c in self.log_channel):
             raise ValueError(f"hil.log_channel must be a non-empty name without spaces, got {self.log_channel!r}")
         return self
@@ -384,8 +391,13 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
     channel = f"aac-hil-{uuid.uuid4().hex}"
     # The capture bus only when a capture is asked for: the virtual bus copies every frame for
     # every other bus on the channel, and that copy would be charged to the firmware's send.
-    buses = [can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
-             for _ in range(3 if bus_log is not None else 2)]
+    n_buses = 3 if bus_log is not None else 2
+    if params.bus_interface == "lockstep":
+        link = LockstepChannel(channel)
+        buses = [link.bus() for _ in range(n_buses)]
+    else:
+        buses = [can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+                 for _ in range(n_buses)]
     fw_bus, hil_bus = buses[:2]
     capture = (BusCapture(buses[2], Path(bus_log), params.log_channel, period)
                if bus_log is not None else None)

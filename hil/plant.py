@@ -45,21 +45,30 @@ class Plant:
         self.model_params = model_params
         self.cost_params = cost_params or CostParams()
         self.pose6 = neutral_pose(geometry)
+        self._rates = np.zeros(6)
+        self._accs = np.zeros(6)
+        self._t_last: float | None = None
         self._rows: list[tuple] = []
         self.fk_failures = 0
 
-    def pose_from_legs(self, lengths, rates, accs):
-        """(pose6, pose6_rates, pose6_accs) of the actual legs (previous pose as initial guess)."""
-        pose = forward_kinematics(self.geometry, np.asarray(lengths, dtype=float), self.pose6,
+    def pose_from_legs(self, lengths, rates, accs, dt_s: float = 0.0):
+        """(pose6, pose6_rates, pose6_accs) of the actual legs. Newton starts from the previous
+        pose carried ``dt_s`` ahead by its rates and accelerations (one iteration instead of
+        two at the HIL's 5 ms steps; the result is the same to the 1e-10 m tolerance)."""
+        guess = self.pose6 + dt_s * (self._rates + 0.5 * dt_s * self._accs) if dt_s > 0 else self.pose6
+        pose = forward_kinematics(self.geometry, np.asarray(lengths, dtype=float), guess,
                                   tol_m=1e-10)
         self.pose6 = pose
         qd, qdd = pose_derivatives_from_legs(self.geometry, pose, rates, accs)
+        self._rates, self._accs = qd, qdd
         return pose, qd, qdd
 
     def step(self, t_s: float, vehicle: PlanarMotion, lengths, rates, accs,
              record: bool = True) -> None:
         """One step at (scenario) time ``t_s`` with the vehicle's true motion (scalars)."""
-        pose, qd, qdd = self.pose_from_legs(lengths, rates, accs)
+        dt = 0.0 if self._t_last is None else min(max(t_s - self._t_last, 0.0), 0.05)
+        self._t_last = float(t_s)
+        pose, qd, qdd = self.pose_from_legs(lengths, rates, accs, dt)
         if record:
             self._rows.append((float(t_s), np.asarray(vehicle.q, float).copy(),
                                np.asarray(vehicle.qd, float).copy(), np.asarray(vehicle.qdd, float).copy(),

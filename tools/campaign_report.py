@@ -154,21 +154,25 @@ def _bins(values: list) -> tuple[list, list[str]]:
     return [index.get(v) for v in values], [str(v) if not isinstance(v, float) else f"{v:.4g}" for v in distinct]
 
 
-def sensitivity(rows: list[dict], factor: str, planners: list[str]) -> tuple[list[str], dict]:
-    """Bin labels and, per planner, (median, p25, p75, n) of mu_peak per bin."""
-    runs = [r for r in rows if r["role"] == "run" and r["outcome"] == "ok"]
+def _series_name(role: str, planner: str) -> str:
+    return planner + (" (baseline)" if role == "baseline" else "")
+
+
+def sensitivity(rows: list[dict], factor: str, series: list[tuple[str, str]]) -> tuple[list[str], dict]:
+    """Bin labels and, per (role, planner) series, (median, p25, p75, n) of mu_peak per bin."""
+    runs = [r for r in rows if r["outcome"] == "ok"]
     idx, labels = _bins([r.get(factor) for r in runs])
     out = {}
-    for p in planners:
+    for role, p in series:
         stats = []
         for b in range(len(labels)):
-            mu = _mu([r for r, i in zip(runs, idx) if i == b and r["planner"] == p])
+            mu = _mu([r for r, i in zip(runs, idx) if i == b and r["planner"] == p and r["role"] == role])
             stats.append((_pct(mu, 50), _pct(mu, 25), _pct(mu, 75), int(mu.size)) if mu.size else (None, None, None, 0))
-        out[p] = stats
+        out[_series_name(role, p)] = stats
     return labels, out
 
 
-def _plot_sensitivity(path: Path, rows: list[dict], factors: list[str], planners: list[str]) -> None:
+def _plot_sensitivity(path: Path, rows: list[dict], factors: list[str], series: list[tuple[str, str]]) -> None:
     plt = _plt()
     n = max(1, len(factors))
     cols = min(3, n)
@@ -176,13 +180,13 @@ def _plot_sensitivity(path: Path, rows: list[dict], factors: list[str], planners
     fig, axes = plt.subplots(nrows, cols, figsize=(4.2 * cols, 3.0 * nrows), constrained_layout=True,
                              squeeze=False)
     for ax, factor in zip(axes.ravel(), factors):
-        labels, stats = sensitivity(rows, factor, planners)
+        labels, stats = sensitivity(rows, factor, series)
         x = np.arange(len(labels))
-        for i, p in enumerate(planners):
+        for i, p in enumerate(stats):
             med = np.array([np.nan if s[0] is None or not math.isfinite(s[0]) else s[0] for s in stats[p]])
             lo = np.array([np.nan if s[1] is None or not math.isfinite(s[1]) else s[1] for s in stats[p]])
             hi = np.array([np.nan if s[2] is None or not math.isfinite(s[2]) else s[2] for s in stats[p]])
-            ax.plot(x, med, "o-", color=f"C{i}", label=p, ms=3)
+            ax.plot(x, med, "o-" if "(baseline)" not in p else "s--", color=f"C{i}", label=p, ms=3)
             ax.fill_between(x, lo, hi, color=f"C{i}", alpha=0.2)
         ax.set_xticks(x, labels, rotation=30, ha="right", fontsize=7)
         ax.set_title(factor, fontsize=9)
@@ -255,7 +259,8 @@ def write_report(out_dir: str | Path) -> Path:
     for r in worst:
         fvals = ", ".join(f"{k} = {r.get(k):.4g}" if isinstance(r.get(k), float) else f"{k} = {r.get(k)}"
                           for k in factors)
-        body.append([r["planner"], r["scenario"], str(r["seed"]), _fmt(r["mu_peak"]), _fmt(r["baseline_mu_peak"]),
+        mu_txt = "lift-off" if r["mu_peak"] is None else _fmt(r["mu_peak"])
+        body.append([r["planner"], r["scenario"], str(r["seed"]), mu_txt, _fmt(r["baseline_mu_peak"]),
                      _fmt(r["mu_ratio"], 2), fvals or "-", f"`{r['command']}`"])
     lines += [_md_table(["planner", "scenario", "seed", "mu_peak", "baseline", "ratio", "factors", "reproduce"],
                         body), ""]
@@ -264,12 +269,13 @@ def write_report(out_dir: str | Path) -> Path:
         lines += ["## Sensitivity of mu_peak to each factor", "",
                   "Median of mu_peak per bin (up to six quantile bins, or each level), 25-75 % in "
                   "brackets.", "", "![sensitivity](sensitivity.png)", ""]
+        series = [(s["role"], s["planner"]) for s in summary]
         for f in sens_factors:
-            labels, stats = sensitivity(rows, f, planners)
-            body = [[lab] + [f"{_fmt(stats[p][i][0])} ({_fmt(stats[p][i][1])}-{_fmt(stats[p][i][2])}; n={stats[p][i][3]})"
-                             for p in planners] for i, lab in enumerate(labels)]
-            lines += [f"**{f}**", "", _md_table([f] + planners, body), ""]
-        _plot_sensitivity(out / "sensitivity.png", rows, sens_factors, planners)
+            labels, stats = sensitivity(rows, f, series)
+            body = [[lab] + [f"{_fmt(v[i][0])} ({_fmt(v[i][1])}-{_fmt(v[i][2])}; n={v[i][3]})"
+                             for v in stats.values()] for i, lab in enumerate(labels)]
+            lines += [f"**{f}**", "", _md_table([f] + list(stats), body), ""]
+        _plot_sensitivity(out / "sensitivity.png", rows, sens_factors, series)
     errors = [r for r in rows if r["outcome"] != "ok"]
     if errors:
         lines += ["## Runs that raised", ""]

@@ -1,0 +1,129 @@
+"""The HIL's faster paths give the same answers as the slow ones: the lockstep bus against
+python-can's virtual bus, the drives' exact step against RK4, the single-pose rotation term
+against the batched one, the plant's warm start against a cold start."""
+from __future__ import annotations
+
+import dataclasses
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from firmware_py import kinematics as kin
+from hil.drive_model import DriveModel, DriveModelParams
+from hil.harness import HilParams, run_hil
+from hil.lockstep_bus import LockstepChannel
+from hil.plant import Plant
+from hil.vehicle import load_scenario
+from tools.config import Config, config_from_dict
+
+
+def test_lockstep_bus_delivers_independent_copies_in_order():
+    link = LockstepChannel("t")
+    a, b, c = link.bus(), link.bus(), link.bus()
+    for i in range(3):
+        a.send(can.Message(arbitration_id=0x180 + i, data=[i, 2, 3], timestamp=0.5 + i, is_extended_id=False))
+    got_b = [b.recv(timeout=0) for _ in range(3)]
+    assert [m.arbitration_id for m in got_b] == [0x180, 0x181, 0x182]
+    assert [m.timestamp for m in got_b] == [0.5, 1.5, 2.5] and all(m.is_rx for m in got_b)
+    got_b[0].data[0] = 99                      # a receiver changing its frame changes nobody else's
+    assert c.recv(timeout=0).data[0] == 0
+    assert a.recv(timeout=0) is None and b.recv(timeout=1.0) is None  # no own frames, no waiting
+    b.set_filters([{"can_id": 0x181, "can_mask": 0x7FF}])
+    a.send(can.Message(arbitration_id=0x180, data=[1])); a.send(can.Message(arbitration_id=0x181, data=[2]))
+    got = [m for m in (b.recv(timeout=0), b.recv(timeout=0)) if m is not None]  # BusABC: a
+    assert [m.arbitration_id for m in got] == [0x181]                           # filtered frame ends a timeout=0 recv
+    b.shutdown()
+    a.send(can.Message(arbitration_id=1, data=[]))  # b is gone from the channel
+    assert len(link.buses) == 2
+    with pytest.raises(can.CanOperationError):
+        b.send(can.Message(arbitration_id=1, data=[]))
+    a.shutdown(); c.shutdown()
+
+
+def _short_config(**hil):
+    return config_from_dict({"hil": {"duration_s": 1.2, "bringup_s": 0.3, **hil},
+                             "scenario": {"horizontal": {"t0_s": 0.2}}})
+
+
+def test_lockstep_and_virtual_bus_give_identical_runs(tmp_path):
+    runs = {}
+    for kind in ("lockstep", "virtual"):
+        cfg = _short_config(bus_interface=kind)
+        log = tmp_path / f"{kind}.log"
+        r = run_hil(load_scenario("horizontal", cfg.scenario), "fmpa3", cfg, seed=3, bus_log=log)
+        runs[kind] = (r.columns(), log.read_bytes(), r.metrics)
+    (cols_a, log_a, m_a), (cols_b, log_b, m_b) = runs["lockstep"], runs["virtual"]
+    assert log_a == log_b and len(log_a) > 10_000
+    for k in cols_a:
+        assert np.array_equal(cols_a[k], cols_b[k], equal_nan=True), k
+    assert m_a == m_b and m_a["mu_peak"] < 0.1
+
+
+def _drive_run(integrator, seed, saturate, substep_s=0.001):
+    m = DriveModel(DriveModelParams(integrator=integrator, substep_s=substep_s))
+    m.reset(np.full(6, 0.39))
+    rng = np.random.default_rng(seed)
+    target = np.full(6, 0.39)
+    out = []
+    for k in range(300):
+        t = k * 0.005
+        m.advance(t)
+        step = 0.03 if saturate and 100 <= k < 160 else 0.002
+        target = np.clip(target + rng.normal(0.0, step, 6), 0.27, 0.52)
+        m.set_target(t, target)
+        m.advance(t + 0.0017)                 # an off-grid advance too (a heartbeat)
+        out.append(np.r_[m.position, m.velocity, m.acceleration])
+    return np.array(out)
+
+
+def test_exact_drive_step_matches_rk4():
+    """Against RK4 at 0.1 ms substeps (the reference): the exact step at 1 ms is within 1e-9 m and
+    closer than RK4 at 1 ms (which misses the demand's kinks between substeps)."""
+    ref = _drive_run("rk4", 5, False, substep_s=1e-4)
+    exact, rk4 = _drive_run("exact", 5, False), _drive_run("rk4", 5, False)
+    err_exact, err_rk4 = np.max(np.abs(exact[:, :6] - ref[:, :6])), np.max(np.abs(rk4[:, :6] - ref[:, :6]))
+    assert err_exact < 1e-9 and err_exact <= err_rk4
+    assert np.max(np.abs(exact[:, 6:12] - ref[:, 6:12])) < 1e-8
+
+
+def test_exact_drive_step_falls_back_at_the_limits():
+    exact, rk4 = _drive_run("exact", 5, True), _drive_run("rk4", 5, True)
+    assert np.max(np.abs(exact[:, 6:12])) == pytest.approx(0.5, abs=1e-9)   # v_max reached, held
+    assert np.max(np.abs(exact[:, :6] - rk4[:, :6])) < 5e-5
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-1.5, 1.5), min_size=3, max_size=3), st.lists(st.floats(-5, 5), min_size=3, max_size=3))
+def test_single_pose_rotation_term_equals_batched(angles, rates):
+    a, w = np.array(angles), np.array(rates)
+    single = kin._rotation_second_order(a, w)
+    batched = kin._rotation_second_order(a[None], w[None])[0]
+    assert np.allclose(single, batched, rtol=0, atol=1e-12)
+
+
+def test_plant_warm_start_gives_the_cold_start_pose():
+    geom = Config().geometry()
+    warm, cold = Plant(geom, Config().model_params()), Plant(geom, Config().model_params())
+    rng = np.random.default_rng(2)
+    pose = kin.neutral_pose(geom)
+    for k in range(50):
+        pose = pose + np.r_[0.0, 0.001, 0.0005, 0.004, 0.0, 0.0] * np.sin(0.2 * k) + rng.normal(0, 1e-5, 6)
+        legs = kin.inverse_kinematics(geom, pose)
+        rates = rng.normal(0, 0.01, 6)
+        a = warm.pose_from_legs(legs, rates, np.zeros(6), dt_s=0.005)
+        cold.pose6 = kin.neutral_pose(geom)
+        b = cold.pose_from_legs(legs, rates, np.zeros(6))
+        assert np.allclose(a[0], b[0], atol=1e-9) and np.allclose(a[1], b[1], atol=1e-9)
+
+
+def test_bad_hil_speed_keys():
+    from tools.config import ConfigError
+
+    with pytest.raises(ConfigError, match="bus_interface"):
+        config_from_dict({"hil": {"bus_interface": "pcan"}})
+    with pytest.raises(ConfigError, match="integrator"):
+        config_from_dict({"hil": {"drive": {"integrator": "euler"}}})
+    assert dataclasses.replace(HilParams(), bus_interface="virtual").bus_interface == "virtual"
