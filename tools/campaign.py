@@ -48,6 +48,10 @@ WORKER_COLUMNS = ("index", "key", "role", "planner", "scenario", "family", "scen
                                                     "outcome", "error") + TIMING_COLUMNS
 
 
+DASK_CONNECT_TIMEOUT = "15s"
+"""How long ``--scheduler`` waits for the scheduler to answer."""
+
+
 class CampaignError(RuntimeError):
     """The campaign could not run (e.g. the Dask scheduler is unreachable)."""
 
@@ -286,10 +290,13 @@ class _LocalPool:
                 yield _lost_row(task, exc)
 
     def close(self, cancel: bool) -> None:
+        processes = list((getattr(self.pool, "_processes", None) or {}).values())
         self.pool.shutdown(wait=not cancel, cancel_futures=cancel)
-        if cancel:
-            for proc in list(getattr(self.pool, "_processes", {}).values()):
+        if cancel:  # the workers ignore SIGINT: end the runs under way, their rows are not kept
+            for proc in processes:
                 proc.terminate()
+            for proc in processes:
+                proc.join(timeout=10)
 
 
 class _Dask:
@@ -299,7 +306,7 @@ class _Dask:
         try:
             from distributed import Client
 
-            self.client = Client(address, timeout="15s")
+            self.client = Client(address, timeout=DASK_CONNECT_TIMEOUT)
         except (OSError, TimeoutError) as exc:
             raise CampaignError(f"cannot reach the Dask scheduler at {address}: {exc}") from exc
         self.workers = len(self.client.scheduler_info().get("workers", {}))

@@ -114,8 +114,12 @@ def _plot_distributions(path_mu: Path, path_ratio: Path, rows: list[dict], summa
 def _box(ax, data, labels) -> None:
     positions = np.arange(len(labels))[::-1]
     shown = [(d if d.size else np.array([np.nan])) for d in data]
-    ax.boxplot(shown, positions=positions, vert=False, widths=0.6, showfliers=True,
-               flierprops={"markersize": 3})
+    import matplotlib
+
+    horizontal = ({"orientation": "horizontal"} if tuple(int(x) for x in matplotlib.__version__.split(".")[:2]) >= (3, 10)
+                  else {"vert": False})
+    ax.boxplot(shown, positions=positions, widths=0.6, showfliers=True, flierprops={"markersize": 3},
+               **horizontal)
     rng = np.random.default_rng(0)
     for y, d in zip(positions, data):
         ax.plot(d, y + 0.15 * rng.uniform(-1, 1, d.size), "k.", ms=2, alpha=0.4)
