@@ -105,6 +105,11 @@ def _plot_distributions(path_mu: Path, path_ratio: Path, rows: list[dict], summa
         data.append(rt[np.isfinite(rt) & (rt > 0)])
     _box(ax, data, [s["planner"] for s in runs])
     ax.set_xscale("log")
+    from matplotlib.ticker import FormatStrFormatter, LogLocator, NullFormatter
+
+    ax.xaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    ax.xaxis.set_major_formatter(FormatStrFormatter("%g"))
+    ax.xaxis.set_minor_formatter(NullFormatter())  # minor labels overlap on a short decade
     ax.axvline(1.0, color="C3", ls="--", lw=1)
     ax.set_xlabel("mu_peak / baseline's mu_peak (same world and seed; right of the line: worse)")
     ax.set_title("paired ratio to the baseline")
