@@ -84,6 +84,8 @@ _ABORT_VALUE = 0x06090030
 _ABORT_STATE = 0x08000022
 _ABORT_NOT_MAPPABLE = 0x06040041
 _ABORT_PDO_LENGTH = 0x06040042
+_STATUSWORD_OF: dict[tuple[DriveState, bool], int] = {}
+"""Memo of statusword_for_state by (state, in CSP)."""
 _STRUCT = {(0x4, 32): "i", (0x7, 32): "I", (0x3, 16): "h", (0x6, 16): "H", (0x2, 8): "b",
            (0x5, 8): "B"}
 
@@ -525,16 +527,26 @@ class DriveBank:
                          for st in self.states.values()])
 
     def statusword(self, node: int) -> int:
-        st = self.states[node]
-        word = statusword_for_state(st.state, target_followed=st.mode == _MODE_CSP)
+        return self._statusword(self.states[node], None, None)
+
+    def _statusword(self, st: DriveNodeState, position, demand) -> int:
+        """Statusword of ``st``; ``position`` / ``demand``: the bank's arrays when the caller
+        has them (one SYNC computes them once for all nodes)."""
+        word = _STATUSWORD_OF.get((st.state, st.mode == _MODE_CSP))
+        if word is None:
+            word = _STATUSWORD_OF[(st.state, st.mode == _MODE_CSP)] = statusword_for_state(
+                st.state, target_followed=st.mode == _MODE_CSP)
         if st.state is DriveState.OPERATION_ENABLED:
-            demand = self.model.demand_position[st.index]
+            if position is None:
+                position, demand = self.position, self.model.demand_position
+            demand = float(demand[st.index])
             if st.stuck_position_m is not None and st.latched_target_m is not None:
                 demand = st.latched_target_m  # the model holds the seized leg; the firmware does not
-            err = abs(demand - self.position[st.index])
+            x = float(position[st.index])
+            err = abs(demand - x)
             if err > self.model.params.following_error_limit_m:
                 word |= StatuswordBit.FOLLOWING_ERROR
-            if st.latched_target_m is not None and abs(st.latched_target_m - self.position[st.index]) < 1e-4:
+            if st.latched_target_m is not None and abs(st.latched_target_m - x) < 1e-4:
                 word |= StatuswordBit.TARGET_REACHED
         if st.target_saturated:
             word |= StatuswordBit.INTERNAL_LIMIT_ACTIVE
@@ -776,6 +788,7 @@ class DriveBank:
             if st.stuck_position_m is not None:
                 targets[st.index] = st.stuck_position_m
         self.model.set_target(t, targets)
+        demand = self.model.demand_position
         for st in self.states.values():
             if st.nmt is not NmtState.OPERATIONAL or "silent" in st.faults:
                 continue
@@ -792,7 +805,8 @@ class DriveBank:
                 st.tpdo_sync_count = 0
             elif kind < 254:
                 continue  # 0 (acyclic synchronous) and reserved types: not emulated
-            data = layout.pack(*[self._object_value(st, obj, position) for obj in layout.objects])
+            data = layout.pack(*[self._object_value(st, obj, position, demand)
+                                 for obj in layout.objects])
             if kind >= 254 and data == st.last_tpdo:
                 continue  # event-driven: only on change
             st.last_tpdo = data
@@ -801,13 +815,13 @@ class DriveBank:
                                              data=data, check=False))
             st.counters["tpdo"] += 1
 
-    def _object_value(self, st: DriveNodeState, obj: tuple[int, int], position) -> int:
+    def _object_value(self, st: DriveNodeState, obj: tuple[int, int], position, demand) -> int:
         index = obj[0]
         if index == 0x6064:
             x = float(position[st.index]) + st.offset_m
             return max(-2 ** 31, min(2 ** 31 - 1, round(x * st.units_per_m)))
         if index == 0x6041:
-            return self.statusword(st.node)
+            return self._statusword(st, position, demand)
         if index == 0x6061:
             return st.mode
         return 0

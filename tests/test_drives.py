@@ -256,8 +256,8 @@ def test_actual_not_following_within_the_window_is_a_fault(tmp_path):
             bank = world.drives
             honest = bank._object_value
 
-            def report(st_, obj, position):
-                value = honest(st_, obj, position)
+            def report(st_, obj, position, demand):
+                value = honest(st_, obj, position, demand)
                 return value + 80000 if st_.node == 3 and obj[0] == 0x6064 else value
             bank._object_value = report
 
