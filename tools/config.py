@@ -15,6 +15,7 @@ a :class:`ConfigError` that names the file and the dotted key.
     [simulation]        dt_s, imu lever arm
     [firmware]          rate, planner, timeouts, look-ahead (firmware_py.app.FirmwareParams)
     [firmware.imu]      IMU plausibility limits  (hal.imu.ImuParams)
+    [firmware.drives]   CiA 402 bring-up, DCF values (hal.drive_bringup.DriveBringupParams)
     [estimator]         Kalman filter noise/gate (firmware_py.estimator.EstimatorParams)
     [actuator]          leg v/a/j limits, stroke (firmware_py.trajectory.LegLimits)
     [bus]               interface, channel, bitrate (hal.canbus.BusParams; unset: can.conf)
