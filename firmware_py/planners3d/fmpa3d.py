@@ -10,7 +10,10 @@ the object's centre of mass, and translation from a spherical pendulum (DESIGN.m
   points h_k, sum_k |tau + tau' h_k + a h_k^2 / 2 - (tau* + tau*' h_k)|^2, the target extrapolated
   linearly as the FMPA extrapolates its input. Small-angle mu is proportional to that error, so
   this is the FMPA's look-ahead search on mu^2, solved in closed form rather than by Brent's
-  method (with look-ahead points 30 and 60 ms it acts as a PD law of about 5 Hz, damping 0.7).
+  method (with look-ahead points 30 and 60 ms it acts as a PD law of about 4 Hz, damping 0.7),
+  capped at the tilt acceleration limit so that the turn about Q below is computed for the
+  acceleration actually applied. It is not the planar FMPA's search over L (whose other terms,
+  normal force, tipping, limits, are left to the limiter here).
 - Turning about Q: the tray origin adds r (e_z - n) with n = R_2 e_z the tray normal (planar:
   y2 = r sin theta2, z2 = r (1 - cos theta2)), r = dz by default, so the tilt does not push the
   object sideways.

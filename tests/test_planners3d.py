@@ -1,0 +1,142 @@
+"""Tests of the 6-DOF planners (firmware_py/planners3d) and the ideal 3-D runner (tools/simulate3d)."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from firmware_py.kinematics import rotation_matrix
+from firmware_py.model import PlanarMotion, specific_force_vehicle
+from firmware_py.model3d import Motion6
+from firmware_py.planners.base import VehicleInput
+from firmware_py.planners.pendulum import PendulumParams, VirtualPendulum
+from firmware_py.planners.washout import WashoutPlanner
+from firmware_py.planners3d import (Fmpa3DParams, Fmpa3DPlanner, SphericalPendulum, VehicleInput3D,
+                                    Washout3DPlanner, make_planner3d, tilt_towards)
+from hil.scenarios3d import load_scenario3d
+from hil.vehicle import HorizontalScenario
+from tools.simulate3d import Simulation3DSettings, run_simulation3d, simulate3d_command
+
+DT = 0.005
+SETTINGS = Simulation3DSettings()
+
+
+@pytest.mark.parametrize("f", [(0.0, 0.0, 9.81), (3.0, 0.0, 9.81), (0.0, -4.0, 9.81), (2.0, 3.0, 9.0), (-1.0, 2.5, 9.5)])
+def test_tilt_towards_turns_the_tray_normal_along_the_specific_force(f):
+    rx, ry = tilt_towards(*f, tilt_max_rad=math.radians(25.0))
+    normal = rotation_matrix(rx, ry, 0.0)[:, 2]
+    np.testing.assert_allclose(normal, np.array(f) / np.linalg.norm(f), atol=1e-12)
+    if f[0] == 0.0:
+        assert rx == pytest.approx(-math.atan2(f[1], f[2]))  # the planar g-tilt
+
+
+def test_tilt_towards_caps_the_cone_not_a_box():
+    rx, ry = tilt_towards(9.81, -9.81, 9.81, tilt_max_rad=math.radians(25.0))  # 55 deg along the diagonal
+    assert math.hypot(rx, ry) == pytest.approx(math.radians(25.0))
+    assert abs(rx) < math.radians(25.0) and abs(ry) < math.radians(25.0)
+
+
+def _planar_inputs(n=1200):
+    scenario = HorizontalScenario()
+    t = np.arange(n) * DT
+    vehicle = scenario.sample(t)
+    f2 = specific_force_vehicle(vehicle, (0.0, 0.0), SETTINGS.model.planar())
+    return t, vehicle, f2
+
+
+def test_washout3d_reduces_to_the_planar_washout_for_planar_input():
+    t, vehicle, f2 = _planar_inputs()
+    w2, w3 = WashoutPlanner(), Washout3DPlanner()
+    w2.reset(DT)
+    w3.reset(DT)
+    s2, s3 = PlanarMotion.zeros(), Motion6.zeros()
+    for k in range(t.size):
+        a2 = w2.step(VehicleInput(t[k], f2[k], vehicle.qd[k, 2], vehicle.qdd[k, 2]), s2)
+        a3 = w3.step(VehicleInput3D(t[k], np.array([0.0, *f2[k]]), np.array([vehicle.qd[k, 2], 0, 0]),
+                                    np.array([vehicle.qdd[k, 2], 0, 0])), s3)
+        np.testing.assert_allclose(a3[1:4], a2, atol=1e-9, err_msg=f"step {k}")
+        assert a3[0] == 0.0 and a3[4] == 0.0 and a3[5] == 0.0
+        # the same (unlimited) platform state for both
+        q2 = s2.q + s2.qd * DT + 0.5 * a2 * DT**2
+        s2 = PlanarMotion(q2, s2.qd + a2 * DT, np.zeros(3))
+        s3 = Motion6(*(Motion6.from_planar(s2.q, s2.qd, s2.qdd)))
+
+
+def test_spherical_pendulum_swings_like_the_planar_one_in_the_plane():
+    t, vehicle, f2 = _planar_inputs(1600)
+    p = PendulumParams()
+    planar, spherical = VirtualPendulum(p, 9.81), SphericalPendulum(p, 9.81)
+    zero = np.zeros(3)
+    bobs2, bobs3 = [], []
+    for k in range(t.size):
+        planar.step(f2[k, 0], f2[k, 1], 0.0, DT)
+        spherical.step(np.array([0.0, *f2[k]]), zero, zero, DT)
+        bobs2.append(planar.bob()[0])
+        bobs3.append(spherical.bob()[0])
+    bobs2, bobs3 = np.array(bobs2), np.array(bobs3)
+    assert np.abs(bobs2).max() > 0.01  # it swings
+    np.testing.assert_allclose(bobs3[:, 1:], bobs2, atol=5e-4)
+    assert np.all(bobs3[:, 0] == 0.0)
+
+
+@pytest.fixture(scope="module")
+def turn_runs():
+    scenario = load_scenario3d("turn")
+    return {name: run_simulation3d(scenario, make_planner3d(name, SETTINGS.model, SETTINGS.limits), SETTINGS)
+            for name in ("unactuated", "washout", "fmpa3d")}
+
+
+def test_fmpa3d_meets_the_issues_ideal_goal_on_turn(turn_runs):
+    """Issue 11, item 8: on turn, mu_peak <= 0.02 in ideal simulation (unactuated about 0.31)."""
+    m0, mw, m3 = (turn_runs[n].metrics for n in ("unactuated", "washout", "fmpa3d"))
+    assert m0["mu_peak"] == pytest.approx(3.0 / 9.81, rel=1e-3)
+    assert m3["mu_peak"] <= 0.02
+    assert m3["mu_peak"] < mw["mu_peak"] < m0["mu_peak"]
+    for m in (mw, m3):
+        assert not m["limits_exceeded"] and not m["slid"] and not m["tipped"]
+
+
+def test_fmpa3d_tilts_into_the_turn_smoothly_and_comes_back(turn_runs):
+    r = turn_runs["fmpa3d"]
+    q, qdd = r.platform.q, r.platform.qdd
+    # turning left: the specific force points left (-x), so the tray rolls its normal to -x (ry2 < 0)
+    assert q[:, 4].min() < -math.radians(10.0) and q[:, 4].max() < math.radians(2.0)
+    assert abs(q[-1, 4]) < math.radians(1.0) and np.abs(q[-1, :3]).max() < 0.01  # back near neutral
+    assert np.abs(q[:, 5]).max() < 1e-9                                          # no yaw
+    assert np.abs(np.diff(qdd[:, 4])).max() < 5.0                                 # no chatter [rad/s^2 per step]
+
+
+def test_simulate3d_writes_the_issues_columns_and_a_summary(tmp_path):
+    out = tmp_path / "run"
+    assert simulate3d_command("lane-change", "fmpa3d", out, quiet=True) == 0
+    with open(out / "trajectory.csv") as fh:
+        header = next(csv.reader(fh))
+    for col in ("t, y1, z1, theta1, y2, z2, theta2, f_t, f_n, m_r, mu, n_min, L, leg1, leg6, "
+                "x1, rx1, ry1, rz1, x2, rx2, ry2, rz2, f_tx, f_ty").split(", "):
+        assert col in header, col
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scenario"] == "lane-change" and summary["planner"] == "fmpa3d"
+    assert {"g", "h0", "dz", "k2", "b", "mu_s"} <= set(summary["params"])
+    assert {"mu_peak", "mu_rms", "f_n_min", "n_min_min", "theta2_peak", "slid", "tipped", "lifted"} <= set(summary["metrics"])
+    assert (out / "plot.png").stat().st_size > 10000
+
+
+@pytest.mark.parametrize("scenario, planner", [("nowhere", "fmpa3d"), ("turn", "fmpa4")])
+def test_simulate3d_bad_input_exits_2_and_writes_nothing(tmp_path, scenario, planner, capsys):
+    out = tmp_path / "run"
+    assert simulate3d_command(scenario, planner, out) == 2
+    assert not out.exists()
+    assert (scenario if scenario == "nowhere" else planner) in capsys.readouterr().err
+
+
+def test_bad_fmpa3d_parameters_name_the_key():
+    with pytest.raises(ValueError, match="planner.fmpa3d.horizon_points_s"):
+        Fmpa3DParams(horizon_points_s=(0.03, -1.0))
+    with pytest.raises(ValueError, match="planner.fmpa3d.target_lp_hz"):
+        Fmpa3DParams(target_lp_hz=0.0)
+    with pytest.raises(ValueError, match="unknown 3-D planner 'x'"):
+        make_planner3d("x")
+    assert isinstance(make_planner3d("fmpa3d"), Fmpa3DPlanner)
