@@ -140,3 +140,22 @@ def test_bad_fmpa3d_parameters_name_the_key():
     with pytest.raises(ValueError, match="unknown 3-D planner 'x'"):
         make_planner3d("x")
     assert isinstance(make_planner3d("fmpa3d"), Fmpa3DPlanner)
+
+
+def test_the_3d_parameters_load_through_the_configurations_generic_loader():
+    """The lead wires these into tools/config.py; its loader already takes them as they are."""
+    from firmware_py.model3d import Object3DParams
+    from firmware_py.platform3d import Platform3DLimits
+    from hil.scenarios3d import Scenario3DParams
+    from tools.config import ConfigError, _build
+
+    scen = _build(Scenario3DParams, {"turn": {"v_m_s": 1.5, "direction": "right"},
+                                     "brake_in_turn": {"turn": {"turn_deg": 120}}}, "scenario")
+    assert scen.turn.v_m_s == 1.5 and scen.brake_in_turn.turn.turn_deg == 120.0
+    assert _build(Fmpa3DParams, {"horizon_points_s": [0.02, 0.05]}, "planner.fmpa3d").horizon_points_s == (0.02, 0.05)
+    assert _build(Object3DParams, {"b_x": 0.2}, "object").k_yy == pytest.approx((0.04 + 0.01) / 12)
+    assert _build(Platform3DLimits, {"tilt_max_rad": 0.3}, "platform.limits3d").tilt_max_rad == 0.3
+    with pytest.raises(ConfigError, match="scenario.slalom.n_cycles"):
+        _build(Scenario3DParams, {"slalom": {"n_cycles": 0}}, "scenario")
+    with pytest.raises(ConfigError, match="unknown key 'scenario.turn.speed'"):
+        _build(Scenario3DParams, {"turn": {"speed": 1.0}}, "scenario")
