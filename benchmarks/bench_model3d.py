@@ -2,8 +2,9 @@
 
 1. The cost of one call of the 3-D object model: the scalar vehicle form (the hot path) against
    the array form on one instant and per instant of a batched run (median of repeated timings,
-   microseconds; wall clock on a shared machine).
-2. The per-step cost of the 6-DOF planners and of the 6-DOF limiter over the turn (median, p99).
+   microseconds of process CPU time).
+2. The per-step cost of the 6-DOF planners and of the 6-DOF limiter over the turn (median, p99;
+   thread CPU time).
 3. The ideal figures of every built-in 3-D scenario (and the planar ones lifted to 6-DOF):
    mu_peak unactuated / washout / fmpa3d, with the tilt and stroke peaks (docs/PHYSICS3D.md).
 """
@@ -26,7 +27,9 @@ from tools.simulate3d import Simulation3DSettings, run_simulation3d
 
 
 def _median_us(fn, number: int, repeat: int = 7) -> float:
-    return float(np.median(timeit.repeat(fn, number=number, repeat=repeat)) / number * 1e6)
+    """Median over ``repeat`` timings of ``number`` calls, in process CPU time (the neighbours'
+    time slices on a shared machine do not count) [us per call]."""
+    return float(np.median(timeit.repeat(fn, number=number, repeat=repeat, timer=time.process_time)) / number * 1e6)
 
 
 def model_cost() -> None:
@@ -65,11 +68,11 @@ def step_cost() -> None:
         plan_us, limit_us = [], []
         for k in range(t.size):
             u = VehicleInput3D(float(t[k]), f[k], w[k], a[k])
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             cmd = planner.step(u, limiter.state)
-            t1 = time.perf_counter()
+            t1 = time.thread_time()
             limiter.step(cmd, s.dt_s)
-            t2 = time.perf_counter()
+            t2 = time.thread_time()
             plan_us.append((t1 - t0) * 1e6)
             limit_us.append((t2 - t1) * 1e6)
         print(f"| planner {name} | {np.median(plan_us):.0f} | {np.percentile(plan_us, 99):.0f} |")

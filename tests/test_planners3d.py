@@ -137,6 +137,8 @@ def test_bad_fmpa3d_parameters_name_the_key():
         Fmpa3DParams(horizon_points_s=(0.03, -1.0))
     with pytest.raises(ValueError, match="planner.fmpa3d.target_lp_hz"):
         Fmpa3DParams(target_lp_hz=0.0)
+    with pytest.raises(ValueError, match="planner.fmpa3d.residual_return_hz"):
+        Fmpa3DParams(residual_return_hz=-0.5)
     with pytest.raises(ValueError, match="unknown 3-D planner 'x'"):
         make_planner3d("x")
     assert isinstance(make_planner3d("fmpa3d"), Fmpa3DPlanner)

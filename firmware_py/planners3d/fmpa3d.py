@@ -22,6 +22,13 @@ the object's centre of mass, and translation from a spherical pendulum (DESIGN.m
   centripetal terms); its bob's displacement from rest, l (d - d_rest), is the tray's (x2, y2,
   z2), tracked by a PD law with the bob's acceleration fed forward (planar: the Pendulum
   Algorithm).
+- Residual translation: the tangential specific force at Q that the current tilt leaves
+  (f_Q - (f_Q . n) n) is cancelled by translation, with a return to centre at
+  ``residual_return_hz`` (0.5 Hz): the tilt takes the sustained part, the translation what the
+  tilt cannot follow fast enough. Measured (ideal, mu_peak, without -> with): turn 0.0119 ->
+  0.0084, lane-change 0.0199 -> 0.0124, side-sill 0.236 -> 0.143 (unactuated 0.165),
+  brake-in-turn 0.028 -> 0.037, horizontal 0.0106 -> 0.0069; a 0.2 Hz return runs the sill into
+  the stroke (0.77).
 - The tray's yaw is held at 0.
 
 The cone, the box and the legs are the limiter's (:mod:`firmware_py.platform3d`).
@@ -48,6 +55,8 @@ class Fmpa3DParams:
     """Attributes: horizon_points_s (the FMPA's look-ahead points [s]), target_rate_hz (low-pass of
     the target tilt's rate estimate [Hz]), rotate_about_m (the tray's turning point above its
     surface [m]; None: the object's centre of mass, dz), yaw_hold_hz (PD that holds rz2 = 0),
+    residual_return_hz (the residual translation's return to centre [Hz]; None: no residual
+    channel), target_lp_hz (a low-pass on the target's input [Hz]; None: the input itself),
     pendulum (length, damping, drive low-pass, tracking: ``[planner.fmpa3d.pendulum]``)."""
 
     horizon_points_s: tuple[float, ...] = (0.03, 0.06)
@@ -55,6 +64,7 @@ class Fmpa3DParams:
     target_rate_hz: float = 20.0
     rotate_about_m: float | None = None
     yaw_hold_hz: float = 2.0
+    residual_return_hz: float | None = 0.5
     pendulum: PendulumParams = field(default_factory=PendulumParams)
 
     def __post_init__(self) -> None:
@@ -64,6 +74,8 @@ class Fmpa3DParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"planner.fmpa3d.{name} must be a positive number, got {value!r}")
+        if self.residual_return_hz is not None and not (math.isfinite(self.residual_return_hz) and self.residual_return_hz > 0):
+            raise ValueError(f"planner.fmpa3d.residual_return_hz must be a positive number, got {self.residual_return_hz!r}")
         if self.target_lp_hz is not None and not (math.isfinite(self.target_lp_hz) and self.target_lp_hz > 0):
             raise ValueError(f"planner.fmpa3d.target_lp_hz must be a positive number, got {self.target_lp_hz!r}")
         if self.rotate_about_m is not None and not (math.isfinite(self.rotate_about_m) and self.rotate_about_m >= 0):
@@ -141,6 +153,7 @@ class Fmpa3DPlanner(Planner3D):
                               else [lowpass2(min(p.target_lp_hz, 0.45 * fs), fs) for _ in range(3)])
         self.pendulum = SphericalPendulum(p.pendulum, self.model.g)
         self.target_prev = None
+        self.residual = np.zeros((2, 3))  # the residual channel's reference position and rate
         self._first = True
 
     def _normal_terms(self, tau, tau_d, tau_dd):
@@ -193,6 +206,15 @@ class Fmpa3DPlanner(Planner3D):
         r = self.r
         o = r * (np.array([0.0, 0.0, 1.0]) - n)
         ref, ref_d, ref_dd = bob + o, bob_d - r * n_d, bob_dd - r * n_dd
+        if p.residual_return_hz is not None:
+            # translation takes what the tilt does not: the tangential specific force at Q left by
+            # the current tilt, cancelled, with a return to centre
+            res = f_q - (f_q @ n) * n
+            w_c = 2.0 * math.pi * p.residual_return_hz
+            a_res = -res - w_c * w_c * self.residual[0] - 2.0 * w_c * self.residual[1]
+            ref, ref_d, ref_dd = ref + self.residual[0], ref_d + self.residual[1], ref_dd + a_res
+            self.residual[0] += self.residual[1] * dt + 0.5 * a_res * dt * dt
+            self.residual[1] += a_res * dt
         w_t = 2.0 * math.pi * p.pendulum.tracking_hz
         a_trans = ref_dd + w_t * w_t * (ref - state.q[:3]) + 2.0 * w_t * (ref_d - state.qd[:3])
         w_y = 2.0 * math.pi * p.yaw_hold_hz
