@@ -161,3 +161,13 @@ def test_the_3d_parameters_load_through_the_configurations_generic_loader():
         _build(Scenario3DParams, {"slalom": {"n_cycles": 0}}, "scenario")
     with pytest.raises(ConfigError, match="unknown key 'scenario.turn.speed'"):
         _build(Scenario3DParams, {"turn": {"speed": 1.0}}, "scenario")
+
+
+def test_fmpa3d_does_no_harm_on_the_side_sill():
+    """The weak case (docs/PHYSICS3D.md): roll and pitch steps the tilt cannot follow. With the
+    residual translation channel fmpa3d stays below the flat tray (without it: 0.236 vs 0.165)."""
+    scenario = load_scenario3d("side-sill")
+    m0 = run_simulation3d(scenario, make_planner3d("unactuated"), SETTINGS).metrics
+    m3 = run_simulation3d(scenario, make_planner3d("fmpa3d", SETTINGS.model, SETTINGS.limits), SETTINGS).metrics
+    assert m3["mu_peak"] < m0["mu_peak"]
+    assert not m3["limits_exceeded"] and m3["stroke_peak_m"] < 0.8 * SETTINGS.limits.stroke_max_m
