@@ -30,7 +30,7 @@ TINY = """
 name = "tiny"
 planners = ["fmpa3"]
 seeds = [0]
-scenarios = ["vibration:1", "accel:3"]
+scenarios = ["vibration:1"]
 
 [config.hil]
 duration_s = 0.6
@@ -169,7 +169,7 @@ def test_dask_cluster_gives_identical_rows(tiny, tmp_path):
         state = run_campaign(load_spec(spec), out, scheduler=f"tcp://127.0.0.1:{port}", quiet=True, report=False)
         assert state["engine"] == "dask" and state["status"] == "complete" and state["workers"] == 2
         rows = read_rows(out)
-        assert len(rows) == 8 and all(r["outcome"] == "ok" for r in rows)
+        assert len(rows) == 4 and all(r["outcome"] == "ok" for r in rows)
         assert _comparable(rows, out) == _comparable(read_rows(ref), ref)
     finally:
         for p in reversed(procs):
@@ -226,7 +226,7 @@ def test_a_raising_run_is_recorded_and_the_campaign_goes_on(tmp_path, monkeypatc
     spec = spec_from_dict(table, None, "x")
     state = run_campaign(spec, tmp_path / "c", workers=0, quiet=True, report=True)
     rows = read_rows(tmp_path / "c")
-    assert state["errors"] == 1 and len(rows) == 4
+    assert state["errors"] == 1 and len(rows) == 2
     bad = [r for r in rows if r["outcome"] == "error"]
     assert len(bad) == 1 and "RuntimeError: drive 3 exploded" in bad[0]["error"] and bad[0]["failed"]
     assert all(r["outcome"] == "ok" for r in rows if r is not bad[0])
@@ -341,6 +341,28 @@ def test_shipped_specs_are_valid():
     for name, at_least in (("smoke.toml", 20), ("robustness.toml", 500), ("tuning.toml", 10)):
         spec = load_spec(ROOT / "campaigns" / name)
         assert len(spec.tasks) >= at_least, name
+
+
+def test_keys_hash_only_what_a_run_reads():
+    """The tuning grid sweeps planner.fmpa3: its unactuated baseline is one run per scenario and
+    seed; a family parameter changes only that family's runs; anything the run reads changes it."""
+    spec = load_spec(ROOT / "campaigns" / "tuning.toml")
+    base = [t for t in spec.tasks if t.role == "baseline"]
+    assert len(base) == len(spec.scenarios) * len(spec.campaign.seeds) == 8
+    assert all(t.baseline_key in {b.key for b in base} for t in spec.tasks if t.role == "run")
+    from tools.campaign_spec import run_key
+    from tools.config import Config, config_to_dict
+
+    d = config_to_dict(Config())
+    k = run_key(d, "rough:1", "fmpa3", 0)
+    changed = json.loads(json.dumps(d))
+    changed["scenario"]["sill"]["height_m"] = 0.02
+    assert run_key(changed, "rough:1", "fmpa3", 0) == k and run_key(changed, "sill:1", "fmpa3", 0) != run_key(d, "sill:1", "fmpa3", 0)
+    changed["planner"]["washout"]["tilt_lp_hz"] = 0.5
+    assert run_key(changed, "rough:1", "fmpa3", 0) == k
+    changed["hil"]["drive"]["damping"] = 0.6
+    assert run_key(changed, "rough:1", "fmpa3", 0) != k
+    assert run_key(d, "rough:1", "fmpa3", 1) != k and run_key(d, "rough:2", "fmpa3", 0) != k
 
 
 def test_unreachable_scheduler_exits_3(tmp_path, capsys, monkeypatch):

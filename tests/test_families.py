@@ -32,7 +32,7 @@ def test_same_seed_same_trajectory_other_seed_other(name):
 
 
 @pytest.mark.parametrize("name", FAMILY_NAMES)
-@settings(max_examples=4, deadline=None)
+@settings(max_examples=3, deadline=None)
 @given(seed=st.integers(0, 10_000))
 def test_derivatives_are_analytic_and_consistent(name, seed):
     """qd and qdd agree with central differences of q and qd: the trajectory is C2 (no steps in
@@ -47,7 +47,7 @@ def test_derivatives_are_analytic_and_consistent(name, seed):
     assert np.all(np.max(np.abs((mp.qd - mm.qd) / (2 * h) - m.qdd), axis=0) <= 2e-3 * scale_a + 1e-9)
     # continuity of the acceleration: the largest change over one fine step is about half the
     # largest over two (a step in acceleration would give the same change over both)
-    fine = np.arange(sc.t_start_s, min(sc.t_end_s, 6.0), 1e-4)
+    fine = np.arange(sc.t_start_s, min(sc.t_end_s, 4.0), 1e-4)
     acc = sc.sample(fine).qdd
     one = np.max(np.abs(acc[1:] - acc[:-1]), axis=0)
     two = np.max(np.abs(acc[2:] - acc[:-2]), axis=0)

@@ -414,7 +414,7 @@ def run_campaign(spec: CampaignSpec, out_dir: Path, workers: int | None = None, 
             results[row["key"]] = row
             n_errors += row["outcome"] != "ok"
             bar.update(1)
-            bar.set_postfix_str(f"errors {n_errors}", refresh=False)
+            bar.set_postfix_str(f"raised {n_errors}", refresh=False)
             if time.monotonic() - last_write > 2.0:
                 write_rows(out_dir, assemble_rows(spec, results, out_dir))
                 last_write = time.monotonic()

@@ -319,9 +319,34 @@ def _json_default(value):
     return str(value)
 
 
+_PLANNER_SECTION = {"unactuated": None, "washout": "washout", "oca": "oca", "gma-sine": "gma",
+                    "gma-poly": "gma", "fmpa": "fmpa", "pendulum": "pendulum", "fmpa3": "fmpa3"}
+
+
+def _relevant(config_dict: dict, scenario: str, planner: str) -> dict:
+    """The resolved configuration less what the run cannot read: of ``[scenario]`` only the
+    table of its own scenario or family (load_scenario reads no other), of ``[planner]`` only the
+    planner's own table (make_planner reads no other; unactuated reads none). So the baseline of
+    a campaign that sweeps a planner parameter, or a family's parameter, is one run, not many."""
+    from hil.families import parse_family_spec
+
+    out = dict(config_dict)
+    try:
+        family = parse_family_spec(scenario)
+    except ValueError:
+        family = None
+    own = family[0] if family else scenario if scenario in ("horizontal", "wave") else None
+    out["scenario"] = {own: config_dict["scenario"][own]} if own in config_dict.get("scenario", {}) else {}
+    if planner in _PLANNER_SECTION:
+        section = _PLANNER_SECTION[planner]
+        out["planner"] = {section: config_dict["planner"][section]} if section else {}
+    return out
+
+
 def run_key(config_dict: dict, scenario: str, planner: str, seed: int) -> str:
-    """16 hex digits of SHA-256 over the resolved configuration, scenario, planner and seed; a
-    trajectory file's content is hashed with its path."""
+    """16 hex digits of SHA-256 over the resolved configuration (the parts the run reads, see
+    :func:`_relevant`), scenario, planner and seed; a trajectory file's content is hashed too."""
+    config_dict = _relevant(config_dict, scenario, planner)
     scenario_id: Any = scenario
     if scenario.lower().endswith(".csv"):
         try:
