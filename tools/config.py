@@ -11,7 +11,8 @@ a :class:`ConfigError` that names the file and the dotted key.
     [platform.limits]   tilt, rate, stroke       (firmware_py.platform.PlatformLimits)
     [cost]              c1..c14 and limits       (firmware_py.cost.CostParams)
     [planner.NAME]      per-planner parameters   (firmware_py.planners.PlannerParams)
-    [scenario.NAME]     horizontal, wave         (hil.vehicle.ScenarioParams)
+    [scenario.NAME]     horizontal, wave, and the families rough, sill, vibration, accel, ramp
+                                                 (hil.vehicle.ScenarioParams, hil/families.py)
     [simulation]        dt_s, imu lever arm
     [firmware]          rate, planner, timeouts, look-ahead (firmware_py.app.FirmwareParams)
     [firmware.imu]      IMU plausibility limits  (hal.imu.ImuParams)
