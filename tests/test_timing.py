@@ -302,6 +302,8 @@ def test_simulated_clock_is_the_replay_and_gates_on_it(sim_run):
     assert lines["cycle.p99_us"]["value"] == data["cycle_cpu"]["p99_us"]  # gates on CPU time
     assert "CPU time" in lines["cycle.p99_us"]["what"]
     assert data["cycle"]["p99_us"] is not None  # the wall clock is reported beside it
+    cycle_term = next(t for t in data["latency"]["terms"] if "cycle" in t["note"])
+    assert cycle_term["worst_ms"] == pytest.approx(1e-3 * data["cycle_cpu"]["p99_us"])
     ih = data["in_hil"]
     assert set(ih["stages"]) == set(STAGES) and STAT_KEYS <= set(ih["cycle"])
     assert ih["cycles"] == data["cycles"]

@@ -685,10 +685,12 @@ class _Context:
         m["bus"]["bitrate_source"] = self.bitrate_source
         m["bus_load"] = m["bus"]["load"]
         jitter = m.get("jitter") or {}
+        # the cycle's share of the latency: the figure the mode gates on (check_budget)
+        cyc = m["cycle"] if m["mode"] == "realtime" else m["cycle_cpu"]
         m["latency"] = latency_budget(
             rate_hz=m["rate_hz"], bitrate=self.bitrate, table=self.table,
             imu_latency_s=self.imu_latency_s, transport_delay_s=self.transport_delay_s,
-            cycle_p50_us=m["cycle"]["p50_us"] or 0.0, cycle_p99_us=m["cycle"]["p99_us"] or 0.0,
+            cycle_p50_us=cyc["p50_us"] or 0.0, cycle_p99_us=cyc["p99_us"] or 0.0,
             jitter_p50_us=max(0.0, jitter.get("p50_us") or 0.0),
             jitter_p99_us=max(0.0, jitter.get("p99_us") or 0.0))
         return m
