@@ -21,12 +21,16 @@ of each stage recorded in microseconds (:meth:`Firmware.stage_times`):
 - ``trajectory``: Ruckig (jerk-limited) leg setpoint;
 - ``encode_send``: RPDO1 per drive, SYNC, and FW_STATUS every ``status_period_s``.
 
-Lifecycle (:mod:`firmware_py.lifecycle`): UNCONFIGURED -> ``configure()`` (NMT start; sensors
-read, SYNC only) -> ``activate()`` (CiA 402 enable handshake; holds each leg where it is) ->
-ACTIVE once all drives report "operation enabled" -> ``request_stop()`` (gentle ramp to
+Lifecycle (:mod:`firmware_py.lifecycle`): UNCONFIGURED -> ``configure()`` (with an SDO link:
+NMT reset communication, then each drive's bring-up as it boots, :mod:`hal.drive_bringup`;
+without: NMT start; sensors read, SYNC only) -> ``activate()`` (the measured legs checked,
+:mod:`firmware_py.first_motion`, then the CiA 402 enable handshake; holds each leg where it is)
+-> ACTIVE once all drives report "operation enabled" -> ``request_stop()`` (gentle ramp to
 neutral, then the drives are disabled, back to CONFIGURED) -> ``shutdown()`` -> FINALIZED.
-A drive fault statusword, an EMCY, a lost heartbeat, lost drive feedback, a following error or
-an internal error -> FAULT: every leg brakes within its jerk limit, then holds or ramps to
+A refused or missing drive at bring-up, legs outside the stroke or far from neutral -> FAULT
+before anything moved. A drive fault statusword, an EMCY, a lost heartbeat, lost drive
+feedback, a following error (bit 13, or the actual outside the following window too long), a
+drive ignoring its target (bit 12) or an internal error -> FAULT: every leg brakes within its jerk limit, then holds or ramps to
 neutral (``safe_state``). A stale IMU in ACTIVE is no fault: the reference brakes to rest and
 holds for ``imu_hold_s``, then ramps to neutral; it resumes when fresh readings return.
 
@@ -48,8 +52,8 @@ from bus.codec import DEFAULT_CODEC, Codec
 from bus.messages import DEFAULT_DRIVE_NODES, FirmwareState, build_table
 from hal.actuators import ActuatorArray, ActuatorParams, DriveMode, HealthCode
 from hal.dispatch import FrameDispatcher
-from hal.drive_bringup import (DriveBringup, DriveBringupError, DriveBringupParams, SdoSession,
-                               TpdoLayout)
+from hal.drive_bringup import (BringupSequencer, DriveBringup, DriveBringupError,
+                               DriveBringupParams, DrivesMissing, SdoSession, TpdoLayout)
 from hal.imu import ImuParams, ImuSource
 
 from .cost import CostParams
@@ -513,11 +517,8 @@ class Firmware:
         self.sdo_session = sdo_session
         self.bringup = DriveBringup(d, p.node_ids, (self.geometry.leg_min_m, self.geometry.leg_max_m),
                                     p.period_s)
-        self._bringup_pending: list[int] = []
-        self._t_bringup = math.nan
-        self._t_next_reset = math.inf
+        self.sequencer: BringupSequencer | None = None
         self._tpdo_layouts: dict[int, tuple[int, int, int]] = {}
-        self.bringup_warnings: list[str] = []
         self._t_enable = math.nan
         self.dispatcher.attach(self.actuators)
         self.estimator = VehicleMotionEstimator(cfg.estimator)
@@ -608,66 +609,39 @@ class Firmware:
         if self.sdo_session is None:
             self.actuators.start()
         else:
-            self._bringup_pending = list(self.params.node_ids)
-            self._t_bringup = now
-            self._t_next_reset = now + self.params.drives.boot_retry_s
-            self.actuators.reset_communication()
+            self.sequencer = BringupSequencer(self.bringup, self.actuators, self.sdo_session,
+                                              self.clock)
+            self.sequencer.start(now)
         self._mode = "configured"
 
     @property
     def bringup_complete(self) -> bool:
         """Every drive has been configured, checked and started (or there is no SDO link)."""
-        return not self._bringup_pending
-
-    @property
-    def drives_not_heard(self) -> list[int]:
-        """Drives still waiting for bring-up that have sent no boot-up / heartbeat yet."""
-        return [n for n in self._bringup_pending if not self.actuators.heard_from(n, self._t_bringup)]
+        return self.sequencer is None or self.sequencer.complete
 
     def _bringup_cycle(self, now: float) -> None:
-        """Bring up the drives heard from since configure(); NMT reset communication again to
-        the others every boot_retry_s; DRIVES_MISSING after bringup_timeout_s."""
-        act = self.actuators
+        """One step of the drives' bring-up (hal.drive_bringup.BringupSequencer); a refusal or
+        a missing drive is a fault naming it."""
+        try:
+            reports = self.sequencer.step(now)
+        except DriveBringupError as exc:
+            self._enter_fault(FaultCode.DRIVES_REFUSED, exc.node, str(exc), now)
+            return
+        except DrivesMissing as exc:
+            self._enter_fault(FaultCode.DRIVES_MISSING, exc.nodes[0] if exc.nodes else None,
+                              str(exc), now)
+            return
         d = self.params.drives
-        heard = [n for n in self._bringup_pending if act.heard_from(n, self._t_bringup)]
-        if heard:
-            import canopen
-
-            with self.sdo_session() as network:
-                for node in heard:
-                    try:
-                        report = self.bringup.bring_up(network, node, between=lambda: (
-                            act.produce_heartbeat(self.clock.now())))
-                    except DriveBringupError as exc:
-                        self._enter_fault(FaultCode.DRIVES_REFUSED, node, str(exc), now)
-                        return
-                    # derived from the drive's producer time, never below heartbeat_timeout_s
-                    act.set_heartbeat_timeout(node, max(self.params.heartbeat_timeout_s,
-                                                        d.heartbeat_timeout_factor *
-                                                        report.heartbeat_producer_ms * 1e-3))
-                    if report.tpdo_layout != TpdoLayout.standard():
-                        self._tpdo_layouts[node] = tuple(report.tpdo_layout)
-                        self._use_codec(Codec(build_table(
-                            drive_nodes=self.params.node_ids, firmware_node_id=d.firmware_node_id,
-                            tpdo1_layouts=self._tpdo_layouts)))
-                    self.bringup_warnings += report.warnings
-                    nmt = canopen.nmt.NmtMaster(node)
-                    nmt.network = network
-                    nmt.send_command(0x01)  # start: operational, PDOs flow
-                    self._bringup_pending.remove(node)
-            if not self._bringup_pending:
-                act.start_supervision(now)
-            return
-        if now - self._t_bringup > d.bringup_timeout_s:
-            missing = self.drives_not_heard
-            self._enter_fault(FaultCode.DRIVES_MISSING, missing[0] if missing else None,
-                              f"drives {missing} sent no boot-up or heartbeat within "
-                              f"{d.bringup_timeout_s:g} s (NMT reset communication every "
-                              f"{d.boot_retry_s:g} s)", now)
-            return
-        if now >= self._t_next_reset:
-            act.reset_communication(self.drives_not_heard)
-            self._t_next_reset = now + d.boot_retry_s
+        for report in reports:
+            # derived from the drive's producer time, never below heartbeat_timeout_s
+            self.actuators.set_heartbeat_timeout(report.node, max(
+                self.params.heartbeat_timeout_s,
+                d.heartbeat_timeout_factor * report.heartbeat_producer_ms * 1e-3))
+            if report.tpdo_layout != TpdoLayout.standard():  # decode TPDO1 as it is mapped
+                self._tpdo_layouts[report.node] = tuple(report.tpdo_layout)
+                self._use_codec(Codec(build_table(drive_nodes=self.params.node_ids,
+                                                  firmware_node_id=d.firmware_node_id,
+                                                  tpdo1_layouts=self._tpdo_layouts)))
 
     def _use_codec(self, codec: Codec) -> None:
         self.codec = codec
@@ -822,7 +796,7 @@ class Firmware:
             if self._activating:
                 self._activation_cycle(now)
             else:
-                if self._bringup_pending:
+                if not self.bringup_complete:
                     self._bringup_cycle(now)
                 if self.params.sync_when_configured and self.state is FirmwareState.CONFIGURED:
                     self.actuators.sync()
@@ -884,7 +858,7 @@ class Firmware:
 
     def _activation_cycle(self, now: float) -> None:
         act = self.actuators
-        if self._bringup_pending:
+        if not self.bringup_complete:
             self._bringup_cycle(now)
             if self.state is FirmwareState.CONFIGURED:
                 act.sync()

@@ -51,7 +51,8 @@ from bus.messages import DEFAULT_FIRMWARE_NODE_ID
 
 __all__ = ["DriveBringupParams", "DriveBringupError", "DriveReport", "DriveBringup", "TpdoLayout",
            "DcfEntry", "EDS_PATH", "POSITION_UNITS_PER_M", "abort_text", "notifier_session",
-           "SdoSession", "MODE_CSP", "OPTIONAL_OBJECTS", "load_object_dictionary"]
+           "SdoSession", "MODE_CSP", "OPTIONAL_OBJECTS", "load_object_dictionary",
+           "BringupSequencer", "DrivesMissing"]
 
 EDS_PATH = Path(_bus_package.__file__).with_name("eds") / "aac_drive.eds"
 """The EDS of the emulated drive (CiA 402 objects the firmware uses, factory-fresh defaults)."""
@@ -368,6 +369,20 @@ class DriveBringup:
                                     "object not in the EDS the firmware uses", index, sub)
         return var
 
+    def _transfer(self, request):
+        """``request()`` again when it failed without an answer from the drive (canopen's own
+        retries cover a lost request; this covers a late answer to an earlier attempt that
+        arrives as an "unexpected response"): at most ``sdo_retries`` transfers. Reads and these
+        writes are idempotent."""
+        from canopen.sdo.exceptions import SdoCommunicationError
+
+        for attempt in range(self.params.sdo_retries):
+            try:
+                return request()
+            except SdoCommunicationError:
+                if attempt + 1 == self.params.sdo_retries:
+                    raise
+
     def _read(self, remote, index: int, sub: int, report: DriveReport, what: str) -> int:
         from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
@@ -376,7 +391,7 @@ class DriveBringup:
         if self._between is not None:
             self._between()
         try:
-            raw = remote.sdo.upload(index, sub)
+            raw = self._transfer(lambda: remote.sdo.upload(index, sub))
             value = var.decode_raw(raw)
         except SdoAbortedError as exc:
             kind = "missing" if exc.code in _MISSING_OBJECT_CODES else "abort"
@@ -400,7 +415,8 @@ class DriveBringup:
         if self._between is not None:
             self._between()
         try:
-            remote.sdo.download(entry.index, entry.subindex, var.encode_raw(entry.value))
+            self._transfer(lambda: remote.sdo.download(entry.index, entry.subindex,
+                                                       var.encode_raw(entry.value)))
         except SdoAbortedError as exc:
             kind = "missing" if exc.code in _MISSING_OBJECT_CODES else "abort"
             if kind == "missing" and entry.index in OPTIONAL_OBJECTS:
@@ -566,3 +582,76 @@ def _tpdo_layout(entries, refuse) -> TpdoLayout:
     if bit > 64 or bit % 8 or position % 8 or statusword % 8:
         raise refuse(f"TPDO1 mapping {_mapping_text(entries)} is not byte-aligned within 8 bytes")
     return TpdoLayout(position, statusword, bit // 8)
+
+
+class DrivesMissing(Exception):
+    """Drives that sent no boot-up or heartbeat within ``bringup_timeout_s`` (``nodes``)."""
+
+    def __init__(self, nodes: list[int], timeout_s: float, retry_s: float) -> None:
+        self.nodes = nodes
+        super().__init__(f"drives {nodes} sent no boot-up or heartbeat within {timeout_s:g} s "
+                         f"(NMT reset communication every {retry_s:g} s)")
+
+
+class BringupSequencer:
+    """When each drive is brought up (in the firmware's CONFIGURED cycles, before any command).
+
+    :meth:`start`: NMT reset communication to every drive (each answers with its boot-up
+    message, even a factory-fresh one that sends no heartbeat). :meth:`step`: every drive heard
+    from since (boot-up or pre-operational heartbeat) is brought up in one SDO session
+    (:meth:`DriveBringup.bring_up`, the firmware's heartbeat kept going between requests) and
+    started (canopen's NMT master); the others are asked again every ``boot_retry_s``; after
+    ``bringup_timeout_s`` :class:`DrivesMissing` names them. ``actuators`` is the
+    :class:`hal.actuators.ActuatorArray` (heartbeats in, NMT and the firmware heartbeat out).
+    """
+
+    def __init__(self, bringup: DriveBringup, actuators, session: SdoSession, clock) -> None:
+        self.bringup, self.actuators, self.session, self.clock = bringup, actuators, session, clock
+        self.pending: list[int] = []
+        self.warnings: list[str] = []
+        self._t_start = math.nan
+        self._t_next_reset = math.inf
+
+    @property
+    def complete(self) -> bool:
+        return not self.pending
+
+    def not_heard(self) -> list[int]:
+        """Drives still pending that have sent no boot-up / heartbeat since :meth:`start`."""
+        return [n for n in self.pending if not self.actuators.heard_from(n, self._t_start)]
+
+    def start(self, now: float) -> None:
+        self.pending = list(self.bringup.node_ids)
+        self._t_start = now
+        self._t_next_reset = now + self.bringup.params.boot_retry_s
+        self.actuators.reset_communication()
+
+    def step(self, now: float) -> list[DriveReport]:
+        """Bring up the drives heard from; returns their reports (raises DriveBringupError for
+        the first that fails, DrivesMissing after the time-out)."""
+        import canopen
+
+        p = self.bringup.params
+        heard = [n for n in self.pending if self.actuators.heard_from(n, self._t_start)]
+        if heard:
+            reports = []
+            act = self.actuators
+            with self.session() as network:
+                for node in heard:
+                    report = self.bringup.bring_up(
+                        network, node, between=lambda: act.produce_heartbeat(self.clock.now()))
+                    self.warnings += report.warnings
+                    nmt = canopen.nmt.NmtMaster(node)
+                    nmt.network = network
+                    nmt.send_command(0x01)  # start: operational, PDOs flow
+                    self.pending.remove(node)
+                    reports.append(report)
+            if not self.pending:
+                act.start_supervision(now)
+            return reports
+        if now - self._t_start > p.bringup_timeout_s:
+            raise DrivesMissing(self.not_heard(), p.bringup_timeout_s, p.boot_retry_s)
+        if now >= self._t_next_reset:
+            self.actuators.reset_communication(self.not_heard())
+            self._t_next_reset = now + p.boot_retry_s
+        return []

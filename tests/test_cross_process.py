@@ -165,6 +165,8 @@ imu_max_age_s = 0.1
 heartbeat_timeout_s = 3.0
 feedback_timeout_s = 2.0
 enable_timeout_s = 10.0
+[firmware.drives]
+sdo_timeout_s = 2.0
 """
 
 

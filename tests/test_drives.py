@@ -148,7 +148,7 @@ def test_preconfigured_drives_with_no_configure_run_without_a_single_write(tmp_p
     print("pre-configured, --no-configure:", run.outcome())
     assert_ran(run)
     assert all(not r.written and r.sdo_requests > 10 for r in run.fw.bringup.reports.values())
-    assert not run.fw.bringup_warnings  # the configured profile is what the firmware would write
+    assert not run.fw.sequencer.warnings  # the configured profile is what the firmware would write
 
 
 def test_factory_drives_with_no_configure_are_refused_naming_the_node_and_object(tmp_path):

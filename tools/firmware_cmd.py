@@ -178,7 +178,8 @@ class FirmwareRunner:
         from bus.messages import NmtState
 
         fb = self.fw.actuators.feedback(now)
-        pending = self.fw._bringup_pending
+        seq = self.fw.sequencer
+        pending = seq.pending if seq is not None else []
         missing = [node for node, nmt, pos, lost in zip(self.fw.params.node_ids, fb.nmt_states,
                                                         fb.positions_m, fb.heartbeat_lost)
                    if node in pending or nmt != int(NmtState.OPERATIONAL) or not math.isfinite(pos)
@@ -229,9 +230,8 @@ class FirmwareRunner:
                     fw.actuators.start()
                 else:  # the firmware's bring-up asks them again (NMT reset communication)
                     log.info("drives %s not brought up yet (not heard from: %s); NMT reset "
-                             "communication every %.1f s", [n for n in fw.params.node_ids
-                                                            if n in fw._bringup_pending],
-                             fw.drives_not_heard, fw.params.drives.boot_retry_s)
+                             "communication every %.1f s", fw.sequencer.pending,
+                             fw.sequencer.not_heard(), fw.params.drives.boot_retry_s)
             self.log_bringup()
         elif self.phase == "enabling":
             if state is FirmwareState.ACTIVE:
