@@ -13,9 +13,10 @@ follows the array's mode:
 
 ``disable()`` and ``quick_stop()`` also send one round at once (holding the last targets).
 
-No target outside the stroke is ever sent: with ``stroke_m`` every target (commanded or
-held) is clamped into [min, max] on the way out, whatever the drives report (counted in
-``clamped_targets``).
+No target outside the stroke is ever sent: with ``stroke_m`` every commanded target is clamped
+into [min, max] on the way out, whatever the drives report (counted in ``clamped_targets``); a
+drive that has no commanded target yet is held where it reports to be, and gets no RPDO1 at all
+while that lies outside the stroke.
 
 Incoming (fed by :class:`hal.dispatch.FrameDispatcher`): TPDO1 (actual position and
 statusword after each SYNC), HEARTBEAT (NMT state) and EMCY. Health per node: heartbeat age
@@ -315,10 +316,10 @@ class ActuatorArray:
         lo, hi = self.stroke_m
         for i in range(self.n):
             target = targets[i]
-            if target != target:  # nan: no target known yet, nothing to hold
+            if target != target:  # nan: no target known yet, hold where the drive is ...
                 target = float(self.positions_m[i])
-                if target != target:
-                    continue
+                if target != target or target < lo or target > hi:
+                    continue  # ... unless it reports nothing, or a place outside the stroke
             if target < lo or target > hi:  # whatever was asked or reported: never beyond
                 target = lo if target < lo else hi
                 self.clamped_targets += 1

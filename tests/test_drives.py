@@ -57,7 +57,7 @@ class Run:
         base = Config()
         fw = dataclasses.replace(base.firmware, node_ids=tuple(node_ids), drives=dataclasses.replace(
             base.firmware.drives, configure=configure, bringup_timeout_s=bringup_timeout_s))
-        hil = HilParams(duration_s=duration_s, bringup_s=0.6, shutdown_s=1.0,
+        hil = HilParams(duration_s=duration_s, bringup_s=0.6, shutdown_s=0.5,
                         drives=drives or DriveNodeParams(),
                         drive=drive or DriveModelParams())
         self.config = dataclasses.replace(base, firmware=fw, hil=hil)
@@ -119,7 +119,7 @@ def assert_ran(run: Run) -> None:
     fw = run.fw
     assert fw.fault_code == FaultCode.NONE, run.outcome()
     assert run.result.diagnostics["bringup_complete"], run.outcome()
-    # the harness requested the stop 1 s before the end: on its ramp to neutral, or done
+    # the harness requested the stop 0.5 s before the end: on its ramp to neutral, or done
     assert fw.state is FirmwareState.CONFIGURED or (fw.state is FirmwareState.ACTIVE and fw.stopping)
     assert np.allclose(run.bank.position, NEUTRAL, atol=5e-3)
     assert_targets_in_stroke(run)
@@ -169,6 +169,7 @@ def test_unhomed_drive_is_refused_and_no_target_leaves_the_stroke(tmp_path):
     assert "leg 3 (node 3) reports 0.000" in reason and "outside its stroke [0.270, 0.520] m" in reason
     assert not run.ever_enabled()
     assert_targets_in_stroke(run)
+    assert not run.targets[3]  # no target at all for the leg that reports 0 (held by no one)
     assert np.allclose(run.bank.position, NEUTRAL, atol=1e-6)  # nothing moved
 
 
@@ -512,7 +513,9 @@ def test_no_target_outside_the_stroke_whatever_the_feedback(reports, commands, m
             d = DEFAULT_CODEC.decode(msg)
             if d is not None and d.name == "RPDO1":
                 sent.append(d.values["target_position"])
-        assert sent  # (1e-12: the 1e-6 m LSB of 0.27 decodes to 0.26999999999999996)
+        # every commanded (finite) target went out, clamped: at least one per command round
+        assert len(sent) >= sum(c == c for c in commands) * len(reports)
+        # (1e-12: the 1e-6 m LSB of 0.27 decodes to 0.26999999999999996)
         assert min(sent) >= STROKE[0] - 1e-12 and max(sent) <= STROKE[1] + 1e-12
     finally:
         bus.shutdown()
