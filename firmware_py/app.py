@@ -45,13 +45,14 @@ import can
 import numpy as np
 
 from bus.codec import DEFAULT_CODEC, Codec
-from bus.messages import FirmwareState
+from bus.messages import DEFAULT_DRIVE_NODES, DEFAULT_IMU_SOURCE_ADDRESS, FirmwareState, build_table
 from hal.actuators import ActuatorArray, ActuatorParams, DriveMode, HealthCode
 from hal.dispatch import FrameDispatcher
 from hal.imu import ImuParams, ImuSource
 
 from .cost import CostParams
 from .estimator import EstimatorParams, VehicleMotionEstimator
+from .imu_bias import CalibrationStatus, ImuBiasEstimator, ImuBiasParams
 from .kinematics import (ForwardKinematicsError, GeometryParams, StewartGeometry,
                          forward_kinematics, inverse_kinematics, neutral_pose, pose6_to_planar)
 from .lifecycle import LegSafeStop, Lifecycle, LifecycleError
@@ -81,8 +82,10 @@ class FaultCode:
     FOLLOWING_ERROR = 5    # statusword bit 13
     ENABLE_TIMEOUT = 6     # the enable handshake did not finish in enable_timeout_s
     INTERNAL = 7           # an exception in the cycle (a bug): see Firmware.last_exception
+    IMU_MOUNT = 8          # bring-up: the IMU's standstill force is not gravity (wrong mount)
     NAMES = {0: "none", 1: "drive fault", 2: "emergency", 3: "heartbeat lost",
-             4: "feedback lost", 5: "following error", 6: "enable timeout", 7: "internal error"}
+             4: "feedback lost", 5: "following error", 6: "enable timeout", 7: "internal error",
+             8: "IMU mount / gravity check"}
 
 
 _HEALTH_TO_FAULT = {HealthCode.FAULT_STATUSWORD: FaultCode.DRIVE_FAULT,
@@ -138,7 +141,7 @@ class FirmwareParams:
     must clip, which made the legs lag the reference by 4 cycles."""
     drive_bandwidth_hz: float = 3.0
     drive_damping: float = 0.7
-    r_imu_vehicle_m: tuple[float, float] = (0.0, 0.0)
+    r_imu_vehicle_m: tuple[float, float] = (0.2, -0.1)
     """IMU mount point relative to the base centre, vehicle frame (y, z) [m]."""
     node_ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
     """CANopen node ids of the six legs, in leg order."""
@@ -159,6 +162,8 @@ class FirmwareParams:
     timing_capacity: int = 65536
     """Cycles kept in the stage-time ring."""
     imu: ImuParams = field(default_factory=ImuParams)
+    imu_bias: ImuBiasParams = field(default_factory=ImuBiasParams)
+    """IMU offsets: bring-up calibration at standstill and ZUPT (firmware_py.imu_bias)."""
 
     def __post_init__(self) -> None:
         positive = ("rate_hz", "imu_max_age_s", "imu_hold_s", "heartbeat_timeout_s",
@@ -464,10 +469,14 @@ class Firmware:
     platform, object/world), a :class:`FirmwareConfig`, or None (all defaults).
     """
 
-    def __init__(self, config: Any, bus: can.BusABC, clock: Any, *, codec: Codec = DEFAULT_CODEC):
+    def __init__(self, config: Any, bus: can.BusABC, clock: Any, *, codec: Codec | None = None):
         cfg = FirmwareConfig.from_config(config)
         self.config = cfg
         p = self.params = cfg.firmware
+        if codec is None:
+            codec = DEFAULT_CODEC
+            if tuple(p.node_ids) != DEFAULT_DRIVE_NODES or p.imu.source_address != DEFAULT_IMU_SOURCE_ADDRESS:
+                codec = Codec(build_table(drive_nodes=p.node_ids, imu_source_address=p.imu.source_address))
         self.bus = bus
         self.clock = clock
         self.codec = codec
@@ -483,6 +492,7 @@ class Firmware:
                                        codec)
         self.dispatcher.attach(self.actuators)
         self.estimator = VehicleMotionEstimator(cfg.estimator)
+        self.imu_bias = ImuBiasEstimator(p.imu_bias, cfg.model.g, cfg.estimator.sample_rate_hz)
         self.planner = make_planner(p.planner, cfg.planner, cfg.model, cfg.cost, cfg.limits)
         self.planner.reset(self.dt_s)
         self.kin = PlanarLegKinematics(self.geometry)
@@ -555,6 +565,11 @@ class Firmware:
         return self._activating
 
     @property
+    def bring_up_ready(self) -> bool:
+        """The IMU's bring-up calibration is no longer pending (done, failed or disabled)."""
+        return self.imu_bias.status != CalibrationStatus.CALIBRATING
+
+    @property
     def stopping(self) -> bool:
         """A requested stop has not finished yet."""
         return self._stop_requested
@@ -571,6 +586,15 @@ class Firmware:
         if self.state is not FirmwareState.CONFIGURED:
             raise LifecycleError(f"activate() needs CONFIGURED, the firmware is {self.state.name}")
         if self._activating:
+            return
+        status = self.imu_bias.end_bring_up()
+        if status == CalibrationStatus.GRAVITY_MISMATCH:
+            f = self.imu_bias.mean_force_at_calibration
+            self._enter_fault(FaultCode.IMU_MOUNT, None, (
+                "IMU gravity check failed at bring-up: the standstill force (vehicle frame, "
+                f"mount {self.params.imu.axes!r}) is ({f[0]:.2f}, {f[1]:.2f}, {f[2]:.2f}) m/s^2, "
+                f"{self.imu_bias.gravity_error_m_s2:.2f} m/s^2 from the expected gravity: "
+                "check firmware.imu.axes"), self.clock.now())
             return
         self._activating = True
         self._t_activate = self.clock.now()
@@ -741,15 +765,25 @@ class Firmware:
     def _estimate(self, now: float) -> bool:
         """Fuse new IMU readings; True when a fresh estimate for now + lookahead is available."""
         est = self.estimator
+        bias = self.imu_bias
         if self.imu.has_new():
             for r in self.imu.take_new():
                 if est.is_initialised and r.t_sample_s < est.t_filter_s:
                     self.imu_out_of_order += 1
                     continue
-                est.update(r.t_sample_s, r.f_imu_vehicle, r.omega1_rad_s)
+                f3, w3 = r.f_imu_vehicle_3d, r.omega_vehicle_3d
+                was_calibrated = bias.calibrated
+                bias.update(r.t_sample_s, f3, w3)
+                if not bias.usable:
+                    continue
+                fc, wc = bias.correct(f3, w3)
+                if bias.calibrated and not was_calibrated:
+                    # the correction starts now: move the filter onto the corrected readings
+                    est.shift(fc[1] - f3[1], fc[2] - f3[2], wc[0] - w3[0])
+                est.update(r.t_sample_s, (fc[1], fc[2]), wc[0])
         latest = self.imu.latest
-        fresh = latest is not None and not latest.is_stale(now + self._backlog_cycles * self.dt_s,
-                                                           self.params.imu_max_age_s)
+        fresh = latest is not None and est.is_initialised and bias.usable and not latest.is_stale(
+            now + self._backlog_cycles * self.dt_s, self.params.imu_max_age_s)
         if fresh:
             t_pred = now + self.lookahead_s
             if t_pred < est.t_filter_s:
@@ -980,6 +1014,11 @@ class Firmware:
             "faults": self.faults,
             "receive_backlog_cycles": self.backlog_cycles,
             "status_frames": self.status_frames,
+            "imu_calibrated": int(self.imu_bias.calibrated),
+            "imu_zupt_updates": self.imu_bias.zupt_updates,
+            "imu_zupt_rejected": self.imu_bias.zupt_rejected,
+            "frame_clock_trusted": int(self.dispatcher.frame_clock.trusted),
+            "frame_clock_clamped": self.dispatcher.frame_clock.clamped,
         }
         out.update({k: v for k, v in d.items() if k not in out})
         out.update({k: v for k, v in self.imu.counters().items() if k not in out})

@@ -352,6 +352,22 @@ class VehicleMotionEstimator:
         self.update_count += 1
         return all_accepted
 
+    def shift(self, d_f_y: float, d_f_z: float, d_omega1: float) -> None:
+        """Add constant offsets to the measured channels' states (f_y, f_z [m/s^2], omega1
+        [rad/s]); rates, covariance and time stay. When a correction of the IMU's offsets
+        starts (``firmware_py.imu_bias``), this keeps the filter consistent with the corrected
+        readings that follow, instead of a step that the gate would reject. No-op before the
+        first sample."""
+        for name, v in (("d_f_y", d_f_y), ("d_f_z", d_f_z), ("d_omega1", d_omega1)):
+            if not math.isfinite(v):
+                raise ValueError(f"{name} must be finite, got {v!r}")
+        if not self._initialised:
+            return
+        x = self.kf.x
+        x[_FY, 0] += d_f_y
+        x[_FZ, 0] += d_f_z
+        x[_OMEGA, 0] += d_omega1
+
     def predict_to(self, t: float) -> None:
         """Commit a prediction of the filter to time `t` [s] (t >= filter time).
 

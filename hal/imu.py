@@ -12,8 +12,25 @@ Pairing: ACC (specific force) and ARI (pitch rate) of the same sample are joined
 sample times lie within ``pair_window_s`` of each other; either may come first. A frame whose
 partner never comes is dropped when the next frame of its own kind arrives (``unpaired``).
 
-Output: :class:`ImuReading` (vehicle frame {2}: ``f_imu_vehicle = (f_y, f_z)`` = (longitudinal,
-vertical) specific force at the IMU in m/s^2, ``omega1_rad_s`` = pitch rate), wrapped in a
+Receive time: with ``ImuParams.receive_timestamp = "frame"`` (default) ``t_received`` is the
+frame's own receive timestamp (python-can's ``msg.timestamp``, set by the kernel or the adapter;
+by the emulated bus in the HIL) mapped onto the firmware's clock by the dispatcher's
+:class:`hal.dispatch.FrameClock` (it falls back to the drain time until it has checked that the
+bus's timestamps run at the firmware clock's rate); ``"drain"`` uses the drain time.
+
+Mount (``ImuParams.axes``, ``mount_tilt_rad``): J1939 ACC gives the specific force along the
+IMU's three signal axes (lateral, longitudinal, vertical = signal axes 1, 2, 3), ARI the rates
+about the same axes (pitch about axis 1, roll about 2, yaw about 3; each positive by the right-hand
+rule about its signed axis). ``axes`` names where each signal axis points on the vehicle, e.g.
+``"x_right_y_forward_z_up"`` (the default: the J1939 axes are ours) or ``"x_forward_y_left_z_up"``
+(signal 1 points forward, 2 left, 3 up); any of the 48 signed permutations. ``mount_tilt_rad`` is a
+small extra rotation (rotation vector, vehicle axes) of the IMU on top of it. Vehicle-frame vectors
+are ``v = R_mount @ v_signal`` with ``R_mount = Rot(mount_tilt_rad) @ A(axes)``
+(:func:`mount_rotation`); the emulator (``hil.imu_node``) uses the same functions backwards.
+
+Output: :class:`ImuReading` (vehicle frame {2}: ``f_imu_vehicle = (f_y, f_z)`` specific force at
+the IMU in m/s^2, ``omega1_rad_s`` = pitch rate, and the 3-D vectors ``f_imu_vehicle_3d``,
+``omega_vehicle_3d`` (x right, y forward, z up) after the mount mapping), wrapped in a
 :class:`Stamped` that knows its age. A stamped value has no plain ``value`` attribute: the
 caller gets it with ``value_if_fresh(now, max_age_s)`` (raises :class:`StaleValueError` when
 stale) or says explicitly that it does not care (``value_ignoring_age()``), after ODrive's
@@ -23,7 +40,9 @@ Plausibility (a failing reading is counted in ``rejected`` / ``rejected_by_reaso
 as lost, never passed on):
 
 - ``not_available``: a used signal decoded to None (J1939 error / not available), or its
-  figure of merit says error / not available;
+  figure of merit says error / not available. "Used" are the signals the mount maps onto the
+  vehicle's y and z force and its x rate (the planar estimator's inputs); the other signals fill
+  the 3-D vectors when valid and are NaN there otherwise (issue 11's 3-D estimator will need them);
 - ``not_finite``: NaN or infinity;
 - ``out_of_range``: |f| beyond ``f_abs_max_m_s2`` or |omega1| beyond ``omega_abs_max_rad_s``;
 - ``stuck``: the triple (f_y, f_z, omega1) repeated exactly ``stuck_samples`` times in a row
@@ -39,16 +58,62 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Generic, NamedTuple, TypeVar
 
-from bus.messages import FigureOfMerit
+import numpy as np
+
+from bus.messages import DEFAULT_IMU_SOURCE_ADDRESS, FigureOfMerit
 
 __all__ = ["ImuParams", "ImuReading", "Stamped", "StaleValueError", "ImuSource",
-           "IMU_REJECT_REASONS"]
+           "IMU_REJECT_REASONS", "axes_matrix", "rotation_from_vector", "mount_rotation",
+           "ACC_SIGNALS", "ARI_SIGNALS", "DEFAULT_IMU_AXES"]
 
 T = TypeVar("T")
 
 IMU_REJECT_REASONS = ("not_available", "not_finite", "out_of_range", "stuck", "jump")
 
 _BAD_FOM = (int(FigureOfMerit.ERROR), int(FigureOfMerit.NOT_AVAILABLE))
+
+ACC_SIGNALS = ("lateral_acceleration", "longitudinal_acceleration", "vertical_acceleration")
+"""J1939 ACC signals of signal axes 1, 2, 3."""
+ARI_SIGNALS = ("pitch_rate", "roll_rate", "yaw_rate")
+"""J1939 ARI signals: rates about signal axes 1, 2, 3."""
+DEFAULT_IMU_AXES = "x_right_y_forward_z_up"
+
+_DIRECTIONS = {"right": (1, 0, 0), "left": (-1, 0, 0), "forward": (0, 1, 0),
+               "back": (0, -1, 0), "backward": (0, -1, 0), "up": (0, 0, 1), "down": (0, 0, -1)}
+
+
+def axes_matrix(axes: str) -> tuple[tuple[int, int, int], ...]:
+    """The signed permutation A (rows = vehicle x, y, z) of a mount name ``x_<d>_y_<d>_z_<d>``.
+
+    ``<d>`` in right, left, forward, back(ward), up, down says where signal axis 1 (x: J1939
+    lateral / pitch rate), 2 (y: longitudinal / roll rate) and 3 (z: vertical / yaw rate) point
+    on the vehicle; v_vehicle = A @ v_signal. The three must be distinct axes (a mirrored set,
+    determinant -1, is allowed: some IMUs state ISO 8855 signs). ValueError names the problem.
+    """
+    parts = axes.split("_") if isinstance(axes, str) else []
+    if len(parts) != 6 or parts[0::2] != ["x", "y", "z"] or any(d not in _DIRECTIONS for d in parts[1::2]):
+        raise ValueError(f"IMU axes {axes!r}: expected 'x_<d>_y_<d>_z_<d>' with <d> one of "
+                         f"{', '.join(sorted(_DIRECTIONS))} (e.g. 'x_forward_y_left_z_up')")
+    cols = [_DIRECTIONS[d] for d in parts[1::2]]
+    if len({tuple(abs(c) for c in col) for col in cols}) != 3:
+        raise ValueError(f"IMU axes {axes!r}: two signal axes point along the same vehicle axis")
+    return tuple(tuple(cols[j][i] for j in range(3)) for i in range(3))
+
+
+def rotation_from_vector(r) -> np.ndarray:
+    """Rotation matrix of the rotation vector ``r`` [rad] (axis * angle; Rodrigues)."""
+    r = np.asarray(r, dtype=float).reshape(3)
+    angle = float(np.linalg.norm(r))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = r / angle
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
+
+
+def mount_rotation(axes: str = DEFAULT_IMU_AXES, tilt_rad=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """R_mount = Rot(tilt_rad) @ A(axes): v_vehicle = R_mount @ v_signal (see module doc)."""
+    return rotation_from_vector(tilt_rad) @ np.array(axes_matrix(axes), dtype=float)
 
 
 class StaleValueError(RuntimeError):
@@ -85,8 +150,29 @@ class ImuParams:
     """Reject readings whose used axes report FOM error / not available."""
     queue_length: int = 16
     """New readings kept for the consumer between two `take_new` calls (oldest dropped)."""
+    source_address: int = DEFAULT_IMU_SOURCE_ADDRESS
+    """The IMU's J1939 source address (0..0xFD); frames of any priority are accepted."""
+    axes: str = DEFAULT_IMU_AXES
+    """Where the IMU's signal axes point on the vehicle (see the module doc)."""
+    mount_tilt_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Known small extra rotation of the IMU (rotation vector, vehicle axes) [rad], |.| <= 0.2."""
+    receive_timestamp: str = "frame"
+    """"frame": the frame's receive timestamp (mapped onto the firmware clock); "drain": the
+    time the firmware drained it."""
 
     def __post_init__(self) -> None:
+        sa = self.source_address
+        if isinstance(sa, bool) or not isinstance(sa, int) or not 0 <= sa <= 0xFD:
+            raise ValueError(f"ImuParams.source_address must be an integer in 0..0xFD (253), got {sa!r}")
+        axes_matrix(self.axes)
+        tilt = self.mount_tilt_rad
+        if len(tilt) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in tilt) \
+                or math.sqrt(sum(v * v for v in tilt)) > 0.2:
+            raise ValueError(f"ImuParams.mount_tilt_rad must be 3 finite numbers of norm <= 0.2 rad, "
+                             f"got {tilt!r}")
+        if self.receive_timestamp not in ("frame", "drain"):
+            raise ValueError(f"ImuParams.receive_timestamp must be 'frame' or 'drain', got "
+                             f"{self.receive_timestamp!r}")
         for name in ("pair_window_s", "f_abs_max_m_s2", "omega_abs_max_rad_s", "jump_f_m_s2",
                      "jump_omega_rad_s"):
             value = getattr(self, name)
@@ -105,13 +191,17 @@ class ImuReading(NamedTuple):
 
     t_sample_s: when it was measured [s] (firmware clock); f_imu_vehicle: (f_y, f_z) specific
     force at the IMU [m/s^2] (a tuple of floats); omega1_rad_s: pitch rate [rad/s];
-    t_received_s: when the later of its two frames was received [s].
+    t_received_s: when the later of its two frames was received [s]; f_imu_vehicle_3d /
+    omega_vehicle_3d: (x, y, z) specific force [m/s^2] and angular rate [rad/s] (NaN where a
+    signal the planar path does not need was not available).
     """
 
     t_sample_s: float
     f_imu_vehicle: tuple[float, float]
     omega1_rad_s: float
     t_received_s: float
+    f_imu_vehicle_3d: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    omega_vehicle_3d: tuple[float, float, float] = (math.nan, math.nan, math.nan)
 
 
 class Stamped(Generic[T]):
@@ -148,6 +238,18 @@ class Stamped(Generic[T]):
         return f"Stamped({self._value!r}, t_sample_s={self.t_sample_s!r})"
 
 
+def _dot(r0: float, r1: float, r2: float, v: list) -> float:
+    """r . v, with 0 * NaN = 0 (an unavailable signal that the row does not use stays out)."""
+    out = 0.0
+    if r0:
+        out += r0 * v[0]
+    if r1:
+        out += r1 * v[1]
+    if r2:
+        out += r2 * v[2]
+    return out
+
+
 class ImuSource:
     """Pairs ACC + ARI frames into checked :class:`ImuReading` values (see module doc).
 
@@ -177,8 +279,17 @@ class ImuSource:
         self.unpaired = 0
         self.latency_not_available = 0
         self.queue_overflows = 0
+        r = mount_rotation(self.params.axes, self.params.mount_tilt_rad)
+        self.r_mount = r
+        self._r = tuple(tuple(float(v) for v in row) for row in r)
+        # the signals the planar path needs: those that reach the vehicle's f_y, f_z / omega_x
+        self._used_acc = tuple(ACC_SIGNALS[j] for j in range(3) if abs(r[1, j]) > 1e-12 or abs(r[2, j]) > 1e-12)
+        self._used_ari = tuple(ARI_SIGNALS[j] for j in range(3) if abs(r[0, j]) > 1e-12)
+        self._frame_clock = None
         if bus_reader is not None:
             bus_reader.attach(self)
+            if self.params.receive_timestamp == "frame":
+                self._frame_clock = getattr(bus_reader, "frame_clock", None)
 
     # ---------------------------------------------------------------- output
     @property
@@ -216,6 +327,9 @@ class ImuSource:
         """One decoded ACC or ARI frame, received at ``t_received_s`` (firmware clock)."""
         values = decoded.values
         self.frames += 1
+        frame_clock = self._frame_clock
+        if frame_clock is not None:
+            t_received_s = frame_clock.local_time(getattr(decoded, "timestamp", 0.0), t_received_s)
         latency = values.get("measurement_latency")
         if latency is None:
             latency = self.params.assumed_latency_s
@@ -248,10 +362,15 @@ class ImuSource:
             self.rejected += 1
             self.rejected_by_reason[reason] += 1
             return
-        f_y = acc["longitudinal_acceleration"]
-        f_z = acc["vertical_acceleration"]
-        omega = ari["pitch_rate"]
-        reading = ImuReading(t_sample, (f_y, f_z), omega, t_received)
+        nan = math.nan
+        a = [acc.get(name) for name in ACC_SIGNALS]
+        w = [ari.get(name) for name in ARI_SIGNALS]
+        a = [nan if v is None else v for v in a]
+        w = [nan if v is None else v for v in w]
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._r
+        f3 = (_dot(r00, r01, r02, a), _dot(r10, r11, r12, a), _dot(r20, r21, r22, a))
+        w3 = (_dot(r00, r01, r02, w), _dot(r10, r11, r12, w), _dot(r20, r21, r22, w))
+        reading = ImuReading(t_sample, (f3[1], f3[2]), w3[0], t_received, f3, w3)
         self.accepted += 1
         if len(self._new) == self._new.maxlen:
             self.queue_overflows += 1
@@ -260,22 +379,21 @@ class ImuSource:
 
     def _check(self, acc: dict, ari: dict) -> str | None:
         p = self.params
-        f_y = acc.get("longitudinal_acceleration")
-        f_z = acc.get("vertical_acceleration")
-        omega = ari.get("pitch_rate")
-        if f_y is None or f_z is None or omega is None:
+        used_f = [acc.get(name) for name in self._used_acc]
+        used_w = [ari.get(name) for name in self._used_ari]
+        if None in used_f or None in used_w:
             return "not_available"
         if p.check_figure_of_merit and (
-                acc.get("longitudinal_acceleration_fom") in _BAD_FOM
-                or acc.get("vertical_acceleration_fom") in _BAD_FOM
-                or ari.get("pitch_rate_fom") in _BAD_FOM):
+                any(acc.get(name + "_fom") in _BAD_FOM for name in self._used_acc)
+                or any(ari.get(name + "_fom") in _BAD_FOM for name in self._used_ari)):
             return "not_available"
-        if not (math.isfinite(f_y) and math.isfinite(f_z) and math.isfinite(omega)):
+        if not all(math.isfinite(v) for v in used_f + used_w):
             return "not_finite"
-        if abs(f_y) > p.f_abs_max_m_s2 or abs(f_z) > p.f_abs_max_m_s2 \
-                or abs(omega) > p.omega_abs_max_rad_s:
+        if any(abs(v) > p.f_abs_max_m_s2 for v in used_f) \
+                or any(abs(v) > p.omega_abs_max_rad_s for v in used_w):
             return "out_of_range"
-        triple = (f_y, f_z, omega)
+        # the stuck / jump checks on the raw signals (of the default mount: f_y, f_z, omega_x)
+        triple = tuple(used_f + used_w)
         if triple == self._last_raw:
             self._repeat_count += 1
         else:
@@ -284,9 +402,10 @@ class ImuSource:
         if p.stuck_samples and self._repeat_count >= p.stuck_samples:
             return "stuck"
         prev = self._previous
-        if prev is not None and (abs(f_y - prev[0]) > p.jump_f_m_s2
-                                 or abs(f_z - prev[1]) > p.jump_f_m_s2
-                                 or abs(omega - prev[2]) > p.jump_omega_rad_s):
+        n_f = len(used_f)
+        if prev is not None and len(prev) == len(triple) and (
+                any(abs(triple[i] - prev[i]) > p.jump_f_m_s2 for i in range(n_f))
+                or any(abs(triple[i] - prev[i]) > p.jump_omega_rad_s for i in range(n_f, len(triple)))):
             self._jump_count += 1
             if self._jump_count < p.jump_accept_after:
                 return "jump"

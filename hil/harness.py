@@ -50,7 +50,58 @@ from hil.plant import Plant, PlantRecord
 from hil.scoring import score, trajectory_columns
 
 __all__ = ["HilParams", "HilResult", "HilWorld", "run_hil", "hil_metrics", "percentiles_us",
-           "BusCapture"]
+           "BusCapture", "ImuVariationParams"]
+
+
+@dataclass(frozen=True)
+class ImuVariationParams:
+    """The ``[hil.imu_variation]`` section: how one IMU unit and its mounting differ from the
+    datasheet, drawn per seed (uniformly in +-max, each axis on its own) on top of ``hil.imu``.
+
+    The defaults are the IMU "as it is" (issue 9): a free-running clock up to 1 % off its
+    nominal rate, at any phase; constant biases of a MEMS unit (0.1 m/s^2 = 10 mg, 0.3 deg/s);
+    a mount tilt of up to 0.5 deg about each axis that the firmware is not told of.
+    ``ImuVariationParams.none()`` switches all of it off.
+    """
+
+    clock_rate_offset_max: float = 0.01
+    random_clock_phase: bool = True
+    accel_bias_max_m_s2: float = 0.1
+    gyro_bias_max_rad_s: float = math.radians(0.3)
+    mount_tilt_max_rad: float = math.radians(0.5)
+
+    def __post_init__(self) -> None:
+        for name in ("clock_rate_offset_max", "accel_bias_max_m_s2", "gyro_bias_max_rad_s",
+                     "mount_tilt_max_rad"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"hil.imu_variation.{name} must be a finite number >= 0, got {v!r}")
+        if self.clock_rate_offset_max >= 0.05:
+            raise ValueError("hil.imu_variation.clock_rate_offset_max must be < 0.05, got "
+                             f"{self.clock_rate_offset_max!r}")
+        if self.mount_tilt_max_rad > 0.1:
+            raise ValueError("hil.imu_variation.mount_tilt_max_rad must be <= 0.1 rad, got "
+                             f"{self.mount_tilt_max_rad!r}")
+
+    @classmethod
+    def none(cls) -> "ImuVariationParams":
+        return cls(0.0, False, 0.0, 0.0, 0.0)
+
+    def draw(self, imu: ImuModelParams, seed: int) -> tuple[ImuModelParams, np.ndarray]:
+        """(the unit's model parameters, its unknown mount tilt (3,) [rad]) for ``seed``. The
+        draws come from their own stream, so the sensor noise of a seed does not change."""
+        rng = np.random.default_rng([int(seed), 0x1A0])
+        u = rng.uniform(-1.0, 1.0, 10)
+        offset = imu.clock_rate_offset + self.clock_rate_offset_max * u[0]
+        rate = imu.rate_hz * (1.0 + offset)
+        phase = imu.clock_phase_s + ((0.5 * (u[1] + 1.0)) / rate if self.random_clock_phase else 0.0)
+        accel = np.array(imu.accel_bias_3d_m_s2) + self.accel_bias_max_m_s2 * u[2:5]
+        gyro = np.array(imu.gyro_bias_3d_rad_s) + self.gyro_bias_max_rad_s * u[5:8]
+        tilt = self.mount_tilt_max_rad * np.array([u[8], u[9], 0.5 * (u[8] - u[9])])
+        unit = dataclasses.replace(imu, clock_rate_offset=float(offset), clock_phase_s=float(phase),
+                                   accel_bias_m_s2=tuple(float(v) for v in accel),
+                                   gyro_bias_rad_s=tuple(float(v) for v in gyro))
+        return unit.validate(), tilt
 
 
 @dataclass(frozen=True)
@@ -63,8 +114,13 @@ class HilParams:
     bringup_s: HIL time before the scenario starts, for the firmware's handshake [s]; rounded to
         whole control periods.
     shutdown_s: HIL time after the scenario for ``request_stop`` to take effect (not recorded) [s].
-    imu_lever_arm_m: the IMU's mount point relative to the base centre, vehicle frame (y, z) [m].
+    imu_lever_arm_m: the IMU's mount point relative to the base centre, vehicle frame (y, z) [m]
+        (the default equals the firmware's default ``r_imu_vehicle_m``).
     imu / drive / drives: the sensor model, the actuator mechanics and the drives' bus behaviour.
+    imu_variation: the unit's clock, biases and unknown mount tilt, drawn per seed.
+    imu_axes, imu_source_address: the emulated IMU's mount mapping and J1939 source address;
+        "" and -1: the firmware's (``firmware.imu.axes`` / ``source_address``: the emulator takes
+        the same configuration); set them to emulate a mismatch. imu_priority: its J1939 priority.
     log_channel: the channel name that bus.log gives every frame (candump style).
     realtime_spin_s: busy-wait before each deadline with ``--realtime`` [s].
     """
@@ -74,8 +130,12 @@ class HilParams:
     duration_s: float = 0.0
     bringup_s: float = 1.0
     shutdown_s: float = 0.1
-    imu_lever_arm_m: tuple[float, float] = (0.0, 0.0)
+    imu_lever_arm_m: tuple[float, float] = (0.2, -0.1)
     imu: ImuModelParams = field(default_factory=ImuModelParams)
+    imu_variation: ImuVariationParams = field(default_factory=ImuVariationParams)
+    imu_axes: str = ""
+    imu_source_address: int = -1
+    imu_priority: int = 2
     drive: DriveModelParams = field(default_factory=DriveModelParams)
     drives: DriveNodeParams = field(default_factory=DriveNodeParams)
     log_channel: str = "vcan0"
@@ -97,6 +157,18 @@ class HilParams:
         if len(self.imu_lever_arm_m) != 2 or not all(math.isfinite(v) for v in self.imu_lever_arm_m):
             raise ValueError(f"hil.imu_lever_arm_m must be two finite numbers, got {self.imu_lever_arm_m!r}")
         self.imu.validate()
+        if self.imu_axes:
+            from hal.imu import axes_matrix
+            try:
+                axes_matrix(self.imu_axes)
+            except ValueError as exc:
+                raise ValueError(f"hil.imu_axes: {exc}") from None
+        sa = self.imu_source_address
+        if isinstance(sa, bool) or not isinstance(sa, int) or not -1 <= sa <= 0xFD:
+            raise ValueError(f"hil.imu_source_address must be -1 or in 0..0xFD, got {sa!r}")
+        if isinstance(self.imu_priority, bool) or not isinstance(self.imu_priority, int) \
+                or not 0 <= self.imu_priority <= 7:
+            raise ValueError(f"hil.imu_priority must be an integer in 0..7, got {self.imu_priority!r}")
         self.drive.validate()
         self.drives.validate()
         if self.drives.tpdo_delay_s + 6 * self.drives.tpdo_stagger_s >= 1.0 / r:
@@ -170,8 +242,19 @@ class HilWorld:
         legs0 = inverse_kinematics(self.geometry, neutral_pose(self.geometry))
         self.drives = DriveBank(self.outbox, legs0, model_params=params.drive,
                                 node_params=params.drives)
-        self.imu = ImuNode(self.outbox, self.vehicle_at, self.model_params, imu_params=params.imu,
-                           rng=np.random.default_rng(seed), lever_arm_m=params.imu_lever_arm_m)
+        fw_imu = getattr(getattr(config, "firmware", None), "imu", None)
+        axes = params.imu_axes or getattr(fw_imu, "axes", "x_right_y_forward_z_up")
+        sa = params.imu_source_address
+        if sa < 0:
+            sa = getattr(fw_imu, "source_address", 0x80)
+        unit, tilt_unknown = params.imu_variation.draw(params.imu, seed)
+        tilt = np.asarray(getattr(fw_imu, "mount_tilt_rad", (0.0, 0.0, 0.0)), dtype=float) + tilt_unknown
+        self.imu_unit_params = unit
+        self.imu_mount_tilt_rad = tilt
+        self.imu = ImuNode(self.outbox, self.vehicle_at, self.model_params, imu_params=unit,
+                           rng=np.random.default_rng(seed), lever_arm_m=params.imu_lever_arm_m,
+                           axes=axes, mount_tilt_rad=tilt, source_address=sa,
+                           priority=params.imu_priority)
         self.plant = Plant(self.geometry, self.model_params, config.cost)
         self.frames_sent = 0
         self.frames_from_firmware = 0
@@ -186,8 +269,7 @@ class HilWorld:
         (k / rate_hz) up to ``t_hil_end``: one vectorised call instead of one per step."""
         n = int(math.floor(t_hil_end / self.period_s + 1e-9)) + 1
         times = [i * self.period_s for i in range(n)]
-        rate = self.imu.params.rate_hz
-        times += [k / rate for k in range(int(math.floor(t_hil_end * rate + 1e-9)) + 1)]
+        times += [float(t) for t in self.imu.model.sample_times(0.0, t_hil_end + 1e-9)]
         times = sorted(set(times))
         ts = np.array([self.scenario_time(t) for t in times])
         moving = ts >= self.scenario.t_start_s
@@ -281,7 +363,7 @@ class HilWorld:
         heap = self.outbox._heap
         t_out = heap[0][0] if heap else math.inf
         imu = self.imu
-        t_imu = imu._k_next / imu.params.rate_hz + imu.params.latency_s
+        t_imu = imu.next_publish_s
         t_hb = min((st.next_heartbeat_s for st in self.drives.states.values()), default=math.inf)
         return min(t_out, t_imu, t_hb)
 
@@ -418,8 +500,11 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
                 capture.drain(t, sent_since=t - period)
             if on_step is not None:
                 on_step(world, i, t)
-            if activated_at is None and (_state_name(firmware) in ("configured", "inactive")
-                                         or i >= n_bringup // 4):
+            # activate once the firmware's bring-up (IMU calibration at standstill) is done,
+            # at the latest 50 ms before the motion starts
+            ready = getattr(firmware, "bring_up_ready", True) or i >= n_bringup - 10
+            if activated_at is None and ready and (_state_name(firmware) in ("configured", "inactive")
+                                                   or i >= n_bringup // 4):
                 firmware.activate()
                 activated_at = t
             if k == n_rows:

@@ -1,14 +1,20 @@
-"""Pure IMU model for the HIL: true vehicle motion in, what the IMU would report out.
+"""Pure IMU model for the HIL: true motion along the sensor's axes in, what the IMU reports out.
 
-Frame and signals: the vehicle frame {2}; specific force (f_y, f_z) [m/s^2] at the IMU's
-mount point (about (0, +9.81) at rest on level ground) and the pitch rate omega1 [rad/s].
+Signals: the IMU's own three axes. :meth:`ImuModel.sample_3d` takes the specific force (3,)
+[m/s^2] and the angular rate (3,) [rad/s] along the sensor's axes (the caller,
+:mod:`hil.imu_node`, turns the vehicle's motion into them through the mount). The planar
+:meth:`ImuModel.sample` is the same model on (0, f_y, f_z) and (omega1, 0, 0); it reports the
+y, z force and the x rate (the vehicle frame {2} when the sensor's axes are the vehicle's).
 
-Per sample at time t (the caller calls at the sample instants, see `sample_times`):
+Per sample k (the caller calls at the sample instants, see `sample_times`):
 
     measured = quantise(saturate(true + bias(t) + white noise)),  published at t + latency_s
 
+- clock: the IMU's own oscillator; sample k is taken at t_k = clock_phase_s + k / (rate_hz
+  (1 + clock_rate_offset)): a free-running IMU is neither at its nominal rate nor in phase
+  with the controller (0 and 0: the nominal grid k / rate_hz);
 - white noise: std = density * sqrt(rate_hz / 2) per sample (noise bandwidth = Nyquist);
-- bias: a constant plus a random walk, bias += rw * sqrt(dt) * N(0, 1) between samples;
+- bias: a constant plus a random walk per axis, bias += rw * sqrt(dt) * N(0, 1) between samples;
 - saturation at +-full scale, then rounding to the output step (0.01 m/s^2, 1/128 deg/s: the
   J1939 ACC / ARI resolutions, so the values encode exactly);
 - a sample is unavailable (`available=False`, values NaN so misuse is loud) with
@@ -39,16 +45,23 @@ class ImuModelParams:
     """A datasheet-like MEMS IMU read over J1939 at 200 Hz. Units in the names.
 
     Noise densities: accelerometer 150 ug/sqrt(Hz), gyro 0.01 deg/s/sqrt(Hz). Bias random
-    walks are small (a few 1e-4 m/s^2 and 1e-4 rad/s over a minute); constant biases default
-    to 0 so runs score the planner, not the sensor; set them to test bias handling.
+    walks are small (a few 1e-4 m/s^2 and 1e-4 rad/s over a minute). The constant biases and
+    the clock's offset default to 0 here (the model alone is ideal); the HIL draws a unit's
+    variation on top (``hil.harness.ImuVariationParams``). Biases are per sensor axis: three
+    values (x, y, z), or two (y, z) for the planar form (x = 0); a gyro bias is three values or
+    one (the x rate).
     """
 
     rate_hz: float = 200.0
+    clock_rate_offset: float = 0.0
+    """The IMU clock's rate error (a fraction: 0.01 = 1 % fast), |.| < 0.1."""
+    clock_phase_s: float = 0.0
+    """Time of sample 0 [s] (the clock's phase), >= 0."""
     latency_s: float = 0.003
     accel_noise_density_m_s2_rt_hz: float = 150e-6 * STANDARD_GRAVITY_M_S2
     gyro_noise_density_rad_s_rt_hz: float = math.radians(0.01)
-    accel_bias_m_s2: tuple[float, float] = (0.0, 0.0)
-    gyro_bias_rad_s: float = 0.0
+    accel_bias_m_s2: tuple[float, ...] = (0.0, 0.0, 0.0)
+    gyro_bias_rad_s: float | tuple[float, float, float] = 0.0
     accel_bias_random_walk_m_s2_rt_s: float = 5e-5
     gyro_bias_random_walk_rad_s_rt_s: float = 1e-5
     accel_quantisation_m_s2: float = 0.01
@@ -71,14 +84,27 @@ class ImuModelParams:
         for name in ("latency_s", "accel_noise_density_m_s2_rt_hz",
                      "gyro_noise_density_rad_s_rt_hz", "accel_bias_random_walk_m_s2_rt_s",
                      "gyro_bias_random_walk_rad_s_rt_s", "accel_quantisation_m_s2",
-                     "gyro_quantisation_rad_s"):
+                     "gyro_quantisation_rad_s", "clock_phase_s"):
             value = getattr(self, name)
             finite(name, value)
             if value < 0:
                 raise ValueError(f"ImuModelParams.{name} must be >= 0, got {value!r}")
-        finite("gyro_bias_rad_s", self.gyro_bias_rad_s)
-        if len(self.accel_bias_m_s2) != 2:
-            raise ValueError(f"ImuModelParams.accel_bias_m_s2 must be (b_y, b_z), got {self.accel_bias_m_s2!r}")
+        finite("clock_rate_offset", self.clock_rate_offset)
+        if abs(self.clock_rate_offset) >= 0.1:
+            raise ValueError("ImuModelParams.clock_rate_offset must lie in (-0.1, 0.1), got "
+                             f"{self.clock_rate_offset!r}")
+        gb = self.gyro_bias_rad_s
+        if isinstance(gb, (tuple, list)):
+            if len(gb) != 3:
+                raise ValueError("ImuModelParams.gyro_bias_rad_s must be one number or "
+                                 f"(b_x, b_y, b_z), got {gb!r}")
+            for b in gb:
+                finite("gyro_bias_rad_s", b)
+        else:
+            finite("gyro_bias_rad_s", gb)
+        if len(self.accel_bias_m_s2) not in (2, 3):
+            raise ValueError("ImuModelParams.accel_bias_m_s2 must be (b_y, b_z) or (b_x, b_y, b_z), "
+                             f"got {self.accel_bias_m_s2!r}")
         for b in self.accel_bias_m_s2:
             finite("accel_bias_m_s2", b)
         p = self.dropout_probability
@@ -86,6 +112,25 @@ class ImuModelParams:
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"ImuModelParams.dropout_probability must be in [0, 1], got {p!r}")
         return self
+
+    @property
+    def accel_bias_3d_m_s2(self) -> tuple[float, float, float]:
+        """The constant accelerometer bias per sensor axis (x, y, z) [m/s^2]."""
+        b = tuple(float(v) for v in self.accel_bias_m_s2)
+        return b if len(b) == 3 else (0.0,) + b
+
+    @property
+    def gyro_bias_3d_rad_s(self) -> tuple[float, float, float]:
+        """The constant gyro bias per sensor axis (x, y, z) [rad/s]."""
+        gb = self.gyro_bias_rad_s
+        if isinstance(gb, (tuple, list)):
+            return tuple(float(v) for v in gb)
+        return (float(gb), 0.0, 0.0)
+
+    @property
+    def effective_rate_hz(self) -> float:
+        """The rate the IMU's clock actually runs at [Hz]."""
+        return self.rate_hz * (1.0 + self.clock_rate_offset)
 
     @property
     def accel_noise_std_m_s2(self) -> float:
@@ -100,20 +145,26 @@ class ImuModelParams:
 
 @dataclass(frozen=True, eq=False)
 class ImuSample:
-    """One IMU output. t_sample: when it was measured [s]; t_publish = t_sample + latency [s]."""
+    """One IMU output. t_sample: when it was measured [s]; t_publish = t_sample + latency [s].
+
+    f_measured / omega_measured: the planar part (y, z force [m/s^2]; x rate [rad/s]);
+    f_measured_3d / omega_measured_3d: all three sensor axes. NaN when unavailable.
+    """
 
     t_sample: float
-    f_measured: np.ndarray      # (2,) (f_y, f_z) in the vehicle frame [m/s^2]; NaN if unavailable
-    omega_measured: float       # pitch rate [rad/s]; NaN if unavailable
+    f_measured: np.ndarray
+    omega_measured: float
     available: bool
     t_publish: float
+    f_measured_3d: np.ndarray | None = None
+    omega_measured_3d: np.ndarray | None = None
 
 
 @dataclass
 class _Spike:
     t: float
     f_offset: np.ndarray
-    omega_offset: float
+    omega_offset: np.ndarray
     fired: bool = False
 
 
@@ -128,8 +179,21 @@ def _in_any(windows, t):
     return any(t0 <= t < t1 for t0, t1 in windows)
 
 
+def _vector3(value, name: str, planar_index) -> np.ndarray:
+    """(3,) from a (3,) vector or from its planar part (shape (2,) -> y, z; scalar -> x)."""
+    a = np.asarray(value, dtype=float)
+    if planar_index == "yz" and a.shape == (2,):
+        a = np.array([0.0, a[0], a[1]])
+    elif planar_index == "x" and a.shape == ():
+        a = np.array([float(a), 0.0, 0.0])
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite with shape (3,), got {value!r}")
+    return a
+
+
 class ImuModel:
-    """Stateful IMU emulator (bias walk, held outputs); call `sample` at increasing times."""
+    """Stateful IMU emulator (clock, bias walk, held outputs); call `sample` / `sample_3d` at
+    increasing times (the instants of `sample_time(k)`)."""
 
     def __init__(self, params: ImuModelParams | None = None,
                  rng: np.random.Generator | None = None) -> None:
@@ -140,10 +204,10 @@ class ImuModel:
             raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         self._rng = rng
         p = self.params
-        self._accel_bias = np.array(p.accel_bias_m_s2, dtype=float)
-        self._gyro_bias = float(p.gyro_bias_rad_s)
+        self._accel_bias = np.array(p.accel_bias_3d_m_s2, dtype=float)
+        self._gyro_bias = np.array(p.gyro_bias_3d_rad_s, dtype=float)
         self._t_last = math.nan
-        self._last_good: tuple[np.ndarray, float] | None = None
+        self._last_good: tuple[np.ndarray, np.ndarray] | None = None
         self._faults = _Faults()
         self.sample_count = 0
         self.unavailable_count = 0
@@ -151,13 +215,22 @@ class ImuModel:
     # ---------------------------------------------------------- schedule
     @property
     def sample_period_s(self) -> float:
-        return 1.0 / self.params.rate_hz
+        """The true sample period of the IMU's clock [s]."""
+        return 1.0 / self.params.effective_rate_hz
+
+    def sample_time(self, k: int) -> float:
+        """Instant of sample k [s]: clock_phase_s + k / effective rate."""
+        return self.params.clock_phase_s + k / self.params.effective_rate_hz
+
+    def first_index_at_or_after(self, t: float) -> int:
+        """The smallest k with sample_time(k) >= t (less 1 ns)."""
+        rate = self.params.effective_rate_hz
+        return max(0, math.ceil((t - self.params.clock_phase_s) * rate - 1e-9))
 
     def sample_times(self, t_start: float, t_end: float) -> np.ndarray:
-        """Sample instants k / rate_hz in [t_start, t_end) [s]."""
-        rate = self.params.rate_hz
-        k0, k1 = math.ceil(t_start * rate - 1e-9), math.ceil(t_end * rate - 1e-9)
-        return np.arange(k0, k1) / rate
+        """Sample instants in [t_start, t_end) [s]."""
+        k0, k1 = self.first_index_at_or_after(t_start), self.first_index_at_or_after(t_end)
+        return self.params.clock_phase_s + np.arange(k0, k1) / self.params.effective_rate_hz
 
     # ---------------------------------------------------- fault injection
     @staticmethod
@@ -175,12 +248,16 @@ class ImuModel:
         """Samples in [t0, t1) repeat the last good output (a frozen sensor)."""
         self._faults.stucks.append(self._window(t0, t1))
 
-    def spike_at(self, t: float, f_offset=(0.0, 0.0), omega_offset: float = 0.0) -> None:
-        """Add (f_offset [m/s^2], omega_offset [rad/s]) to the first sample at or after t."""
-        off = np.asarray(f_offset, dtype=float)
-        if off.shape != (2,) or not np.all(np.isfinite(off)) or not math.isfinite(omega_offset):
-            raise ValueError("spike_at needs a finite f_offset of shape (2,) and omega_offset")
-        self._faults.spikes.append(_Spike(float(t), off, float(omega_offset)))
+    def spike_at(self, t: float, f_offset=(0.0, 0.0), omega_offset=0.0) -> None:
+        """Add (f_offset [m/s^2], omega_offset [rad/s]) to the first sample at or after t
+        (planar (y, z) and x rate, or (3,) vectors)."""
+        try:
+            off = _vector3(f_offset, "f_offset", "yz")
+            w_off = _vector3(omega_offset, "omega_offset", "x")
+        except ValueError:
+            raise ValueError("spike_at needs a finite f_offset of shape (2,) or (3,) and "
+                             "omega_offset") from None
+        self._faults.spikes.append(_Spike(float(t), off, w_off))
 
     def clear_faults(self) -> None:
         self._faults = _Faults()
@@ -188,60 +265,82 @@ class ImuModel:
     # ------------------------------------------------------------ sample
     @property
     def accel_bias_m_s2(self) -> np.ndarray:
-        return self._accel_bias.copy()
+        """The accelerometer bias now, planar part (y, z) [m/s^2]."""
+        return self._accel_bias[1:].copy()
 
     @property
     def gyro_bias_rad_s(self) -> float:
-        return self._gyro_bias
+        """The gyro bias now, x rate [rad/s]."""
+        return float(self._gyro_bias[0])
+
+    @property
+    def accel_bias_3d_m_s2(self) -> np.ndarray:
+        """The accelerometer bias now per sensor axis (3,) [m/s^2]."""
+        return self._accel_bias.copy()
+
+    @property
+    def gyro_bias_3d_rad_s(self) -> np.ndarray:
+        """The gyro bias now per sensor axis (3,) [rad/s]."""
+        return self._gyro_bias.copy()
 
     def sample(self, t: float, f_true_vehicle, omega_true: float) -> ImuSample:
-        """The IMU's output for the true specific force (2,) [m/s^2] and pitch rate [rad/s] at t."""
+        """The planar form: true (f_y, f_z) [m/s^2] and x rate [rad/s] at t (see module doc)."""
+        f = np.asarray(f_true_vehicle, dtype=float)
+        if f.shape != (2,) or not np.all(np.isfinite(f)):
+            raise ValueError(f"f_true_vehicle must be finite with shape (2,), got {f_true_vehicle!r}")
+        w = float(omega_true)
+        if not math.isfinite(w):
+            raise ValueError(f"omega_true must be finite, got {omega_true!r}")
+        return self.sample_3d(t, np.array([0.0, f[0], f[1]]), np.array([w, 0.0, 0.0]))
+
+    def sample_3d(self, t: float, f_true_sensor, omega_true_sensor) -> ImuSample:
+        """The IMU's output for the true specific force (3,) [m/s^2] and angular rate (3,)
+        [rad/s] along the sensor's axes at t."""
         p = self.params
         t = float(t)
         if not math.isfinite(t):
             raise ValueError(f"t must be finite, got {t!r}")
         if t < self._t_last:
             raise ValueError(f"sample time {t!r} is before the previous {self._t_last!r}")
-        f_true = np.asarray(f_true_vehicle, dtype=float)
-        if f_true.shape != (2,) or not np.all(np.isfinite(f_true)):
-            raise ValueError(f"f_true_vehicle must be finite with shape (2,), got {f_true_vehicle!r}")
-        omega_true = float(omega_true)
-        if not math.isfinite(omega_true):
-            raise ValueError(f"omega_true must be finite, got {omega_true!r}")
+        f_true = _vector3(f_true_sensor, "f_true_sensor", None)
+        w_true = _vector3(omega_true_sensor, "omega_true_sensor", None)
 
         # the same draws every sample, in a fixed order (see module doc)
-        white = self._rng.standard_normal(3)
-        walk = self._rng.standard_normal(3)
+        white = self._rng.standard_normal(6)
+        walk = self._rng.standard_normal(6)
         u_dropout = self._rng.random()
 
         dt = 0.0 if math.isnan(self._t_last) else t - self._t_last
         self._t_last = t
         if dt > 0.0:
             root_dt = math.sqrt(dt)
-            self._accel_bias = self._accel_bias + p.accel_bias_random_walk_m_s2_rt_s * root_dt * walk[:2]
-            self._gyro_bias += p.gyro_bias_random_walk_rad_s_rt_s * root_dt * walk[2]
-        f = f_true + self._accel_bias + p.accel_noise_std_m_s2 * white[:2]
-        w = omega_true + self._gyro_bias + p.gyro_noise_std_rad_s * white[2]
+            self._accel_bias = self._accel_bias + p.accel_bias_random_walk_m_s2_rt_s * root_dt * walk[:3]
+            self._gyro_bias = self._gyro_bias + p.gyro_bias_random_walk_rad_s_rt_s * root_dt * walk[3:]
+        f = f_true + self._accel_bias + p.accel_noise_std_m_s2 * white[:3]
+        w = w_true + self._gyro_bias + p.gyro_noise_std_rad_s * white[3:]
         for spike in self._faults.spikes:
             if not spike.fired and t >= spike.t:
                 spike.fired = True
                 f = f + spike.f_offset
-                w += spike.omega_offset
+                w = w + spike.omega_offset
         f = np.clip(f, -p.accel_full_scale_m_s2, p.accel_full_scale_m_s2)
-        w = min(max(w, -p.gyro_full_scale_rad_s), p.gyro_full_scale_rad_s)
+        w = np.clip(w, -p.gyro_full_scale_rad_s, p.gyro_full_scale_rad_s)
         if p.accel_quantisation_m_s2 > 0:
             f = np.round(f / p.accel_quantisation_m_s2) * p.accel_quantisation_m_s2
         if p.gyro_quantisation_rad_s > 0:
-            w = round(w / p.gyro_quantisation_rad_s) * p.gyro_quantisation_rad_s
+            w = np.round(w / p.gyro_quantisation_rad_s) * p.gyro_quantisation_rad_s
 
         self.sample_count += 1
         t_publish = t + p.latency_s
         if u_dropout < p.dropout_probability or _in_any(self._faults.drops, t):
             self.unavailable_count += 1
-            return ImuSample(t, np.full(2, np.nan), math.nan, False, t_publish)
+            nan3 = np.full(3, np.nan)
+            return ImuSample(t, np.full(2, np.nan), math.nan, False, t_publish, nan3, nan3.copy())
         if self._last_good is not None and _in_any(self._faults.stucks, t):
-            f, w = self._last_good[0].copy(), self._last_good[1]
+            f, w = self._last_good[0].copy(), self._last_good[1].copy()
         else:
-            self._last_good = (f.copy(), w)
+            self._last_good = (f.copy(), w.copy())
         f.flags.writeable = False
-        return ImuSample(t, f, float(w), True, t_publish)
+        w.flags.writeable = False
+        planar = f[1:]
+        return ImuSample(t, planar, float(w[0]), True, t_publish, f, w)
