@@ -231,10 +231,19 @@ def run_fixed_rate_hil(scenario, planner_name: str, config, seed: int | None = N
         clock.firmware = firmware
         firmware.configure()
         clock.step_world_to(0.0)
-        firmware.activate()
+        activated = [False]
 
-        def on_cycle(_report, _k):
+        def maybe_activate(i_next: int) -> None:   # as run_hil: once the IMU's bring-up is done
+            if not activated[0] and (getattr(firmware, "bring_up_ready", True)
+                                     or i_next >= world.n_bringup - 10):
+                firmware.activate()
+                activated[0] = True
+
+        maybe_activate(0)
+
+        def on_cycle(_report, k):
             world.handle_firmware_frames(firmware.cycle_starts[-1])
+            maybe_activate(k + 1)
 
         loop = run_fixed_rate(firmware, clock, period, until=n_total * period, on_cycle=on_cycle)
     finally:
