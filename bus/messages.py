@@ -15,14 +15,18 @@ IMU (SAE J1939, 29-bit ids ``priority << 26 | PGN << 8 | source address``, broad
   -250 pi/180 rad/s), so our decoder, the DBC and ``cantools`` all yield rad/s.
 - Bytes 6-7 of both (our choice, after J1939's ARI layout): byte 6 holds three 2-bit figures of
   merit, one per axis in the order of bytes 0-5 (0 fully functional, 1 degraded, 2 error,
-  3 not available), bits 6-7 reserved and sent as 1; byte 7 is the measurement latency,
-  0.5 ms per bit, 0..125 ms.
+  3 not available), bits 6-7 reserved and sent as 1; byte 7 is the measurement latency (the
+  measurement's age when the frame was sent), 0.5 ms per bit, 0..125 ms, 0xFB-0xFF not
+  available. The firmware stamps a sample as (frame receive time - latency): docs/IMU.md.
+- The source address is configuration (``build_table(imu_source_address=...)``; the firmware's
+  ``firmware.imu.source_address``); receivers match any priority (:mod:`bus.codec`).
 - J1939 parameter ranges: a 16-bit raw value 0xFB00-0xFDFF is reserved, 0xFE00-0xFEFF means
   error and 0xFF00-0xFFFF not available; 8-bit likewise from 0xFB. Such values decode to
   ``None``; encoding ``None`` sends "not available" (all ones). Unused bits are sent as 1.
 
-Axis mapping (IMU mounted with its axes along the vehicle's; a mount that differs is corrected
-in ``hal``, not here). Our frame: x right, y forward, z up, theta about x (the vehicle's pitch;
+Axis mapping of the default mount (IMU axes along the vehicle's); another mount is
+configuration (``firmware.imu.axes``, e.g. ``"x_forward_y_left_z_up"``) and mapped in
+:mod:`hal.imu`, not here. Our frame: x right, y forward, z up, theta about x (the vehicle's pitch;
 positive nose-up rotates +y toward +z):
 
 ====================================  ==========================================

@@ -142,7 +142,14 @@ class FirmwareParams:
     drive_bandwidth_hz: float = 3.0
     drive_damping: float = 0.7
     r_imu_vehicle_m: tuple[float, float] = (0.2, -0.1)
-    """IMU mount point relative to the base centre, vehicle frame (y, z) [m]."""
+    """IMU mount point relative to the base centre, vehicle frame (y, z) [m] (the HIL's default
+    IMU sits there too: set yours)."""
+    lever_arm_alpha_rate: bool = False
+    """Carry the force RATE to the base centre with the alpha1' J r term too. Off: alpha1' is
+    the filter's noisiest state (a third derivative of the pitch); through a 0.22 m lever arm it
+    shook the planner's input prediction (HIL wave, 3DOF-FMPA, realistic IMU, seeds 100-102:
+    mu_peak 0.043 / 0.033 / 0.046 with the term, 0.042 / 0.035 / 0.035 without). The force
+    itself keeps its alpha1 and omega1^2 terms."""
     node_ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
     """CANopen node ids of the six legs, in leg order."""
     status_period_s: float = 0.1
@@ -507,6 +514,7 @@ class Firmware:
         self.lifecycle = Lifecycle()
         self.model = cfg.model
         self._r_y, self._r_z = (float(v) for v in p.r_imu_vehicle_m)
+        self._lever_alpha_rate = bool(p.lever_arm_alpha_rate)
         # preallocated work lists (no per-cycle array allocation on the kinematics path)
         self._legs = [0.0] * 6
         self._leg_v = [0.0] * 6
@@ -798,6 +806,8 @@ class Firmware:
             df = e.f_imu_rate_vehicle
             w2 = w * w
             self._last_f_base = (float(f[0]) - (-a * rz - w2 * ry), float(f[1]) - (a * ry - w2 * rz))
+            if not self._lever_alpha_rate:
+                da = 0.0   # see FirmwareParams.lever_arm_alpha_rate
             self._last_f_base_rate = (float(df[0]) - (-da * rz - 2.0 * w * a * ry),
                                       float(df[1]) - (da * ry - 2.0 * w * a * rz))
         else:

@@ -206,7 +206,8 @@ class ImuBiasEstimator:
                  sample_rate_hz: float = 200.0) -> None:
         self.params = params or ImuBiasParams()
         self.g = float(g)
-        self._dt_gap_s = 10.0 / sample_rate_hz   # a gap in the samples ends a block
+        self._period_s = 1.0 / sample_rate_hz
+        self._dt_gap_s = 10.0 * self._period_s   # a gap of 10 samples ends a block
         p = self.params
         self.status = CalibrationStatus.CALIBRATING if p.enabled else CalibrationStatus.DISABLED
         self.accel_offset_m_s2 = np.zeros(3)     # c_a, vehicle frame
@@ -289,7 +290,7 @@ class ImuBiasEstimator:
             block = self._block
         self._t_last = t
         block.add(t, v)
-        if block.span_s >= self.params.block_s - 0.5 * self._dt_gap_s / 10.0:
+        if block.span_s >= self.params.block_s - 0.5 * self._period_s:
             self._close_block(still=self._is_still(block))
 
     def end_bring_up(self) -> str:
@@ -322,7 +323,7 @@ class ImuBiasEstimator:
             self.still_blocks += 1
             self._collect.merge(block)
             if self.status == CalibrationStatus.CALIBRATING:
-                if self._collect.span_s >= self.params.calibration_s - 1.5 * self._dt_gap_s / 10.0:
+                if self._collect.span_s >= self.params.calibration_s - 1.5 * self._period_s:
                     self._calibrate(self._collect)
                     self._collect = _Block()
             elif self._collect.span_s >= self.params.zupt_episode_max_s:
