@@ -438,14 +438,32 @@ def _hil_config(**hil_kw):
     return dataclasses.replace(base, hil=dataclasses.replace(base.hil, imu=imu, **hil_kw))
 
 
-@pytest.mark.parametrize("scenario, bias, seed", [("horizontal", (0.0, 0.3, -0.3), 3),
-                                                  ("wave", (0.0, -0.3, 0.3), 4)])
+@pytest.mark.parametrize("scenario, bias, seed", [("horizontal", (0.0, 0.297, -0.293), 3),
+                                                  ("wave", (0.0, -0.296, 0.294), 4)])
 def test_hil_with_accelerometer_bias_of_0_3_stays_within_0_05(scenario, bias, seed):
+    """Biases near 0.3 m/s^2 (not multiples of the 0.01 output step, so quantisation does not
+    hide them) on top of the realistic unit: the bring-up finds the combined offset (bias +
+    unknown mount tilt) within 0.01 m/s^2, and the compensation stays within 0.05."""
     cfg = _hil_config(imu={"accel_bias_m_s2": bias})
-    r = run_hil(load_scenario(scenario, cfg.scenario), "fmpa3", cfg, seed=seed)
+    held = {}
+
+    def factory(config, planner_name, bus, clock):
+        from hil.harness import default_firmware_factory
+        held["fw"] = default_firmware_factory(config, planner_name, bus, clock)
+        return held["fw"]
+
+    def on_step(world, i, t):
+        held["world"] = world
+    r = run_hil(load_scenario(scenario, cfg.scenario), "fmpa3", cfg, seed=seed,
+                firmware_factory=factory, on_step=on_step)
     c = r.firmware_counters
     print(f"HIL {scenario} bias {bias} seed {seed}: mu_peak {r.metrics['mu_peak']:.4f}")
     assert c["imu_calibrated"] == 1 and c["frame_clock_clamped"] == 0
+    world = held["world"]
+    r_true = rotation_from_vector(world.imu_mount_tilt_rad)
+    g_v = gravity_in_vehicle(G)
+    expected = r_true.T @ g_v + np.array(world.imu_unit_params.accel_bias_3d_m_s2) - g_v
+    assert held["fw"].imu_bias.accel_offset_m_s2 == pytest.approx(expected, abs=0.01)
     assert r.diagnostics["bringup_complete"]
     assert r.metrics["mu_peak"] <= 0.05
     assert not (r.metrics["slid"] or r.metrics["tipped"] or r.metrics["lifted"])
