@@ -191,7 +191,8 @@ class FirmwareRunner:
                 self.t_ready_since = now
             # the IMU's standstill calibration first (the vehicle must stand still until the
             # drives are enabled); at most 2 s more, then uncorrected
-            calibrated = getattr(fw, "bring_up_ready", True) or now - self.t_ready_since >= 2.0
+            calibrated = getattr(fw, "bring_up_ready", True) or (
+                self.t_ready_since is not None and now - self.t_ready_since >= 2.0)
             if ready and now - self.t_ready_since >= READY_HOLD_S and calibrated:
                 log.info("all drives operational with feedback after %.2f s; starting the enable "
                          "handshake (timeout %.1f s)", now - self.t_start, fw.params.enable_timeout_s)
