@@ -439,6 +439,17 @@ def hil_metrics(record: PlantRecord, cmd: np.ndarray, model_params) -> dict:
     return metrics
 
 
+def _finite_or_none(value):
+    """NaN and infinities -> None, recursively (summary.json stays strict JSON)."""
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def _state_name(firmware) -> str:
     state = getattr(firmware, "state", None)
     name = getattr(state, "name", state)
@@ -568,6 +579,14 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
         "drive_counters": {str(n): c for n, c in world.drives.counters().items()},
         "firmware_state_final": _state_name(firmware),
         "fw_status_frames": len(world.fw_status),
+        "imu_unit": _finite_or_none({
+            "clock_rate_offset": world.imu_unit_params.clock_rate_offset,
+            "clock_phase_s": world.imu_unit_params.clock_phase_s,
+            "accel_bias_m_s2": list(world.imu_unit_params.accel_bias_3d_m_s2),
+            "gyro_bias_rad_s": list(world.imu_unit_params.gyro_bias_3d_rad_s),
+            "mount_tilt_rad": [float(v) for v in world.imu_mount_tilt_rad]}),
+        "imu_calibration": (_finite_or_none(firmware.imu_bias.summary())
+                            if hasattr(firmware, "imu_bias") else None),
     }
     return HilResult(scenario, planner_name, config, params, seed, record, cmd, metrics, diagnostics,
                      counters, stage_stats, timing,
