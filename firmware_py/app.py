@@ -49,7 +49,7 @@ import can
 import numpy as np
 
 from bus.codec import DEFAULT_CODEC, Codec
-from bus.messages import DEFAULT_DRIVE_NODES, FirmwareState, build_table
+from bus.messages import DEFAULT_DRIVE_NODES, DEFAULT_IMU_SOURCE_ADDRESS, FirmwareState, build_table
 from hal.actuators import ActuatorArray, ActuatorParams, DriveMode, HealthCode
 from hal.dispatch import FrameDispatcher
 from hal.drive_bringup import (BringupSequencer, DriveBringup, DriveBringupError,
@@ -59,6 +59,7 @@ from hal.imu import ImuParams, ImuSource
 from .cost import CostParams
 from .estimator import EstimatorParams, VehicleMotionEstimator
 from .first_motion import first_motion_problems
+from .imu_bias import CalibrationStatus, ImuBiasEstimator, ImuBiasParams
 from .kinematics import (ForwardKinematicsError, GeometryParams, StewartGeometry,
                          forward_kinematics, inverse_kinematics, neutral_pose, pose6_to_planar)
 from .lifecycle import LegSafeStop, Lifecycle, LifecycleError
@@ -93,10 +94,11 @@ class FaultCode:
     DRIVES_MISSING = 9     # bring-up: a drive never booted within drives.bringup_timeout_s
     TARGET_IGNORED = 10    # ACTIVE: statusword bit 12 clear (CSP target ignored)
     FOLLOWING_WINDOW = 11  # ACTIVE: actual outside the following window for too long
+    IMU_MOUNT = 12         # bring-up: the IMU's standstill force is not gravity (wrong mount)
     NAMES = {0: "none", 1: "drive fault", 2: "emergency", 3: "heartbeat lost",
              4: "feedback lost", 5: "following error", 6: "enable timeout", 7: "internal error",
              8: "drives refused", 9: "drives missing", 10: "target ignored",
-             11: "following window"}
+             11: "following window", 12: "IMU mount / gravity check"}
 
 
 _HEALTH_TO_FAULT = {HealthCode.FAULT_STATUSWORD: FaultCode.DRIVE_FAULT,
@@ -154,8 +156,15 @@ class FirmwareParams:
     must clip, which made the legs lag the reference by 4 cycles."""
     drive_bandwidth_hz: float = 3.0
     drive_damping: float = 0.7
-    r_imu_vehicle_m: tuple[float, float] = (0.0, 0.0)
-    """IMU mount point relative to the base centre, vehicle frame (y, z) [m]."""
+    r_imu_vehicle_m: tuple[float, float] = (0.2, -0.1)
+    """IMU mount point relative to the base centre, vehicle frame (y, z) [m] (the HIL's default
+    IMU sits there too: set yours)."""
+    lever_arm_alpha_rate: bool = False
+    """Carry the force RATE to the base centre with the alpha1' J r term too. Off: alpha1' is
+    the filter's noisiest state (a third derivative of the pitch); through a 0.22 m lever arm it
+    shook the planner's input prediction (HIL wave, 3DOF-FMPA, realistic IMU, seeds 100-102:
+    mu_peak 0.043 / 0.033 / 0.046 with the term, 0.042 / 0.035 / 0.035 without). The force
+    itself keeps its alpha1 and omega1^2 terms."""
     node_ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
     """CANopen node ids of the six legs, in leg order."""
     status_period_s: float = 0.1
@@ -177,6 +186,8 @@ class FirmwareParams:
     imu: ImuParams = field(default_factory=ImuParams)
     drives: DriveBringupParams = field(default_factory=DriveBringupParams)
     """The ``[firmware.drives]`` section: the drives' bring-up (hal.drive_bringup)."""
+    imu_bias: ImuBiasParams = field(default_factory=ImuBiasParams)
+    """IMU offsets: bring-up calibration at standstill and ZUPT (firmware_py.imu_bias)."""
 
     def __post_init__(self) -> None:
         positive = ("rate_hz", "imu_max_age_s", "imu_hold_s", "heartbeat_timeout_s",
@@ -492,10 +503,13 @@ class Firmware:
         p = self.params = cfg.firmware
         self.bus = bus
         self.clock = clock
-        if codec is None:  # the message table of the configured node ids
-            codec = DEFAULT_CODEC if tuple(p.node_ids) == DEFAULT_DRIVE_NODES and \
-                p.drives.firmware_node_id == DriveBringupParams().firmware_node_id else \
-                Codec(build_table(drive_nodes=p.node_ids, firmware_node_id=p.drives.firmware_node_id))
+        if codec is None:  # the message table of the configured node ids and IMU address
+            default_table = (tuple(p.node_ids) == DEFAULT_DRIVE_NODES
+                             and p.drives.firmware_node_id == DriveBringupParams().firmware_node_id
+                             and p.imu.source_address == DEFAULT_IMU_SOURCE_ADDRESS)
+            codec = DEFAULT_CODEC if default_table else Codec(build_table(
+                drive_nodes=p.node_ids, firmware_node_id=p.drives.firmware_node_id,
+                imu_source_address=p.imu.source_address))
         self.codec = codec
         self.dt_s = p.period_s
         self.lookahead_s = p.effective_lookahead_s
@@ -522,6 +536,7 @@ class Firmware:
         self._t_enable = math.nan
         self.dispatcher.attach(self.actuators)
         self.estimator = VehicleMotionEstimator(cfg.estimator)
+        self.imu_bias = ImuBiasEstimator(p.imu_bias, cfg.model.g, cfg.estimator.sample_rate_hz)
         self.planner = make_planner(p.planner, cfg.planner, cfg.model, cfg.cost, cfg.limits)
         self.planner.reset(self.dt_s)
         self.kin = PlanarLegKinematics(self.geometry)
@@ -536,6 +551,7 @@ class Firmware:
         self.lifecycle = Lifecycle()
         self.model = cfg.model
         self._r_y, self._r_z = (float(v) for v in p.r_imu_vehicle_m)
+        self._lever_alpha_rate = bool(p.lever_arm_alpha_rate)
         # preallocated work lists (no per-cycle array allocation on the kinematics path)
         self._legs = [0.0] * 6
         self._leg_v = [0.0] * 6
@@ -592,6 +608,11 @@ class Firmware:
     @property
     def activating(self) -> bool:
         return self._activating
+
+    @property
+    def bring_up_ready(self) -> bool:
+        """The IMU's bring-up calibration is no longer pending (done, failed or disabled)."""
+        return self.imu_bias.status != CalibrationStatus.CALIBRATING
 
     @property
     def stopping(self) -> bool:
@@ -653,6 +674,15 @@ class Firmware:
         if self.state is not FirmwareState.CONFIGURED:
             raise LifecycleError(f"activate() needs CONFIGURED, the firmware is {self.state.name}")
         if self._activating:
+            return
+        status = self.imu_bias.end_bring_up()
+        if status == CalibrationStatus.GRAVITY_MISMATCH:
+            f = self.imu_bias.mean_force_at_calibration
+            self._enter_fault(FaultCode.IMU_MOUNT, None, (
+                "IMU gravity check failed at bring-up: the standstill force (vehicle frame, "
+                f"mount {self.params.imu.axes!r}) is ({f[0]:.2f}, {f[1]:.2f}, {f[2]:.2f}) m/s^2, "
+                f"{self.imu_bias.gravity_error_m_s2:.2f} m/s^2 from the expected gravity: "
+                "check firmware.imu.axes"), self.clock.now())
             return
         self._activating = True
         self._t_activate = self.clock.now()
@@ -827,15 +857,25 @@ class Firmware:
     def _estimate(self, now: float) -> bool:
         """Fuse new IMU readings; True when a fresh estimate for now + lookahead is available."""
         est = self.estimator
+        bias = self.imu_bias
         if self.imu.has_new():
             for r in self.imu.take_new():
                 if est.is_initialised and r.t_sample_s < est.t_filter_s:
                     self.imu_out_of_order += 1
                     continue
-                est.update(r.t_sample_s, r.f_imu_vehicle, r.omega1_rad_s)
+                f3, w3 = r.f_imu_vehicle_3d, r.omega_vehicle_3d
+                was_calibrated = bias.calibrated
+                bias.update(r.t_sample_s, f3, w3)
+                if not bias.usable:
+                    continue
+                fc, wc = bias.correct(f3, w3)
+                if bias.calibrated and not was_calibrated:
+                    # the correction starts now: move the filter onto the corrected readings
+                    est.shift(fc[1] - f3[1], fc[2] - f3[2], wc[0] - w3[0])
+                est.update(r.t_sample_s, (fc[1], fc[2]), wc[0])
         latest = self.imu.latest
-        fresh = latest is not None and not latest.is_stale(now + self._backlog_cycles * self.dt_s,
-                                                           self.params.imu_max_age_s)
+        fresh = latest is not None and est.is_initialised and bias.usable and not latest.is_stale(
+            now + self._backlog_cycles * self.dt_s, self.params.imu_max_age_s)
         if fresh:
             t_pred = now + self.lookahead_s
             if t_pred < est.t_filter_s:
@@ -850,6 +890,8 @@ class Firmware:
             df = e.f_imu_rate_vehicle
             w2 = w * w
             self._last_f_base = (float(f[0]) - (-a * rz - w2 * ry), float(f[1]) - (a * ry - w2 * rz))
+            if not self._lever_alpha_rate:
+                da = 0.0   # see FirmwareParams.lever_arm_alpha_rate
             self._last_f_base_rate = (float(df[0]) - (-da * rz - 2.0 * w * a * ry),
                                       float(df[1]) - (da * ry - 2.0 * w * a * rz))
         else:
@@ -1091,6 +1133,11 @@ class Firmware:
             "faults": self.faults,
             "receive_backlog_cycles": self.backlog_cycles,
             "status_frames": self.status_frames,
+            "imu_calibrated": int(self.imu_bias.calibrated),
+            "imu_zupt_updates": self.imu_bias.zupt_updates,
+            "imu_zupt_rejected": self.imu_bias.zupt_rejected,
+            "frame_clock_trusted": int(self.dispatcher.frame_clock.trusted),
+            "frame_clock_clamped": self.dispatcher.frame_clock.clamped,
         }
         out.update({k: v for k, v in d.items() if k not in out})
         out.update({k: v for k, v in self.imu.counters().items() if k not in out})
