@@ -538,8 +538,9 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
             # activate once the firmware's bring-up (IMU calibration at standstill) is done,
             # at the latest 50 ms before the motion starts
             ready = getattr(firmware, "bring_up_ready", True) or i >= n_bringup - 10
-            if activated_at is None and ready and (_state_name(firmware) in ("configured", "inactive")
-                                                   or i >= n_bringup // 4):
+            state = _state_name(firmware)
+            if activated_at is None and ready and state not in ("fault", "finalized") and (
+                    state in ("configured", "inactive") or i >= n_bringup // 4):
                 firmware.activate()
                 activated_at = t
             if k == n_rows:
