@@ -483,7 +483,8 @@ class Firmware:
                                        codec)
         self.dispatcher.attach(self.actuators)
         self.estimator = VehicleMotionEstimator(cfg.estimator)
-        self.planner = make_planner(p.planner, cfg.planner, cfg.model, cfg.cost, cfg.limits)
+        self.planner = make_planner(p.planner, cfg.planner, cfg.model, cfg.cost, cfg.limits,
+                                    self.geometry, cfg.leg_rate_max_m_s)
         self.planner.reset(self.dt_s)
         self.kin = PlanarLegKinematics(self.geometry)
         self.limiter = ScalarPlatformLimiter(

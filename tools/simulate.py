@@ -108,5 +108,6 @@ def run_simulation(scenario: VehicleTrajectory, planner: Planner, config: Config
 
 def simulate(scenario: VehicleTrajectory, planner_name: str, config: Config, progress=None) -> SimulationResult:
     """Build the named planner from the configuration and run it."""
-    planner = make_planner(planner_name, config.planner, config.model_params(), config.cost, config.platform.limits)
+    planner = make_planner(planner_name, config.planner, config.model_params(), config.cost, config.platform.limits,
+                           config.geometry(), config.platform.leg_rate_max_m_s)
     return run_simulation(scenario, planner, config, progress)

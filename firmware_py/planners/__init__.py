@@ -10,6 +10,7 @@
 | fmpa        | online  | theta2          | fmpa.py       |
 | pendulum    | online  | y2, z2          | pendulum.py   |
 | fmpa3       | online  | y2, z2, theta2  | fmpa3.py      |
+| mpc         | online  | y2, z2, theta2  | mpc.py        |
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from .base import Planner, PlannerError, VehicleInput, VehicleInputSeries
 from .fmpa import FmpaParams, FmpaPlanner
 from .fmpa3 import Fmpa3Params, Fmpa3Planner
 from .pendulum import PendulumParams, PendulumPlanner
+from .mpc import MpcParams, MpcPlanner
 from .gma import GmaParams, GmaPlanner
 from .oca import OcaParams, OcaPlanner
 from .washout import UnactuatedPlanner, WashoutParams, WashoutPlanner
@@ -31,7 +33,7 @@ __all__ = [
     "PLANNER_NAMES", "make_planner",
 ]
 
-PLANNER_NAMES = ("unactuated", "washout", "oca", "gma-sine", "gma-poly", "fmpa", "pendulum", "fmpa3")
+PLANNER_NAMES = ("unactuated", "washout", "oca", "gma-sine", "gma-poly", "fmpa", "pendulum", "fmpa3", "mpc")
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,7 @@ class PlannerParams:
     fmpa: FmpaParams = field(default_factory=FmpaParams)
     pendulum: PendulumParams = field(default_factory=PendulumParams)
     fmpa3: Fmpa3Params = field(default_factory=Fmpa3Params)
+    mpc: MpcParams = field(default_factory=MpcParams)
 
 
 def make_planner(
@@ -52,8 +55,14 @@ def make_planner(
     model: ObjectParams = ObjectParams(),
     cost: CostParams = CostParams(),
     limits: PlatformLimits = PlatformLimits(),
+    geometry=None,
+    leg_rate_max_m_s: float = 0.5,
 ) -> Planner:
-    """Build the planner called ``name`` (one of :data:`PLANNER_NAMES`)."""
+    """Build the planner called ``name`` (one of :data:`PLANNER_NAMES`).
+
+    ``geometry`` (a :class:`firmware_py.kinematics.StewartGeometry`, None: the default) and
+    ``leg_rate_max_m_s`` are the legs' limits, for the planners that constrain the legs (mpc).
+    """
     if name == "unactuated":
         return UnactuatedPlanner()
     if name == "washout":
@@ -68,6 +77,8 @@ def make_planner(
         return PendulumPlanner(params.pendulum, model)
     if name == "fmpa3":
         return Fmpa3Planner(params.fmpa3, model, cost, limits)
+    if name == "mpc":
+        return MpcPlanner(params.mpc, model, cost, limits, geometry, leg_rate_max_m_s)
     if name in PLANNER_NAMES:
         raise PlannerError(f"planner {name!r} is not built yet")
     raise PlannerError(f"unknown planner {name!r}: choose one of {', '.join(PLANNER_NAMES)}")
