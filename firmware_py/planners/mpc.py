@@ -1,8 +1,8 @@
 """MPC: a constrained receding-horizon planner (one OSQP quadratic program per control step).
 
 Decision variables: the tray's accelerations per axis, held over ``block_steps`` (move blocking:
-short blocks first, long ones later, 0.5 s in 11 blocks by default), plus two slacks (state
-limits, object limits) that keep the program feasible whatever the state. The state layout is
+short blocks first, long ones later, 0.5 s in 8 blocks by default), plus a slack on the object's
+limits. The state layout is
 per axis (:data:`AXES`, here y2, z2, theta2): every axis shares the same 1-D model, so adding
 the roll and x axes (issue 11) adds blocks, not structure.
 
@@ -24,10 +24,10 @@ Each step (see docs/PLANNERS.md for the full formulation):
   :func:`contact_jacobian`) about the previous plan's predicted trajectory;
 - cost: friction (f_t / g)^2 integrated over the horizon, jerk between blocks, return to centre
   of the stroke, a terminal rate, the slacks;
-- constraints: acceleration box (hard), tilt / stroke and rates at every knot, every leg's length
-  and rate (linearised through the kinematics Jacobian about the current pose) at
-  ``leg_knots`` knots, the object's friction cone (a share of mu_s), normal force and the two
-  tipping edges (soft);
+- constraints (hard): acceleration box, tilt / stroke and rates at every knot, every leg's
+  length and rate (linearised through the kinematics Jacobian about the current pose) at
+  ``leg_knots`` knots; (soft, one slack) the object's friction cone (a share of mu_s), normal
+  force and the two tipping edges;
 - OSQP is set up once (fixed sparsity; the dense blocks are stored whole) and every step updates
   q, l, u and the matrix values (``update(Px=..., Ax=...)``), warm-started. A failed solve
   (infeasible, non-finite) brakes the tray's motion and is counted; a solve stopped at the
@@ -93,15 +93,15 @@ class MpcParams:
     """
 
     block_steps: tuple[int, ...] = (1, 2, 3, 6, 10, 16, 26, 36)
-    input_lowpass_hz: float = 4.0
+    input_lowpass_hz: float = 8.0
     prediction_decay_s: float = 0.3
-    weight_friction: float = 1.0
+    weight_friction: float = 100.0
     weight_tipping: float = 0.0
     weight_jerk: tuple[float, float, float] = (1e-7, 1e-7, 1e-8)
     weight_position: tuple[float, float, float] = (0.05, 0.05, 0.5)
-    weight_rate: tuple[float, float, float] = (0.05, 0.05, 0.05)
+    weight_rate: tuple[float, float, float] = (0.3, 0.3, 0.3)
     weight_terminal_rate: tuple[float, float, float] = (0.1, 0.1, 0.1)
-    weight_slack: float = 1e3
+    weight_slack: float = 1e5
     friction_share: float = 0.8
     f_n_min_m_s2: float = 2.0
     n_min_min_m_s2: float = 0.5
@@ -310,9 +310,12 @@ def contact_jacobian(p: ObjectParams, *args):
 class MpcPlanner(Planner):
     """The receding-horizon QP planner (see the module docstring).
 
-    Variables x = [U (axis-major: y2 blocks, z2 blocks, theta2 blocks), s_hi, s_lo, s_obj]:
-    s_hi / s_lo relax the upper / lower sides of the state and leg limits (a row reads
-    a U - lim s_hi + lim s_lo in [lo, hi]), s_obj the object's limits.
+    Variables x = [U (axis-major: y2 blocks, z2 blocks, theta2 blocks), s_obj]; s_obj >= 0
+    relaxes the object's limits (soft). The state and leg limits are hard rows: from any state
+    the limiter downstream admits, braking within the acceleration box keeps them, so they are
+    feasible (a state outside them, e.g. after a fault, makes the QP infeasible: the fallback
+    brakes). Soft state limits were tried and dropped: a slack cheap enough for OSQP's
+    conditioning let the plans lean on it and the limiter then clamped them.
     """
 
     name = "mpc"
@@ -345,8 +348,8 @@ class MpcPlanner(Planner):
         nb, na = bm.n_blocks, len(AXES)
         self.na, self.nb = na, nb
         self.n_u = na * nb
-        self.n_var = self.n_u + 3
-        self.i_hi, self.i_lo, self.i_obj = self.n_u, self.n_u + 1, self.n_u + 2
+        self.n_var = self.n_u + 1
+        self.i_obj = self.n_u
         # knots: forces at block starts; state limits at block ends; legs at a spread subset
         (self.Fq_x, self.Fq_u), (self.Fqd_x, self.Fqd_u), (self.Fqdd_x, self.Fqdd_u) = bm.maps(bm.starts)
         (self.Sq_x, self.Sq_u), (self.Sqd_x, self.Sqd_u), _ = bm.maps(bm.ends)
@@ -426,8 +429,8 @@ class MpcPlanner(Planner):
         # the limiter downstream brakes with BRAKE_SHARE of the acceleration limit: plans that
         # brake harder would be clamped there, so the plan keeps to the same share
         qdd_max = PlatformLimiter.BRAKE_SHARE * self.limits.qdd_max
-        l[rows["box"]] = np.concatenate((np.repeat(-qdd_max, nb), [0.0, 0.0, 0.0]))
-        u[rows["box"]] = np.concatenate((np.repeat(qdd_max, nb), [np.inf, np.inf, np.inf]))
+        l[rows["box"]] = np.concatenate((np.repeat(-qdd_max, nb), [0.0]))
+        u[rows["box"]] = np.concatenate((np.repeat(qdd_max, nb), [np.inf]))
         q_max, qd_max = self.limits.q_max, self.limits.qd_max
         for name, m_u, lim in (("q", self.Sq_u, q_max), ("qd", self.Sqd_u, qd_max)):
             start = rows[name].start
@@ -435,12 +438,8 @@ class MpcPlanner(Planner):
                 rr = slice(start + i * nb, start + (i + 1) * nb)
                 mask[rr, i * nb:(i + 1) * nb] = True
                 A[rr, i * nb:(i + 1) * nb] = m_u
-                mask[rr, self.i_hi] = mask[rr, self.i_lo] = True
-                A[rr, self.i_hi], A[rr, self.i_lo] = -lim[i], lim[i]
         for name in ("leg", "legd"):
             mask[rows[name], :nu] = True
-            mask[rows[name], self.i_hi] = mask[rows[name], self.i_lo] = True
-            A[rows[name], self.i_hi], A[rows[name], self.i_lo] = -0.01, 0.01   # slack 1 = 1 cm (/s)
         for name, sign in (("fric_pos", -1.0), ("fric_neg", -1.0), ("f_n", 1.0), ("tip_pos", 1.0), ("tip_neg", 1.0)):
             mask[rows[name], :nu] = True
             mask[rows[name], self.i_obj] = True
@@ -449,8 +448,7 @@ class MpcPlanner(Planner):
         self.P_mask = np.triu(np.ones((self.n_var, self.n_var), dtype=bool))
         self.P = np.zeros((self.n_var, self.n_var))
         w = self.params.weight_slack
-        for i in (self.i_hi, self.i_lo, self.i_obj):
-            self.P[i, i] = 2.0 * w
+        self.P[self.i_obj, self.i_obj] = 2.0 * w
         self.q_lin = np.zeros(self.n_var)
         self.q_lin[self.n_u:] = w
         self._A_mask_T = mask.T.copy()
