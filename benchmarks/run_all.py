@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-BENCHMARKS = ("bench_simulate.py", "bench_planners.py", "bench_offline.py", "bench_hil.py")
+BENCHMARKS = ("bench_simulate.py", "bench_planners.py", "bench_offline.py", "bench_hil.py", "bench_mpc.py")
 
 if __name__ == "__main__":
     for name in BENCHMARKS:

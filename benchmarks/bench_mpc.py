@@ -1,0 +1,67 @@
+"""Per-step solve time of the mpc planner (median, p99, max; microseconds) over whole runs.
+
+Run on demand: ``python benchmarks/bench_mpc.py [--scenario S ...] [--config F.toml]``. The
+planner runs closed loop with the platform limiter (ideal platform), as in ``aac simulate``;
+the time is the planner's ``step`` alone (prediction, linearisation, QP update and OSQP solve).
+Wall-clock on a shared machine: the tail includes scheduling noise, so run it on a quiet one.
+The budget (issue 9): p99 <= 1 ms at 200 Hz. For the firmware's whole cycle in the timing
+check's compute-alone mode: ``aac timing --rate 200 --duration 20 --simulated-clock --config F``
+with ``[firmware] planner = "mpc"`` in F.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from firmware_py.planners import make_planner
+from firmware_py.platform import LegChecker, PlatformLimiter
+from hil.vehicle import load_scenario
+from tools.config import load_config
+from tools.simulate import vehicle_inputs
+
+
+def bench(scenario_name: str, cfg) -> dict:
+    scenario = load_scenario(scenario_name, cfg.scenario)
+    dt = cfg.simulation.dt_s
+    t = np.arange(0.0, scenario.duration_s + 1e-9, dt)
+    series = vehicle_inputs(scenario.sample(t), t, cfg)
+    planner = make_planner("mpc", cfg.planner, cfg.model_params(), cfg.cost, cfg.platform.limits,
+                           cfg.geometry(), cfg.platform.leg_rate_max_m_s)
+    limiter = PlatformLimiter(cfg.platform.limits, LegChecker(cfg.geometry(), cfg.platform.leg_rate_max_m_s),
+                              planner.translates)
+    planner.reset(dt)
+    times = np.empty(len(series))
+    for k in range(len(series)):
+        u = series.at(k)
+        started = time.perf_counter()
+        command = planner.step(u, limiter.state)
+        times[k] = time.perf_counter() - started
+        limiter.step(command, dt)
+    us = times * 1e6
+    d = planner.diagnostics()
+    return {"scenario": scenario_name, "steps": len(series), "median": float(np.median(us)),
+            "p99": float(np.percentile(us, 99)), "max": float(np.max(us)),
+            "iterations_mean": d["mpc_iterations_mean"], "iterations_max": d["mpc_iterations_max"],
+            "refreshes": d["mpc_refreshes"], "fallbacks": d["mpc_fallbacks"], "inaccurate": d["mpc_inaccurate"]}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", action="append", help="scenario (repeatable; default horizontal and wave)")
+    ap.add_argument("--config", help="configuration TOML")
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config)
+    print("| scenario | steps | median [us] | p99 [us] | max [us] | OSQP iterations mean / max "
+          "| matrix refreshes | fallbacks | capped solves |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name in args.scenario or ("horizontal", "wave"):
+        r = bench(name, cfg)
+        print(f"| {r['scenario']} | {r['steps']} | {r['median']:.0f} | {r['p99']:.0f} | {r['max']:.0f} "
+              f"| {r['iterations_mean']:.1f} / {r['iterations_max']} | {r['refreshes']} | {r['fallbacks']} "
+              f"| {r['inaccurate']} |")
+
+
+if __name__ == "__main__":
+    main()
