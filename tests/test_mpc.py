@@ -14,10 +14,9 @@ from firmware_py.kinematics import inverse_kinematics, planar_to_pose6
 from firmware_py.model import ObjectParams, PlanarMotion, contact_vehicle
 from firmware_py.planners import make_planner
 from firmware_py.planners.base import VehicleInput
-from firmware_py.planners.floors import make_case, rough_floor, vibration
 from firmware_py.planners.mpc import AXES, BlockedModel, MpcParams, MpcPlanner, contact_linear
 from firmware_py.platform import PlatformLimiter
-from hil.vehicle import HorizontalScenario
+from hil.vehicle import HorizontalScenario, load_scenario
 from tools.config import ConfigError, config_from_dict, load_config
 from tools.simulate import run_simulation, simulate, vehicle_inputs
 
@@ -210,48 +209,32 @@ def test_solver_failure_brakes_and_is_counted():
 
 
 def test_vibration_is_not_chased():
-    """9 Hz vehicle pitch (above what 3 Hz drives follow): the tray's tilt at 9 Hz stays a small
-    fraction of the vehicle's, and the friction is no worse than with the flat tray."""
-    case = vibration(7)          # seed 7: not a tuning seed
-    f_hz = case.params()["frequency_hz"]
-    r = simulate(case, "mpc", CFG)
-    ru = simulate(case, "unactuated", CFG)
+    """9 Hz vehicle pitch of 4 mrad (above what 3 Hz drives follow; the generated vibration family
+    with a larger amplitude): the tray's tilt at that frequency stays a small fraction of the
+    vehicle's pitch, and the friction is no worse than with the flat tray."""
+    cfg = config_from_dict({"scenario": {"vibration": {"frequency_hz": 9.0, "amplitude_pitch_rad": 0.004,
+                                                       "spread": 0.0}}})
+    case = load_scenario("vibration:7", cfg.scenario)          # seed 7: not a tuning seed
+    r = simulate(case, "mpc", cfg)
+    ru = simulate(case, "unactuated", cfg)
     t = r.t_s
-    steady = (t > 3.6)         # after the acceleration: only the vibration remains
-    basis = np.exp(-2j * math.pi * f_hz * t[steady])
+    steady = t > 1.5                                            # after the onset's fade-in
+    basis = np.exp(-2j * math.pi * 9.0 * t[steady])
     tray = abs(np.mean(r.platform.q[steady, 2] * basis))
     vehicle = abs(np.mean(r.vehicle.q[steady, 2] * basis))
+    assert vehicle > 1e-3
     assert tray <= 0.2 * vehicle, (tray, vehicle)
     assert r.metrics["mu_peak"] <= ru.metrics["mu_peak"]
 
 
-@pytest.mark.parametrize("spec", ["rough:3", "rough:4", "sill:5", "vibration:6"])
-def test_do_no_harm_on_seeded_floor_cases(spec):
-    """Ideal simulation: the mpc planner is never worse than the flat tray on seeded floor cases
-    (seeds not used for tuning)."""
-    case = make_case(spec)
+@pytest.mark.parametrize("spec", ["rough:3", "sill:5", "accel:6", "ramp:2"])
+def test_do_no_harm_on_generated_cases(spec):
+    """Ideal simulation: the mpc planner is never worse than the flat tray on a seeded sample of
+    the generated families (seeds not used for tuning: those were 100..120)."""
+    case = load_scenario(spec, CFG.scenario)
     mu = simulate(case, "mpc", CFG).metrics["mu_peak"]
     mu_flat = simulate(case, "unactuated", CFG).metrics["mu_peak"]
     assert mu <= mu_flat, (spec, mu, mu_flat)
-
-
-def test_rough_floor_is_reproducible_and_seeded():
-    t = np.linspace(1.0, 5.0, 4001)      # after the start (t0 = 0.5 s: a kink in the speed)
-    a, b, c = rough_floor(3).sample(t), rough_floor(3).sample(t), rough_floor(4).sample(t)
-    np.testing.assert_array_equal(a.q, b.q)
-    assert np.any(a.q != c.q)
-    # analytic derivatives agree with differences of the position
-    dq = np.gradient(a.q[:, 1:], t, axis=0)
-    np.testing.assert_allclose(dq[5:-5], a.qd[5:-5, 1:], rtol=1e-3, atol=1e-4)
-    ddq = np.gradient(a.qd[:, 1:], t, axis=0)
-    np.testing.assert_allclose(ddq[5:-5], a.qdd[5:-5, 1:], rtol=1e-3, atol=1e-2)
-
-
-def test_bad_floor_spec():
-    with pytest.raises(ValueError, match="rough:SEED"):
-        make_case("rough")
-    with pytest.raises(ValueError, match="floor case"):
-        make_case("ice:3")
 
 
 def test_mpc_params_from_config_and_bad_values_named():

@@ -46,7 +46,7 @@ import scipy.linalg
 import scipy.sparse as sp
 
 from ..cost import CostParams
-from ..filters import lowpass2
+from ..filters import lowpass1, lowpass2
 from ..model import ObjectParams, PlanarMotion
 from ..platform import PlatformLimiter, PlatformLimits
 from .base import Planner, VehicleInput
@@ -66,11 +66,27 @@ class MpcParams:
             (default 100 steps = 0.5 s at 200 Hz in 8 blocks: fine first, coarse later).
         input_lowpass_hz: the prediction sees the vehicle signals low-passed here (frequency
             separation: above this the drives cannot follow, so the planner does not chase it).
+        pitch_lowpass_hz: the same for the pitch rate and acceleration. Lower: theta1'' is a
+            second derivative, its spectrum is the high band's (a 4 mrad, 9 Hz pitch vibration is
+            13 rad/s^2), and cancelling its lever-arm force needs the -dz theta2'' push, i.e.
+            saturated tilt accelerations at 9 Hz. The vehicle's pitch on the paper's wave and on
+            ramps changes below 1 Hz.
+        target_lowpass_hz: the tilt target of ``weight_position`` (tilt coordination) follows
+            the specific force low-passed here: a slow regulariser, it must not follow a 9 Hz
+            pitch vibration's g sin(theta1) (which it did at the force's 8 Hz band: the tray
+            tilted 1.7 times the vehicle's pitch at 9 Hz).
         prediction_decay_s: the low band's rate is extrapolated with this time constant.
+        rate_lowpass_hz: the rate used for the extrapolation is low-passed again here
+            (first order): the extrapolation leads the low band by its own delay, a lead that
+            would otherwise give back at 9 Hz what the low-pass took off.
         weight_friction: on (f_t / g)^2 integrated over the horizon [1/s].
         weight_tipping: on (m_r / (g b / 2))^2 integrated (0: tipping only as a constraint).
         weight_jerk: per axis (y2, z2, theta2), on the change of acceleration between blocks
             per second [(s^2 / m)^2 resp. (s^2 / rad)^2].
+        weight_acceleration: per axis, on the block accelerations squared, integrated
+            [(s^2 / m)^2 resp. (s^2 / rad)^2]. On theta2 it prices the direct push -dz theta2''
+            (the cheapest way to cancel a fast sideways force, and one 3 Hz drives cannot
+            deliver): fast content is then left to the translation or not chased.
         weight_position: per axis, on ((q - q_target) / q_max)^2 integrated: y2, z2 return to
             centre (target 0), theta2 to the tilt coordination of the predicted low-band force,
             -atan2(f_y, f_z). Without it the plan is blind to a pendulum-like motion of tray and
@@ -94,10 +110,14 @@ class MpcParams:
 
     block_steps: tuple[int, ...] = (1, 2, 3, 6, 10, 16, 26, 36)
     input_lowpass_hz: float = 8.0
+    pitch_lowpass_hz: float = 3.0
+    target_lowpass_hz: float = 1.0
     prediction_decay_s: float = 0.3
+    rate_lowpass_hz: float = 5.0
     weight_friction: float = 100.0
     weight_tipping: float = 0.0
     weight_jerk: tuple[float, float, float] = (1e-7, 1e-7, 1e-8)
+    weight_acceleration: tuple[float, float, float] = (0.0, 0.0, 0.0)
     weight_position: tuple[float, float, float] = (0.05, 0.05, 0.5)
     weight_rate: tuple[float, float, float] = (0.3, 0.3, 0.3)
     weight_terminal_rate: tuple[float, float, float] = (0.1, 0.1, 0.1)
@@ -118,7 +138,7 @@ class MpcParams:
         if len(self.block_steps) < 2 or any(not isinstance(b, int) or isinstance(b, bool) or b < 1
                                              for b in self.block_steps):
             raise ValueError(f"planner.mpc.block_steps must be >= 2 integers >= 1, got {self.block_steps!r}")
-        for name in ("input_lowpass_hz", "prediction_decay_s", "weight_friction", "weight_slack",
+        for name in ("input_lowpass_hz", "pitch_lowpass_hz", "target_lowpass_hz", "prediction_decay_s", "rate_lowpass_hz", "weight_friction", "weight_slack",
                      "friction_share", "drive_damping", "eps", "brake_time_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -127,7 +147,7 @@ class MpcParams:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"planner.mpc.{name} must be a number >= 0, got {value!r}")
-        for name in ("weight_jerk", "weight_position", "weight_rate", "weight_terminal_rate"):
+        for name in ("weight_jerk", "weight_acceleration", "weight_position", "weight_rate", "weight_terminal_rate"):
             value = getattr(self, name)
             if len(value) != len(AXES) or any(not (math.isfinite(v) and v >= 0) for v in value):
                 raise ValueError(f"planner.mpc.{name} must be {len(AXES)} numbers >= 0, got {value!r}")
@@ -359,11 +379,16 @@ class MpcPlanner(Planner):
         self.leg_idx = np.unique(np.round(np.linspace(0, nb - 1, min(p.leg_knots, nb))).astype(int))
         # the input's low band
         corner = min(p.input_lowpass_hz, 0.45 * fs)
-        self.lowpass = [lowpass2(corner, fs) for _ in range(4)]   # f_y, f_z, omega1, alpha1
-        self.lowpass_lead_s = math.sqrt(2.0) / (2.0 * math.pi * corner)
+        corner_pitch = min(p.pitch_lowpass_hz, 0.45 * fs)
+        self.lowpass = [lowpass2(corner, fs), lowpass2(corner, fs),
+                        lowpass2(corner_pitch, fs), lowpass2(corner_pitch, fs)]   # f_y, f_z, omega1, alpha1
+        lead = math.sqrt(2.0) / (2.0 * math.pi)
+        self.lowpass_lead_s = np.array([lead / corner, lead / corner, lead / corner_pitch, lead / corner_pitch])
+        self.target_lowpass = [lowpass2(min(p.target_lowpass_hz, 0.45 * fs), fs) for _ in range(2)]
+        self.rate_lowpass = [lowpass1(min(p.rate_lowpass_hz, 0.45 * fs), fs) for _ in range(4)]
         T = p.prediction_decay_s
-        self._ramp_force = self.lowpass_lead_s + T * (1.0 - np.exp(-self.tau_force / T))
-        self._ramp_state = self.lowpass_lead_s + T * (1.0 - np.exp(-self.tau_state / T))
+        self._ramp_force = self.lowpass_lead_s[:, None] + T * (1.0 - np.exp(-self.tau_force / T))[None, :]
+        self._ramp_state = self.lowpass_lead_s[:2, None] + T * (1.0 - np.exp(-self.tau_state / T))[None, :]
         self._low_prev = None
         # model state per axis, history for the delay
         self.x_axes = np.zeros((na, bm.nx))
@@ -397,6 +422,7 @@ class MpcPlanner(Planner):
         for i in range(na):
             sl = slice(i * nb, (i + 1) * nb)
             self.P_u_const[sl, sl] = (self._w_jerk[i] * Dw.T @ Dw
+                                      + 2.0 * S * p.weight_acceleration[i] * np.diag(bm.durations_s)
                                       + self._w_pos[i] * self.Sq_u.T @ (dur * self.Sq_u)
                                       + self._w_rate[i] * self.Sqd_u.T @ (dur * self.Sqd_u)
                                       + self._w_term[i] * np.outer(self.Sqd_u[-1], self.Sqd_u[-1]))
@@ -462,15 +488,21 @@ class MpcPlanner(Planner):
         (f_y, f_z) at the state knots (2, ks)."""
         x = (float(u.f_vehicle[0]), float(u.f_vehicle[1]), float(u.omega1_rad_s), float(u.alpha1_rad_s2))
         if self._low_prev is None:
-            for filt, x0 in zip(self.lowpass, x):
+            for filt, x0 in zip(self.lowpass + self.target_lowpass, x + x[:2]):
                 filt.reset(x0)
+        self.tilt_target = -math.atan2(self.target_lowpass[0](x[0]), self.target_lowpass[1](x[1]))
         low = np.array([filt(v) for filt, v in zip(self.lowpass, x)])
-        rate = np.zeros(4) if self._low_prev is None else (low - self._low_prev) / self.dt_s
+        if self._low_prev is None:
+            for filt in self.rate_lowpass:
+                filt.reset(0.0)
+            rate = np.zeros(4)
+        else:
+            rate = np.array([filt(v) for filt, v in zip(self.rate_lowpass, (low - self._low_prev) / self.dt_s)])
         self._low_prev = low
-        pred = low[:, None] + rate[:, None] * self._ramp_force[None, :]
+        pred = low[:, None] + rate[:, None] * self._ramp_force
         # the pitch rate integrates the pitch acceleration's low band (held)
-        pred[2] = low[2] + rate[2] * self.lowpass_lead_s + low[3] * self.tau_force
-        at_state = low[:2, None] + rate[:2, None] * self._ramp_state[None, :]
+        pred[2] = low[2] + rate[2] * self.lowpass_lead_s[2] + low[3] * self.tau_force
+        at_state = low[:2, None] + rate[:2, None] * self._ramp_state
         return pred, at_state
 
     def _update_model_state(self, state: PlanarMotion) -> None:
@@ -523,7 +555,7 @@ class MpcPlanner(Planner):
             qu += 2.0 * (A_mr.T @ (self._wt * c_mr))
         S_free_q = self.Sq_x @ X.T                        # (ks, na)
         S_free_qd = self.Sqd_x @ X.T
-        tilt_target = -np.arctan2(veh_state[0], veh_state[1])
+        tilt_target = self.tilt_target
         dev = S_free_q.copy()
         dev[:, 2] -= tilt_target
         qu_axes = (self._w_pos[:, None] * (dev.T @ self._M_pos) + self._w_rate[:, None] * (S_free_qd.T @ self._M_rate)
