@@ -100,7 +100,7 @@ class _ChangedFuture(HorizontalScenario):
         return PlanarMotion(m.q, m.qd, qdd)
 
 
-@pytest.mark.parametrize("planner", ONLINE)
+@pytest.mark.parametrize("planner", ONLINE + ("mpc",))
 def test_online_planners_never_look_ahead(planner):
     """Changing the future of a scenario leaves the past output unchanged, to the bit."""
     ra = simulate(HorizontalScenario(CFG.scenario.horizontal), planner, CFG)
