@@ -3,7 +3,8 @@
 Run on demand: ``python benchmarks/bench_mpc.py [--scenario S ...] [--config F.toml]``. The
 planner runs closed loop with the platform limiter (ideal platform), as in ``aac simulate``;
 the time is the planner's ``step`` alone (prediction, linearisation, QP update and OSQP solve).
-Wall-clock on a shared machine: the tail includes scheduling noise, so run it on a quiet one.
+Wall-clock on a shared machine: the tail includes scheduling noise, so run it on a quiet one;
+the thread CPU time (``time.thread_time``) excludes the time the thread was not running.
 The budget (issue 9): p99 <= 1 ms at 200 Hz. For the firmware's whole cycle in the timing
 check's compute-alone mode: ``aac timing --rate 200 --duration 20 --simulated-clock --config F``
 with ``[firmware] planner = "mpc"`` in F.
@@ -33,16 +34,20 @@ def bench(scenario_name: str, cfg) -> dict:
                               planner.translates)
     planner.reset(dt)
     times = np.empty(len(series))
+    cpu = np.empty(len(series))
     for k in range(len(series)):
         u = series.at(k)
-        started = time.perf_counter()
+        started, started_cpu = time.perf_counter(), time.thread_time()
         command = planner.step(u, limiter.state)
         times[k] = time.perf_counter() - started
+        cpu[k] = time.thread_time() - started_cpu
         limiter.step(command, dt)
     us = times * 1e6
+    cpu_us = cpu * 1e6
     d = planner.diagnostics()
     return {"scenario": scenario_name, "steps": len(series), "median": float(np.median(us)),
             "p99": float(np.percentile(us, 99)), "max": float(np.max(us)),
+            "cpu_median": float(np.median(cpu_us)), "cpu_p99": float(np.percentile(cpu_us, 99)),
             "iterations_mean": d["mpc_iterations_mean"], "iterations_max": d["mpc_iterations_max"],
             "refreshes": d["mpc_refreshes"], "fallbacks": d["mpc_fallbacks"], "inaccurate": d["mpc_inaccurate"]}
 
@@ -53,12 +58,13 @@ def main(argv=None) -> None:
     ap.add_argument("--config", help="configuration TOML")
     args = ap.parse_args(argv)
     cfg = load_config(args.config)
-    print("| scenario | steps | median [us] | p99 [us] | max [us] | OSQP iterations mean / max "
-          "| matrix refreshes | fallbacks | capped solves |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| scenario | steps | median [us] | p99 [us] | max [us] | thread CPU median / p99 [us] "
+          "| OSQP iterations mean / max | matrix refreshes | fallbacks | capped solves |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in args.scenario or ("horizontal", "wave"):
         r = bench(name, cfg)
         print(f"| {r['scenario']} | {r['steps']} | {r['median']:.0f} | {r['p99']:.0f} | {r['max']:.0f} "
+              f"| {r['cpu_median']:.0f} / {r['cpu_p99']:.0f} "
               f"| {r['iterations_mean']:.1f} / {r['iterations_max']} | {r['refreshes']} | {r['fallbacks']} "
               f"| {r['inaccurate']} |")
 
