@@ -537,7 +537,8 @@ class Firmware:
         self.dispatcher.attach(self.actuators)
         self.estimator = VehicleMotionEstimator(cfg.estimator)
         self.imu_bias = ImuBiasEstimator(p.imu_bias, cfg.model.g, cfg.estimator.sample_rate_hz)
-        self.planner = make_planner(p.planner, cfg.planner, cfg.model, cfg.cost, cfg.limits)
+        self.planner = make_planner(p.planner, cfg.planner, cfg.model, cfg.cost, cfg.limits,
+                                    self.geometry, cfg.leg_rate_max_m_s)
         self.planner.reset(self.dt_s)
         self.kin = PlanarLegKinematics(self.geometry)
         self.limiter = ScalarPlatformLimiter(
