@@ -48,6 +48,7 @@ __all__ = [
     "SideSillScenario",
     "CsvTrajectory3D",
     "load_scenario3d",
+    "is_scenario3d",
     "SCENARIO3D_NAMES",
 ]
 
@@ -595,6 +596,25 @@ class CsvTrajectory3D(CsvTrajectory, VehicleTrajectory3D):
     def sample(self, t_s) -> Motion6:
         t = np.clip(np.asarray(t_s, dtype=float), self.t_start_s, self.t_end_s)
         return Motion6(*(np.stack([s[k](t) for s in self._splines], -1) for k in range(3)))
+
+
+def is_scenario3d(spec: str) -> bool:
+    """Whether ``spec`` needs the 3-D runner: a built-in 3-D scenario, or a trajectory file whose
+    header names a 6-DOF-only column (x1, rx1, ry1, rz1 or their derivatives). A planar file, a
+    planar scenario, or a file that cannot be read is not (the planar reader then reports it)."""
+    if spec in SCENARIO3D_NAMES:
+        return True
+    if not spec.lower().endswith(".csv"):
+        return False
+    try:
+        with open(spec, newline="", encoding="utf-8-sig") as handle:
+            for line in handle:
+                if line.strip() and not line.lstrip().startswith("#"):
+                    header = {h.strip() for h in line.split(",")}
+                    return bool(header & set(_SIX_DOF_ONLY))
+    except (OSError, UnicodeDecodeError):
+        return False
+    return False
 
 
 def load_scenario3d(spec: str, params: Scenario3DParams = Scenario3DParams(),

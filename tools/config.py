@@ -5,14 +5,19 @@ its keys, units and why its defaults are what they are). The loader is generic o
 an unknown key, a value of the wrong type or a value that the dataclass's own validation refuses is
 a :class:`ConfigError` that names the file and the dotted key.
 
-    [object]            dz, b, mu_s, k2          (firmware_py.model.ObjectParams, less g and h0)
+    [object]            dz, b, mu_s, k2; 3-D: b_x, k_yy, k_zz (firmware_py.model.ObjectParams,
+                                                 firmware_py.model3d.Object3DParams, less g, h0)
     [world]             g
     [platform.geometry] Stewart geometry, h0_m   (firmware_py.kinematics.GeometryParams)
     [platform.limits]   tilt, rate, stroke       (firmware_py.platform.PlatformLimits)
     [cost]              c1..c14 and limits       (firmware_py.cost.CostParams)
-    [planner.NAME]      per-planner parameters   (firmware_py.planners.PlannerParams)
+    [planner.NAME]      per-planner parameters   (firmware_py.planners.PlannerParams; 3-D:
+                        [planner.fmpa3d], firmware_py.planners3d.Fmpa3DParams; the 3-D washout
+                        reads [planner.washout])
     [scenario.NAME]     horizontal, wave, and the families rough, sill, vibration, accel, ramp
-                                                 (hil.vehicle.ScenarioParams, hil/families.py)
+                                                 (hil.vehicle.ScenarioParams, hil/families.py);
+                        3-D: turn, lane-change, slalom, side-sill, brake-in-turn (hil.scenarios3d;
+                        a key's '-' may be written '_': [scenario.lane_change] is the same table)
     [simulation]        dt_s, imu lever arm
     [firmware]          rate, planner, timeouts, look-ahead (firmware_py.app.FirmwareParams)
     [firmware.imu]      IMU plausibility limits  (hal.imu.ImuParams)
@@ -43,11 +48,16 @@ from firmware_py.cost import CostParams
 from firmware_py.estimator import EstimatorParams
 from firmware_py.kinematics import GeometryParams, StewartGeometry
 from firmware_py.model import ObjectParams
+from firmware_py.model3d import Object3DParams
 from firmware_py.planners import PlannerParams
+from firmware_py.planners3d import Fmpa3DParams
 from firmware_py.platform import PlatformLimits
+from firmware_py.platform3d import Platform3DLimits
 from firmware_py.trajectory import LegLimits
 from hal.canbus import BusParams
 from hil.harness import HilParams
+from hil.scenarios3d import (BrakeInTurnParams, LaneChangeParams, Scenario3DParams, SideSillParams,
+                             SlalomParams, TurnParams)
 from hil.vehicle import ScenarioParams
 
 __all__ = ["ConfigError", "Config", "load_config", "config_from_dict", "config_to_dict"]
@@ -61,17 +71,50 @@ class ConfigError(ValueError):
 class ObjectSection:
     """The ``[object]`` section: the object on the tray (defaults: a 10 cm cube, docs/PHYSICS.md).
 
-    dz [m] centre of mass above the tray; b [m] base width; mu_s [-] static friction; k2 [m^2]
-    I_xx / m (omit for a solid cube: (b^2 + (2 dz)^2) / 12).
+    dz [m] centre of mass above the tray; b [m] base width along the direction of travel (the
+    3-D model's b_y); mu_s [-] static friction; k2 [m^2] I_xx / m (omit for a solid cube:
+    (b^2 + (2 dz)^2) / 12). 3-D runs only (docs/PHYSICS3D.md): b_x [m] the base's side across
+    (omit: b), k_yy, k_zz [m^2] I_yy / m and I_zz / m (omit: the solid box b_x by b by 2 dz).
     """
 
     dz: float = 0.05
     b: float = 0.10
     mu_s: float = 0.3
     k2: float | None = None
+    b_x: float | None = None
+    k_yy: float | None = None
+    k_zz: float | None = None
 
     def __post_init__(self) -> None:
-        ObjectParams(dz=self.dz, b=self.b, mu_s=self.mu_s, k2=self.k2)  # validates
+        planar = ObjectParams(dz=self.dz, b=self.b, mu_s=self.mu_s, k2=self.k2)  # validates
+        Object3DParams.from_planar(planar, b_x=self.b_x, k_yy=self.k_yy, k_zz=self.k_zz)  # validates
+
+
+@dataclass(frozen=True)
+class ScenarioSection(ScenarioParams):
+    """The ``[scenario]`` section: the planar scenarios' and families' tables
+    (:class:`hil.vehicle.ScenarioParams`) and the 3-D scenarios' (:mod:`hil.scenarios3d`):
+    ``[scenario.turn]``, ``[scenario.lane-change]``, ``[scenario.slalom]``,
+    ``[scenario.side-sill]``, ``[scenario.brake-in-turn]`` (``[scenario.brake-in-turn.turn]``
+    its turn)."""
+
+    turn: TurnParams = field(default_factory=TurnParams)
+    lane_change: LaneChangeParams = field(default_factory=LaneChangeParams)
+    slalom: SlalomParams = field(default_factory=SlalomParams)
+    side_sill: SideSillParams = field(default_factory=SideSillParams)
+    brake_in_turn: BrakeInTurnParams = field(default_factory=BrakeInTurnParams)
+
+    def scenarios3d(self) -> Scenario3DParams:
+        return Scenario3DParams(self.turn, self.lane_change, self.slalom, self.side_sill, self.brake_in_turn)
+
+
+@dataclass(frozen=True)
+class PlannerSection(PlannerParams):
+    """The ``[planner]`` section: the planar planners' tables (:class:`firmware_py.planners.
+    PlannerParams`) and ``[planner.fmpa3d]`` (``[planner.fmpa3d.pendulum]`` its pendulum) of the
+    6-DOF FMPA (:class:`firmware_py.planners3d.Fmpa3DParams`)."""
+
+    fmpa3d: Fmpa3DParams = field(default_factory=Fmpa3DParams)
 
 
 @dataclass(frozen=True)
@@ -120,8 +163,8 @@ class Config:
     object: ObjectSection = field(default_factory=ObjectSection)
     platform: PlatformSection = field(default_factory=PlatformSection)
     cost: CostParams = field(default_factory=CostParams)
-    planner: PlannerParams = field(default_factory=PlannerParams)
-    scenario: ScenarioParams = field(default_factory=ScenarioParams)
+    planner: PlannerSection = field(default_factory=PlannerSection)
+    scenario: ScenarioSection = field(default_factory=ScenarioSection)
     simulation: SimulationSection = field(default_factory=SimulationSection)
     hil: HilParams = field(default_factory=HilParams)
     firmware: FirmwareParams = field(default_factory=FirmwareParams)
@@ -133,6 +176,16 @@ class Config:
         """The model's parameters; h0 is the platform's neutral height."""
         o = self.object
         return ObjectParams(g=self.world.g, h0=self.platform.geometry.h0_m, dz=o.dz, b=o.b, mu_s=o.mu_s, k2=o.k2)
+
+    def model3d_params(self) -> Object3DParams:
+        """The 3-D model's parameters: the planar ones (b = b_y, k2 = k_xx) and b_x, k_yy, k_zz."""
+        o = self.object
+        return Object3DParams.from_planar(self.model_params(), b_x=o.b_x, k_yy=o.k_yy, k_zz=o.k_zz)
+
+    def limits3d(self) -> Platform3DLimits:
+        """The 6-DOF limits: tilt cone and translation box from ``[platform.limits]`` (the yaw
+        limits keep their defaults, docs/PHYSICS3D.md)."""
+        return Platform3DLimits.from_planar(self.platform.limits)
 
     def geometry(self) -> StewartGeometry:
         return StewartGeometry.from_params(self.platform.geometry)
@@ -193,6 +246,15 @@ def _convert(value: Any, tp, key: str):
 def _build(cls, table: dict, prefix: str):
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls) if f.init}
+    if any("-" in key for key in table):  # 'lane-change' is the field lane_change (scenario names)
+        spelled = {}
+        for key in table:
+            name = key.replace("-", "_") if key.replace("-", "_") in names else key
+            if name in spelled:
+                raise ConfigError(f"{prefix + '.' if prefix else ''}{key}: given twice "
+                                  f"(as {spelled[name]!r} and {key!r})")
+            spelled[name] = key
+        table = {name: table[key] for name, key in spelled.items()}
     for key in table:
         if key not in names:
             dotted = f"{prefix}.{key}" if prefix else key
@@ -213,7 +275,8 @@ def _build(cls, table: dict, prefix: str):
     except (ValueError, TypeError) as exc:
         where = prefix or "config"
         text = str(exc)  # the dataclasses' own messages usually name the dotted key already
-        raise ConfigError(text if text.startswith(f"{where}.") else f"{where}: {text}") from exc
+        named = text.startswith((f"{where}.", f"{where.replace('_', '-')}."))
+        raise ConfigError(text if named else f"{where}: {text}") from exc
 
 
 def config_from_dict(table: dict) -> Config:
