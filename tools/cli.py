@@ -56,12 +56,22 @@ def _scenario_help() -> str:
             "(columns t,y1,z1,theta1[,vy1,vz1,omega1,ay1,az1,alpha1])")
 
 
-def _add_common_run_args(p: argparse.ArgumentParser, default_planner: str) -> None:
+_SCENARIO3D_HELP = ("; 3-D (6-DOF model, docs/PHYSICS3D.md): turn, lane-change, slalom, side-sill, "
+                    "brake-in-turn (parameters in [scenario.NAME]) or a CSV file with the columns "
+                    "t,x1,y1,z1,rx1,ry1,rz1[,vx1..vrz1,ax1..arz1]")
+_PLANNER3D_HELP = ("; on a 3-D scenario: unactuated, washout (its 3-D form), fmpa3 or fmpa3d (the 6-DOF "
+                   "FMPA, [planner.fmpa3d]); the other planners have no 3-D form (exit 2); fmpa3d "
+                   "on a planar scenario runs it in 3-D")
+
+
+def _add_common_run_args(p: argparse.ArgumentParser, default_planner: str, three_d: bool = False) -> None:
     from firmware_py.planners import PLANNER_NAMES
 
-    p.add_argument("--scenario", required=True, metavar="S", help=_scenario_help())
-    p.add_argument("--planner", default=default_planner, choices=PLANNER_NAMES,
-                   help=f"motion planner (default: {default_planner})")
+    p.add_argument("--scenario", required=True, metavar="S",
+                   help=_scenario_help() + (_SCENARIO3D_HELP if three_d else ""))
+    p.add_argument("--planner", default=default_planner,
+                   choices=PLANNER_NAMES + (("fmpa3d",) if three_d else ()),
+                   help=f"motion planner (default: {default_planner})" + (_PLANNER3D_HELP if three_d else ""))
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created)")
     p.add_argument("--config", type=Path, metavar="FILE.toml", help="configuration file (default: built-in defaults)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -155,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run a planner against a scenario with ideal sensing and actuation; writes "
                                    "DIR/trajectory.csv, DIR/summary.json and DIR/plot.png.",
                        epilog=run_epilog, formatter_class=_Formatter)
-    _add_common_run_args(p, "washout")
+    _add_common_run_args(p, "washout", three_d=True)
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("hil", help="run the firmware against emulated sensors and drives over CAN",

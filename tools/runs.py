@@ -39,6 +39,14 @@ def write_run(out_dir: Path, result: SimulationResult, summary: dict, title: str
 
 
 def simulate_command(scenario_spec: str, planner_name: str, out_dir: Path, config: Config, quiet: bool = False) -> int:
+    """``aac simulate``: a 3-D scenario, a 6-DOF file or ``--planner fmpa3d`` runs the 3-D runner
+    (:func:`tools.simulate3d.simulate3d_run`); anything else the planar one, as before."""
+    from hil.scenarios3d import is_scenario3d
+
+    if is_scenario3d(scenario_spec) or planner_name == "fmpa3d":
+        from .simulate3d import simulate3d_run
+
+        return simulate3d_run(scenario_spec, planner_name, out_dir, config, quiet=quiet)
     scenario = load_scenario(scenario_spec, config.scenario)
     result = simulate(scenario, planner_name, config, progress=Progress("simulate", enabled=not quiet),
                       solve_progress=SolveProgressBar(f"{planner_name} solve", enabled=not quiet))

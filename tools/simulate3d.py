@@ -5,8 +5,9 @@ box, legs through the full inverse kinematics). The planner sees ideal vehicle-a
 the base centre: the specific force and the angular velocity and acceleration. The run is scored
 with the world form of the 3-D model.
 
-Not wired into ``aac simulate`` yet: :func:`simulate3d_command` is the entry point the command
-line will call (``python -m tools.simulate3d --help`` runs it on its own meanwhile).
+``aac simulate`` runs it for the 3-D scenarios and 6-DOF trajectory files (:func:`simulate3d_run`,
+from :func:`tools.runs.simulate_command`); ``python -m tools.simulate3d`` is the same run with the
+default configuration.
 """
 from __future__ import annotations
 
@@ -30,10 +31,15 @@ from hil.scenarios3d import VehicleTrajectory3D, load_scenario3d
 from hil.scoring import score
 from hil.vehicle import ScenarioError
 
-from .report import staged_output, write_csv, write_json
+from .report import _legend_outside, _mu_axis, _peak, fmt_mu, staged_output, write_csv, write_json
 
 __all__ = ["Simulation3DSettings", "Simulation3DResult", "run_simulation3d", "columns3d", "summary3d",
-           "plot_run3d", "simulate3d_command", "main"]
+           "plot_run3d", "PLANNER3D_OF", "planner3d_name", "settings_from_config", "simulate3d_run",
+           "simulate3d_command", "main"]
+
+#: The command line's planner names -> the 6-DOF planner run on a 3-D scenario: the planar
+#: planners that have a 3-D form (fmpa3's generalisation is fmpa3d); the others have none.
+PLANNER3D_OF = {"unactuated": "unactuated", "washout": "washout", "fmpa3": "fmpa3d", "fmpa3d": "fmpa3d"}
 
 
 @dataclass(frozen=True)
@@ -72,6 +78,23 @@ def _cost(c: Contact3D, platform: Motion6, s: Simulation3DSettings) -> np.ndarra
     tilt_rate = np.hypot(platform.qd[:, 3], platform.qd[:, 4])
     stroke = np.max(np.abs(platform.q[:, :3]), axis=1)
     return performance(tangential, tilt, tilt_rate, s.model.mu_s, s.cost, stroke)
+
+
+def planner3d_name(name: str) -> str:
+    """The 6-DOF planner run for ``name`` (:data:`PLANNER3D_OF`); ValueError naming the 3-D
+    planners when it has no 3-D form."""
+    if name not in PLANNER3D_OF:
+        raise ValueError(f"planner {name!r} has no 3-D form: for a 3-D scenario use one of "
+                         f"{', '.join(PLANNER3D_NAMES)} (fmpa3 runs as fmpa3d)")
+    return PLANNER3D_OF[name]
+
+
+def settings_from_config(config) -> Simulation3DSettings:
+    """The run's settings from a :class:`tools.config.Config`: dt, the 3-D object, the 6-DOF
+    limits (tilt cone and box from ``[platform.limits]``), geometry, leg rate and cost."""
+    return Simulation3DSettings(dt_s=config.simulation.dt_s, model=config.model3d_params(),
+                                limits=config.limits3d(), geometry=config.platform.geometry,
+                                leg_rate_max_m_s=config.platform.leg_rate_max_m_s, cost=config.cost)
 
 
 def run_simulation3d(scenario: VehicleTrajectory3D, planner: Planner3D,
@@ -139,56 +162,109 @@ def summary3d(r: Simulation3DResult) -> dict:
 
 
 def plot_run3d(path: Path, cols: dict[str, np.ndarray], title: str, mu_s: float,
-               reference_mu: np.ndarray | None = None, tilt_max_rad: float | None = None) -> None:
-    """Three panels: the path from above (the vehicle's origin, heading ticks), mu(t) with its
-    tangential components |f_tx| / f_n and |f_ty| / f_n, and the tray's tilt vector over time."""
+               unactuated: dict[str, np.ndarray] | None = None, tilt_max_rad: float | None = None) -> None:
+    """Three panels: the path from above (the vehicle's origin, heading arrows); mu(t) on the
+    project's log axis (:func:`tools.report._mu_axis`: mu_s marked, peaks in the legend) with its
+    tangential components |f_tx| / f_n and |f_ty| / f_n and the unactuated run's mu
+    (``unactuated``: {"t", "mu"}); the tray's tilt vector (rx2, ry2) and its norm against the cone."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     t = cols["t"]
-    fig = plt.figure(figsize=(12, 7.5))
-    grid = fig.add_gridspec(2, 2, width_ratios=(1, 1.6))
+    fig = plt.figure(figsize=(13, 7.5), constrained_layout=True)
+    grid = fig.add_gridspec(2, 2, width_ratios=(1, 1.7))
     ax_top = fig.add_subplot(grid[:, 0])
     ax_top.plot(cols["x1"], cols["y1"], color="k", lw=1.5)
     every = max(1, t.size // 25)
     psi = cols["rz1"][::every]
     ax_top.quiver(cols["x1"][::every], cols["y1"][::every], -np.sin(psi), np.cos(psi), angles="xy",
-                  color="tab:blue", width=0.004, scale=20)
+                  color="tab:blue", width=0.005, scale=14)
+    ax_top.plot(cols["x1"][:1], cols["y1"][:1], "o", color="tab:green", label="start")
     ax_top.set_aspect("equal", adjustable="datalim")
     ax_top.set(xlabel="x1 [m] (right)", ylabel="y1 [m] (forward)", title="path, top view (arrows: heading)")
+    ax_top.legend(loc="best", fontsize=8)
     ax_mu = fig.add_subplot(grid[0, 1])
     f_n = np.where(cols["f_n"] > 0, cols["f_n"], np.nan)
-    mu = np.minimum(cols["mu"], 10.0)
-    finite = np.isfinite(cols["mu"])
-    peak = float(np.max(cols["mu"][finite])) if finite.any() else math.inf
-    ax_mu.plot(t, mu, color="k", lw=1.6, label=f"mu (peak {peak:.3g})")
-    ax_mu.plot(t, np.abs(cols["f_tx"]) / f_n, color="tab:red", lw=1, label="|f_tx| / f_n (sideways)")
-    ax_mu.plot(t, np.abs(cols["f_ty"]) / f_n, color="tab:green", lw=1, label="|f_ty| / f_n (fore-aft)")
-    if reference_mu is not None:
-        ax_mu.plot(t, reference_mu, color="0.6", lw=1, ls=":", label=f"unactuated (peak {np.nanmax(reference_mu):.3g})")
-    ax_mu.axhline(mu_s, color="tab:orange", ls="--", lw=1, label=f"mu_s = {mu_s:g}")
-    ax_mu.set(ylabel="required friction [-]", title="friction cone")
-    ax_mu.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    mu_tx, mu_ty = np.abs(cols["f_tx"]) / f_n, np.abs(cols["f_ty"]) / f_n
+    curves = [(t, cols["mu"], f"mu, peak {fmt_mu(_peak(cols['mu']))}", {"color": "C0", "lw": 1.4}),
+              (t, mu_tx, f"|f_tx| / f_n (sideways), peak {fmt_mu(np.nanmax(mu_tx))}",
+               {"color": "C1", "lw": 0.9, "ls": "--"}),
+              (t, mu_ty, f"|f_ty| / f_n (fore-aft), peak {fmt_mu(np.nanmax(mu_ty))}",
+               {"color": "C2", "lw": 0.9, "ls": "-."})]
+    if unactuated is not None:
+        curves.append((unactuated["t"], unactuated["mu"],
+                       f"unactuated (flat tray), peak {fmt_mu(_peak(unactuated['mu']))}",
+                       {"color": "0.55", "lw": 1.0}))
+    _mu_axis(ax_mu, curves, mu_s)
+    ax_mu.set_title(title)
+    _legend_outside(ax_mu)
     ax_tilt = fig.add_subplot(grid[1, 1], sharex=ax_mu)
     deg = 180.0 / math.pi
     ax_tilt.plot(t, cols["rx2"] * deg, color="tab:blue", label="rx2 (about x: pitch)")
     ax_tilt.plot(t, cols["ry2"] * deg, color="tab:purple", label="ry2 (about y: roll)")
     ax_tilt.plot(t, np.hypot(cols["rx2"], cols["ry2"]) * deg, color="k", lw=1.4, label="|tilt|")
     if tilt_max_rad is not None:
-        ax_tilt.axhline(tilt_max_rad * deg, color="tab:orange", ls="--", lw=1, label="cone")
+        ax_tilt.axhline(tilt_max_rad * deg, color="tab:orange", ls="--", lw=1, label="tilt cone")
     ax_tilt.set(xlabel="t [s]", ylabel="tray tilt [deg]", title="tilt vector (relative to the vehicle)")
-    ax_tilt.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
+    _legend_outside(ax_tilt)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
+def _write_run3d(out_dir: Path, result: Simulation3DResult, summary: dict, title: str) -> None:
+    """DIR/trajectory.csv, DIR/summary.json, DIR/plot.png, staged: all or nothing."""
+    s = result.settings
+    unactuated = None
+    if result.planner.name != "unactuated":
+        still = contact_world3(result.vehicle, Motion6.zeros(result.t_s.shape), s.model)
+        unactuated = {"t": result.t_s, "mu": np.asarray(still.mu, dtype=float)}
+    cols = columns3d(result)
+    with staged_output(out_dir) as staging:
+        write_csv(staging / "trajectory.csv", cols)
+        write_json(staging / "summary.json", summary)
+        plot_run3d(staging / "plot.png", cols, title, s.model.mu_s, unactuated, s.limits.tilt_max_rad)
+
+
+def _report(result: Simulation3DResult, out_dir: Path) -> None:
+    m = result.metrics
+    mu = "inf (lift-off)" if m["mu_peak"] is None else f"{m['mu_peak']:.4f}"
+    print(f"{result.scenario.name} / {result.planner.name}: mu_peak {mu}, tilt_peak "
+          f"{math.degrees(m['tilt_peak_rad']):.1f} deg, stroke_peak {m['stroke_peak_m'] * 100:.1f} cm, "
+          f"limits exceeded: {m['limits_exceeded']}; wrote {out_dir}", file=sys.stderr)
+
+
+def simulate3d_run(scenario_spec: str, planner_name: str, out_dir: Path, config, quiet: bool = False) -> int:
+    """``aac simulate`` on a 3-D scenario (or a 6-DOF file, or ``--planner fmpa3d``): the scenario
+    and planner parameters from ``config`` (a :class:`tools.config.Config`); writes DIR/trajectory.csv,
+    DIR/summary.json, DIR/plot.png. Returns 0, or 2 (message on stderr) for a planner without a
+    3-D form; ScenarioError (bad scenario or file) propagates to the command line (exit 2)."""
+    from .config import config_to_dict
+    from .exit_codes import EXIT_BAD_INPUT, EXIT_OK
+    from .progress import Progress
+
+    try:
+        name3d = planner3d_name(planner_name)
+    except ValueError as exc:
+        print(f"aac simulate: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    scenario = load_scenario3d(scenario_spec, config.scenario.scenarios3d(), config.scenario)
+    settings = settings_from_config(config)
+    planner = make_planner3d(name3d, settings.model, settings.limits, config.planner.washout, config.planner.fmpa3d)
+    result = run_simulation3d(scenario, planner, settings, progress=Progress("simulate", enabled=not quiet))
+    summary = {**summary3d(result), "mode": "simulate", "model": "3-D",
+               "planner_requested": planner_name, "config": config_to_dict(config)}
+    _write_run3d(out_dir, result, summary, f"{name3d} on {scenario.name} (ideal, 3-D)")
+    if not quiet:
+        _report(result, out_dir)
+    return EXIT_OK
+
+
 def simulate3d_command(scenario_spec: str, planner_name: str, out_dir: Path,
                        settings: Simulation3DSettings = Simulation3DSettings(), quiet: bool = False) -> int:
-    """Run and write DIR/trajectory.csv, DIR/summary.json and DIR/plot.png (all or nothing).
-    Returns the exit status: 0 ok, 2 bad input (the message names the scenario / file / planner)."""
+    """Run and write DIR/trajectory.csv, DIR/summary.json and DIR/plot.png (all or nothing) with
+    ``settings`` and the default scenario and planner parameters. Returns the exit status: 0 ok,
+    2 bad input (the message names the scenario / file / planner)."""
     try:
         scenario = load_scenario3d(scenario_spec)
         planner = make_planner3d(planner_name, settings.model, settings.limits)
@@ -196,29 +272,17 @@ def simulate3d_command(scenario_spec: str, planner_name: str, out_dir: Path,
         print(f"error: {exc}", file=sys.stderr)
         return 2
     result = run_simulation3d(scenario, planner, settings)
-    reference = None
-    if planner_name != "unactuated":
-        reference = np.minimum(contact_world3(result.vehicle, Motion6.zeros(result.t_s.shape), settings.model).mu, 10.0)
-    cols = columns3d(result)
-    with staged_output(out_dir) as staging:
-        write_csv(staging / "trajectory.csv", cols)
-        write_json(staging / "summary.json", summary3d(result))
-        plot_run3d(staging / "plot.png", cols, f"{planner_name} on {scenario.name} (ideal, 3-D)",
-                   settings.model.mu_s, reference, settings.limits.tilt_max_rad)
+    _write_run3d(out_dir, result, summary3d(result), f"{planner_name} on {scenario.name} (ideal, 3-D)")
     if not quiet:
-        m = result.metrics
-        mu = "inf (lift-off)" if m["mu_peak"] is None else f"{m['mu_peak']:.4f}"
-        print(f"{scenario.name} / {planner_name}: mu_peak {mu}, tilt_peak {math.degrees(m['tilt_peak_rad']):.1f} deg, "
-              f"stroke_peak {m['stroke_peak_m'] * 100:.1f} cm, limits exceeded: {m['limits_exceeded']}; wrote {out_dir}",
-              file=sys.stderr)
+        _report(result, out_dir)
     return 0
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m tools.simulate3d",
-        description="3-D ideal simulation (model, 6-DOF planner, 6-DOF limiter; default parameters). "
-                    "Exit status: 0 ok, 2 bad input.")
+        description="3-D ideal simulation (model, 6-DOF planner, 6-DOF limiter; default parameters; "
+                    "aac simulate runs the same with a --config). Exit status: 0 ok, 2 bad input.")
     parser.add_argument("--scenario", required=True, help="turn, lane-change, slalom, side-sill, brake-in-turn, "
                         "a planar scenario (horizontal, wave, FAMILY:SEED) or a trajectory .csv (6-DOF or planar)")
     parser.add_argument("--planner", default="fmpa3d", help=f"one of {', '.join(PLANNER3D_NAMES)} (default fmpa3d)")
