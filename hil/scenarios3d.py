@@ -278,8 +278,8 @@ class SideSillParams:
 @dataclass(frozen=True)
 class Scenario3DParams:
     """Parameters of the built-in 3-D scenarios (the configuration's ``[scenario.turn]``,
-    ``[scenario.lane_change]``, ``[scenario.slalom]``, ``[scenario.side_sill]``,
-    ``[scenario.brake_in_turn]`` when the lead wires them in)."""
+    ``[scenario.lane-change]``, ``[scenario.slalom]``, ``[scenario.side-sill]``,
+    ``[scenario.brake-in-turn]``: :class:`tools.config.ScenarioSection`)."""
 
     turn: TurnParams = field(default_factory=TurnParams)
     lane_change: LaneChangeParams = field(default_factory=LaneChangeParams)

@@ -229,6 +229,13 @@ def test_fmpa3d_on_a_planar_scenario_runs_in_3d(tmp_path):
     assert np.abs(cols["ry2"]).max() < 1e-9 and np.abs(cols["rx2"]).max() > 0.05       # it tilts about x only
 
 
+def test_unwritable_out_exits_2_before_running(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder", encoding="utf-8")
+    rc, *_ = run(blocker / "run", "turn", "fmpa3d")
+    assert rc == 2 and "--out" in capsys.readouterr().err
+
+
 def test_help_names_the_3d_scenarios_and_planners(capsys):
     with pytest.raises(SystemExit):
         main(["simulate", "--help"])
