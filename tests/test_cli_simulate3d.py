@@ -220,6 +220,24 @@ def test_planar_scenarios_stay_planar(tmp_path):
     assert rc == 0 and "rx1" not in header and "model" not in summary
 
 
+def test_3d_runner_reproduces_the_planar_washout_on_a_planar_scenario(tmp_path, capsys):
+    """Cross-check of the wiring: the configuration reaches both runners alike. The planar washout
+    through ``aac simulate`` and the 3-D washout through the 3-D entry point, same config, same
+    planar scenario: the same mu (the 3-D washout reduces to the planar one for planar input)."""
+    from tools.simulate3d import simulate3d_run
+
+    config = tmp_path / "c.toml"
+    config.write_text("[simulation]\ndt_s = 0.01\n[scenario.horizontal]\nduration_s = 4.0\na_peak_m_s2 = 3.0\n"
+                      "[planner.washout]\ntilt_lp_hz = 1.5\n", encoding="utf-8")
+    rc, header, planar, _ = run(tmp_path / "planar", "horizontal", "washout", config)
+    assert rc == 0 and "rx1" not in header
+    assert simulate3d_run("horizontal", "washout", tmp_path / "3d", load_config(config), quiet=True) == 0
+    _, three_d = read_csv(tmp_path / "3d" / "trajectory.csv")
+    assert len(three_d["t"]) == len(planar["t"]) == 401
+    np.testing.assert_allclose(three_d["theta2"], planar["theta2"], atol=1e-6)
+    np.testing.assert_allclose(three_d["mu"], planar["mu"], atol=1e-5)
+
+
 def test_fmpa3d_on_a_planar_scenario_runs_in_3d(tmp_path):
     config = tmp_path / "c.toml"
     config.write_text("[simulation]\ndt_s = 0.01\n[scenario.horizontal]\nduration_s = 3.0\n", encoding="utf-8")
