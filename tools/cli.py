@@ -203,7 +203,11 @@ def build_parser() -> argparse.ArgumentParser:
                                    "aac hil; writes DIR/runs.parquet, DIR/runs.csv, DIR/configs/, "
                                    "DIR/report.md and figures. aac campaign report DIR rebuilds the "
                                    "report. Format: docs/CAMPAIGNS.md. Exit status: 0 done, 2 bad spec "
-                                   "or folder, 3 scheduler unreachable, 130 interrupted (finished runs kept).")
+                                   "or folder, 3 scheduler unreachable, 130 interrupted (finished runs kept).",
+                       epilog=epilog(EXIT_OK, EXIT_BAD_INPUT, EXIT_RUNTIME, EXIT_INTERNAL, EXIT_INTERRUPTED, notes={
+                           EXIT_RUNTIME: "the Dask scheduler is unreachable",
+                           EXIT_INTERRUPTED: "interrupted by SIGINT; finished runs are kept (--resume)"}),
+                       formatter_class=_Formatter)
     add_campaign_arguments(p)
     p.set_defaults(func=cmd_campaign)
 
