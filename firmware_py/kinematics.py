@@ -31,6 +31,7 @@ __all__ = [
     "WorkspaceError",
     "check_workspace",
     "forward_kinematics",
+    "forward_kinematics_with_ik",
     "in_workspace",
     "inverse_kinematics",
     "jacobian",
@@ -423,14 +424,15 @@ def leg_second_order_term(geom: StewartGeometry, pose6, pose6_rates, _ik=None) -
     return perp_sq / lengths + np.einsum("...ij,...ij->...i", u, vddot)
 
 
-def pose_derivatives_from_legs(geom: StewartGeometry, pose6, leg_rates, leg_accs):
+def pose_derivatives_from_legs(geom: StewartGeometry, pose6, leg_rates, leg_accs, _ik=None):
     """(pose6_rates, pose6_accs) from leg rates (m/s) and accelerations (m/s^2) at pose6.
 
     Solves ``J qd = leg_rates`` and ``J qdd = leg_accs - h(qd)``. Raises
-    ForwardKinematicsError if the Jacobian is singular at pose6.
+    ForwardKinematicsError if the Jacobian is singular at pose6. ``_ik``: ``_ik_jac`` at pose6
+    when the caller has it (:func:`forward_kinematics_with_ik`), saving its recomputation.
     """
     q = _as_pose(pose6)
-    ik = _ik_jac(geom, q)
+    ik = _ik_jac(geom, q) if _ik is None else _ik
     jac = ik[2]
     try:
         qd = np.linalg.solve(jac, np.asarray(leg_rates, dtype=float)[..., None])[..., 0]
@@ -447,7 +449,16 @@ def pose_derivatives_from_legs(geom: StewartGeometry, pose6, leg_rates, leg_accs
 
 def forward_kinematics(geom: StewartGeometry, leg_lengths, initial_pose=None, tol_m=1e-12,
                        max_iter=50, limit_tol_m=1e-3, max_condition=1e10) -> np.ndarray:
-    """pose6 (6,) whose leg lengths equal ``leg_lengths`` (6,) (m), by Newton-Raphson.
+    """pose6 (6,) whose leg lengths equal ``leg_lengths``: see :func:`forward_kinematics_with_ik`
+    (this returns its pose only)."""
+    return forward_kinematics_with_ik(geom, leg_lengths, initial_pose, tol_m, max_iter,
+                                      limit_tol_m, max_condition)[0]
+
+
+def forward_kinematics_with_ik(geom: StewartGeometry, leg_lengths, initial_pose=None,
+                               tol_m=1e-12, max_iter=50, limit_tol_m=1e-3, max_condition=1e10):
+    """(pose6 (6,) whose leg lengths equal ``leg_lengths`` (6,) (m), by Newton-Raphson; the
+    ``_ik_jac`` tuple at that pose, for :func:`pose_derivatives_from_legs`'s ``_ik``).
 
     Starts at ``initial_pose`` (default neutral; pass the previous pose for a few iterations)
     and stops when max |IK(pose) - lengths| <= tol_m (m) (tol_m is floored at a few ulps of the
@@ -477,13 +488,14 @@ def forward_kinematics(geom: StewartGeometry, leg_lengths, initial_pose=None, to
                      + float(np.max(np.abs(geom.platform_joints_m))))
     residual_max = math.inf
     for _ in range(max_iter + 1):
-        lengths, _, jac, _, _ = _ik_jac(geom, q)
+        ik = _ik_jac(geom, q)
+        lengths, jac = ik[0], ik[2]
         residual = lengths - target
         residual_max = float(np.abs(residual).max())
         if not math.isfinite(residual_max):
             break
         if residual_max <= tol:
-            return q
+            return q, ik
         q_abs = np.abs(q)
         if q_abs[:3].max() > reach_m or q_abs[3:].max() > 2.0 * math.pi:
             raise ForwardKinematicsError(

@@ -192,14 +192,20 @@ class _RpdoLayout:
         self.controlword = slots.get((0x6040, 0))
 
 
-class _TpdoLayout:
-    """TPDO1 encoding compiled from 0x1A00: struct and the object of each slot."""
+_TPDO_POSITION, _TPDO_STATUSWORD, _TPDO_MODE, _TPDO_ZERO = range(4)
+_TPDO_KIND_OF = {0x6064: _TPDO_POSITION, 0x6041: _TPDO_STATUSWORD, 0x6061: _TPDO_MODE}
 
-    __slots__ = ("pack", "objects")
+
+class _TpdoLayout:
+    """TPDO1 encoding compiled from 0x1A00: struct, the object of each slot and what the slot
+    sends (``kinds``: one of the ``_TPDO_*`` codes, so the SYNC path does no object lookup)."""
+
+    __slots__ = ("pack", "objects", "kinds")
 
     def __init__(self, entries: list[tuple[int, int, int, str]]) -> None:
         self.pack = struct.Struct("<" + "".join(code for *_, code in entries)).pack
         self.objects = tuple((index, sub) for index, sub, _, _ in entries)
+        self.kinds = tuple(_TPDO_KIND_OF.get(index, _TPDO_ZERO) for index, _ in self.objects)
 
 
 @dataclass
@@ -788,7 +794,10 @@ class DriveBank:
             if st.stuck_position_m is not None:
                 targets[st.index] = st.stuck_position_m
         self.model.set_target(t, targets)
-        demand = self.model.demand_position
+        # plain floats: the same values as the arrays' elements, without numpy scalar indexing
+        demand = self.model.demand_position.tolist()
+        position = position.tolist()
+        params = self.params
         for st in self.states.values():
             if st.nmt is not NmtState.OPERATIONAL or "silent" in st.faults:
                 continue
@@ -805,24 +814,25 @@ class DriveBank:
                 st.tpdo_sync_count = 0
             elif kind < 254:
                 continue  # 0 (acyclic synchronous) and reserved types: not emulated
-            data = layout.pack(*[self._object_value(st, obj, position, demand)
-                                 for obj in layout.objects])
+            data = layout.pack(*[self._slot_value(st, slot, position, demand)
+                                 for slot in layout.kinds])
             if kind >= 254 and data == st.last_tpdo:
                 continue  # event-driven: only on change
             st.last_tpdo = data
-            due = t + self.params.tpdo_delay_s + self.params.tpdo_stagger_s * st.index
+            due = t + params.tpdo_delay_s + params.tpdo_stagger_s * st.index
             self.outbox.put(due, can.Message(arbitration_id=0x180 + st.node, is_extended_id=False,
                                              data=data, check=False))
             st.counters["tpdo"] += 1
 
-    def _object_value(self, st: DriveNodeState, obj: tuple[int, int], position, demand) -> int:
-        index = obj[0]
-        if index == 0x6064:
+    def _slot_value(self, st: DriveNodeState, kind: int, position, demand) -> int:
+        """The value of one TPDO slot (``kind``: a ``_TPDO_*`` code); ``position`` / ``demand``
+        per leg [m] (lists or arrays)."""
+        if kind == _TPDO_POSITION:
             x = float(position[st.index]) + st.offset_m
-            return max(-2 ** 31, min(2 ** 31 - 1, round(x * st.units_per_m)))
-        if index == 0x6041:
+            return max(-2147483648, min(2147483647, round(x * st.units_per_m)))
+        if kind == _TPDO_STATUSWORD:
             return self._statusword(st, position, demand)
-        if index == 0x6061:
+        if kind == _TPDO_MODE:
             return st.mode
         return 0
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_py.cost import CostParams, performance
-from firmware_py.kinematics import (StewartGeometry, forward_kinematics, neutral_pose,
+from firmware_py.kinematics import (StewartGeometry, forward_kinematics_with_ik, neutral_pose,
                                     pose_derivatives_from_legs)
 from firmware_py.model import ContactForces, ObjectParams, PlanarMotion, contact_world
 
@@ -56,10 +56,10 @@ class Plant:
         pose carried ``dt_s`` ahead by its rates and accelerations (one iteration instead of
         two at the HIL's 5 ms steps; the result is the same to the 1e-10 m tolerance)."""
         guess = self.pose6 + dt_s * (self._rates + 0.5 * dt_s * self._accs) if dt_s > 0 else self.pose6
-        pose = forward_kinematics(self.geometry, np.asarray(lengths, dtype=float), guess,
-                                  tol_m=1e-10)
+        pose, ik = forward_kinematics_with_ik(self.geometry, np.asarray(lengths, dtype=float),
+                                              guess, tol_m=1e-10)
         self.pose6 = pose
-        qd, qdd = pose_derivatives_from_legs(self.geometry, pose, rates, accs)
+        qd, qdd = pose_derivatives_from_legs(self.geometry, pose, rates, accs, _ik=ik)
         self._rates, self._accs = qd, qdd
         return pose, qd, qdd
 

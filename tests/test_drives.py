@@ -32,6 +32,7 @@ from hal.clock import SimulatedClock
 from hal.drive_bringup import (EDS_PATH, DriveBringup, DriveBringupError, DriveBringupParams,
                                abort_text)
 from hil.drive_model import DriveModelParams
+from hil import drive_node as dn
 from hil.drive_node import DriveBank, DriveNodeParams, Outbox
 from hil.harness import HilParams, default_firmware_factory, run_hil
 from hil.vehicle import load_scenario
@@ -255,12 +256,13 @@ def test_actual_not_following_within_the_window_is_a_fault(tmp_path):
     def slip(world, i, t):
         if i == 150:  # node 3 reports 8 cm more than its loop acts on (a broken encoder read-out)
             bank = world.drives
-            honest = bank._object_value
+            honest = bank._slot_value
+            position_slot = dn._TPDO_KIND_OF[0x6064]
 
-            def report(st_, obj, position, demand):
-                value = honest(st_, obj, position, demand)
-                return value + 80000 if st_.node == 3 and obj[0] == 0x6064 else value
-            bank._object_value = report
+            def report(st_, kind, position, demand):
+                value = honest(st_, kind, position, demand)
+                return value + 80000 if st_.node == 3 and kind == position_slot else value
+            bank._slot_value = report
 
     # the drive's own following-error bit does not rise (its loop follows its own count):
     # the firmware sees actual - commanded outside its window for longer than the time-out
