@@ -32,6 +32,12 @@ import numpy as np
 __all__ = ["DriveModelParams", "DriveModel"]
 
 
+def _clip(a: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """np.clip(a, lo, hi) for lo <= hi, the same values without np.clip's per-call overhead
+    (several microseconds on six legs; the drive model clips a few times per substep)."""
+    return np.minimum(np.maximum(a, lo), hi)
+
+
 @dataclass(frozen=True)
 class DriveModelParams:
     """Parameters of one linear-actuator drive (the same for every leg).
@@ -118,7 +124,7 @@ class DriveModel:
     def reset(self, lengths, t: float = 0.0) -> None:
         """Drives at rest at `lengths` [m] (clamped into the stroke) at time `t` [s]."""
         p = self.params
-        x = np.clip(self._lengths("lengths", lengths), p.length_min_m, p.length_max_m)
+        x = _clip(self._lengths("lengths", lengths), p.length_min_m, p.length_max_m)
         self._t = _finite_time("t", t)
         self._x = x.copy()
         self._v = np.zeros(self.n_legs)
@@ -133,7 +139,7 @@ class DriveModel:
         self._require_initialised()
         t = _finite_time("t", t)
         p = self.params
-        target = np.clip(self._lengths("target_lengths", target_lengths),
+        target = _clip(self._lengths("target_lengths", target_lengths),
                          p.length_min_m, p.length_max_m)
         if not math.isnan(self._t_last_sync) and t < self._t_last_sync:
             raise ValueError(f"set_target time {t!r} is before the previous SYNC "
@@ -171,7 +177,7 @@ class DriveModel:
     def _derivative(self, x: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
         p = self.params
         a = self._wn2 * (u - x) - self._two_zeta_wn * v
-        a = np.clip(a, -p.a_max_m_s2, p.a_max_m_s2)
+        a = _clip(a, -p.a_max_m_s2, p.a_max_m_s2)
         a = np.where(((v >= p.v_max_m_s) & (a > 0.0)) | ((v <= -p.v_max_m_s) & (a < 0.0)), 0.0, a)
         a = np.where(((x >= p.length_max_m) & (a > 0.0)) | ((x <= p.length_min_m) & (a < 0.0)),
                      0.0, a)
@@ -179,9 +185,9 @@ class DriveModel:
 
     def _saturate(self, x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p = self.params
-        v = np.clip(v, -p.v_max_m_s, p.v_max_m_s)
+        v = _clip(v, -p.v_max_m_s, p.v_max_m_s)
         at_max, at_min = x >= p.length_max_m, x <= p.length_min_m
-        x = np.clip(x, p.length_min_m, p.length_max_m)
+        x = _clip(x, p.length_min_m, p.length_max_m)
         v = np.where((at_max & (v > 0.0)) | (at_min & (v < 0.0)), 0.0, v)  # end stop
         return x, v
 

@@ -86,6 +86,10 @@ _ABORT_NOT_MAPPABLE = 0x06040041
 _ABORT_PDO_LENGTH = 0x06040042
 _STATUSWORD_OF: dict[tuple[DriveState, bool], int] = {}
 """Memo of statusword_for_state by (state, in CSP)."""
+_SW_FOLLOWING_ERROR = int(StatuswordBit.FOLLOWING_ERROR)  # plain ints: no IntFlag arithmetic
+_SW_TARGET_REACHED = int(StatuswordBit.TARGET_REACHED)      # in the SYNC path
+_SW_INTERNAL_LIMIT_ACTIVE = int(StatuswordBit.INTERNAL_LIMIT_ACTIVE)
+_SW_REMOTE = int(StatuswordBit.REMOTE)
 _STRUCT = {(0x4, 32): "i", (0x7, 32): "I", (0x3, 16): "h", (0x6, 16): "H", (0x2, 8): "b",
            (0x5, 8): "B"}
 
@@ -538,27 +542,28 @@ class DriveBank:
     def _statusword(self, st: DriveNodeState, position, demand) -> int:
         """Statusword of ``st``; ``position`` / ``demand``: the bank's arrays when the caller
         has them (one SYNC computes them once for all nodes)."""
-        word = _STATUSWORD_OF.get((st.state, st.mode == _MODE_CSP))
+        state = st.state
+        key = (state, st.mode == _MODE_CSP)
+        word = _STATUSWORD_OF.get(key)
         if word is None:
-            word = _STATUSWORD_OF[(st.state, st.mode == _MODE_CSP)] = statusword_for_state(
-                st.state, target_followed=st.mode == _MODE_CSP)
-        if st.state is DriveState.OPERATION_ENABLED:
+            word = _STATUSWORD_OF[key] = int(statusword_for_state(state, target_followed=key[1]))
+        if state is DriveState.OPERATION_ENABLED:
             if position is None:
                 position, demand = self.position, self.model.demand_position
             demand = float(demand[st.index])
             if st.stuck_position_m is not None and st.latched_target_m is not None:
                 demand = st.latched_target_m  # the model holds the seized leg; the firmware does not
             x = float(position[st.index])
-            err = abs(demand - x)
-            if err > self.model.params.following_error_limit_m:
-                word |= StatuswordBit.FOLLOWING_ERROR
-            if st.latched_target_m is not None and abs(st.latched_target_m - x) < 1e-4:
-                word |= StatuswordBit.TARGET_REACHED
+            if abs(demand - x) > self.model.params.following_error_limit_m:
+                word |= _SW_FOLLOWING_ERROR
+            latched = st.latched_target_m
+            if latched is not None and abs(latched - x) < 1e-4:
+                word |= _SW_TARGET_REACHED
         if st.target_saturated:
-            word |= StatuswordBit.INTERNAL_LIMIT_ACTIVE
+            word |= _SW_INTERNAL_LIMIT_ACTIVE
         if st.nmt is NmtState.OPERATIONAL:
-            word |= StatuswordBit.REMOTE
-        return int(word)
+            word |= _SW_REMOTE
+        return word
 
     def counters(self) -> dict:
         return {n: dict(st.counters) for n, st in self.states.items()}
