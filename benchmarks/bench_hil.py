@@ -3,8 +3,9 @@
 A script, not a test: ``.venv/bin/python benchmarks/bench_hil.py [--planner P] [--duration S]``
 runs the wave scenario (default 20 s) at 200 Hz through the HIL on the simulated clock and prints
 
-- the HIL's speed in multiples of real time (simulated time / wall time, world + firmware), and
-  the firmware's share of the wall time;
+- the HIL's speed in multiples of real time (simulated time / wall time, world + firmware), the
+  same per CPU second (``time.process_time``: the figure to compare on a shared, loaded machine),
+  and the firmware's share of the wall time;
 - the firmware's compute per cycle per stage (median, p99, max in microseconds), from its own
   ``stage_times()`` (plus the harness's wall-clock measure of the whole ``cycle()`` call).
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -37,12 +39,15 @@ def main(argv=None) -> int:
         scenario=dataclasses.replace(base.scenario, wave=dataclasses.replace(WaveParams(), duration_s=args.duration)),
         hil=HilParams(control_rate_hz=args.rate))
     scenario = load_scenario("wave", cfg.scenario)
+    cpu0 = time.process_time()
     result = run_hil(scenario, args.planner, cfg, seed=args.seed)
+    cpu_s = time.process_time() - cpu0
     timing = result.timing
     fw_total_s = timing["firmware_wall_s"]
     print(f"HIL wave {args.duration:g} s at {args.rate:g} Hz, planner {args.planner}: "
           f"{timing['hil_time_s']:.2f} s simulated in {timing['wall_s']:.2f} s wall = "
-          f"{timing['speed_x_realtime']:.2f}x real time "
+          f"{timing['speed_x_realtime']:.2f}x real time; {cpu_s:.2f} s CPU = "
+          f"{timing['hil_time_s'] / cpu_s:.2f}x real time per CPU second "
           f"(firmware ~{100 * fw_total_s / timing['wall_s']:.0f} % of the wall time)")
     print(f"HIL mu_peak {result.metrics['mu_peak']:.4f}, firmware state at the end: "
           f"{result.diagnostics['firmware_state_final']}")

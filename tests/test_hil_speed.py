@@ -119,6 +119,38 @@ def test_plant_warm_start_gives_the_cold_start_pose():
         assert np.allclose(a[0], b[0], atol=1e-9) and np.allclose(a[1], b[1], atol=1e-9)
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-0.04, 0.04), min_size=3, max_size=3),
+       st.lists(st.floats(-0.2, 0.2), min_size=3, max_size=3),
+       st.lists(st.floats(-0.5, 0.5), min_size=6, max_size=6),
+       st.lists(st.floats(-5.0, 5.0), min_size=6, max_size=6))
+def test_fk_with_ik_hands_the_derivatives_the_ik_at_its_pose(xyz, angles, leg_rates, leg_accs):
+    """The plant's shortcut (the FK's last IK/Jacobian reused for the pose derivatives) gives
+    bit for bit what computing them afresh at the returned pose gives."""
+    geom = Config().geometry()
+    truth = kin.neutral_pose(geom) + np.r_[xyz, angles]
+    legs = kin.inverse_kinematics(geom, truth)
+    pose, ik = kin.forward_kinematics_with_ik(geom, legs, tol_m=1e-10)
+    assert np.array_equal(pose, kin.forward_kinematics(geom, legs, tol_m=1e-10))
+    for got, fresh in zip(ik, kin._ik_jac(geom, pose)):
+        assert np.array_equal(got, fresh)
+    reused = kin.pose_derivatives_from_legs(geom, pose, leg_rates, leg_accs, _ik=ik)
+    afresh = kin.pose_derivatives_from_legs(geom, pose, leg_rates, leg_accs)
+    assert all(np.array_equal(a, b) for a, b in zip(reused, afresh))
+    # and the pose is the true one (the lengths pin it down near neutral)
+    assert np.allclose(pose, truth, atol=1e-8)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-1e3, 1e3) | st.sampled_from([0.0, -0.0, 0.35, 0.45]), min_size=6, max_size=6),
+       st.floats(-1.0, 0.4), st.floats(0.0, 1.0))
+def test_drive_model_clip_equals_np_clip(values, lo, width):
+    from hil.drive_model import _clip
+
+    a = np.array(values)
+    assert np.array_equal(_clip(a, lo, lo + width), np.clip(a, lo, lo + width))
+
+
 def test_bad_hil_speed_keys():
     from tools.config import ConfigError
 
