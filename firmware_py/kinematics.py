@@ -447,6 +447,9 @@ def pose_derivatives_from_legs(geom: StewartGeometry, pose6, leg_rates, leg_accs
 # Forward kinematics
 # ---------------------------------------------------------------------------------------------
 
+_EPS = float(np.finfo(float).eps)
+
+
 def forward_kinematics(geom: StewartGeometry, leg_lengths, initial_pose=None, tol_m=1e-12,
                        max_iter=50, limit_tol_m=1e-3, max_condition=1e10) -> np.ndarray:
     """pose6 (6,) whose leg lengths equal ``leg_lengths``: see :func:`forward_kinematics_with_ik`
@@ -473,16 +476,17 @@ def forward_kinematics_with_ik(geom: StewartGeometry, leg_lengths, initial_pose=
     if not np.all(np.isfinite(target)):
         raise ForwardKinematicsError(f"leg_lengths must be finite, got {target.tolist()}")
     low, high = geom.leg_min_m - limit_tol_m, geom.leg_max_m + limit_tol_m
-    bad = np.flatnonzero((target < low) | (target > high))
-    if bad.size:
-        i = int(bad[0])
+    target_list = target.tolist()  # six plain floats: cheaper checks than numpy reductions
+    target_max = max(target_list)
+    if min(target_list) < low or target_max > high:
+        i = int(np.flatnonzero((target < low) | (target > high))[0])
         raise ForwardKinematicsError(
             f"leg {i + 1} length {target[i]:.6f} m outside limits [{geom.leg_min_m}, "
             f"{geom.leg_max_m}] m (tolerance {limit_tol_m} m)")
     q = neutral_pose(geom) if initial_pose is None else np.array(initial_pose, dtype=float)
     if q.shape != (6,) or not np.all(np.isfinite(q)):
         raise ForwardKinematicsError(f"initial_pose must be 6 finite numbers, got {q.tolist()}")
-    tol = max(float(tol_m), 8.0 * np.finfo(float).eps * float(np.max(target)))
+    tol = max(float(tol_m), 8.0 * _EPS * target_max)
     # A pose this far from neutral means the iteration has run away (unreachable lengths).
     reach_m = 2.0 * (geom.leg_max_m + float(np.max(np.abs(geom.base_joints_m)))
                      + float(np.max(np.abs(geom.platform_joints_m))))

@@ -234,9 +234,10 @@ class DriveModel:
     def _unsaturated(self, x: np.ndarray, v: np.ndarray, u: np.ndarray) -> bool:
         """No limit acts at this state: every leg inside the stroke, below v_max and a_max."""
         p = self.params
-        a = self._wn2 * (u - x) - self._two_zeta_wn * v
-        return bool(np.abs(v).max() < p.v_max_m_s and np.abs(a).max() < p.a_max_m_s2
-                    and x.max() < p.length_max_m and x.min() > p.length_min_m)
+        a = (self._wn2 * (u - x) - self._two_zeta_wn * v).tolist()
+        xs = x.tolist()  # six plain floats: Python's max/min beat numpy's reductions here
+        return (max(map(abs, v.tolist())) < p.v_max_m_s and max(map(abs, a)) < p.a_max_m_s2
+                and max(xs) < p.length_max_m and min(xs) > p.length_min_m)
 
     def _exact_substep(self, x, v, t: float, h: float, u0, u1, coefficients):
         """The exact step over [t, t + h]; split where the delayed demand has a knot inside (an
