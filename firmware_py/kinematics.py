@@ -129,23 +129,34 @@ def _rotation_and_partials(angles):
     return R, dR
 
 
+# Factor indices of the six second-order products (Z.. @ Y.. @ X..) in the stacked factors of
+# _rotation_second_order_single: 0-2 X, X', X''; 3-5 Y, Y', Y''; 6-8 Z, Z', Z''.
+_SECOND_ORDER_Z = np.array([6, 6, 8, 6, 7, 7])
+_SECOND_ORDER_Y = np.array([3, 5, 3, 4, 3, 4])
+_SECOND_ORDER_X = np.array([2, 0, 0, 1, 1, 0])
+
+
 def _rotation_second_order_single(angles, rates) -> np.ndarray:
     """Fast path of _rotation_second_order for one pose (plain floats, 3x3 products): the HIL
-    plant calls it once per step, where the batched form's array building dominated."""
+    plant calls it once per step, where the batched form's array building dominated. The nine
+    factors are built in one array and the six products taken as one stacked matmul; the
+    weighted sum runs in the batched form's order (w_x^2, w_y^2, w_z^2, 2 w_x w_y, 2 w_x w_z,
+    2 w_y w_z), so it gives the same bits as six separate products summed left to right."""
     (cx, cy, cz), (sx, sy, sz) = np.cos(angles).tolist(), np.sin(angles).tolist()
-    X = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
-    X1 = np.array([[0.0, 0.0, 0.0], [0.0, -sx, -cx], [0.0, cx, -sx]])
-    X2 = np.array([[0.0, 0.0, 0.0], [0.0, -cx, sx], [0.0, -sx, -cx]])
-    Y = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
-    Y1 = np.array([[-sy, 0.0, cy], [0.0, 0.0, 0.0], [-cy, 0.0, -sy]])
-    Y2 = np.array([[-cy, 0.0, -sy], [0.0, 0.0, 0.0], [sy, 0.0, -cy]])
-    Z = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
-    Z1 = np.array([[-sz, -cz, 0.0], [cz, -sz, 0.0], [0.0, 0.0, 0.0]])
-    Z2 = np.array([[-cz, sz, 0.0], [-sz, -cz, 0.0], [0.0, 0.0, 0.0]])
+    f = np.array([
+        [[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]],      # X
+        [[0.0, 0.0, 0.0], [0.0, -sx, -cx], [0.0, cx, -sx]],    # X'
+        [[0.0, 0.0, 0.0], [0.0, -cx, sx], [0.0, -sx, -cx]],    # X''
+        [[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]],      # Y
+        [[-sy, 0.0, cy], [0.0, 0.0, 0.0], [-cy, 0.0, -sy]],    # Y'
+        [[-cy, 0.0, -sy], [0.0, 0.0, 0.0], [sy, 0.0, -cy]],    # Y''
+        [[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]],      # Z
+        [[-sz, -cz, 0.0], [cz, -sz, 0.0], [0.0, 0.0, 0.0]],    # Z'
+        [[-cz, sz, 0.0], [-sz, -cz, 0.0], [0.0, 0.0, 0.0]]])   # Z''
     wx, wy, wz = (float(w) for w in rates)
-    return (wx * wx * (Z @ Y @ X2) + wy * wy * (Z @ Y2 @ X) + wz * wz * (Z2 @ Y @ X)
-            + 2.0 * wx * wy * (Z @ Y1 @ X1) + 2.0 * wx * wz * (Z1 @ Y @ X1)
-            + 2.0 * wy * wz * (Z1 @ Y1 @ X))
+    products = np.matmul(np.matmul(f[_SECOND_ORDER_Z], f[_SECOND_ORDER_Y]), f[_SECOND_ORDER_X])
+    weights = np.array([wx * wx, wy * wy, wz * wz, 2.0 * wx * wy, 2.0 * wx * wz, 2.0 * wy * wz])
+    return (weights[:, None, None] * products).sum(axis=0)
 
 
 def _rotation_second_order(angles, rates):

@@ -104,6 +104,27 @@ def test_single_pose_rotation_term_equals_batched(angles, rates):
     assert np.allclose(single, batched, rtol=0, atol=1e-12)
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-1.5, 1.5), min_size=3, max_size=3), st.lists(st.floats(-5, 5), min_size=3, max_size=3))
+def test_stacked_rotation_term_equals_six_separate_products_bit_for_bit(angles, rates):
+    """The single-pose path's stacked matmul against the plain formula, product by product."""
+    (cx, cy, cz), (sx, sy, sz) = np.cos(angles).tolist(), np.sin(angles).tolist()
+    X = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+    X1 = np.array([[0.0, 0.0, 0.0], [0.0, -sx, -cx], [0.0, cx, -sx]])
+    X2 = -X + np.diag([1.0, 0.0, 0.0])
+    Y = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+    Y1 = np.array([[-sy, 0.0, cy], [0.0, 0.0, 0.0], [-cy, 0.0, -sy]])
+    Y2 = -Y + np.diag([0.0, 1.0, 0.0])
+    Z = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
+    Z1 = np.array([[-sz, -cz, 0.0], [cz, -sz, 0.0], [0.0, 0.0, 0.0]])
+    Z2 = -Z + np.diag([0.0, 0.0, 1.0])
+    wx, wy, wz = rates
+    plain = (wx * wx * (Z @ Y @ X2) + wy * wy * (Z @ Y2 @ X) + wz * wz * (Z2 @ Y @ X)
+             + 2.0 * wx * wy * (Z @ Y1 @ X1) + 2.0 * wx * wz * (Z1 @ Y @ X1)
+             + 2.0 * wy * wz * (Z1 @ Y1 @ X))
+    assert np.array_equal(kin._rotation_second_order_single(np.array(angles), rates), plain + 0.0)
+
+
 def test_plant_warm_start_gives_the_cold_start_pose():
     geom = Config().geometry()
     warm, cold = Plant(geom, Config().model_params()), Plant(geom, Config().model_params())
