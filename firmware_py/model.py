@@ -125,6 +125,8 @@ class ContactForces(NamedTuple):
 def rot2(angle_rad):
     """Rotation matrices R(a) = [[cos a, -sin a], [sin a, cos a]], shape (..., 2, 2)."""
     c, s = np.cos(angle_rad), np.sin(angle_rad)
+    if np.ndim(c) == 0:  # one angle (the HIL's per-step calls): one small array, no stacking
+        return np.array([[c, -s], [s, c]], dtype=float)
     return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
 
 
@@ -134,6 +136,8 @@ def _apply(rotation: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def _perp(v: np.ndarray) -> np.ndarray:
     """J v with J = R(pi/2): (y, z) -> (-z, y)."""
+    if np.ndim(v) == 1:  # one vector: no stacking
+        return np.array([-v[1], v[0]], dtype=float)
     return np.stack([-v[..., 1], v[..., 0]], -1)
 
 

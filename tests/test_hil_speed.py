@@ -125,6 +125,20 @@ def test_stacked_rotation_term_equals_six_separate_products_bit_for_bit(angles, 
     assert np.array_equal(kin._rotation_second_order_single(np.array(angles), rates), plain + 0.0)
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-10.0, 10.0), st.lists(st.floats(-1e3, 1e3), min_size=2, max_size=2))
+def test_single_angle_rot2_and_perp_equal_the_batched_forms(angle, v):
+    """firmware_py.model's one-angle / one-vector fast paths against the stacked forms."""
+    from firmware_py import model
+
+    assert np.array_equal(model.rot2(angle), model.rot2(np.array([angle, 0.3]))[0])
+    assert np.array_equal(model.rot2(np.float64(angle)), model.rot2(np.array([[angle]]))[0, 0])
+    assert model.rot2(angle).shape == (2, 2) and model.rot2(np.zeros((4, 3))).shape == (4, 3, 2, 2)
+    vec = np.array(v)
+    assert np.array_equal(model._perp(vec), model._perp(np.stack([vec, vec]))[1])
+    assert np.array_equal(model._perp(vec), model.rot2(np.pi / 2).round(12) @ vec)
+
+
 def test_plant_warm_start_gives_the_cold_start_pose():
     geom = Config().geometry()
     warm, cold = Plant(geom, Config().model_params()), Plant(geom, Config().model_params())
