@@ -31,6 +31,7 @@ __all__ = [
     "WorkspaceError",
     "check_workspace",
     "forward_kinematics",
+    "forward_kinematics_with_ik",
     "in_workspace",
     "inverse_kinematics",
     "jacobian",
@@ -128,23 +129,34 @@ def _rotation_and_partials(angles):
     return R, dR
 
 
+# Factor indices of the six second-order products (Z.. @ Y.. @ X..) in the stacked factors of
+# _rotation_second_order_single: 0-2 X, X', X''; 3-5 Y, Y', Y''; 6-8 Z, Z', Z''.
+_SECOND_ORDER_Z = np.array([6, 6, 8, 6, 7, 7])
+_SECOND_ORDER_Y = np.array([3, 5, 3, 4, 3, 4])
+_SECOND_ORDER_X = np.array([2, 0, 0, 1, 1, 0])
+
+
 def _rotation_second_order_single(angles, rates) -> np.ndarray:
     """Fast path of _rotation_second_order for one pose (plain floats, 3x3 products): the HIL
-    plant calls it once per step, where the batched form's array building dominated."""
+    plant calls it once per step, where the batched form's array building dominated. The nine
+    factors are built in one array and the six products taken as one stacked matmul; the
+    weighted sum runs in the batched form's order (w_x^2, w_y^2, w_z^2, 2 w_x w_y, 2 w_x w_z,
+    2 w_y w_z), so it gives the same bits as six separate products summed left to right."""
     (cx, cy, cz), (sx, sy, sz) = np.cos(angles).tolist(), np.sin(angles).tolist()
-    X = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
-    X1 = np.array([[0.0, 0.0, 0.0], [0.0, -sx, -cx], [0.0, cx, -sx]])
-    X2 = np.array([[0.0, 0.0, 0.0], [0.0, -cx, sx], [0.0, -sx, -cx]])
-    Y = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
-    Y1 = np.array([[-sy, 0.0, cy], [0.0, 0.0, 0.0], [-cy, 0.0, -sy]])
-    Y2 = np.array([[-cy, 0.0, -sy], [0.0, 0.0, 0.0], [sy, 0.0, -cy]])
-    Z = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
-    Z1 = np.array([[-sz, -cz, 0.0], [cz, -sz, 0.0], [0.0, 0.0, 0.0]])
-    Z2 = np.array([[-cz, sz, 0.0], [-sz, -cz, 0.0], [0.0, 0.0, 0.0]])
+    f = np.array([
+        [[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]],      # X
+        [[0.0, 0.0, 0.0], [0.0, -sx, -cx], [0.0, cx, -sx]],    # X'
+        [[0.0, 0.0, 0.0], [0.0, -cx, sx], [0.0, -sx, -cx]],    # X''
+        [[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]],      # Y
+        [[-sy, 0.0, cy], [0.0, 0.0, 0.0], [-cy, 0.0, -sy]],    # Y'
+        [[-cy, 0.0, -sy], [0.0, 0.0, 0.0], [sy, 0.0, -cy]],    # Y''
+        [[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]],      # Z
+        [[-sz, -cz, 0.0], [cz, -sz, 0.0], [0.0, 0.0, 0.0]],    # Z'
+        [[-cz, sz, 0.0], [-sz, -cz, 0.0], [0.0, 0.0, 0.0]]])   # Z''
     wx, wy, wz = (float(w) for w in rates)
-    return (wx * wx * (Z @ Y @ X2) + wy * wy * (Z @ Y2 @ X) + wz * wz * (Z2 @ Y @ X)
-            + 2.0 * wx * wy * (Z @ Y1 @ X1) + 2.0 * wx * wz * (Z1 @ Y @ X1)
-            + 2.0 * wy * wz * (Z1 @ Y1 @ X))
+    products = np.matmul(np.matmul(f[_SECOND_ORDER_Z], f[_SECOND_ORDER_Y]), f[_SECOND_ORDER_X])
+    weights = np.array([wx * wx, wy * wy, wz * wz, 2.0 * wx * wy, 2.0 * wx * wz, 2.0 * wy * wz])
+    return (weights[:, None, None] * products).sum(axis=0)
 
 
 def _rotation_second_order(angles, rates):
@@ -423,14 +435,15 @@ def leg_second_order_term(geom: StewartGeometry, pose6, pose6_rates, _ik=None) -
     return perp_sq / lengths + np.einsum("...ij,...ij->...i", u, vddot)
 
 
-def pose_derivatives_from_legs(geom: StewartGeometry, pose6, leg_rates, leg_accs):
+def pose_derivatives_from_legs(geom: StewartGeometry, pose6, leg_rates, leg_accs, _ik=None):
     """(pose6_rates, pose6_accs) from leg rates (m/s) and accelerations (m/s^2) at pose6.
 
     Solves ``J qd = leg_rates`` and ``J qdd = leg_accs - h(qd)``. Raises
-    ForwardKinematicsError if the Jacobian is singular at pose6.
+    ForwardKinematicsError if the Jacobian is singular at pose6. ``_ik``: ``_ik_jac`` at pose6
+    when the caller has it (:func:`forward_kinematics_with_ik`), saving its recomputation.
     """
     q = _as_pose(pose6)
-    ik = _ik_jac(geom, q)
+    ik = _ik_jac(geom, q) if _ik is None else _ik
     jac = ik[2]
     try:
         qd = np.linalg.solve(jac, np.asarray(leg_rates, dtype=float)[..., None])[..., 0]
@@ -445,9 +458,21 @@ def pose_derivatives_from_legs(geom: StewartGeometry, pose6, leg_rates, leg_accs
 # Forward kinematics
 # ---------------------------------------------------------------------------------------------
 
+_EPS = float(np.finfo(float).eps)
+
+
 def forward_kinematics(geom: StewartGeometry, leg_lengths, initial_pose=None, tol_m=1e-12,
                        max_iter=50, limit_tol_m=1e-3, max_condition=1e10) -> np.ndarray:
-    """pose6 (6,) whose leg lengths equal ``leg_lengths`` (6,) (m), by Newton-Raphson.
+    """pose6 (6,) whose leg lengths equal ``leg_lengths``: see :func:`forward_kinematics_with_ik`
+    (this returns its pose only)."""
+    return forward_kinematics_with_ik(geom, leg_lengths, initial_pose, tol_m, max_iter,
+                                      limit_tol_m, max_condition)[0]
+
+
+def forward_kinematics_with_ik(geom: StewartGeometry, leg_lengths, initial_pose=None,
+                               tol_m=1e-12, max_iter=50, limit_tol_m=1e-3, max_condition=1e10):
+    """(pose6 (6,) whose leg lengths equal ``leg_lengths`` (6,) (m), by Newton-Raphson; the
+    ``_ik_jac`` tuple at that pose, for :func:`pose_derivatives_from_legs`'s ``_ik``).
 
     Starts at ``initial_pose`` (default neutral; pass the previous pose for a few iterations)
     and stops when max |IK(pose) - lengths| <= tol_m (m) (tol_m is floored at a few ulps of the
@@ -462,28 +487,30 @@ def forward_kinematics(geom: StewartGeometry, leg_lengths, initial_pose=None, to
     if not np.all(np.isfinite(target)):
         raise ForwardKinematicsError(f"leg_lengths must be finite, got {target.tolist()}")
     low, high = geom.leg_min_m - limit_tol_m, geom.leg_max_m + limit_tol_m
-    bad = np.flatnonzero((target < low) | (target > high))
-    if bad.size:
-        i = int(bad[0])
+    target_list = target.tolist()  # six plain floats: cheaper checks than numpy reductions
+    target_max = max(target_list)
+    if min(target_list) < low or target_max > high:
+        i = int(np.flatnonzero((target < low) | (target > high))[0])
         raise ForwardKinematicsError(
             f"leg {i + 1} length {target[i]:.6f} m outside limits [{geom.leg_min_m}, "
             f"{geom.leg_max_m}] m (tolerance {limit_tol_m} m)")
     q = neutral_pose(geom) if initial_pose is None else np.array(initial_pose, dtype=float)
     if q.shape != (6,) or not np.all(np.isfinite(q)):
         raise ForwardKinematicsError(f"initial_pose must be 6 finite numbers, got {q.tolist()}")
-    tol = max(float(tol_m), 8.0 * np.finfo(float).eps * float(np.max(target)))
+    tol = max(float(tol_m), 8.0 * _EPS * target_max)
     # A pose this far from neutral means the iteration has run away (unreachable lengths).
     reach_m = 2.0 * (geom.leg_max_m + float(np.max(np.abs(geom.base_joints_m)))
                      + float(np.max(np.abs(geom.platform_joints_m))))
     residual_max = math.inf
     for _ in range(max_iter + 1):
-        lengths, _, jac, _, _ = _ik_jac(geom, q)
+        ik = _ik_jac(geom, q)
+        lengths, jac = ik[0], ik[2]
         residual = lengths - target
         residual_max = float(np.abs(residual).max())
         if not math.isfinite(residual_max):
             break
         if residual_max <= tol:
-            return q
+            return q, ik
         q_abs = np.abs(q)
         if q_abs[:3].max() > reach_m or q_abs[3:].max() > 2.0 * math.pi:
             raise ForwardKinematicsError(

@@ -104,6 +104,41 @@ def test_single_pose_rotation_term_equals_batched(angles, rates):
     assert np.allclose(single, batched, rtol=0, atol=1e-12)
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-1.5, 1.5), min_size=3, max_size=3), st.lists(st.floats(-5, 5), min_size=3, max_size=3))
+def test_stacked_rotation_term_equals_six_separate_products_bit_for_bit(angles, rates):
+    """The single-pose path's stacked matmul against the plain formula, product by product."""
+    (cx, cy, cz), (sx, sy, sz) = np.cos(angles).tolist(), np.sin(angles).tolist()
+    X = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+    X1 = np.array([[0.0, 0.0, 0.0], [0.0, -sx, -cx], [0.0, cx, -sx]])
+    X2 = -X + np.diag([1.0, 0.0, 0.0])
+    Y = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+    Y1 = np.array([[-sy, 0.0, cy], [0.0, 0.0, 0.0], [-cy, 0.0, -sy]])
+    Y2 = -Y + np.diag([0.0, 1.0, 0.0])
+    Z = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
+    Z1 = np.array([[-sz, -cz, 0.0], [cz, -sz, 0.0], [0.0, 0.0, 0.0]])
+    Z2 = -Z + np.diag([0.0, 0.0, 1.0])
+    wx, wy, wz = rates
+    plain = (wx * wx * (Z @ Y @ X2) + wy * wy * (Z @ Y2 @ X) + wz * wz * (Z2 @ Y @ X)
+             + 2.0 * wx * wy * (Z @ Y1 @ X1) + 2.0 * wx * wz * (Z1 @ Y @ X1)
+             + 2.0 * wy * wz * (Z1 @ Y1 @ X))
+    assert np.array_equal(kin._rotation_second_order_single(np.array(angles), rates), plain + 0.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-10.0, 10.0), st.lists(st.floats(-1e3, 1e3), min_size=2, max_size=2))
+def test_single_angle_rot2_and_perp_equal_the_batched_forms(angle, v):
+    """firmware_py.model's one-angle / one-vector fast paths against the stacked forms."""
+    from firmware_py import model
+
+    assert np.array_equal(model.rot2(angle), model.rot2(np.array([angle, 0.3]))[0])
+    assert np.array_equal(model.rot2(np.float64(angle)), model.rot2(np.array([[angle]]))[0, 0])
+    assert model.rot2(angle).shape == (2, 2) and model.rot2(np.zeros((4, 3))).shape == (4, 3, 2, 2)
+    vec = np.array(v)
+    assert np.array_equal(model._perp(vec), model._perp(np.stack([vec, vec]))[1])
+    assert np.array_equal(model._perp(vec), model.rot2(np.pi / 2).round(12) @ vec)
+
+
 def test_plant_warm_start_gives_the_cold_start_pose():
     geom = Config().geometry()
     warm, cold = Plant(geom, Config().model_params()), Plant(geom, Config().model_params())
@@ -117,6 +152,38 @@ def test_plant_warm_start_gives_the_cold_start_pose():
         cold.pose6 = kin.neutral_pose(geom)
         b = cold.pose_from_legs(legs, rates, np.zeros(6))
         assert np.allclose(a[0], b[0], atol=1e-9) and np.allclose(a[1], b[1], atol=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-0.04, 0.04), min_size=3, max_size=3),
+       st.lists(st.floats(-0.2, 0.2), min_size=3, max_size=3),
+       st.lists(st.floats(-0.5, 0.5), min_size=6, max_size=6),
+       st.lists(st.floats(-5.0, 5.0), min_size=6, max_size=6))
+def test_fk_with_ik_hands_the_derivatives_the_ik_at_its_pose(xyz, angles, leg_rates, leg_accs):
+    """The plant's shortcut (the FK's last IK/Jacobian reused for the pose derivatives) gives
+    bit for bit what computing them afresh at the returned pose gives."""
+    geom = Config().geometry()
+    truth = kin.neutral_pose(geom) + np.r_[xyz, angles]
+    legs = kin.inverse_kinematics(geom, truth)
+    pose, ik = kin.forward_kinematics_with_ik(geom, legs, tol_m=1e-10)
+    assert np.array_equal(pose, kin.forward_kinematics(geom, legs, tol_m=1e-10))
+    for got, fresh in zip(ik, kin._ik_jac(geom, pose)):
+        assert np.array_equal(got, fresh)
+    reused = kin.pose_derivatives_from_legs(geom, pose, leg_rates, leg_accs, _ik=ik)
+    afresh = kin.pose_derivatives_from_legs(geom, pose, leg_rates, leg_accs)
+    assert all(np.array_equal(a, b) for a, b in zip(reused, afresh))
+    # and the pose is the true one (the lengths pin it down near neutral)
+    assert np.allclose(pose, truth, atol=1e-8)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-1e3, 1e3) | st.sampled_from([0.0, -0.0, 0.35, 0.45]), min_size=6, max_size=6),
+       st.floats(-1.0, 0.4), st.floats(0.0, 1.0))
+def test_drive_model_clip_equals_np_clip(values, lo, width):
+    from hil.drive_model import _clip
+
+    a = np.array(values)
+    assert np.array_equal(_clip(a, lo, lo + width), np.clip(a, lo, lo + width))
 
 
 def test_bad_hil_speed_keys():
