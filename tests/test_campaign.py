@@ -185,8 +185,20 @@ def test_dask_cluster_gives_identical_rows(tiny, tmp_path):
             f.close()
 
 
-def test_interrupted_campaign_resumes_to_the_same_rows(tiny, tmp_path):
-    spec, ref = tiny
+@pytest.fixture(scope="module")
+def longer(tmp_path_factory):
+    """TINY with twelve drive bandwidths (twelve runs, several seconds on one worker): runs are
+    left to interrupt after the first rows are written (every 2 s)."""
+    folder = tmp_path_factory.mktemp("longer")
+    spec = folder / "longer.toml"
+    spec.write_text(TINY.replace("[3.0, 4.0]", str([2.2 + 0.25 * i for i in range(12)])))
+    out = folder / "ref"
+    run_campaign(load_spec(spec), out, workers=2, quiet=True, report=False)
+    return spec, out
+
+
+def test_interrupted_campaign_resumes_to_the_same_rows(longer, tmp_path):
+    spec, ref = longer
     out = tmp_path / "run"
     cmd = [str(BIN / "aac"), "campaign", str(spec), "--out", str(out), "--workers", "1", "--quiet"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

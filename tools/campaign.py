@@ -437,7 +437,12 @@ def run_campaign(spec: CampaignSpec, out_dir: Path, workers: int | None = None, 
     if report and not interrupted:
         from .campaign_report import write_report
 
-        write_report(out_dir)
+        try:
+            write_report(out_dir)
+        except KeyboardInterrupt:  # every run is kept; only the report is missing
+            state["report"] = "interrupted: rebuild it with aac campaign report DIR"
+            state["status"] = "interrupted"
+            _write_text(out_dir / "campaign.json", json.dumps(state, indent=2) + "\n")
     return state
 
 
