@@ -59,7 +59,7 @@ from .model import ObjectParams, PlanarMotion, contact_vehicle_scalar
 from .planners import PlannerParams, VehicleInput, make_planner
 from .platform import PlatformLimiter, PlatformLimits
 from .filters import lowpass2
-from .trajectory import LagCompensator, LegLimits, SetpointGenerator
+from .trajectory import LagCompensator, LeadAdapter, LegLimits, SetpointGenerator
 
 __all__ = ["FirmwareParams", "FirmwareConfig", "Firmware", "CycleReport", "FaultCode",
            "LoopReport", "run_fixed_rate", "PlanarLegKinematics", "PlanarLegChecker",
@@ -126,10 +126,11 @@ class FirmwareParams:
     """Invert the drives' second-order lag (drive_bandwidth_hz, drive_damping)."""
     lookahead_s: float | None = None
     """Prediction of the estimate from now [s]; None: half a cycle."""
-    output_lead_s: float = 0.05
+    output_lead_s: float = 0.046
     """Lead [s] given to the leg setpoints on top of the lag inverse: the setpoint aims at the
-    reference ``output_lead_s`` ahead (x + v d + a d^2 / 2), covering the delays downstream of
-    the planner (Ruckig's one cycle, CSP interpolation, the drives' transport delay)."""
+    reference ``output_lead_s + drive_delay_s`` ahead (x + v d + a d^2 / 2), covering the delays
+    downstream of the planner (Ruckig's one cycle, CSP interpolation; the drives' transport
+    delay is ``drive_delay_s``)."""
     lead_acceleration_hz: float = 5.0
     """Low-pass [Hz] on the legs' reference acceleration where the lag inverse and Ruckig use it
     (0: none). The planner's acceleration is piecewise constant and changes every cycle; through
@@ -137,7 +138,30 @@ class FirmwareParams:
     velocity, asking for setpoint accelerations of ~40 m/s^2 and jerks of ~10^4 m/s^3 that Ruckig
     must clip, which made the legs lag the reference by 4 cycles."""
     drive_bandwidth_hz: float = 3.0
+    """Natural frequency of the drives' closed position loop [Hz] (the lag the firmware inverts;
+    ``aac identify`` measures it, docs/IDENTIFY.md)."""
     drive_damping: float = 0.7
+    """Damping ratio of the drives' position loop."""
+    drive_delay_s: float = 0.004
+    """The drives' transport delay [s] (target taken at SYNC -> loop acting on it), led by the
+    output lead."""
+    drive_leg_bandwidth_hz: tuple[float, ...] = ()
+    """Per-leg bandwidths [Hz] in leg order (6 values) replacing drive_bandwidth_hz; empty: all
+    legs take drive_bandwidth_hz (``aac identify`` writes both)."""
+    drive_leg_damping: tuple[float, ...] = ()
+    """Per-leg damping ratios (6 values) replacing drive_damping; empty: drive_damping."""
+    drive_leg_delay_s: tuple[float, ...] = ()
+    """Per-leg transport delays [s] (6 values) replacing drive_delay_s; empty: drive_delay_s."""
+    lead_adaptation: bool = True
+    """Tracking-error correction: learn an extra output lead online from the measured TPDO1
+    positions, so drives faster or slower than the model still track the reference
+    (``firmware_py.trajectory.LeadAdapter``)."""
+    lead_adaptation_time_s: float = 0.5
+    """Time constant [s] of the learnt lead's integration (while the legs move)."""
+    lead_adaptation_window_s: float = 0.3
+    """Window [s] of the least-squares estimate of the legs' time shift."""
+    lead_adaptation_bounds_s: tuple[float, float] = (-0.04, 0.08)
+    """Range [s] of the learnt extra lead."""
     r_imu_vehicle_m: tuple[float, float] = (0.0, 0.0)
     """IMU mount point relative to the base centre, vehicle frame (y, z) [m]."""
     node_ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
@@ -169,6 +193,24 @@ class FirmwareParams:
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not (math.isfinite(value) and value > 0):
                 raise ValueError(f"firmware.{name} must be a finite number > 0, got {value!r}")
+        for name in ("lead_adaptation_time_s", "lead_adaptation_window_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"firmware.{name} must be a finite number > 0, got {value!r}")
+        lo, hi = self.lead_adaptation_bounds_s
+        if not (math.isfinite(lo) and math.isfinite(hi) and -0.5 <= lo <= 0.0 <= hi <= 0.5):
+            raise ValueError(f"firmware.lead_adaptation_bounds_s must be [lo, hi] with "
+                             f"-0.5 <= lo <= 0 <= hi <= 0.5 s, got {self.lead_adaptation_bounds_s!r}")
+        for name, low in (("drive_leg_bandwidth_hz", 0.0), ("drive_leg_damping", 0.0),
+                          ("drive_leg_delay_s", None)):
+            values = getattr(self, name)
+            if values and (len(values) != 6 or not all(
+                    isinstance(v, (int, float)) and math.isfinite(v)
+                    and (v >= 0.0 if low is None else v > low) for v in values)):
+                raise ValueError(f"firmware.{name} must be empty or 6 finite numbers "
+                                 f"{'>= 0' if low is None else '> 0'}, got {values!r}")
+        if not (math.isfinite(self.drive_delay_s) and 0.0 <= self.drive_delay_s <= 0.2):
+            raise ValueError(f"firmware.drive_delay_s must lie in [0, 0.2] s, got {self.drive_delay_s!r}")
         for name in ("output_lead_s",) + (("lookahead_s",) if self.lookahead_s is not None else ()):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 0.5):
@@ -194,6 +236,13 @@ class FirmwareParams:
     @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
+
+    def drive_models(self) -> list[tuple[float, float, float]]:
+        """(bandwidth_hz, damping, delay_s) of each of the six legs' drives."""
+        return [(self.drive_leg_bandwidth_hz[i] if self.drive_leg_bandwidth_hz else self.drive_bandwidth_hz,
+                 self.drive_leg_damping[i] if self.drive_leg_damping else self.drive_damping,
+                 self.drive_leg_delay_s[i] if self.drive_leg_delay_s else self.drive_delay_s)
+                for i in range(6)]
 
     @property
     def effective_lookahead_s(self) -> float:
@@ -491,6 +540,12 @@ class Firmware:
             translates=self.planner.translates)
         self.setpoints = SetpointGenerator(cfg.actuator, self.dt_s, 6)
         self.lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping)
+        self.lags = [LagCompensator(f, z, p.output_lead_s + d) for f, z, d in p.drive_models()]
+        self.lead_adapter = (LeadAdapter(self.dt_s, p.lead_adaptation_window_s,
+                                         p.lead_adaptation_time_s, p.lead_adaptation_bounds_s)
+                             if p.lead_adaptation else None)
+        self._last_ref_legs: list[float] | None = None  # reference legs and rates of the last SYNC
+        self._last_ref_leg_v = [0.0] * 6
         self._lead_filters = ([lowpass2(min(p.lead_acceleration_hz, 0.45 * p.rate_hz), p.rate_hz) for _ in range(6)]
                               if p.lead_acceleration_hz > 0 else None)
         self.safe_stop = LegSafeStop(self.setpoints, self.neutral_legs, p.safe_state)
@@ -504,12 +559,13 @@ class Firmware:
         self._u_l = [0.0] * 6
         self._u_v = [0.0] * 6
         self._qdd = np.zeros(3)
-        k_v = self.lag._k_velocity if p.lag_compensation else 0.0
-        k_a = self.lag._k_acceleration if p.lag_compensation else 0.0
-        d = p.output_lead_s
-        # inverse lag of the reference d ahead: x(t+d) + k_v x'(t+d) + k_a x''(t+d), to first order
-        self._k_v = k_v + d
-        self._k_a = k_a + k_v * d + 0.5 * d * d
+        # per leg: inverse lag of the reference d ahead (d = output lead + the drive's delay):
+        # x(t+d) + k_v x'(t+d) + k_a x''(t+d), to second order (LagCompensator.feedforward_gains)
+        gains = [lag.feedforward_gains(p.lag_compensation) for lag in self.lags]
+        self._k_v_legs = [g[0] for g in gains]
+        self._k_a_legs = [g[1] for g in gains]
+        self._k_v = self._k_v_legs[0]   # (kept for readers of the common gains)
+        self._k_a = self._k_a_legs[0]
         self._wn_stop = 2.0 * math.pi * p.stop_ramp_hz
         # timing ring: rows = STAGES + total, microseconds
         self._times = np.zeros((len(STAGES) + 1, p.timing_capacity))
@@ -874,12 +930,27 @@ class Firmware:
         # ---- kinematics
         legs, leg_v, leg_a, u_l, u_v = self._legs, self._leg_v, self._leg_a, self._u_l, self._u_v
         self.kin.full(ref.q.tolist(), ref.qd.tolist(), ref.qdd.tolist(), legs, leg_v, leg_a)
-        k_v, k_a = self._k_v, self._k_a
+        k_v_legs, k_a_legs = self._k_v_legs, self._k_a_legs
+        extra = 0.0
+        adapter = self.lead_adapter
+        if adapter is not None:
+            if self._mode == "track" and self._last_ref_legs is not None:
+                extra = adapter.update(self._last_ref_legs, self._last_ref_leg_v, act.positions_m.tolist())
+            else:
+                adapter.reset_window()
+                extra = adapter.lead_s
+            if self._mode == "track":
+                self._last_ref_legs = list(legs)
+                self._last_ref_leg_v[:] = leg_v
+            else:
+                self._last_ref_legs = None
         filters = self._lead_filters
         for i in range(6):
             v = leg_v[i]
             a = leg_a[i] if filters is None else filters[i](leg_a[i])
             leg_a[i] = a
+            k_v = k_v_legs[i] + extra          # the learnt extra lead, to first order
+            k_a = k_a_legs[i] + extra * k_v_legs[i]
             u_l[i] = legs[i] + k_v * v + k_a * a
             u_v[i] = v + k_v * a
         t4 = perf()

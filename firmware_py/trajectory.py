@@ -36,7 +36,7 @@ import numpy as np
 from ruckig import (ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError,
                     Synchronization)
 
-__all__ = ["LegLimits", "LegSetpoint", "SetpointGenerator", "LagCompensator"]
+__all__ = ["LegLimits", "LegSetpoint", "SetpointGenerator", "LagCompensator", "LeadAdapter"]
 
 # targets are shrunk by this factor of the limit so rounding never lands on the boundary
 _LIMIT_SAFETY = 0.999
@@ -399,6 +399,15 @@ class LagCompensator:
         self._k_velocity = 2.0 * self.damping / self.omega_n_rad_s
         self._k_acceleration = 1.0 / self.omega_n_rad_s ** 2
 
+    def feedforward_gains(self, invert_lag: bool = True) -> tuple[float, float]:
+        """(k_v [s], k_a [s^2]) with command = x + k_v x' + k_a x'' equal to :meth:`command`
+        without jerk: the Taylor lead by tau then the lag inverse (``invert_lag=False``: the
+        lead alone)."""
+        tau = self.transport_delay_s
+        k_v = self._k_velocity if invert_lag else 0.0
+        k_a = self._k_acceleration if invert_lag else 0.0
+        return k_v + tau, k_a + k_v * tau + 0.5 * tau * tau
+
     def command(self, position, velocity, acceleration, jerk=None) -> np.ndarray:
         """Position command [m] for reference position/velocity/acceleration (same shapes)."""
         x = np.asarray(position, dtype=float)
@@ -424,3 +433,67 @@ class LagCompensator:
             v = v + tau * a + tau * tau / 2.0 * jj
             a = a + tau * jj
         return x + self._k_velocity * v + self._k_acceleration * a
+
+
+class LeadAdapter:
+    """Tracking-error correction: the extra output lead [s] that aligns the measured legs with
+    their reference, learnt online from the drives' TPDO1 positions.
+
+    A drive faster or slower than the firmware's model (or with another transport delay) makes
+    the legs lead or trail the reference by a time shift tau, to first order
+    ``r(t) - x(t) = tau r'(t)``. Each cycle, over all legs, the shift is estimated by least
+    squares in a sliding exponential window (``window_s``)::
+
+        tau_err = sum(e r') / (sum(r'^2) + n v_min^2),   e = r - x  (r, r' of the same SYNC)
+
+    (``v_min`` keeps the estimate near 0 when the legs barely move), and the lead integrates
+    it: ``lead += dt / adapt_time_s * tau_err``, clipped into ``bounds_s``. The learnt lead is
+    kept across holds and stops (the drives do not change); only the window restarts.
+    """
+
+    def __init__(self, dt_s: float, window_s: float = 0.3, adapt_time_s: float = 0.5,
+                 bounds_s: tuple[float, float] = (-0.04, 0.08), min_speed_m_s: float = 0.01,
+                 n_legs: int = 6) -> None:
+        for name, value in (("dt_s", dt_s), ("window_s", window_s), ("adapt_time_s", adapt_time_s),
+                            ("min_speed_m_s", min_speed_m_s)):
+            _check_positive("LeadAdapter", name, value)
+        lo, hi = bounds_s
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= 0.0 <= hi):
+            raise ValueError(f"LeadAdapter.bounds_s must be finite with lo <= 0 <= hi, got {bounds_s!r}")
+        self.dt_s = float(dt_s)
+        self.bounds_s = (float(lo), float(hi))
+        self._alpha = min(1.0, self.dt_s / float(window_s))
+        self._gain = min(1.0, self.dt_s / float(adapt_time_s))
+        self._floor = n_legs * float(min_speed_m_s) ** 2
+        self.n_legs = n_legs
+        self.lead_s = 0.0
+        self.updates = 0
+        self.reset_window()
+
+    def reset_window(self) -> None:
+        """Forget the window's sums (after a hold, a stop or lost feedback)."""
+        self._num = 0.0
+        self._den = 0.0
+
+    @property
+    def shift_estimate_s(self) -> float:
+        """The window's current estimate of the residual shift (legs trailing: > 0) [s]."""
+        return self._num / (self._den + self._floor)
+
+    def update(self, reference_m, reference_velocity_m_s, measured_m) -> float:
+        """One cycle: the reference legs and rates of a SYNC and the positions measured at it
+        (sequences of n_legs floats; a non-finite measurement skips the cycle). Returns the lead."""
+        num = den = 0.0
+        for r, v, x in zip(reference_m, reference_velocity_m_s, measured_m):
+            if not (x - x == 0.0):  # nan / inf: no feedback for that leg this cycle
+                return self.lead_s
+            num += (r - x) * v
+            den += v * v
+        a = self._alpha
+        self._num += a * (num - self._num)
+        self._den += a * (den - self._den)
+        lead = self.lead_s + self._gain * self.shift_estimate_s
+        lo, hi = self.bounds_s
+        self.lead_s = lo if lead < lo else hi if lead > hi else lead
+        self.updates += 1
+        return self.lead_s

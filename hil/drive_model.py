@@ -45,6 +45,10 @@ class DriveModelParams:
         (CiA 402 statusword bit 13 in CSP) [m].
     substep_s: longest integration substep [s] (1 kHz: wn * h = 0.019).
     nominal_cycle_s: interpolation period for the first target (before two SYNCs are seen).
+    leg_bandwidth_hz / leg_damping / leg_transport_delay_s: per-leg values (one per leg, in
+        leg order) that replace bandwidth_hz / damping / transport_delay_s, for drives that
+        differ from each other (``aac identify`` is tested against such a bank); empty (the
+        default): every leg takes the common value.
     """
 
     bandwidth_hz: float = 3.0
@@ -57,6 +61,9 @@ class DriveModelParams:
     following_error_limit_m: float = 0.05
     substep_s: float = 0.001
     nominal_cycle_s: float = 0.005
+    leg_bandwidth_hz: tuple[float, ...] = ()
+    leg_damping: tuple[float, ...] = ()
+    leg_transport_delay_s: tuple[float, ...] = ()
 
     def validate(self) -> "DriveModelParams":
         for name in ("bandwidth_hz", "damping", "v_max_m_s", "a_max_m_s2", "length_min_m",
@@ -70,11 +77,32 @@ class DriveModelParams:
         if self.length_max_m <= self.length_min_m:
             raise ValueError(f"DriveModelParams.length_max_m ({self.length_max_m!r}) must exceed "
                              f"length_min_m ({self.length_min_m!r})")
+        for name, low in (("leg_bandwidth_hz", 0.0), ("leg_damping", 0.0),
+                          ("leg_transport_delay_s", None)):
+            for value in getattr(self, name):
+                ok = isinstance(value, (int, float)) and math.isfinite(value) and \
+                    (value >= 0.0 if low is None else value > low)
+                if not ok:
+                    raise ValueError(f"DriveModelParams.{name} values must be finite and "
+                                     f"{'>= 0' if low is None else '> 0'}, got {value!r}")
         return self
 
     @property
     def omega_n_rad_s(self) -> float:
         return 2.0 * math.pi * self.bandwidth_hz
+
+    def per_leg(self, n_legs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(bandwidth_hz, damping, transport_delay_s) per leg, arrays (n_legs,); a per-leg
+        tuple must have n_legs values (ValueError naming it otherwise)."""
+        out = []
+        for name, common in (("leg_bandwidth_hz", self.bandwidth_hz), ("leg_damping", self.damping),
+                             ("leg_transport_delay_s", self.transport_delay_s)):
+            values = getattr(self, name)
+            if values and len(values) != n_legs:
+                raise ValueError(f"DriveModelParams.{name} needs {n_legs} values (one per leg), "
+                                 f"got {len(values)}")
+            out.append(np.array(values, dtype=float) if values else np.full(n_legs, float(common)))
+        return out[0], out[1], out[2]
 
 
 def _finite_time(name: str, t) -> float:
@@ -93,8 +121,17 @@ class DriveModel:
             raise ValueError(f"n_legs must be an int >= 1, got {n_legs!r}")
         self.n_legs = n_legs
         p = self.params
-        self._wn2 = p.omega_n_rad_s ** 2
-        self._two_zeta_wn = 2.0 * p.damping * p.omega_n_rad_s
+        bandwidth, damping, delay = p.per_leg(n_legs)
+        if p.leg_bandwidth_hz or p.leg_damping:  # arrays broadcast in _derivative
+            wn = 2.0 * math.pi * bandwidth
+            self._wn2 = wn ** 2
+            self._two_zeta_wn = 2.0 * damping * wn
+        else:
+            self._wn2 = p.omega_n_rad_s ** 2
+            self._two_zeta_wn = 2.0 * p.damping * p.omega_n_rad_s
+        # distinct per-leg delays: the demand is evaluated once per leg (see _u)
+        self._leg_delays = delay if p.leg_transport_delay_s and np.ptp(delay) > 0.0 else None
+        self._delay_s = float(delay.max())
         self._initialised = False
 
     # -------------------------------------------------------------- inputs
@@ -157,7 +194,10 @@ class DriveModel:
         return v0 + (v1 - v0) * ((t - t0) / (t1 - t0))
 
     def _u(self, t: float) -> np.ndarray:
-        return self._demand(t - self.params.transport_delay_s)
+        delays = self._leg_delays
+        if delays is None:
+            return self._demand(t - self._delay_s)
+        return np.array([self._demand(t - d)[i] for i, d in enumerate(delays.tolist())])
 
     def _derivative(self, x: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
         p = self.params
@@ -207,7 +247,7 @@ class DriveModel:
 
     def _prune(self) -> None:
         """Forget knots the delayed demand can no longer reach."""
-        horizon = self._t - self.params.transport_delay_s
+        horizon = self._t - self._delay_s
         i = bisect.bisect_right(self._knot_times, horizon) - 1
         if i > 0:
             del self._knot_times[:i], self._knot_values[:i]

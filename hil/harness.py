@@ -98,6 +98,7 @@ class HilParams:
             raise ValueError(f"hil.imu_lever_arm_m must be two finite numbers, got {self.imu_lever_arm_m!r}")
         self.imu.validate()
         self.drive.validate()
+        self.drive.per_leg(6)  # per-leg drive values: one per leg
         self.drives.validate()
         if self.drives.tpdo_delay_s + 6 * self.drives.tpdo_stagger_s >= 1.0 / r:
             raise ValueError("hil.drives.tpdo_delay_s (+ stagger) must stay below the control period")

@@ -81,6 +81,12 @@ def cmd_faults(args) -> int:
     return faults_command(args.out, load_config(args.config), seed=args.seed, quiet=args.quiet)
 
 
+def cmd_identify(args) -> int:
+    from .identify import identify_command
+
+    return identify_command(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="aac",
@@ -159,6 +165,18 @@ def build_parser() -> argparse.ArgumentParser:
                                    "opened, 4 drives never enabled.")
     add_emulate_arguments(p)
     p.set_defaults(func=cmd_emulate)
+
+    from .identify import add_identify_arguments
+
+    p = sub.add_parser("identify", help="measure the leg drives' bandwidth, damping and delay",
+                       description="At standstill, drive each leg with a small chirp around "
+                                   "neutral (the others held), fit a second-order lag with "
+                                   "transport delay to its TPDO1 feedback and write the "
+                                   "[firmware] drive_* keys into --out (docs/IDENTIFY.md). Exit "
+                                   "status: 0 written, 1 a fit refused, 2 bad input, 3 bus or "
+                                   "drive failure.")
+    add_identify_arguments(p)
+    p.set_defaults(func=cmd_identify)
 
     from .timing import add_timing_arguments
 
