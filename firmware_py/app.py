@@ -59,6 +59,7 @@ from .model import ObjectParams, PlanarMotion, contact_vehicle_scalar
 from .planners import PlannerParams, VehicleInput, make_planner
 from .platform import PlatformLimiter, PlatformLimits
 from .filters import lowpass2
+from .identification import DrivePredictor
 from .trajectory import LagCompensator, LeadAdapter, LegLimits, SetpointGenerator
 
 __all__ = ["FirmwareParams", "FirmwareConfig", "Firmware", "CycleReport", "FaultCode",
@@ -154,12 +155,10 @@ class FirmwareParams:
     """Per-leg transport delays [s] (6 values) replacing drive_delay_s; empty: drive_delay_s."""
     lead_adaptation: bool = True
     """Tracking-error correction: learn an extra output lead online from the measured TPDO1
-    positions, so drives faster or slower than the model still track the reference
-    (``firmware_py.trajectory.LeadAdapter``)."""
-    lead_adaptation_time_s: float = 0.5
-    """Time constant [s] of the learnt lead's integration (while the legs move)."""
-    lead_adaptation_window_s: float = 0.3
-    """Window [s] of the least-squares estimate of the legs' time shift."""
+    positions against the drive model's prediction, so drives faster or slower than the model
+    move as the model would (``firmware_py.trajectory.LeadAdapter``)."""
+    lead_adaptation_window_s: float = 1.0
+    """Forgetting time [s] (of motion) of the least-squares estimate of the drives' shift."""
     lead_adaptation_bounds_s: tuple[float, float] = (-0.04, 0.08)
     """Range [s] of the learnt extra lead."""
     r_imu_vehicle_m: tuple[float, float] = (0.0, 0.0)
@@ -193,7 +192,7 @@ class FirmwareParams:
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not (math.isfinite(value) and value > 0):
                 raise ValueError(f"firmware.{name} must be a finite number > 0, got {value!r}")
-        for name in ("lead_adaptation_time_s", "lead_adaptation_window_s"):
+        for name in ("lead_adaptation_window_s",):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"firmware.{name} must be a finite number > 0, got {value!r}")
@@ -542,10 +541,9 @@ class Firmware:
         self.lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping)
         self.lags = [LagCompensator(f, z, p.output_lead_s + d) for f, z, d in p.drive_models()]
         self.lead_adapter = (LeadAdapter(self.dt_s, p.lead_adaptation_window_s,
-                                         p.lead_adaptation_time_s, p.lead_adaptation_bounds_s)
-                             if p.lead_adaptation else None)
-        self._last_ref_legs: list[float] | None = None  # reference legs and rates of the last SYNC
-        self._last_ref_leg_v = [0.0] * 6
+                                         p.lead_adaptation_bounds_s) if p.lead_adaptation else None)
+        self.drive_predictor = DrivePredictor(p.drive_models(), self.dt_s) if p.lead_adaptation else None
+        self._predicting = False  # the predictor follows the targets sent since the last reset
         self._lead_filters = ([lowpass2(min(p.lead_acceleration_hz, 0.45 * p.rate_hz), p.rate_hz) for _ in range(6)]
                               if p.lead_acceleration_hz > 0 else None)
         self.safe_stop = LegSafeStop(self.setpoints, self.neutral_legs, p.safe_state)
@@ -679,6 +677,7 @@ class Firmware:
 
     def _enter_fault(self, code: int, node: int | None, reason: str, now: float) -> None:
         self.faults += 1
+        self._predicting = False
         self.fault_code, self.fault_node = code, node
         self.fault_reason = reason or FaultCode.NAMES.get(code, str(code))
         was_active = self.state is FirmwareState.ACTIVE
@@ -856,6 +855,7 @@ class Firmware:
             pass
         self.limiter.reset(PlanarMotion(q0, np.zeros(3), np.zeros(3)))
         self.planner.reset(self.dt_s)
+        self._predicting = False
         self._activating = False
         self._t_stale_since = None
         self._was_tracking = False
@@ -934,16 +934,11 @@ class Firmware:
         extra = 0.0
         adapter = self.lead_adapter
         if adapter is not None:
-            if self._mode == "track" and self._last_ref_legs is not None:
-                extra = adapter.update(self._last_ref_legs, self._last_ref_leg_v, act.positions_m.tolist())
+            predictor = self.drive_predictor
+            if self._predicting:  # the model's position at the last SYNC vs the drives' report
+                extra = adapter.update(predictor.position, predictor.velocity, act.positions_m.tolist())
             else:
-                adapter.reset_window()
                 extra = adapter.lead_s
-            if self._mode == "track":
-                self._last_ref_legs = list(legs)
-                self._last_ref_leg_v[:] = leg_v
-            else:
-                self._last_ref_legs = None
         filters = self._lead_filters
         for i in range(6):
             v = leg_v[i]
@@ -959,6 +954,11 @@ class Firmware:
         sp = self.setpoints.step(u_l, u_v, leg_a)
         tk[2] = perf()
         act.write(sp.position)
+        if adapter is not None:
+            if not self._predicting:
+                self.drive_predictor.reset(act.positions_m.tolist())
+                self._predicting = True
+            self.drive_predictor.push(sp.position.tolist())
         q = ref.q
         return sp.position, (float(q[0]), float(q[1]), float(q[2]))
 
@@ -971,6 +971,7 @@ class Firmware:
     def _finish_stop(self, now: float, tk: list) -> tuple:
         """Last part of a stop: the legs to rest at neutral (leg space), then disable."""
         sp = self.setpoints.ramp_to(self.neutral_legs)
+        self._predicting = False  # targets outside the predictor's view
         t = time.perf_counter_ns()
         tk[0] = tk[1] = tk[2] = t
         self.actuators.write(sp.position)

@@ -281,3 +281,68 @@ def fit_drive(t_sync_s, targets_m, measured_m, *, x0_m: float | None = None,
                     residual_rms_m=rel * motion_rms, relative_residual=rel,
                     bandwidth_std_hz=f_hat * float(std[0]), damping_std=z_hat * float(std[1]),
                     delay_std_s=float(std[2]), n_samples=int(t.size))
+
+
+def foh_matrices(bandwidth_hz: float, damping: float, h: float):
+    """(Phi, gamma_a, gamma_b) of the lag's exact discretisation at step h for an input linear
+    between the steps: z+ = Phi z + gamma_a u_n + gamma_b u_{n+1}, z = (x, x')."""
+    wn = 2.0 * math.pi * bandwidth_hz
+    m = np.zeros((4, 4))
+    m[:2, :2] = np.array([[0.0, 1.0], [-wn * wn, -2.0 * damping * wn]]) * h
+    m[1, 2] = wn * wn * h
+    m[2, 3] = 1.0
+    e = linalg.expm(m)
+    phi, g1, g2 = e[:2, :2], e[:2, 2], e[:2, 3]
+    return phi, g1 - g2, g2
+
+
+class DrivePredictor:
+    """The drive model run forward on the targets sent, one step per SYNC: where each leg
+    would be at each SYNC if the drives were the model (the firmware's reference for its
+    tracking-error correction). Plain floats, per leg (bandwidth_hz, damping, delay_s).
+
+    :meth:`push` takes the targets sent with the SYNC at t_n and advances the prediction to
+    t_n (the target latched at t_n only acts after t_n), so after it ``position`` is what the
+    drives will report in their TPDO1 for that SYNC.
+    """
+
+    def __init__(self, models, dt_s: float) -> None:
+        self.dt_s = float(dt_s)
+        self._legs = []
+        depth = 2
+        for bandwidth, damping, delay in models:
+            phi, ga, gb = foh_matrices(bandwidth, damping, self.dt_s)
+            m = int(math.floor(delay / self.dt_s + 1e-12))
+            frac = delay / self.dt_s - m
+            depth = max(depth, m + 3)
+            self._legs.append((tuple(phi.ravel().tolist()), tuple(ga.tolist()), tuple(gb.tolist()),
+                               m, frac))
+        self._depth = depth
+        self.n = len(self._legs)
+        self.position = [0.0] * self.n
+        self.velocity = [0.0] * self.n
+        self._history: list[list[float]] = []
+        self._u_last = [0.0] * self.n
+
+    def reset(self, positions) -> None:
+        """At rest at ``positions`` [m] with every earlier target there."""
+        p = [float(v) for v in positions]
+        self.position = list(p)
+        self.velocity = [0.0] * self.n
+        self._history = [list(p) for _ in range(self._depth)]  # newest last
+        self._u_last = list(p)
+
+    def push(self, targets) -> None:
+        """The targets [m] sent with this SYNC (see the class doc)."""
+        hist = self._history
+        hist.append([float(v) for v in targets])
+        del hist[0]
+        # demand(t_n) is the target of SYNC n-1 (hist[-2]); demand(t_n - d) interpolates
+        # between the targets of SYNCs n-1-m and n-2-m
+        for i, (phi, ga, gb, m, frac) in enumerate(self._legs):
+            u_new = (1.0 - frac) * hist[-2 - m][i] + frac * hist[-3 - m][i]
+            u_old = self._u_last[i]
+            x, v = self.position[i], self.velocity[i]
+            self.position[i] = phi[0] * x + phi[1] * v + ga[0] * u_old + gb[0] * u_new
+            self.velocity[i] = phi[2] * x + phi[3] * v + ga[1] * u_old + gb[1] * u_new
+            self._u_last[i] = u_new

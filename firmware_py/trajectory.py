@@ -436,26 +436,29 @@ class LagCompensator:
 
 
 class LeadAdapter:
-    """Tracking-error correction: the extra output lead [s] that aligns the measured legs with
-    their reference, learnt online from the drives' TPDO1 positions.
+    """Tracking-error correction: the extra output lead [s] that makes drives unlike the
+    firmware's model move as the model would, learnt online from their TPDO1 positions.
 
-    A drive faster or slower than the firmware's model (or with another transport delay) makes
-    the legs lead or trail the reference by a time shift tau, to first order
-    ``r(t) - x(t) = tau r'(t)``. Each cycle, over all legs, the shift is estimated by least
-    squares in a sliding exponential window (``window_s``)::
+    The firmware runs its drive model forward on the targets it sends
+    (:class:`firmware_py.identification.DrivePredictor`) and compares the prediction with the
+    positions the drives report for the same SYNC. A drive faster or slower than the model (or
+    with another delay) trails or leads its prediction by a time shift tau, to first order
+    ``x_model(t) - x(t) = tau x_model'(t)``, whatever the commands; leading the commands by tau
+    cancels it. Least squares over all legs, with forgetting where the legs move::
 
-        tau_err = sum(e r') / (sum(r'^2) + n v_min^2),   e = r - x  (r, r' of the same SYNC)
+        S_ev <- lam S_ev + sum(e v),  S_vv <- lam S_vv + sum(v^2),  tau = S_ev / S_vv
+        lam = 1 - (dt / window_s) min(1, sum(v^2) / (n v_ref^2))
 
-    (``v_min`` keeps the estimate near 0 when the legs barely move), and the lead integrates
-    it: ``lead += dt / adapt_time_s * tau_err``, clipped into ``bounds_s``. The learnt lead is
-    kept across holds and stops (the drives do not change); only the window restarts.
+    so at rest nothing is forgotten (the drives do not change) and nothing is learnt. The
+    estimate is used once ``S_vv`` holds the equivalent of ``window_s / 4`` of motion at
+    ``v_ref``, clipped into ``bounds_s``. It is an estimate, not an integrator: the shift
+    between model and drive does not depend on the lead, so there is no loop to destabilise.
     """
 
-    def __init__(self, dt_s: float, window_s: float = 0.3, adapt_time_s: float = 0.5,
+    def __init__(self, dt_s: float, window_s: float = 1.0,
                  bounds_s: tuple[float, float] = (-0.04, 0.08), min_speed_m_s: float = 0.01,
                  n_legs: int = 6) -> None:
-        for name, value in (("dt_s", dt_s), ("window_s", window_s), ("adapt_time_s", adapt_time_s),
-                            ("min_speed_m_s", min_speed_m_s)):
+        for name, value in (("dt_s", dt_s), ("window_s", window_s), ("min_speed_m_s", min_speed_m_s)):
             _check_positive("LeadAdapter", name, value)
         lo, hi = bounds_s
         if not (math.isfinite(lo) and math.isfinite(hi) and lo <= 0.0 <= hi):
@@ -463,37 +466,41 @@ class LeadAdapter:
         self.dt_s = float(dt_s)
         self.bounds_s = (float(lo), float(hi))
         self._alpha = min(1.0, self.dt_s / float(window_s))
-        self._gain = min(1.0, self.dt_s / float(adapt_time_s))
-        self._floor = n_legs * float(min_speed_m_s) ** 2
+        self._v_ref2 = n_legs * float(min_speed_m_s) ** 2
+        self._confident = self._v_ref2 * 0.25 * float(window_s) / self.dt_s * self._alpha
         self.n_legs = n_legs
         self.lead_s = 0.0
         self.updates = 0
-        self.reset_window()
+        self.reset()
 
-    def reset_window(self) -> None:
-        """Forget the window's sums (after a hold, a stop or lost feedback)."""
+    def reset(self) -> None:
+        """Forget everything learnt (another drive set)."""
         self._num = 0.0
         self._den = 0.0
+        self.lead_s = 0.0
 
     @property
     def shift_estimate_s(self) -> float:
-        """The window's current estimate of the residual shift (legs trailing: > 0) [s]."""
-        return self._num / (self._den + self._floor)
+        """The current least-squares estimate of the drives' shift behind the model [s]."""
+        return self._num / self._den if self._den > 0.0 else 0.0
 
-    def update(self, reference_m, reference_velocity_m_s, measured_m) -> float:
-        """One cycle: the reference legs and rates of a SYNC and the positions measured at it
-        (sequences of n_legs floats; a non-finite measurement skips the cycle). Returns the lead."""
+    def update(self, predicted_m, predicted_velocity_m_s, measured_m) -> float:
+        """One SYNC: the model's positions and rates and the positions the drives reported for
+        it (sequences of n_legs floats; a non-finite measurement skips the cycle). Returns the
+        extra lead [s]."""
         num = den = 0.0
-        for r, v, x in zip(reference_m, reference_velocity_m_s, measured_m):
+        for r, v, x in zip(predicted_m, predicted_velocity_m_s, measured_m):
             if not (x - x == 0.0):  # nan / inf: no feedback for that leg this cycle
                 return self.lead_s
             num += (r - x) * v
             den += v * v
-        a = self._alpha
-        self._num += a * (num - self._num)
-        self._den += a * (den - self._den)
-        lead = self.lead_s + self._gain * self.shift_estimate_s
-        lo, hi = self.bounds_s
-        self.lead_s = lo if lead < lo else hi if lead > hi else lead
+        share = den / self._v_ref2
+        lam = 1.0 - self._alpha * (share if share < 1.0 else 1.0)
+        self._num = lam * self._num + self._alpha * num
+        self._den = lam * self._den + self._alpha * den
         self.updates += 1
+        if self._den >= self._confident:
+            lead = self._num / self._den
+            lo, hi = self.bounds_s
+            self.lead_s = lo if lead < lo else hi if lead > hi else lead
         return self.lead_s
