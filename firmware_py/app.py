@@ -159,8 +159,19 @@ class FirmwareParams:
     move as the model would (``firmware_py.trajectory.LeadAdapter``)."""
     lead_adaptation_window_s: float = 1.0
     """Forgetting time [s] (of motion) of the least-squares estimate of the drives' shift."""
-    lead_adaptation_bounds_s: tuple[float, float] = (-0.04, 0.08)
+    lead_adaptation_bounds_s: tuple[float, float] = (-0.06, 0.08)
     """Range [s] of the learnt extra lead."""
+    lead_adaptation_kappa: bool = False
+    """Also learn the acceleration-gain correction kappa (a second regressor). Off: on the wave
+    its early, noisy estimates cost more than it gained (4 Hz / 0.9: 0.064 with, 0.05 without)."""
+    lead_cautious_scale: tuple[float, float] = (0.9, 0.45)
+    """Scales of the velocity and acceleration gains of the lag inverse + lead used until the
+    tracking-error correction has seen the drives move (then blended to the corrected model's
+    over half a window). The model's own gains over-drive a drive faster or less damped than the
+    model at the first onset (3 -> 4 Hz, damping 0.7 -> 0.5: mu_peak 0.099 at the onset of
+    horizontal, seed 100); these scales keep every drive of 2.2-4 Hz, damping 0.5-0.9 and up to
+    12 ms delay within 0.06 (docs/IDENTIFY.md). ``aac identify`` writes (1, 1): the model is
+    measured. Without lead_adaptation the model's gains are used throughout."""
     r_imu_vehicle_m: tuple[float, float] = (0.0, 0.0)
     """IMU mount point relative to the base centre, vehicle frame (y, z) [m]."""
     node_ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
@@ -196,6 +207,10 @@ class FirmwareParams:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"firmware.{name} must be a finite number > 0, got {value!r}")
+        if len(self.lead_cautious_scale) != 2 or not all(
+                math.isfinite(v) and 0.0 <= v <= 1.5 for v in self.lead_cautious_scale):
+            raise ValueError(f"firmware.lead_cautious_scale must be two numbers in [0, 1.5], "
+                             f"got {self.lead_cautious_scale!r}")
         lo, hi = self.lead_adaptation_bounds_s
         if not (math.isfinite(lo) and math.isfinite(hi) and -0.5 <= lo <= 0.0 <= hi <= 0.5):
             raise ValueError(f"firmware.lead_adaptation_bounds_s must be [lo, hi] with "
@@ -931,21 +946,26 @@ class Firmware:
         legs, leg_v, leg_a, u_l, u_v = self._legs, self._leg_v, self._leg_a, self._u_l, self._u_v
         self.kin.full(ref.q.tolist(), ref.qd.tolist(), ref.qdd.tolist(), legs, leg_v, leg_a)
         k_v_legs, k_a_legs = self._k_v_legs, self._k_a_legs
-        extra = 0.0
+        extra = kappa = 0.0
         adapter = self.lead_adapter
         if adapter is not None:
             predictor = self.drive_predictor
             if self._predicting:  # the model's position at the last SYNC vs the drives' report
-                extra = adapter.update(predictor.position, predictor.velocity, act.positions_m.tolist())
-            else:
-                extra = adapter.lead_s
+                adapter.update(predictor.position, predictor.velocity, act.positions_m.tolist(),
+                               predictor.acceleration if p.lead_adaptation_kappa else None)
+            w = adapter.confidence
+            extra, kappa = w * adapter.lead_s, w * adapter.kappa_s2
+            c_v, c_a = self.params.lead_cautious_scale
+            scale_v, scale_a = c_v + w * (1.0 - c_v), c_a + w * (1.0 - c_a)
+        else:
+            scale_v = scale_a = 1.0
         filters = self._lead_filters
         for i in range(6):
             v = leg_v[i]
             a = leg_a[i] if filters is None else filters[i](leg_a[i])
             leg_a[i] = a
-            k_v = k_v_legs[i] + extra          # the learnt extra lead, to first order
-            k_a = k_a_legs[i] + extra * k_v_legs[i]
+            k_v = scale_v * k_v_legs[i] + extra  # the learnt correction tau u' + kappa u''
+            k_a = scale_a * k_a_legs[i] + extra * k_v_legs[i] + kappa
             u_l[i] = legs[i] + k_v * v + k_a * a
             u_v[i] = v + k_v * a
         t4 = perf()

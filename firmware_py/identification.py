@@ -315,12 +315,14 @@ class DrivePredictor:
             m = int(math.floor(delay / self.dt_s + 1e-12))
             frac = delay / self.dt_s - m
             depth = max(depth, m + 3)
+            wn = 2.0 * math.pi * bandwidth
             self._legs.append((tuple(phi.ravel().tolist()), tuple(ga.tolist()), tuple(gb.tolist()),
-                               m, frac))
+                               m, frac, wn * wn, 2.0 * damping * wn))
         self._depth = depth
         self.n = len(self._legs)
         self.position = [0.0] * self.n
         self.velocity = [0.0] * self.n
+        self.acceleration = [0.0] * self.n
         self._history: list[list[float]] = []
         self._u_last = [0.0] * self.n
 
@@ -329,6 +331,7 @@ class DrivePredictor:
         p = [float(v) for v in positions]
         self.position = list(p)
         self.velocity = [0.0] * self.n
+        self.acceleration = [0.0] * self.n
         self._history = [list(p) for _ in range(self._depth)]  # newest last
         self._u_last = list(p)
 
@@ -339,10 +342,12 @@ class DrivePredictor:
         del hist[0]
         # demand(t_n) is the target of SYNC n-1 (hist[-2]); demand(t_n - d) interpolates
         # between the targets of SYNCs n-1-m and n-2-m
-        for i, (phi, ga, gb, m, frac) in enumerate(self._legs):
+        for i, (phi, ga, gb, m, frac, _, _) in enumerate(self._legs):
             u_new = (1.0 - frac) * hist[-2 - m][i] + frac * hist[-3 - m][i]
             u_old = self._u_last[i]
             x, v = self.position[i], self.velocity[i]
             self.position[i] = phi[0] * x + phi[1] * v + ga[0] * u_old + gb[0] * u_new
             self.velocity[i] = phi[2] * x + phi[3] * v + ga[1] * u_old + gb[1] * u_new
             self._u_last[i] = u_new
+        for i, leg in enumerate(self._legs):  # x'' of the model at the new state
+            self.acceleration[i] = leg[5] * (self._u_last[i] - self.position[i]) - leg[6] * self.velocity[i]

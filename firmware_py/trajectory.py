@@ -436,71 +436,98 @@ class LagCompensator:
 
 
 class LeadAdapter:
-    """Tracking-error correction: the extra output lead [s] that makes drives unlike the
-    firmware's model move as the model would, learnt online from their TPDO1 positions.
+    """Tracking-error correction: the extra output lead that makes drives unlike the firmware's
+    model move as the model would, learnt online from their TPDO1 positions.
 
     The firmware runs its drive model forward on the targets it sends
-    (:class:`firmware_py.identification.DrivePredictor`) and compares the prediction with the
-    positions the drives report for the same SYNC. A drive faster or slower than the model (or
-    with another delay) trails or leads its prediction by a time shift tau, to first order
-    ``x_model(t) - x(t) = tau x_model'(t)``, whatever the commands; leading the commands by tau
+    (:class:`firmware_py.identification.DrivePredictor`) and compares the model's position at
+    each SYNC with the position the drive reports for it. A drive faster, slower or more delayed
+    than the model differs from it, to second order, by ``x_model - x = tau x_model' +
+    kappa x_model''`` whatever the commands; adding ``tau u' + kappa u''`` to the commands u
     cancels it. Least squares over all legs, with forgetting where the legs move::
 
-        S_ev <- lam S_ev + sum(e v),  S_vv <- lam S_vv + sum(v^2),  tau = S_ev / S_vv
-        lam = 1 - (dt / window_s) min(1, sum(v^2) / (n v_ref^2))
+        S <- lam S + alpha sum(phi phi^T),  b <- lam b + alpha sum(phi e),  phi = (v, a)
+        lam = 1 - alpha min(1, sum(v^2) / (n v_ref^2)),  alpha = dt / window_s
 
     so at rest nothing is forgotten (the drives do not change) and nothing is learnt. The
-    estimate is used once ``S_vv`` holds the equivalent of ``window_s / 4`` of motion at
-    ``v_ref``, clipped into ``bounds_s``. It is an estimate, not an integrator: the shift
-    between model and drive does not depend on the lead, so there is no loop to destabilise.
+    estimate ``(tau, kappa) = S^-1 b`` is used once ``S`` holds the equivalent of
+    ``window_s / 4`` of motion at ``v_ref`` (and kappa only while the accelerations make it
+    well determined), clipped into ``bounds_s`` / ``kappa_bounds_s2``. It is an estimate, not an
+    integrator: the model-to-drive difference does not depend on the lead, so there is no loop
+    to destabilise. ``confidence`` rises from 0 to 1 over ``window_s`` once the estimate is
+    used (the firmware blends from its cautious gains to the corrected model's with it).
     """
 
     def __init__(self, dt_s: float, window_s: float = 1.0,
-                 bounds_s: tuple[float, float] = (-0.04, 0.08), min_speed_m_s: float = 0.01,
-                 n_legs: int = 6) -> None:
+                 bounds_s: tuple[float, float] = (-0.06, 0.08), min_speed_m_s: float = 0.01,
+                 kappa_bounds_s2: tuple[float, float] = (-0.006, 0.006), n_legs: int = 6) -> None:
         for name, value in (("dt_s", dt_s), ("window_s", window_s), ("min_speed_m_s", min_speed_m_s)):
             _check_positive("LeadAdapter", name, value)
-        lo, hi = bounds_s
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= 0.0 <= hi):
-            raise ValueError(f"LeadAdapter.bounds_s must be finite with lo <= 0 <= hi, got {bounds_s!r}")
+        for name, (lo, hi) in (("bounds_s", bounds_s), ("kappa_bounds_s2", kappa_bounds_s2)):
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= 0.0 <= hi):
+                raise ValueError(f"LeadAdapter.{name} must be finite with lo <= 0 <= hi, got {(lo, hi)!r}")
         self.dt_s = float(dt_s)
-        self.bounds_s = (float(lo), float(hi))
+        self.bounds_s = (float(bounds_s[0]), float(bounds_s[1]))
+        self.kappa_bounds_s2 = (float(kappa_bounds_s2[0]), float(kappa_bounds_s2[1]))
         self._alpha = min(1.0, self.dt_s / float(window_s))
         self._v_ref2 = n_legs * float(min_speed_m_s) ** 2
         self._confident = self._v_ref2 * 0.25 * float(window_s) / self.dt_s * self._alpha
+        self._confidence_step = self.dt_s / float(window_s)
         self.n_legs = n_legs
-        self.lead_s = 0.0
         self.updates = 0
         self.reset()
 
     def reset(self) -> None:
         """Forget everything learnt (another drive set)."""
-        self._num = 0.0
-        self._den = 0.0
+        self._s = [0.0, 0.0, 0.0]  # S_vv, S_va, S_aa
+        self._b = [0.0, 0.0]       # b_v, b_a
         self.lead_s = 0.0
+        self.kappa_s2 = 0.0
+        self.confidence = 0.0
 
     @property
     def shift_estimate_s(self) -> float:
-        """The current least-squares estimate of the drives' shift behind the model [s]."""
-        return self._num / self._den if self._den > 0.0 else 0.0
+        """The current least-squares shift of the drives behind the model, tau only [s]."""
+        return self._b[0] / self._s[0] if self._s[0] > 0.0 else 0.0
 
-    def update(self, predicted_m, predicted_velocity_m_s, measured_m) -> float:
-        """One SYNC: the model's positions and rates and the positions the drives reported for
-        it (sequences of n_legs floats; a non-finite measurement skips the cycle). Returns the
-        extra lead [s]."""
-        num = den = 0.0
-        for r, v, x in zip(predicted_m, predicted_velocity_m_s, measured_m):
+    def update(self, predicted_m, predicted_velocity_m_s, measured_m,
+               predicted_acceleration_m_s2=None) -> float:
+        """One SYNC: the model's positions, rates (and accelerations) and the positions the
+        drives reported for it (sequences of n_legs floats; a non-finite measurement skips the
+        cycle). Returns the extra lead tau [s] (``kappa_s2`` holds kappa)."""
+        svv = sva = saa = bv = ba = 0.0
+        accs = predicted_acceleration_m_s2 or (0.0,) * len(predicted_m)
+        for r, v, x, a in zip(predicted_m, predicted_velocity_m_s, measured_m, accs):
             if not (x - x == 0.0):  # nan / inf: no feedback for that leg this cycle
                 return self.lead_s
-            num += (r - x) * v
-            den += v * v
-        share = den / self._v_ref2
-        lam = 1.0 - self._alpha * (share if share < 1.0 else 1.0)
-        self._num = lam * self._num + self._alpha * num
-        self._den = lam * self._den + self._alpha * den
+            e = r - x
+            svv += v * v
+            sva += v * a
+            saa += a * a
+            bv += e * v
+            ba += e * a
+        share = svv / self._v_ref2
+        alpha = self._alpha
+        lam = 1.0 - alpha * (share if share < 1.0 else 1.0)
+        s, b = self._s, self._b
+        s[0] = lam * s[0] + alpha * svv
+        s[1] = lam * s[1] + alpha * sva
+        s[2] = lam * s[2] + alpha * saa
+        b[0] = lam * b[0] + alpha * bv
+        b[1] = lam * b[1] + alpha * ba
         self.updates += 1
-        if self._den >= self._confident:
-            lead = self._num / self._den
-            lo, hi = self.bounds_s
-            self.lead_s = lo if lead < lo else hi if lead > hi else lead
+        if s[0] < self._confident:
+            return self.lead_s
+        if self.confidence < 1.0:
+            self.confidence = min(1.0, self.confidence + self._confidence_step)
+        det = s[0] * s[2] - s[1] * s[1]
+        if predicted_acceleration_m_s2 is not None and det > 0.05 * s[0] * s[2]:
+            tau = (s[2] * b[0] - s[1] * b[1]) / det   # correlation of v and a below 0.97
+            kappa = (s[0] * b[1] - s[1] * b[0]) / det
+        else:
+            tau, kappa = b[0] / s[0], 0.0
+        lo, hi = self.bounds_s
+        self.lead_s = lo if tau < lo else hi if tau > hi else tau
+        lo, hi = self.kappa_bounds_s2
+        self.kappa_s2 = lo if kappa < lo else hi if kappa > hi else kappa
         return self.lead_s

@@ -136,30 +136,56 @@ def test_firmware_per_leg_drive_keys_are_validated(tmp_path):
         load_config(bad)
 
 
-def test_lead_adapter_learns_the_legs_time_shift_in_closed_loop():
-    """Legs that trail the reference by 30 ms get 30 ms of extra lead; at rest nothing is learnt."""
+def test_lead_adapter_learns_the_drives_shift_behind_the_model():
+    """Drives trailing the model by 30 ms get 30 ms of extra lead, whatever lead is applied
+    (model and drives see the same commands); at rest nothing is learnt or forgotten."""
     adapter = LeadAdapter(DT, bounds_s=(-0.04, 0.08))
     shift = 0.030
-    t = DT * np.arange(2400)
     phases = np.arange(6)
 
     def ref(tt):
         return X0 + 0.02 * np.sin(2 * np.pi * 0.7 * tt + phases)
 
-    for k in range(400):  # at rest: the reference does not move, nothing to learn
+    def rate(tt):
+        return 0.02 * 2 * np.pi * 0.7 * np.cos(2 * np.pi * 0.7 * tt + phases)
+
+    for _ in range(400):  # at rest: the model does not move, nothing to learn
         adapter.update([X0] * 6, [0.0] * 6, [X0 + 1e-4] * 6)
-    assert abs(adapter.lead_s) < 1e-3
-    for tk in t:
-        r = ref(tk)
-        v = 0.02 * 2 * np.pi * 0.7 * np.cos(2 * np.pi * 0.7 * tk + phases)
-        x = ref(tk - shift + adapter.lead_s)  # the legs move as the lead tells them
-        adapter.update(r.tolist(), v.tolist(), x.tolist())
-    assert adapter.lead_s == pytest.approx(shift, abs=0.003)
-    before = adapter.lead_s
+    assert adapter.lead_s == 0.0
+    leads = []
+    for tk in DT * np.arange(1200):
+        lead = adapter.lead_s  # commands led by the learnt lead: the model follows them at once
+        adapter.update(ref(tk + lead).tolist(), rate(tk + lead).tolist(),
+                       ref(tk + lead - shift).tolist())
+        leads.append(adapter.lead_s)
+    assert adapter.lead_s == pytest.approx(shift, rel=0.05)
+    assert np.max(np.abs(np.diff(leads[400:]))) < 1e-3  # settled, no oscillation
+    learnt = adapter.lead_s
+    for _ in range(2000):  # a long stop: the learnt lead is kept
+        adapter.update([X0] * 6, [0.0] * 6, [X0] * 6)
+    assert adapter.lead_s == pytest.approx(learnt, rel=1e-6)
     adapter.update([X0] * 6, [0.1] * 6, [math.nan] * 6)  # no feedback: no update
-    assert adapter.lead_s == before
+    assert adapter.lead_s == pytest.approx(learnt, rel=1e-6)
     with pytest.raises(ValueError, match="bounds_s"):
         LeadAdapter(DT, bounds_s=(0.01, 0.05))
+
+
+def test_drive_predictor_steps_the_fitted_model_at_the_control_period():
+    """DrivePredictor (the firmware's per-cycle model) against simulate_drive (the fit's)."""
+    from firmware_py.identification import DrivePredictor
+
+    targets = chirp_targets(duration=2.0)
+    t = DT * np.arange(targets.size)
+    for delay, tol in ((0.0, 1e-12), (0.0123, 5e-3 * 0.005)):  # a delay off the grid: FOH error
+        predictor = DrivePredictor([(3.0, 0.7, delay), (4.5, 0.5, delay)], DT)
+        predictor.reset([X0, X0])
+        out = []
+        for u in targets:
+            predictor.push([u, u])
+            out.append(list(predictor.position))
+        out = np.array(out)
+        np.testing.assert_allclose(out[:, 0], simulate_drive(t, targets, X0, 3.0, 0.7, delay), atol=tol)
+        np.testing.assert_allclose(out[:, 1], simulate_drive(t, targets, X0, 4.5, 0.5, delay), atol=tol)
 
 
 KNOWN = {"leg_bandwidth_hz": [2.0, 2.6, 3.1, 3.7, 4.4, 5.0],

@@ -331,7 +331,8 @@ def identify_in_hil(config, legs: list[int], excitation: ExcitationParams, seed:
 
 def fits_to_firmware_keys(fits: dict[int, DriveFit], n_legs: int = 6, base=None) -> dict:
     """The ``[firmware]`` keys for the fitted legs: per-leg lists (legs not identified keep
-    ``base``'s values, a FirmwareParams) and the legs' medians as the common values."""
+    ``base``'s values, a FirmwareParams), the legs' medians as the common values, and
+    ``lead_cautious_scale = [1, 1]`` (a measured model needs no caution)."""
     from firmware_py.app import FirmwareParams
 
     base = base or FirmwareParams()
@@ -346,7 +347,9 @@ def fits_to_firmware_keys(fits: dict[int, DriveFit], n_legs: int = 6, base=None)
             "drive_delay_s": r(float(np.median(delay)), 5),
             "drive_leg_bandwidth_hz": [r(v, 4) for v in bw],
             "drive_leg_damping": [r(v, 4) for v in zeta],
-            "drive_leg_delay_s": [r(v, 5) for v in delay]}
+            "drive_leg_delay_s": [r(v, 5) for v in delay],
+            # the model is measured: no cautious gains before the tracking correction has learnt
+            "lead_cautious_scale": [1.0, 1.0]}
 
 
 # ---------------------------------------------------------------------------- TOML out
