@@ -167,7 +167,7 @@ class FirmwareParams:
     lead_cautious_scale: tuple[float, float] = (0.9, 0.45)
     """Scales of the velocity and acceleration gains of the lag inverse + lead used until the
     tracking-error correction has seen the drives move (then blended to the corrected model's
-    over half a window). The model's own gains over-drive a drive faster or less damped than the
+    over a quarter window). The model's own gains over-drive a drive faster or less damped than the
     model at the first onset (3 -> 4 Hz, damping 0.7 -> 0.5: mu_peak 0.099 at the onset of
     horizontal, seed 100); these scales keep every drive of 2.2-4 Hz, damping 0.5-0.9 and up to
     12 ms delay within 0.06 (docs/IDENTIFY.md). ``aac identify`` writes (1, 1): the model is

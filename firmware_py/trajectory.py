@@ -454,7 +454,7 @@ class LeadAdapter:
     ``window_s / 4`` of motion at ``v_ref`` (and kappa only while the accelerations make it
     well determined), clipped into ``bounds_s`` / ``kappa_bounds_s2``. It is an estimate, not an
     integrator: the model-to-drive difference does not depend on the lead, so there is no loop
-    to destabilise. ``confidence`` rises from 0 to 1 over ``window_s`` once the estimate is
+    to destabilise. ``confidence`` rises from 0 to 1 over ``window_s / 4`` once the estimate is
     used (the firmware blends from its cautious gains to the corrected model's with it).
     """
 
@@ -472,7 +472,7 @@ class LeadAdapter:
         self._alpha = min(1.0, self.dt_s / float(window_s))
         self._v_ref2 = n_legs * float(min_speed_m_s) ** 2
         self._confident = self._v_ref2 * 0.25 * float(window_s) / self.dt_s * self._alpha
-        self._confidence_step = self.dt_s / float(window_s)
+        self._confidence_step = 4.0 * self.dt_s / float(window_s)
         self.n_legs = n_legs
         self.updates = 0
         self.reset()
