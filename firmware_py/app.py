@@ -164,13 +164,13 @@ class FirmwareParams:
     lead_adaptation_kappa: bool = False
     """Also learn the acceleration-gain correction kappa (a second regressor). Off: on the wave
     its early, noisy estimates cost more than it gained (4 Hz / 0.9: 0.064 with, 0.05 without)."""
-    lead_cautious_scale: tuple[float, float] = (0.9, 0.45)
+    lead_cautious_scale: tuple[float, float] = (0.8, 0.3)
     """Scales of the velocity and acceleration gains of the lag inverse + lead used until the
     tracking-error correction has seen the drives move (then blended to the corrected model's
     over a quarter window). The model's own gains over-drive a drive faster or less damped than the
     model at the first onset (3 -> 4 Hz, damping 0.7 -> 0.5: mu_peak 0.099 at the onset of
-    horizontal, seed 100); these scales keep every drive of 2.2-4 Hz, damping 0.5-0.9 and up to
-    12 ms delay within 0.06 (docs/IDENTIFY.md). ``aac identify`` writes (1, 1): the model is
+    horizontal, seed 100; (0.9, 0.45) left 0.045-0.070 over seeds 101-103, (0.8, 0.3) 0.045-0.058
+    at no cost on the wave), see docs/IDENTIFY.md. ``aac identify`` writes (1, 1): the model is
     measured. Without lead_adaptation the model's gains are used throughout."""
     r_imu_vehicle_m: tuple[float, float] = (0.0, 0.0)
     """IMU mount point relative to the base centre, vehicle frame (y, z) [m]."""
