@@ -442,7 +442,7 @@ def _print_fits(fits: dict[int, DriveFit], out=sys.stderr) -> None:
 def identify_command(args: argparse.Namespace) -> int:
     from firmware_py.app import Firmware, FirmwareConfig, run_fixed_rate
 
-    from .config import ConfigError, load_config, read_toml
+    from .config import ConfigError, config_from_dict, load_config, read_toml
 
     try:
         legs = _parse_legs(args.legs)
@@ -471,6 +471,7 @@ def identify_command(args: argparse.Namespace) -> int:
             except BusOpenError as exc:
                 print(f"aac identify: {exc}", file=sys.stderr)
                 return EXIT_BUS
+            fw = None
             try:
                 clock = MonotonicClock(0.0003)
                 fw = Firmware(FirmwareConfig.from_config(config), bus, clock)
@@ -491,9 +492,8 @@ def identify_command(args: argparse.Namespace) -> int:
                     runner._fail("the identification did not finish in time")
             finally:
                 try:
-                    runner_fw = locals().get("fw")
-                    if runner_fw is not None:
-                        runner_fw.actuators.disable()
+                    if fw is not None:  # whatever happened: the drives end disabled
+                        fw.actuators.disable()
                 finally:
                     bus.shutdown()
     except ExcitationError as exc:
@@ -518,8 +518,7 @@ def identify_command(args: argparse.Namespace) -> int:
                         f"delay {1e3 * f.delay_s:.2f} ms, residual {100 * f.relative_residual:.2f} %"
                         for leg, f in fits.items()))
     try:
-        load_config_from_table = __import__("tools.config", fromlist=["config_from_dict"]).config_from_dict
-        load_config_from_table(table)  # the file we write must load
+        config_from_dict(table)  # the file we write must load
     except ConfigError as exc:  # pragma: no cover - a bug in the keys
         print(f"aac identify: error: the result does not validate: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
