@@ -67,7 +67,8 @@ from .model import ObjectParams, PlanarMotion, contact_vehicle_scalar
 from .planners import PlannerParams, VehicleInput, make_planner
 from .platform import PlatformLimiter, PlatformLimits
 from .filters import lowpass2
-from .trajectory import LagCompensator, LegLimits, SetpointGenerator
+from .identification import DrivePredictor
+from .trajectory import LagCompensator, LeadAdapter, LegLimits, SetpointGenerator
 
 __all__ = ["FirmwareParams", "FirmwareConfig", "Firmware", "CycleReport", "FaultCode",
            "LoopReport", "run_fixed_rate", "PlanarLegKinematics", "PlanarLegChecker",
@@ -144,10 +145,11 @@ class FirmwareParams:
     """Invert the drives' second-order lag (drive_bandwidth_hz, drive_damping)."""
     lookahead_s: float | None = None
     """Prediction of the estimate from now [s]; None: half a cycle."""
-    output_lead_s: float = 0.05
+    output_lead_s: float = 0.046
     """Lead [s] given to the leg setpoints on top of the lag inverse: the setpoint aims at the
-    reference ``output_lead_s`` ahead (x + v d + a d^2 / 2), covering the delays downstream of
-    the planner (Ruckig's one cycle, CSP interpolation, the drives' transport delay)."""
+    reference ``output_lead_s + drive_delay_s`` ahead (x + v d + a d^2 / 2), covering the delays
+    downstream of the planner (Ruckig's one cycle, CSP interpolation; the drives' transport
+    delay is ``drive_delay_s``)."""
     lead_acceleration_hz: float = 5.0
     """Low-pass [Hz] on the legs' reference acceleration where the lag inverse and Ruckig use it
     (0: none). The planner's acceleration is piecewise constant and changes every cycle; through
@@ -155,7 +157,39 @@ class FirmwareParams:
     velocity, asking for setpoint accelerations of ~40 m/s^2 and jerks of ~10^4 m/s^3 that Ruckig
     must clip, which made the legs lag the reference by 4 cycles."""
     drive_bandwidth_hz: float = 3.0
+    """Natural frequency of the drives' closed position loop [Hz] (the lag the firmware inverts;
+    ``aac identify`` measures it, docs/IDENTIFY.md)."""
     drive_damping: float = 0.7
+    """Damping ratio of the drives' position loop."""
+    drive_delay_s: float = 0.004
+    """The drives' transport delay [s] (target taken at SYNC -> loop acting on it), led by the
+    output lead."""
+    drive_leg_bandwidth_hz: tuple[float, ...] = ()
+    """Per-leg bandwidths [Hz] in leg order (6 values) replacing drive_bandwidth_hz; empty: all
+    legs take drive_bandwidth_hz (``aac identify`` writes both)."""
+    drive_leg_damping: tuple[float, ...] = ()
+    """Per-leg damping ratios (6 values) replacing drive_damping; empty: drive_damping."""
+    drive_leg_delay_s: tuple[float, ...] = ()
+    """Per-leg transport delays [s] (6 values) replacing drive_delay_s; empty: drive_delay_s."""
+    lead_adaptation: bool = True
+    """Tracking-error correction: learn an extra output lead online from the measured TPDO1
+    positions against the drive model's prediction, so drives faster or slower than the model
+    move as the model would (``firmware_py.trajectory.LeadAdapter``)."""
+    lead_adaptation_window_s: float = 1.0
+    """Forgetting time [s] (of motion) of the least-squares estimate of the drives' shift."""
+    lead_adaptation_bounds_s: tuple[float, float] = (-0.06, 0.08)
+    """Range [s] of the learnt extra lead."""
+    lead_adaptation_kappa: bool = False
+    """Also learn the acceleration-gain correction kappa (a second regressor). Off: on the wave
+    its early, noisy estimates cost more than it gained (4 Hz / 0.9: 0.064 with, 0.05 without)."""
+    lead_cautious_scale: tuple[float, float] = (0.8, 0.3)
+    """Scales of the velocity and acceleration gains of the lag inverse + lead used until the
+    tracking-error correction has seen the drives move (then blended to the corrected model's
+    over a quarter window). The model's own gains over-drive a drive faster or less damped than the
+    model at the first onset (3 -> 4 Hz, damping 0.7 -> 0.5: mu_peak 0.099 at the onset of
+    horizontal, seed 100; (0.9, 0.45) left 0.045-0.070 over seeds 101-103, (0.8, 0.3) 0.045-0.058
+    at no cost on the wave), see docs/IDENTIFY.md. ``aac identify`` writes (1, 1): the model is
+    measured. Without lead_adaptation the model's gains are used throughout."""
     r_imu_vehicle_m: tuple[float, float] = (0.2, -0.1)
     """IMU mount point relative to the base centre, vehicle frame (y, z) [m] (the HIL's default
     IMU sits there too: set yours)."""
@@ -198,6 +232,28 @@ class FirmwareParams:
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not (math.isfinite(value) and value > 0):
                 raise ValueError(f"firmware.{name} must be a finite number > 0, got {value!r}")
+        for name in ("lead_adaptation_window_s",):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"firmware.{name} must be a finite number > 0, got {value!r}")
+        if len(self.lead_cautious_scale) != 2 or not all(
+                math.isfinite(v) and 0.0 <= v <= 1.5 for v in self.lead_cautious_scale):
+            raise ValueError(f"firmware.lead_cautious_scale must be two numbers in [0, 1.5], "
+                             f"got {self.lead_cautious_scale!r}")
+        lo, hi = self.lead_adaptation_bounds_s
+        if not (math.isfinite(lo) and math.isfinite(hi) and -0.5 <= lo <= 0.0 <= hi <= 0.5):
+            raise ValueError(f"firmware.lead_adaptation_bounds_s must be [lo, hi] with "
+                             f"-0.5 <= lo <= 0 <= hi <= 0.5 s, got {self.lead_adaptation_bounds_s!r}")
+        for name, low in (("drive_leg_bandwidth_hz", 0.0), ("drive_leg_damping", 0.0),
+                          ("drive_leg_delay_s", None)):
+            values = getattr(self, name)
+            if values and (len(values) != 6 or not all(
+                    isinstance(v, (int, float)) and math.isfinite(v)
+                    and (v >= 0.0 if low is None else v > low) for v in values)):
+                raise ValueError(f"firmware.{name} must be empty or 6 finite numbers "
+                                 f"{'>= 0' if low is None else '> 0'}, got {values!r}")
+        if not (math.isfinite(self.drive_delay_s) and 0.0 <= self.drive_delay_s <= 0.2):
+            raise ValueError(f"firmware.drive_delay_s must lie in [0, 0.2] s, got {self.drive_delay_s!r}")
         for name in ("output_lead_s",) + (("lookahead_s",) if self.lookahead_s is not None else ()):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 0.5):
@@ -226,6 +282,13 @@ class FirmwareParams:
     @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
+
+    def drive_models(self) -> list[tuple[float, float, float]]:
+        """(bandwidth_hz, damping, delay_s) of each of the six legs' drives."""
+        return [(self.drive_leg_bandwidth_hz[i] if self.drive_leg_bandwidth_hz else self.drive_bandwidth_hz,
+                 self.drive_leg_damping[i] if self.drive_leg_damping else self.drive_damping,
+                 self.drive_leg_delay_s[i] if self.drive_leg_delay_s else self.drive_delay_s)
+                for i in range(6)]
 
     @property
     def effective_lookahead_s(self) -> float:
@@ -546,6 +609,11 @@ class Firmware:
             translates=self.planner.translates)
         self.setpoints = SetpointGenerator(cfg.actuator, self.dt_s, 6)
         self.lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping)
+        self.lags = [LagCompensator(f, z, p.output_lead_s + d) for f, z, d in p.drive_models()]
+        self.lead_adapter = (LeadAdapter(self.dt_s, p.lead_adaptation_window_s,
+                                         p.lead_adaptation_bounds_s) if p.lead_adaptation else None)
+        self.drive_predictor = DrivePredictor(p.drive_models(), self.dt_s) if p.lead_adaptation else None
+        self._predicting = False  # the predictor follows the targets sent since the last reset
         self._lead_filters = ([lowpass2(min(p.lead_acceleration_hz, 0.45 * p.rate_hz), p.rate_hz) for _ in range(6)]
                               if p.lead_acceleration_hz > 0 else None)
         self.safe_stop = LegSafeStop(self.setpoints, self.neutral_legs, p.safe_state)
@@ -560,12 +628,13 @@ class Firmware:
         self._u_l = [0.0] * 6
         self._u_v = [0.0] * 6
         self._qdd = np.zeros(3)
-        k_v = self.lag._k_velocity if p.lag_compensation else 0.0
-        k_a = self.lag._k_acceleration if p.lag_compensation else 0.0
-        d = p.output_lead_s
-        # inverse lag of the reference d ahead: x(t+d) + k_v x'(t+d) + k_a x''(t+d), to first order
-        self._k_v = k_v + d
-        self._k_a = k_a + k_v * d + 0.5 * d * d
+        # per leg: inverse lag of the reference d ahead (d = output lead + the drive's delay):
+        # x(t+d) + k_v x'(t+d) + k_a x''(t+d), to second order (LagCompensator.feedforward_gains)
+        gains = [lag.feedforward_gains(p.lag_compensation) for lag in self.lags]
+        self._k_v_legs = [g[0] for g in gains]
+        self._k_a_legs = [g[1] for g in gains]
+        self._k_v = self._k_v_legs[0]   # (kept for readers of the common gains)
+        self._k_a = self._k_a_legs[0]
         self._wn_stop = 2.0 * math.pi * p.stop_ramp_hz
         # timing ring: rows = STAGES + total, microseconds
         self._times = np.zeros((len(STAGES) + 1, p.timing_capacity))
@@ -736,6 +805,7 @@ class Firmware:
 
     def _enter_fault(self, code: int, node: int | None, reason: str, now: float) -> None:
         self.faults += 1
+        self._predicting = False
         self.fault_code, self.fault_node = code, node
         self.fault_reason = reason or FaultCode.NAMES.get(code, str(code))
         was_active = self.state is FirmwareState.ACTIVE
@@ -954,6 +1024,7 @@ class Firmware:
             pass
         self.limiter.reset(PlanarMotion(q0, np.zeros(3), np.zeros(3)))
         self.planner.reset(self.dt_s)
+        self._predicting = False
         self._activating = False
         self._t_stale_since = None
         self._was_tracking = False
@@ -1028,12 +1099,27 @@ class Firmware:
         # ---- kinematics
         legs, leg_v, leg_a, u_l, u_v = self._legs, self._leg_v, self._leg_a, self._u_l, self._u_v
         self.kin.full(ref.q.tolist(), ref.qd.tolist(), ref.qdd.tolist(), legs, leg_v, leg_a)
-        k_v, k_a = self._k_v, self._k_a
+        k_v_legs, k_a_legs = self._k_v_legs, self._k_a_legs
+        extra = kappa = 0.0
+        adapter = self.lead_adapter
+        if adapter is not None:
+            predictor = self.drive_predictor
+            if self._predicting:  # the model's position at the last SYNC vs the drives' report
+                adapter.update(predictor.position, predictor.velocity, act.positions_m.tolist(),
+                               predictor.acceleration if p.lead_adaptation_kappa else None)
+            w = adapter.confidence
+            extra, kappa = w * adapter.lead_s, w * adapter.kappa_s2
+            c_v, c_a = self.params.lead_cautious_scale
+            scale_v, scale_a = c_v + w * (1.0 - c_v), c_a + w * (1.0 - c_a)
+        else:
+            scale_v = scale_a = 1.0
         filters = self._lead_filters
         for i in range(6):
             v = leg_v[i]
             a = leg_a[i] if filters is None else filters[i](leg_a[i])
             leg_a[i] = a
+            k_v = scale_v * k_v_legs[i] + extra  # the learnt correction tau u' + kappa u''
+            k_a = scale_a * k_a_legs[i] + extra * k_v_legs[i] + kappa
             u_l[i] = legs[i] + k_v * v + k_a * a
             u_v[i] = v + k_v * a
         t4 = perf()
@@ -1042,6 +1128,11 @@ class Firmware:
         sp = self.setpoints.step(u_l, u_v, leg_a)
         tk[2] = perf()
         act.write(sp.position)
+        if adapter is not None:
+            if not self._predicting:
+                self.drive_predictor.reset(act.positions_m.tolist())
+                self._predicting = True
+            self.drive_predictor.push(sp.position.tolist())
         q = ref.q
         return sp.position, (float(q[0]), float(q[1]), float(q[2]))
 
@@ -1054,6 +1145,7 @@ class Firmware:
     def _finish_stop(self, now: float, tk: list) -> tuple:
         """Last part of a stop: the legs to rest at neutral (leg space), then disable."""
         sp = self.setpoints.ramp_to(self.neutral_legs)
+        self._predicting = False  # targets outside the predictor's view
         t = time.perf_counter_ns()
         tk[0] = tk[1] = tk[2] = t
         self.actuators.write(sp.position)

@@ -36,7 +36,7 @@ import numpy as np
 from ruckig import (ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError,
                     Synchronization)
 
-__all__ = ["LegLimits", "LegSetpoint", "SetpointGenerator", "LagCompensator"]
+__all__ = ["LegLimits", "LegSetpoint", "SetpointGenerator", "LagCompensator", "LeadAdapter"]
 
 # targets are shrunk by this factor of the limit so rounding never lands on the boundary
 _LIMIT_SAFETY = 0.999
@@ -399,6 +399,15 @@ class LagCompensator:
         self._k_velocity = 2.0 * self.damping / self.omega_n_rad_s
         self._k_acceleration = 1.0 / self.omega_n_rad_s ** 2
 
+    def feedforward_gains(self, invert_lag: bool = True) -> tuple[float, float]:
+        """(k_v [s], k_a [s^2]) with command = x + k_v x' + k_a x'' equal to :meth:`command`
+        without jerk: the Taylor lead by tau then the lag inverse (``invert_lag=False``: the
+        lead alone)."""
+        tau = self.transport_delay_s
+        k_v = self._k_velocity if invert_lag else 0.0
+        k_a = self._k_acceleration if invert_lag else 0.0
+        return k_v + tau, k_a + k_v * tau + 0.5 * tau * tau
+
     def command(self, position, velocity, acceleration, jerk=None) -> np.ndarray:
         """Position command [m] for reference position/velocity/acceleration (same shapes)."""
         x = np.asarray(position, dtype=float)
@@ -424,3 +433,101 @@ class LagCompensator:
             v = v + tau * a + tau * tau / 2.0 * jj
             a = a + tau * jj
         return x + self._k_velocity * v + self._k_acceleration * a
+
+
+class LeadAdapter:
+    """Tracking-error correction: the extra output lead that makes drives unlike the firmware's
+    model move as the model would, learnt online from their TPDO1 positions.
+
+    The firmware runs its drive model forward on the targets it sends
+    (:class:`firmware_py.identification.DrivePredictor`) and compares the model's position at
+    each SYNC with the position the drive reports for it. A drive faster, slower or more delayed
+    than the model differs from it, to second order, by ``x_model - x = tau x_model' +
+    kappa x_model''`` whatever the commands; adding ``tau u' + kappa u''`` to the commands u
+    cancels it. Least squares over all legs, with forgetting where the legs move::
+
+        S <- lam S + alpha sum(phi phi^T),  b <- lam b + alpha sum(phi e),  phi = (v, a)
+        lam = 1 - alpha min(1, sum(v^2) / (n v_ref^2)),  alpha = dt / window_s
+
+    so at rest nothing is forgotten (the drives do not change) and nothing is learnt. The
+    estimate ``(tau, kappa) = S^-1 b`` is used once ``S`` holds the equivalent of
+    ``window_s / 4`` of motion at ``v_ref`` (and kappa only while the accelerations make it
+    well determined), clipped into ``bounds_s`` / ``kappa_bounds_s2``. It is an estimate, not an
+    integrator: the model-to-drive difference does not depend on the lead, so there is no loop
+    to destabilise. ``confidence`` rises from 0 to 1 over ``window_s / 4`` once the estimate is
+    used (the firmware blends from its cautious gains to the corrected model's with it).
+    """
+
+    def __init__(self, dt_s: float, window_s: float = 1.0,
+                 bounds_s: tuple[float, float] = (-0.06, 0.08), min_speed_m_s: float = 0.01,
+                 kappa_bounds_s2: tuple[float, float] = (-0.006, 0.006), n_legs: int = 6) -> None:
+        for name, value in (("dt_s", dt_s), ("window_s", window_s), ("min_speed_m_s", min_speed_m_s)):
+            _check_positive("LeadAdapter", name, value)
+        for name, (lo, hi) in (("bounds_s", bounds_s), ("kappa_bounds_s2", kappa_bounds_s2)):
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= 0.0 <= hi):
+                raise ValueError(f"LeadAdapter.{name} must be finite with lo <= 0 <= hi, got {(lo, hi)!r}")
+        self.dt_s = float(dt_s)
+        self.bounds_s = (float(bounds_s[0]), float(bounds_s[1]))
+        self.kappa_bounds_s2 = (float(kappa_bounds_s2[0]), float(kappa_bounds_s2[1]))
+        self._alpha = min(1.0, self.dt_s / float(window_s))
+        self._v_ref2 = n_legs * float(min_speed_m_s) ** 2
+        self._confident = self._v_ref2 * 0.25 * float(window_s) / self.dt_s * self._alpha
+        self._confidence_step = 4.0 * self.dt_s / float(window_s)
+        self.n_legs = n_legs
+        self.updates = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything learnt (another drive set)."""
+        self._s = [0.0, 0.0, 0.0]  # S_vv, S_va, S_aa
+        self._b = [0.0, 0.0]       # b_v, b_a
+        self.lead_s = 0.0
+        self.kappa_s2 = 0.0
+        self.confidence = 0.0
+
+    @property
+    def shift_estimate_s(self) -> float:
+        """The current least-squares shift of the drives behind the model, tau only [s]."""
+        return self._b[0] / self._s[0] if self._s[0] > 0.0 else 0.0
+
+    def update(self, predicted_m, predicted_velocity_m_s, measured_m,
+               predicted_acceleration_m_s2=None) -> float:
+        """One SYNC: the model's positions, rates (and accelerations) and the positions the
+        drives reported for it (sequences of n_legs floats; a non-finite measurement skips the
+        cycle). Returns the extra lead tau [s] (``kappa_s2`` holds kappa)."""
+        svv = sva = saa = bv = ba = 0.0
+        accs = predicted_acceleration_m_s2 or (0.0,) * len(predicted_m)
+        for r, v, x, a in zip(predicted_m, predicted_velocity_m_s, measured_m, accs):
+            if not (x - x == 0.0):  # nan / inf: no feedback for that leg this cycle
+                return self.lead_s
+            e = r - x
+            svv += v * v
+            sva += v * a
+            saa += a * a
+            bv += e * v
+            ba += e * a
+        share = svv / self._v_ref2
+        alpha = self._alpha
+        lam = 1.0 - alpha * (share if share < 1.0 else 1.0)
+        s, b = self._s, self._b
+        s[0] = lam * s[0] + alpha * svv
+        s[1] = lam * s[1] + alpha * sva
+        s[2] = lam * s[2] + alpha * saa
+        b[0] = lam * b[0] + alpha * bv
+        b[1] = lam * b[1] + alpha * ba
+        self.updates += 1
+        if s[0] < self._confident:
+            return self.lead_s
+        if self.confidence < 1.0:
+            self.confidence = min(1.0, self.confidence + self._confidence_step)
+        det = s[0] * s[2] - s[1] * s[1]
+        if predicted_acceleration_m_s2 is not None and det > 0.05 * s[0] * s[2]:
+            tau = (s[2] * b[0] - s[1] * b[1]) / det   # correlation of v and a below 0.97
+            kappa = (s[0] * b[1] - s[1] * b[0]) / det
+        else:
+            tau, kappa = b[0] / s[0], 0.0
+        lo, hi = self.bounds_s
+        self.lead_s = lo if tau < lo else hi if tau > hi else tau
+        lo, hi = self.kappa_bounds_s2
+        self.kappa_s2 = lo if kappa < lo else hi if kappa > hi else kappa
+        return self.lead_s

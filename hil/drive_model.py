@@ -56,6 +56,11 @@ class DriveModelParams:
     substep_s: longest integration substep [s] (1 kHz: wn * h = 0.019).
     nominal_cycle_s: interpolation period for the first target (before two SYNCs are seen).
     integrator: "exact" (the linear loop's exact step, RK4 where a limit is reached) or "rk4".
+    leg_bandwidth_hz / leg_damping / leg_transport_delay_s: per-leg values (one per leg, in
+        leg order) that replace bandwidth_hz / damping / transport_delay_s, for drives that
+        differ from each other (``aac identify`` is tested against such a bank); empty (the
+        default): every leg takes the common value. Legs that differ in bandwidth, damping or
+        delay are integrated by RK4 (the exact step's coefficients are the same for all legs).
     """
 
     bandwidth_hz: float = 3.0
@@ -69,6 +74,9 @@ class DriveModelParams:
     substep_s: float = 0.001
     nominal_cycle_s: float = 0.005
     integrator: str = "exact"
+    leg_bandwidth_hz: tuple[float, ...] = ()
+    leg_damping: tuple[float, ...] = ()
+    leg_transport_delay_s: tuple[float, ...] = ()
 
     def validate(self) -> "DriveModelParams":
         if self.integrator not in ("exact", "rk4"):
@@ -84,11 +92,32 @@ class DriveModelParams:
         if self.length_max_m <= self.length_min_m:
             raise ValueError(f"DriveModelParams.length_max_m ({self.length_max_m!r}) must exceed "
                              f"length_min_m ({self.length_min_m!r})")
+        for name, low in (("leg_bandwidth_hz", 0.0), ("leg_damping", 0.0),
+                          ("leg_transport_delay_s", None)):
+            for value in getattr(self, name):
+                ok = isinstance(value, (int, float)) and math.isfinite(value) and \
+                    (value >= 0.0 if low is None else value > low)
+                if not ok:
+                    raise ValueError(f"DriveModelParams.{name} values must be finite and "
+                                     f"{'>= 0' if low is None else '> 0'}, got {value!r}")
         return self
 
     @property
     def omega_n_rad_s(self) -> float:
         return 2.0 * math.pi * self.bandwidth_hz
+
+    def per_leg(self, n_legs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(bandwidth_hz, damping, transport_delay_s) per leg, arrays (n_legs,); a per-leg
+        tuple must have n_legs values (ValueError naming it otherwise)."""
+        out = []
+        for name, common in (("leg_bandwidth_hz", self.bandwidth_hz), ("leg_damping", self.damping),
+                             ("leg_transport_delay_s", self.transport_delay_s)):
+            values = getattr(self, name)
+            if values and len(values) != n_legs:
+                raise ValueError(f"DriveModelParams.{name} needs {n_legs} values (one per leg), "
+                                 f"got {len(values)}")
+            out.append(np.array(values, dtype=float) if values else np.full(n_legs, float(common)))
+        return out[0], out[1], out[2]
 
 
 def _finite_time(name: str, t) -> float:
@@ -107,8 +136,23 @@ class DriveModel:
             raise ValueError(f"n_legs must be an int >= 1, got {n_legs!r}")
         self.n_legs = n_legs
         p = self.params
-        self._wn2 = p.omega_n_rad_s ** 2
-        self._two_zeta_wn = 2.0 * p.damping * p.omega_n_rad_s
+        bandwidth, damping, delay = p.per_leg(n_legs)
+        if p.leg_bandwidth_hz or p.leg_damping:  # arrays broadcast in _derivative
+            wn = 2.0 * math.pi * bandwidth
+            self._wn2 = wn ** 2
+            self._two_zeta_wn = 2.0 * damping * wn
+        else:
+            self._wn2 = p.omega_n_rad_s ** 2
+            self._two_zeta_wn = 2.0 * p.damping * p.omega_n_rad_s
+        # distinct per-leg delays: the demand is evaluated once per leg (see _u)
+        self._leg_delays = delay if p.leg_transport_delay_s and np.ptp(delay) > 0.0 else None
+        self._delay_s = float(delay.max())
+        # the exact step needs one (wn, zeta, delay) for every leg
+        self._exact_allowed = (p.integrator == "exact" and np.ptp(bandwidth) == 0.0
+                               and np.ptp(damping) == 0.0 and self._leg_delays is None)
+        if self._exact_allowed:
+            wn = 2.0 * math.pi * float(bandwidth[0])
+            self._wn2, self._two_zeta_wn = wn ** 2, 2.0 * float(damping[0]) * wn
         self._initialised = False
         self._exact_steps: dict[float, tuple] = {}
 
@@ -172,7 +216,10 @@ class DriveModel:
         return v0 + (v1 - v0) * ((t - t0) / (t1 - t0))
 
     def _u(self, t: float) -> np.ndarray:
-        return self._demand(t - self.params.transport_delay_s)
+        delays = self._leg_delays
+        if delays is None:
+            return self._demand(t - self._delay_s)
+        return np.array([self._demand(t - d)[i] for i, d in enumerate(delays.tolist())])
 
     def _derivative(self, x: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
         p = self.params
@@ -204,7 +251,7 @@ class DriveModel:
         h = span / n
         x, v, t0 = self._x, self._v, self._t
         p = self.params
-        exact = self._exact_step(h) if p.integrator == "exact" else None
+        exact = self._exact_step(h) if self._exact_allowed else None
         u1 = self._u(t0)
         start_free = self._unsaturated(x, v, u1)
         for k in range(n):
@@ -242,7 +289,7 @@ class DriveModel:
     def _exact_substep(self, x, v, t: float, h: float, u0, u1, coefficients):
         """The exact step over [t, t + h]; split where the delayed demand has a knot inside (an
         advance off the SYNC grid), so that the demand is linear over every piece."""
-        delay = self.params.transport_delay_s
+        delay = self._delay_s
         times = self._knot_times
         lo = bisect.bisect_right(times, t - delay + 1e-12)
         hi = bisect.bisect_left(times, t + h - delay - 1e-12)
@@ -285,7 +332,7 @@ class DriveModel:
 
     def _prune(self) -> None:
         """Forget knots the delayed demand can no longer reach."""
-        horizon = self._t - self.params.transport_delay_s
+        horizon = self._t - self._delay_s
         i = bisect.bisect_right(self._knot_times, horizon) - 1
         if i > 0:
             del self._knot_times[:i], self._knot_values[:i]

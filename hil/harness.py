@@ -175,6 +175,7 @@ class HilParams:
                 or not 0 <= self.imu_priority <= 7:
             raise ValueError(f"hil.imu_priority must be an integer in 0..7, got {self.imu_priority!r}")
         self.drive.validate()
+        self.drive.per_leg(6)  # per-leg drive values: one per leg
         self.drives.validate()
         if self.drives.tpdo_delay_s + 6 * self.drives.tpdo_stagger_s >= 1.0 / r:
             raise ValueError("hil.drives.tpdo_delay_s (+ stagger) must stay below the control period")

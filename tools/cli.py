@@ -149,6 +149,12 @@ def cmd_campaign(args) -> int:
     return campaign_command(args)
 
 
+def cmd_identify(args) -> int:
+    from .identify import identify_command
+
+    return identify_command(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="aac", formatter_class=_Formatter,
@@ -272,6 +278,18 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=_Formatter)
     add_emulate_arguments(p)
     p.set_defaults(func=cmd_emulate)
+
+    from .identify import add_identify_arguments
+
+    p = sub.add_parser("identify", help="measure the leg drives' bandwidth, damping and delay",
+                       description="At standstill, drive each leg with a small chirp around "
+                                   "neutral (the others held), fit a second-order lag with "
+                                   "transport delay to its TPDO1 feedback and write the "
+                                   "[firmware] drive_* keys into --out (docs/IDENTIFY.md). Exit "
+                                   "status: 0 written, 1 a fit refused, 2 bad input, 3 bus or "
+                                   "drive failure.")
+    add_identify_arguments(p)
+    p.set_defaults(func=cmd_identify)
 
     from .timing import add_timing_arguments
 
