@@ -285,9 +285,15 @@ def build_parser() -> argparse.ArgumentParser:
                        description="At standstill, drive each leg with a small chirp around "
                                    "neutral (the others held), fit a second-order lag with "
                                    "transport delay to its TPDO1 feedback and write the "
-                                   "[firmware] drive_* keys into --out (docs/IDENTIFY.md). Exit "
-                                   "status: 0 written, 1 a fit refused, 2 bad input, 3 bus or "
-                                   "drive failure.")
+                                   "[firmware] drive_* keys into --out (docs/IDENTIFY.md).",
+                       epilog=epilog(EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_RUNTIME,
+                                     EXIT_INTERNAL, notes={
+                                         EXIT_OK: "every leg fitted; --out written",
+                                         EXIT_CHECK_FAILED: "a fit was refused (poor residual, a "
+                                                            "value on its bound): nothing written",
+                                         EXIT_RUNTIME: "the bus could not be opened, or a drive "
+                                                       "failed during the identification"}),
+                       formatter_class=_Formatter)
     add_identify_arguments(p)
     p.set_defaults(func=cmd_identify)
 
