@@ -37,6 +37,7 @@ __all__ = [
     "contact_vehicle_scalar_fn",
     "object_position_world",
     "specific_force_vehicle",
+    "specific_force_vehicle_scalar",
     "specific_force_at_point",
     "base_specific_force",
 ]
@@ -223,6 +224,26 @@ def specific_force_vehicle(vehicle: PlanarMotion, r_vehicle, p: ObjectParams) ->
         theta1, vehicle.qd[..., 2], vehicle.qdd[..., 2], r, np.zeros_like(r), np.zeros_like(r)
     )
     return _apply(np.swapaxes(rot2(theta1), -1, -2), a_p + np.array([0.0, p.g]))
+
+
+def specific_force_vehicle_scalar(theta1: float, omega1: float, alpha1: float,
+                                  a_y: float, a_z: float, r_y: float, r_z: float,
+                                  g: float) -> tuple[float, float]:
+    """Scalar twin of :func:`specific_force_vehicle` for one instant (the HIL's IMU, per sample).
+
+    Vehicle pitch ``theta1`` [rad], rate ``omega1`` [rad/s], acceleration ``alpha1`` [rad/s^2],
+    base-centre acceleration ``(a_y, a_z)`` in the world [m/s^2], point ``(r_y, r_z)`` in the
+    vehicle frame [m], gravity ``g`` [m/s^2]. Returns ``(f_y, f_z)`` in the vehicle frame
+    [m/s^2], the same floating-point operations in the same order as the array form (the test
+    suite checks they agree bit for bit).
+    """
+    c, s = math.cos(theta1), math.sin(theta1)
+    ww = omega1 * omega1
+    in_y = alpha1 * -r_z - ww * r_y  # R(theta1) [alpha1 J r - omega1^2 r]
+    in_z = alpha1 * r_y - ww * r_z
+    b_y = a_y + (c * in_y + -s * in_z)
+    b_z = a_z + (s * in_y + c * in_z) + g
+    return c * b_y + s * b_z, -s * b_y + c * b_z
 
 
 def _lever_arm_term(omega1, alpha1, r_vehicle, shape) -> np.ndarray:

@@ -323,8 +323,9 @@ class ImuModel:
                 spike.fired = True
                 f = f + spike.f_offset
                 w = w + spike.omega_offset
-        f = np.clip(f, -p.accel_full_scale_m_s2, p.accel_full_scale_m_s2)
-        w = np.clip(w, -p.gyro_full_scale_rad_s, p.gyro_full_scale_rad_s)
+        # np.minimum(np.maximum()) is np.clip's result (NaN too) at a fraction of its overhead
+        f = np.minimum(np.maximum(f, -p.accel_full_scale_m_s2), p.accel_full_scale_m_s2)
+        w = np.minimum(np.maximum(w, -p.gyro_full_scale_rad_s), p.gyro_full_scale_rad_s)
         if p.accel_quantisation_m_s2 > 0:
             f = np.round(f / p.accel_quantisation_m_s2) * p.accel_quantisation_m_s2
         if p.gyro_quantisation_rad_s > 0:

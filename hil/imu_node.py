@@ -28,7 +28,7 @@ import numpy as np
 from bus.codec import DEFAULT_CODEC, Codec
 from bus.messages import (DEFAULT_IMU_PRIORITY, DEFAULT_IMU_SOURCE_ADDRESS, FigureOfMerit,
                           build_table)
-from firmware_py.model import ObjectParams, PlanarMotion, specific_force_vehicle
+from firmware_py.model import ObjectParams, PlanarMotion, specific_force_vehicle_scalar
 from hal.imu import ACC_SIGNALS, ARI_SIGNALS, DEFAULT_IMU_AXES, mount_rotation
 from hil.drive_node import Outbox
 from hil.imu_model import ImuModel, ImuModelParams, ImuSample
@@ -63,6 +63,8 @@ class ImuNode:
         self.model = ImuModel(imu_params, rng)
         self.params = self.model.params
         self.lever_arm_m = np.asarray(lever_arm_m, dtype=float)
+        self._lever_arm = tuple(self.lever_arm_m.reshape(2).tolist())
+        self._g = float(model_params.g)
         self.codec = codec if codec is not None else imu_codec(source_address, priority)
         self.r_mount = mount_rotation(axes, mount_tilt_rad)
         self._r_vehicle_to_signal = self.r_mount.T.copy()
@@ -83,8 +85,13 @@ class ImuNode:
     def ideal_reading(self, t: float) -> tuple[np.ndarray, float]:
         """(f_vehicle (f_y, f_z) [m/s^2] at the lever arm, pitch rate [rad/s]) at HIL time t."""
         motion = self.motion_at(t)
-        f = specific_force_vehicle(motion, self.lever_arm_m, self.object_params)
-        return np.asarray(f, dtype=float).reshape(2), float(motion.qd[..., 2])
+        q, qd, qdd = (np.asarray(a, dtype=float).reshape(3).tolist()
+                      for a in (motion.q, motion.qd, motion.qdd))
+        r_y, r_z = self._lever_arm
+        # the scalar twin of specific_force_vehicle (one instant; tested bit for bit against it)
+        f_y, f_z = specific_force_vehicle_scalar(q[2], qd[2], qdd[2], qdd[0], qdd[1], r_y, r_z,
+                                                 self._g)
+        return np.array([f_y, f_z]), qd[2]
 
     def ideal_signal_reading(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(f (3,) [m/s^2], omega (3,) [rad/s]) along the IMU's signal axes at HIL time t."""

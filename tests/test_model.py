@@ -25,6 +25,7 @@ from firmware_py.model import (
     rot2,
     specific_force_at_point,
     specific_force_vehicle,
+    specific_force_vehicle_scalar,
 )
 from hil.vehicle import HorizontalScenario
 
@@ -327,6 +328,17 @@ def test_specific_force_at_point_and_base_specific_force_invert_each_other(vehic
     np.testing.assert_allclose(base_specific_force(f_point, omega, alpha, r), f_base, atol=1e-9, rtol=1e-12)
     np.testing.assert_allclose(specific_force_at_point(base_specific_force(f_base, omega, alpha, r), omega, alpha, r),
                                f_base, atol=1e-9, rtol=1e-12)
+
+
+@HYP
+@given(vehicle=vehicle_motions, r=lever_arms, p=object_params)
+def test_specific_force_vehicle_scalar_is_the_array_form_bit_for_bit(vehicle, r, p):
+    """The HIL's per-sample scalar twin does the array form's operations in its order."""
+    r_y, r_z = (float(v) for v in np.asarray(r, dtype=float))
+    expected = specific_force_vehicle(vehicle, (r_y, r_z), p)
+    got = specific_force_vehicle_scalar(float(vehicle.q[2]), float(vehicle.qd[2]), float(vehicle.qdd[2]),
+                                        float(vehicle.qdd[0]), float(vehicle.qdd[1]), r_y, r_z, p.g)
+    assert got == (float(expected[0]), float(expected[1]))
 
 
 def test_specific_force_vehicle_at_rest_and_pitched():
