@@ -19,7 +19,9 @@ The discrete F(dt), Q(dt) are the exact discretisations. They are cached per dt 
 `dt_resolution_s`), so at a steady sample rate they are computed once. One block filter with
 a 3-row H was measured faster than three separate filterpy filters (about 19 us vs 53 us for
 predict + update in filterpy on the dev machine) because filterpy's cost is per call, not per
-element.
+element. The filter's state lives in a filterpy ``KalmanFilter`` (``kf.x``, ``kf.P``);
+`kalman_predict` / `kalman_update` are filterpy's predict / update without its per-call
+bookkeeping, bit for bit the same products (checked against filterpy in the tests).
 
 Robustness:
 - time: the filter's own time only moves forward; a sample older than the filter's time
@@ -166,6 +168,28 @@ def _inverse_diagonal_first(s: np.ndarray) -> np.ndarray:
     if np.count_nonzero(s) == np.count_nonzero(d) == d.shape[0]:
         return np.diag(1.0 / d)
     return np.linalg.inv(s)
+
+
+def kalman_predict(x: np.ndarray, cov: np.ndarray, f: np.ndarray, q: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(F x, F P F^T + Q): filterpy's ``KalmanFilter.predict`` (no control input, fading
+    memory alpha = 1) without its per-call bookkeeping (prior copies); the same numpy products
+    in the same order, so the same bits (tests/test_estimator.py checks it against filterpy)."""
+    return np.dot(f, x), np.dot(np.dot(f, cov), f.T) + q
+
+
+def kalman_update(x: np.ndarray, cov: np.ndarray, z: np.ndarray, r: np.ndarray, h: np.ndarray,
+                  inv=np.linalg.inv) -> tuple[np.ndarray, np.ndarray]:
+    """(x, P) after fusing the column z with measurement matrix H and noise R: filterpy's
+    ``KalmanFilter.update`` (Joseph form P = (I - KH) P (I - KH)^T + K R K^T, ``inv`` its
+    inverse hook) without its per-call bookkeeping (``np.isscalar`` checks, deep copy of z,
+    posterior copies, likelihood resets, ~20 us); the same numpy products in the same order,
+    so the same bits (tests/test_estimator.py checks it against filterpy)."""
+    y = z - np.dot(h, x)
+    pht = np.dot(cov, h.T)
+    k = np.dot(pht, inv(np.dot(h, pht) + r))
+    i_kh = np.eye(x.shape[0]) - np.dot(k, h)
+    return x + np.dot(k, y), np.dot(np.dot(i_kh, cov), i_kh.T) + np.dot(np.dot(k, r), k.T)
 
 
 class VehicleMotionEstimator:
@@ -315,7 +339,7 @@ class VehicleMotionEstimator:
                 f"t_sample {t!r} is before the filter time {self._t_filter!r}: time went backwards")
         if dt > 0.0:
             f_dt, q_dt = self._transition(dt)
-            kf.predict(F=f_dt, Q=q_dt)
+            kf.x, kf.P = kalman_predict(kf.x, kf.P, f_dt, q_dt)
             self._t_filter = t
         # per-channel NIS gate
         x, cov = kf.x, kf.P
@@ -343,11 +367,11 @@ class VehicleMotionEstimator:
             h, r = self._h_r_by_mask[mask]
             rows = self._rows_by_mask[mask]
             if mask == 7:
-                z_column = self._z_column  # filterpy keeps a deep copy (kf.z), never this array
+                z_column = self._z_column  # only read by kalman_update, never kept
                 z_column[0, 0], z_column[1, 0], z_column[2, 0] = z
             else:
                 z_column = np.array([[z[i]] for i in rows])
-            kf.update(z_column, R=r, H=h)
+            kf.x, kf.P = kalman_update(kf.x, kf.P, z_column, r, h, kf.inv)
             self._t_last_accepted = t
         self.update_count += 1
         return all_accepted
@@ -381,7 +405,7 @@ class VehicleMotionEstimator:
             raise ValueError(f"predict_to({t!r}) is before the filter time {self._t_filter!r}")
         if dt > 0.0:
             f_dt, q_dt = self._transition(dt)
-            self.kf.predict(F=f_dt, Q=q_dt)
+            self.kf.x, self.kf.P = kalman_predict(self.kf.x, self.kf.P, f_dt, q_dt)
             self._t_filter = t
 
     def estimate_at(self, t: float) -> VehicleMotionEstimate:

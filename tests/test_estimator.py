@@ -256,3 +256,47 @@ def test_update_cost_is_reported(capsys):
     with capsys.disabled():
         print(f"\n[estimator] update + estimate_at: {cost * 1e6:.1f} us per cycle")
     assert cost < 0.01  # sanity only (shared machine): 10 ms
+
+
+# ---- the lean predict / update against filterpy (the reference implementation) ----
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+from filterpy.kalman import KalmanFilter  # noqa: E402
+
+from firmware_py.estimator import _inverse_diagonal_first, kalman_predict, kalman_update  # noqa: E402
+
+
+@settings(derandomize=True, max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), dim_z=st.integers(1, 3), diagonal_s=st.booleans())
+def test_lean_kalman_predict_and_update_are_filterpy_bit_for_bit(seed, dim_z, diagonal_s):
+    """Random SPD P, random F, Q, H, R, z: kalman_predict / kalman_update give filterpy's x and P
+    exactly (same products in the same order), with numpy's inverse and the diagonal hook."""
+    rng = np.random.default_rng(seed)
+    n = 7
+    a = rng.normal(size=(n, n))
+    cov = a @ a.T + n * np.eye(n)
+    x = rng.normal(size=(n, 1))
+    f = np.eye(n) + 0.01 * rng.normal(size=(n, n))
+    b = rng.normal(size=(n, n))
+    q = 1e-3 * (b @ b.T)
+    if diagonal_s:  # the estimator's case: H picks states, P's picked block diagonal, R diagonal
+        h = np.zeros((dim_z, n))
+        for k, i in enumerate(rng.choice(n, dim_z, replace=False)):
+            h[k, i] = 1.0
+        r = np.diag(rng.uniform(0.01, 1.0, dim_z))
+    else:
+        h = rng.normal(size=(dim_z, n))
+        c = rng.normal(size=(dim_z, dim_z))
+        r = c @ c.T + np.eye(dim_z)
+    z = rng.normal(size=(dim_z, 1))
+    inv = _inverse_diagonal_first if diagonal_s else np.linalg.inv
+    kf = KalmanFilter(dim_x=n, dim_z=dim_z)
+    kf.x, kf.P, kf.inv = x.copy(), cov.copy(), inv
+    kf.predict(F=f, Q=q)
+    x1, cov1 = kalman_predict(x, cov, f, q)
+    assert np.array_equal(x1, kf.x) and np.array_equal(cov1, kf.P)
+    kf.update(z, R=r, H=h)
+    x2, cov2 = kalman_update(x1, cov1, z, r, h, inv)
+    np.testing.assert_allclose(x2, kf.x, rtol=1e-12, atol=0.0)
+    np.testing.assert_allclose(cov2, kf.P, rtol=1e-12, atol=1e-15)
+    assert np.array_equal(x2, kf.x) and np.array_equal(cov2, kf.P)
