@@ -171,8 +171,24 @@ class DriveModel:
         v0, v1 = self._knot_values[i - 1], self._knot_values[i]
         return v0 + (v1 - v0) * ((t - t0) / (t1 - t0))
 
+    def _demand_list(self, t: float) -> list:
+        """:meth:`_demand` as a list of plain floats (the same arithmetic per leg)."""
+        times = self._knot_times
+        i = bisect.bisect_right(times, t)
+        if i == 0:
+            return self._knot_values[0].tolist()
+        if i == len(times):
+            return self._knot_values[-1].tolist()
+        t0, t1 = times[i - 1], times[i]
+        frac = (t - t0) / (t1 - t0)
+        return [a + (b - a) * frac
+                for a, b in zip(self._knot_values[i - 1].tolist(), self._knot_values[i].tolist())]
+
     def _u(self, t: float) -> np.ndarray:
         return self._demand(t - self.params.transport_delay_s)
+
+    def _u_list(self, t: float) -> list:
+        return self._demand_list(t - self.params.transport_delay_s)
 
     def _derivative(self, x: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
         p = self.params
@@ -202,68 +218,89 @@ class DriveModel:
             return
         n = max(1, math.ceil(span / self.params.substep_s - 1e-9))
         h = span / n
-        x, v, t0 = self._x, self._v, self._t
+        t0 = self._t
         p = self.params
         exact = self._exact_step(h) if p.integrator == "exact" else None
-        u1 = self._u(t0)
-        start_free = self._unsaturated(x, v, u1)
+        # The exact path runs on lists of plain floats (six legs: Python floats beat numpy's
+        # per-call overhead), the RK4 path on arrays; element by element the operations are the
+        # same, so both give the bits the all-array form gave.
+        xs, vs = self._x.tolist(), self._v.tolist()
+        u1 = self._u_list(t0)
+        start_free = self._unsaturated_lists(xs, vs, u1)
         for k in range(n):
             t = t0 + k * h
-            u0, u1 = u1, self._u(t + h)
+            u0, u1 = u1, self._u_list(t + h)
             if exact is not None and start_free:
-                xn, vn = self._exact_substep(x, v, t, h, u0, u1, exact)
-                if self._unsaturated(xn, vn, u1):
-                    x, v = xn, vn
+                xn, vn = self._exact_substep(xs, vs, t, h, u0, u1, exact)
+                if self._unsaturated_lists(xn, vn, u1):
+                    xs, vs = xn, vn
                     continue
+            x, v = np.array(xs), np.array(vs)
             um = self._u(t + h / 2)
-            a1 = self._derivative(x, v, u0)
+            a1 = self._derivative(x, v, np.array(u0))
             x2, v2 = x + h / 2 * v, v + h / 2 * a1
             a2 = self._derivative(x2, v2, um)
             x3, v3 = x + h / 2 * v2, v + h / 2 * a2
             a3 = self._derivative(x3, v3, um)
             x4, v4 = x + h * v3, v + h * a3
-            a4 = self._derivative(x4, v4, u1)
+            a4 = self._derivative(x4, v4, np.array(u1))
             x = x + h / 6 * (v + 2 * v2 + 2 * v3 + v4)
             v = v + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
             x, v = self._saturate(x, v)
-            start_free = self._unsaturated(x, v, u1)
+            xs, vs = x.tolist(), v.tolist()
+            start_free = self._unsaturated_lists(xs, vs, u1)
+        x, v = np.array(xs), np.array(vs)
         self._x, self._v, self._t = x, v, t_to
         self._a = self._derivative(x, v, self._u(t_to))
         self._prune()
 
     def _unsaturated(self, x: np.ndarray, v: np.ndarray, u: np.ndarray) -> bool:
         """No limit acts at this state: every leg inside the stroke, below v_max and a_max."""
-        p = self.params
-        a = (self._wn2 * (u - x) - self._two_zeta_wn * v).tolist()
-        xs = x.tolist()  # six plain floats: Python's max/min beat numpy's reductions here
-        return (max(map(abs, v.tolist())) < p.v_max_m_s and max(map(abs, a)) < p.a_max_m_s2
-                and max(xs) < p.length_max_m and min(xs) > p.length_min_m)
+        return self._unsaturated_lists(x.tolist(), v.tolist(), u.tolist())
 
-    def _exact_substep(self, x, v, t: float, h: float, u0, u1, coefficients):
-        """The exact step over [t, t + h]; split where the delayed demand has a knot inside (an
-        advance off the SYNC grid), so that the demand is linear over every piece."""
+    def _unsaturated_lists(self, xs: list, vs: list, us: list) -> bool:
+        """:meth:`_unsaturated` of plain-float lists (the same arithmetic per leg)."""
+        p = self.params
+        wn2, two_zeta_wn, a_max = self._wn2, self._two_zeta_wn, p.a_max_m_s2
+        for x, v, u in zip(xs, vs, us):
+            a = wn2 * (u - x) - two_zeta_wn * v
+            if not (abs(v) < p.v_max_m_s and abs(a) < a_max):
+                return False
+        return max(xs) < p.length_max_m and min(xs) > p.length_min_m
+
+    def _exact_substep(self, xs: list, vs: list, t: float, h: float, u0: list, u1: list,
+                       coefficients) -> tuple[list, list]:
+        """The exact step over [t, t + h] (plain-float lists per leg); split where the delayed
+        demand has a knot inside (an advance off the SYNC grid), so that the demand is linear
+        over every piece."""
         delay = self.params.transport_delay_s
         times = self._knot_times
         lo = bisect.bisect_right(times, t - delay + 1e-12)
         hi = bisect.bisect_left(times, t + h - delay - 1e-12)
         cuts = [times[i] + delay - t for i in range(lo, hi)]
         if not cuts:
-            return self._apply(coefficients, x, v, u0, (u1 - u0) / h)
+            return self._apply(coefficients, xs, vs, u0, u1, h)
         edges = [0.0] + cuts + [h]
         ua = u0
         for a, b in zip(edges, edges[1:]):
             if b - a <= 0.0:
                 continue
-            ub = u1 if b == h else self._u(t + b)
-            x, v = self._apply(self._exact_step(b - a), x, v, ua, (ub - ua) / (b - a))
+            ub = u1 if b == h else self._u_list(t + b)
+            xs, vs = self._apply(self._exact_step(b - a), xs, vs, ua, ub, b - a)
             ua = ub
-        return x, v
+        return xs, vs
 
     @staticmethod
-    def _apply(c, x, v, u0, slope):
+    def _apply(c, xs: list, vs: list, u0: list, u1: list, length: float) -> tuple[list, list]:
+        """(x, v) after the exact step ``c`` of ``length`` [s] with the demand going linearly from
+        u0 to u1 (per leg, plain floats)."""
         f00, f01, f10, f11, g0x, g0v, g1x, g1v = c
-        return (f00 * x + f01 * v + g0x * u0 + g1x * slope,
-                f10 * x + f11 * v + g0v * u0 + g1v * slope)
+        x_out, v_out = [], []
+        for x, v, ua, ub in zip(xs, vs, u0, u1):
+            slope = (ub - ua) / length
+            x_out.append(f00 * x + f01 * v + g0x * ua + g1x * slope)
+            v_out.append(f10 * x + f11 * v + g0v * ua + g1v * slope)
+        return x_out, v_out
 
     def _exact_step(self, h: float) -> tuple:
         """Coefficients of the exact step of length h of x'' = wn^2 (u - x) - 2 zeta wn x' with

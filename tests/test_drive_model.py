@@ -186,3 +186,41 @@ def test_advance_cost_reported(capsys):
     cost = min(timeit.repeat(cycle, number=n, repeat=3)) / n
     with capsys.disabled():
         print(f"\n[drive_model] set_target + advance(5 ms, 5 substeps): {cost * 1e6:.0f} us")
+
+
+# ---- the exact step's plain-float path against the array forms and against RK4 ----
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+_offsets = st.lists(st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6), min_size=3, max_size=12)
+
+
+@settings(derandomize=True, max_examples=40, deadline=None)
+@given(offsets=_offsets, amplitude_m=st.sampled_from([0.001, 0.1]), off_grid=st.floats(0.0, 0.0049),
+       t_probe=st.floats(0.0, 1.0))
+def test_exact_integrator_agrees_with_rk4_and_demand_list_with_demand(offsets, amplitude_m, off_grid,
+                                                                       t_probe):
+    """Random CSP targets, advances on and off the SYNC grid: the exact step (plain floats per
+    leg, RK4 where a limit acts) follows the all-RK4 model to 1e-4 of the step size in position
+    (1e-2 / s in velocity: RK4 is only low order across a kink of the demand or a saturation
+    edge, an error of about wn^2 * (slope change) * h^2), and the list form of the demand is the
+    array form bit for bit. (That the plain-float path gives the all-array path's bits was
+    checked on whole HIL runs when it was introduced.)"""
+    atol_x, atol_v = 1e-4 * amplitude_m, 1e-2 * amplitude_m
+    models = {name: DriveModel(dataclasses.replace(DriveModelParams(), integrator=name))
+              for name in ("exact", "rk4")}
+    for m in models.values():
+        m.reset(np.full(6, MID))
+    t = 0.0
+    for k, offset in enumerate(offsets):
+        t_end = (k + 1) * CYCLE
+        for m in models.values():
+            m.set_target(t, MID + amplitude_m * np.array(offset))
+            m.advance(t + off_grid)  # a knot of the delayed demand can fall inside a substep
+            m.advance(t_end)
+        exact, rk4 = models["exact"], models["rk4"]
+        np.testing.assert_allclose(exact.position, rk4.position, rtol=0.0, atol=atol_x)
+        np.testing.assert_allclose(exact.velocity, rk4.velocity, rtol=0.0, atol=atol_v)
+        t_demand = t_probe * t_end
+        assert exact._demand_list(t_demand) == exact._demand(t_demand).tolist()
+        t = t_end
