@@ -224,3 +224,27 @@ def test_exact_integrator_agrees_with_rk4_and_demand_list_with_demand(offsets, a
         t_demand = t_probe * t_end
         assert exact._demand_list(t_demand) == exact._demand(t_demand).tolist()
         t = t_end
+
+
+@settings(derandomize=True, max_examples=30, deadline=None)
+@given(offsets=st.lists(st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6), min_size=1, max_size=4))
+def test_exact_step_plain_floats_are_the_array_form_bit_for_bit(offsets):
+    """While no limit acts, advance() gives the bits of the exact step written on arrays:
+    (x, v) <- F (x, v) + G0 u0 + G1 (u1 - u0) / h per substep."""
+    model = DriveModel()
+    model.reset(np.full(6, MID))
+    x, v = np.full(6, MID), np.zeros(6)
+    t = 0.0
+    for k, offset in enumerate(offsets):
+        model.set_target(t, MID + 0.002 * np.array(offset))
+        t_end = (k + 1) * CYCLE
+        n = max(1, math.ceil((t_end - t) / model.params.substep_s - 1e-9))
+        h = (t_end - t) / n
+        f00, f01, f10, f11, g0x, g0v, g1x, g1v = model._exact_step(h)
+        for j in range(n):
+            u0, u1 = model._u(t + j * h), model._u(t + j * h + h)
+            slope = (u1 - u0) / h
+            x, v = f00 * x + f01 * v + g0x * u0 + g1x * slope, f10 * x + f11 * v + g0v * u0 + g1v * slope
+        model.advance(t_end)
+        assert np.array_equal(model.position, x) and np.array_equal(model.velocity, v)
+        t = t_end
