@@ -55,6 +55,22 @@ class LockstepBus(can.BusABC):
                     data=bytearray(msg.data), is_fd=msg.is_fd, is_rx=True, bitrate_switch=msg.bitrate_switch,
                     error_state_indicator=msg.error_state_indicator, check=False))
 
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The next queued frame that passes the filters, or None when the queue is empty: what
+        ``BusABC.recv`` returns here, without its two clock reads and its log call per frame (in
+        one thread nothing can arrive while it waits). As there, with ``timeout <= 0`` a frame
+        the filters reject ends the call (None; the next call goes on with the queue)."""
+        if not self._open:
+            raise can.CanOperationError("the lockstep bus is shut down")
+        queue = self._queue
+        while queue:
+            msg = queue.popleft()
+            if self._filters is None or self._matches_filters(msg):
+                return msg
+            if timeout is not None and timeout <= 0:
+                return None
+        return None
+
     def _recv_internal(self, timeout: float | None):
         if not self._open:
             raise can.CanOperationError("the lockstep bus is shut down")

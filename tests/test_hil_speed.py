@@ -43,6 +43,33 @@ def test_lockstep_bus_delivers_independent_copies_in_order():
     a.shutdown(); c.shutdown()
 
 
+@settings(derandomize=True, max_examples=50, deadline=None)
+@given(ids=st.lists(st.sampled_from([0x080, 0x181, 0x182, 0x701]), max_size=12),
+       filtered=st.booleans(), timeouts=st.lists(st.sampled_from([0, 0.0, None]), min_size=14, max_size=14))
+def test_lockstep_recv_returns_what_busabc_recv_returns(ids, filtered, timeouts):
+    """LockstepBus.recv (no clock reads) against python-can's BusABC.recv on the same queue:
+    the same frames and Nones, call by call, with and without filters."""
+    link = LockstepChannel("t")
+    sender, fast, reference = link.bus(), link.bus(), link.bus()
+    if filtered:
+        for bus in (fast, reference):
+            bus.set_filters([{"can_id": 0x180, "can_mask": 0x780}])  # TPDO1s only
+    for i, fid in enumerate(ids):
+        sender.send(can.Message(arbitration_id=fid, data=[i], is_extended_id=False))
+    for timeout in timeouts:
+        if timeout is None and not reference._queue:
+            break  # BusABC.recv(None) would wait for ever on an empty queue
+        if timeout is None and filtered and not any(m.arbitration_id & 0x780 == 0x180
+                                                    for m in reference._queue):
+            break  # ... and on a queue of rejected frames
+        got, expected = fast.recv(timeout), can.BusABC.recv(reference, timeout)
+        assert (got is None) == (expected is None)
+        if got is not None:
+            assert (got.arbitration_id, bytes(got.data)) == (expected.arbitration_id, bytes(expected.data))
+    for bus in (sender, fast, reference):
+        bus.shutdown()
+
+
 def _short_config(**hil):
     return config_from_dict({"hil": {"duration_s": 1.2, "bringup_s": 0.3, **hil},
                              "scenario": {"horizontal": {"t0_s": 0.2}}})
