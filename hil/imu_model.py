@@ -175,12 +175,20 @@ class _Faults:
     spikes: list = field(default_factory=list)
 
 
+_FLOAT64 = np.dtype(np.float64)
+
+
 def _in_any(windows, t):
-    return any(t0 <= t < t1 for t0, t1 in windows)
+    return bool(windows) and any(t0 <= t < t1 for t0, t1 in windows)
 
 
 def _vector3(value, name: str, planar_index) -> np.ndarray:
     """(3,) from a (3,) vector or from its planar part (shape (2,) -> y, z; scalar -> x)."""
+    if value.__class__ is np.ndarray and value.dtype == _FLOAT64 and value.shape == (3,):
+        # the per-sample case: three plain-float finiteness checks instead of numpy reductions
+        x, y, z = value.tolist()
+        if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
+            return value
     a = np.asarray(value, dtype=float)
     if planar_index == "yz" and a.shape == (2,):
         a = np.array([0.0, a[0], a[1]])
