@@ -174,3 +174,32 @@ def test_bad_planner_params_named():
         FmpaParams(horizon_points_s=(-0.1,))
     with pytest.raises(ValueError, match="low_hz"):
         Fmpa3Params(low_hz=5.0, mid_hz=3.0)
+
+
+# ---- the pendulum's plain-float translation command against its two-element array form ----
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+from firmware_py.planners.pendulum import PendulumParams, PendulumPlanner  # noqa: E402
+
+_v = st.floats(-2.0, 2.0, allow_nan=False)
+
+
+@settings(derandomize=True, max_examples=80, deadline=None)
+@given(beta=st.tuples(_v, _v, _v), q=st.tuples(_v, _v, _v), qd=st.tuples(_v, _v, _v),
+       extra=st.tuples(_v, _v, _v, _v, _v, _v))
+def test_pendulum_translation_command_is_the_array_form_bit_for_bit(beta, q, qd, extra):
+    """translation_command (plain floats per axis) gives the bits of ref'' + w^2 (ref - q) +
+    2 w (ref' - q') on numpy arrays, with the bob from bob() (arrays of bob_floats())."""
+    planner = PendulumPlanner(PendulumParams(), ObjectParams())
+    planner.reset(0.005)
+    planner.pendulum.beta, planner.pendulum.beta_d, planner.pendulum.beta_dd = beta
+    state = PlanarMotion(np.array(q), np.array(qd), np.zeros(3))
+    extra_pos, extra_vel, extra_acc = extra[0:2], extra[2:4], extra[4:6]
+    got = planner.translation_command(state, extra_acc=extra_acc, extra_pos=extra_pos, extra_vel=extra_vel)
+    pos, vel, acc = planner.pendulum.bob()
+    assert all(np.array_equal(a, np.array(b)) for a, b in zip((pos, vel, acc), planner.pendulum.bob_floats()))
+    w = 2.0 * math.pi * planner.params.tracking_hz
+    expected = (acc + np.asarray(extra_acc)) + w * w * (pos + np.asarray(extra_pos) - state.q[:2]) \
+        + 2.0 * w * (vel + np.asarray(extra_vel) - state.qd[:2])
+    assert np.array_equal(got, expected)

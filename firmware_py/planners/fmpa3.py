@@ -92,7 +92,7 @@ class Fmpa3Planner(Planner):
         self.core.reset()
         self.pendulum.reset(dt_s)
         self.predictor = InputPredictor(dt_s, p.fmpa.rate_filter_hz)
-        self.heave = np.zeros(2)  # heave reference z and z'
+        self.heave = (0.0, 0.0)  # heave reference z [m] and z' [m/s]
         self._first = True
 
     def step(self, u: VehicleInput, state: PlanarMotion) -> np.ndarray:
@@ -120,7 +120,8 @@ class Fmpa3Planner(Planner):
         trans = self.pendulum.translation_command(
             state, extra_acc=(0.0, heave_acc), extra_pos=(pivot_pos[0], self.heave[0] + pivot_pos[1]),
             extra_vel=(pivot_vel[0], self.heave[1] + pivot_vel[1]))
-        self.heave += dt * np.array([self.heave[1] + 0.5 * heave_acc * dt, heave_acc])
+        z_heave, z_heave_d = self.heave
+        self.heave = (z_heave + dt * (z_heave_d + 0.5 * heave_acc * dt), z_heave_d + dt * heave_acc)
         # Tilt: FMPA on the input itself (see the module docstring), with the translation and the mid-band
         # feedforward held over its look-ahead. The negated mid-band pitch acceleration cancels the
         # vehicle's mid-band rotation, so the search sees the vehicle's pitch acceleration as is.

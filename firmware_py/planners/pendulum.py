@@ -74,12 +74,14 @@ class VirtualPendulum:
 
     def bob(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Bob displacement from rest (y, z) [m], its velocity and acceleration, vehicle frame."""
+        return tuple(np.array(pair) for pair in self.bob_floats())
+
+    def bob_floats(self) -> tuple[tuple[float, float], ...]:
+        """:meth:`bob` as ((y, z), (y', z'), (y'', z'')) plain floats (the control loop's form)."""
         l, b, bd, bdd = self.p.length_m, self.beta, self.beta_d, self.beta_dd
         c, s = math.cos(b), math.sin(b)
-        pos = np.array([l * s, l * (1.0 - c)])
-        vel = np.array([l * c * bd, l * s * bd])
-        acc = np.array([l * (c * bdd - s * bd * bd), l * (s * bdd + c * bd * bd)])
-        return pos, vel, acc
+        return ((l * s, l * (1.0 - c)), (l * c * bd, l * s * bd),
+                (l * (c * bdd - s * bd * bd), l * (s * bdd + c * bd * bd)))
 
 
 class PendulumPlanner(Planner):
@@ -117,12 +119,13 @@ class PendulumPlanner(Planner):
     def translation_command(self, state: PlanarMotion, extra_acc=(0.0, 0.0), extra_pos=(0.0, 0.0),
                             extra_vel=(0.0, 0.0)) -> np.ndarray:
         """(y2'', z2'') that keeps the platform on the bob's path (plus any extra reference)."""
-        pos, vel, acc = self.pendulum.bob()
-        ref = pos + np.asarray(extra_pos)
-        ref_d = vel + np.asarray(extra_vel)
-        ref_dd = acc + np.asarray(extra_acc)
+        pos, vel, acc = self.pendulum.bob_floats()
         w = 2.0 * math.pi * self.params.tracking_hz
-        return ref_dd + w * w * (ref - state.q[:2]) + 2.0 * w * (ref_d - state.qd[:2])
+        k_p, k_d = w * w, 2.0 * w
+        q, qd = np.asarray(state.q, dtype=float).tolist(), np.asarray(state.qd, dtype=float).tolist()
+        # per axis in plain floats: the operations (and bits) of the two-element array form
+        return np.array([acc[i] + float(extra_acc[i]) + k_p * (pos[i] + float(extra_pos[i]) - q[i])
+                         + k_d * (vel[i] + float(extra_vel[i]) - qd[i]) for i in (0, 1)])
 
     def step(self, u: VehicleInput, state: PlanarMotion) -> np.ndarray:
         self.drive_pendulum(u)
