@@ -203,8 +203,8 @@ class VehicleMotionEstimator:
         self._r_diag = np.array([self._r_f, self._r_f, self._r_w])
         self._gate = float(p.gate_nis_threshold)
         self._transition_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        # (h, diag(Q(h)) as floats) per cache key: the closed-form extrapolation of estimate_at
-        self._extrapolation_cache: dict[int, tuple[float, tuple[float, ...]]] = {}
+        # (F(h), h, diag(Q(h)) as floats) per cache key: the closed-form extrapolation of estimate_at
+        self._extrapolation_cache: dict[int, tuple[np.ndarray, float, tuple[float, ...]]] = {}
         # H and R for each non-empty subset of accepted channels (bit i = channel i accepted)
         self._h_r_by_mask: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for mask in range(1, 8):
@@ -250,14 +250,13 @@ class VehicleMotionEstimator:
 
     # ------------------------------------------------------------ the model
     def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(F(dt), Q(dt)) of the filter's predict, cached per quantised dt."""
         key = round(dt / self.params.dt_resolution_s)
         cached = self._transition_cache.get(key)
         if cached is not None:
             return cached
         h = key * self.params.dt_resolution_s
-        f = np.eye(_DIM_X)
-        f[_FY, _FY_RATE] = f[_FZ, _FZ_RATE] = f[_OMEGA, _ALPHA] = f[_ALPHA, _ALPHA_RATE] = h
-        f[_OMEGA, _ALPHA_RATE] = h * h / 2.0
+        f = self._transition_matrix(h)
         qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
         h2, h3 = h * h, h * h * h
         h4, h5 = h3 * h, h3 * h * h
@@ -270,10 +269,35 @@ class VehicleMotionEstimator:
                                      [h3 / 6.0, h2 / 2.0, h]])
         if len(self._transition_cache) >= 64:
             self._transition_cache.clear()
-            self._extrapolation_cache.clear()
         self._transition_cache[key] = (f, q)
-        self._extrapolation_cache[key] = (h, tuple(float(v) for v in q.diagonal()))
         return f, q
+
+    @staticmethod
+    def _transition_matrix(h: float) -> np.ndarray:
+        f = np.eye(_DIM_X)
+        f[_FY, _FY_RATE] = f[_FZ, _FZ_RATE] = f[_OMEGA, _ALPHA] = f[_ALPHA, _ALPHA_RATE] = h
+        f[_OMEGA, _ALPHA_RATE] = h * h / 2.0
+        return f
+
+    def _extrapolation(self, dt: float) -> tuple[np.ndarray, float, tuple[float, ...]]:
+        """(F(h), h, diag Q(h)) for :meth:`estimate_at`, h the quantised dt: the same values as
+        :meth:`_transition`'s (diag Q as the same float products), in a cache of their own. The
+        look-ahead's dt changes every cycle, so this builds no full Q and does not evict the
+        filter's steady-rate entry."""
+        key = round(dt / self.params.dt_resolution_s)
+        cached = self._extrapolation_cache.get(key)
+        if cached is not None:
+            return cached
+        h = key * self.params.dt_resolution_s
+        qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
+        h3 = h * h * h
+        q_f = (qa * (h3 / 3.0), qa * h)
+        cached = (self._transition_matrix(h), h,
+                  q_f + q_f + (qg * (h3 * h * h / 20.0), qg * (h3 / 3.0), qg * h))
+        if len(self._extrapolation_cache) >= 64:
+            self._extrapolation_cache.clear()
+        self._extrapolation_cache[key] = cached
+        return cached
 
     def _initial_channel(self, channel: int, z: float) -> None:
         """(Re-)initialise one channel's block of x and P at measurement z."""
@@ -428,10 +452,9 @@ class VehicleMotionEstimator:
         cov = kf.P
         d0, d1, d2, d3, d4, d5, d6 = cov.diagonal().tolist()
         if dt > 0.0:
-            f_dt, _ = self._transition(dt)
+            f_dt, h, q = self._extrapolation(dt)
             # the state by the matrix product (bit-identical to the filter's own predict)
             fy, fyd, fz, fzd, w, a, ad = (f_dt @ kf.x).ravel().tolist()
-            h, q = self._extrapolation_cache[round(dt / self.params.dt_resolution_s)]
             h2 = h * h
             p01 = float(cov[0, 1]) + float(cov[1, 0])
             p23 = float(cov[2, 3]) + float(cov[3, 2])

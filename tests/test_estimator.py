@@ -300,3 +300,14 @@ def test_lean_kalman_predict_and_update_are_filterpy_bit_for_bit(seed, dim_z, di
     np.testing.assert_allclose(x2, kf.x, rtol=1e-12, atol=0.0)
     np.testing.assert_allclose(cov2, kf.P, rtol=1e-12, atol=1e-15)
     assert np.array_equal(x2, kf.x) and np.array_equal(cov2, kf.P)
+
+
+@settings(derandomize=True, max_examples=60, deadline=None)
+@given(dt=st.floats(1e-5, 0.5))
+def test_extrapolation_terms_are_the_transition_bit_for_bit(dt):
+    """estimate_at's F(h) and diag Q(h) (no full Q built) equal the filter's predict terms."""
+    est = VehicleMotionEstimator()
+    f_x, h, q_diag = est._extrapolation(dt)
+    f, q = est._transition(dt)
+    assert np.array_equal(f_x, f) and q_diag == tuple(q.diagonal().tolist())
+    assert h == round(dt / est.params.dt_resolution_s) * est.params.dt_resolution_s
