@@ -19,7 +19,9 @@ The discrete F(dt), Q(dt) are the exact discretisations. They are cached per dt 
 `dt_resolution_s`), so at a steady sample rate they are computed once. One block filter with
 a 3-row H was measured faster than three separate filterpy filters (about 19 us vs 53 us for
 predict + update in filterpy on the dev machine) because filterpy's cost is per call, not per
-element.
+element. The filter's state lives in a filterpy ``KalmanFilter`` (``kf.x``, ``kf.P``);
+`kalman_predict` / `kalman_update` are filterpy's predict / update without its per-call
+bookkeeping, bit for bit the same products (checked against filterpy in the tests).
 
 Robustness:
 - time: the filter's own time only moves forward; a sample older than the filter's time
@@ -168,6 +170,28 @@ def _inverse_diagonal_first(s: np.ndarray) -> np.ndarray:
     return np.linalg.inv(s)
 
 
+def kalman_predict(x: np.ndarray, cov: np.ndarray, f: np.ndarray, q: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(F x, F P F^T + Q): filterpy's ``KalmanFilter.predict`` (no control input, fading
+    memory alpha = 1) without its per-call bookkeeping (prior copies); the same numpy products
+    in the same order, so the same bits (tests/test_estimator.py checks it against filterpy)."""
+    return np.dot(f, x), np.dot(np.dot(f, cov), f.T) + q
+
+
+def kalman_update(x: np.ndarray, cov: np.ndarray, z: np.ndarray, r: np.ndarray, h: np.ndarray,
+                  inv=np.linalg.inv) -> tuple[np.ndarray, np.ndarray]:
+    """(x, P) after fusing the column z with measurement matrix H and noise R: filterpy's
+    ``KalmanFilter.update`` (Joseph form P = (I - KH) P (I - KH)^T + K R K^T, ``inv`` its
+    inverse hook) without its per-call bookkeeping (``np.isscalar`` checks, deep copy of z,
+    posterior copies, likelihood resets, ~20 us); the same numpy products in the same order,
+    so the same bits (tests/test_estimator.py checks it against filterpy)."""
+    y = z - np.dot(h, x)
+    pht = np.dot(cov, h.T)
+    k = np.dot(pht, inv(np.dot(h, pht) + r))
+    i_kh = np.eye(x.shape[0]) - np.dot(k, h)
+    return x + np.dot(k, y), np.dot(np.dot(i_kh, cov), i_kh.T) + np.dot(np.dot(k, r), k.T)
+
+
 class VehicleMotionEstimator:
     """Kalman filter over (f_y, f_y', f_z, f_z', omega1, alpha1, alpha1'); see module doc."""
 
@@ -179,8 +203,8 @@ class VehicleMotionEstimator:
         self._r_diag = np.array([self._r_f, self._r_f, self._r_w])
         self._gate = float(p.gate_nis_threshold)
         self._transition_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        # (h, diag(Q(h)) as floats) per cache key: the closed-form extrapolation of estimate_at
-        self._extrapolation_cache: dict[int, tuple[float, tuple[float, ...]]] = {}
+        # (F(h), h, diag(Q(h)) as floats) per cache key: the closed-form extrapolation of estimate_at
+        self._extrapolation_cache: dict[int, tuple[np.ndarray, float, tuple[float, ...]]] = {}
         # H and R for each non-empty subset of accepted channels (bit i = channel i accepted)
         self._h_r_by_mask: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for mask in range(1, 8):
@@ -226,14 +250,13 @@ class VehicleMotionEstimator:
 
     # ------------------------------------------------------------ the model
     def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(F(dt), Q(dt)) of the filter's predict, cached per quantised dt."""
         key = round(dt / self.params.dt_resolution_s)
         cached = self._transition_cache.get(key)
         if cached is not None:
             return cached
         h = key * self.params.dt_resolution_s
-        f = np.eye(_DIM_X)
-        f[_FY, _FY_RATE] = f[_FZ, _FZ_RATE] = f[_OMEGA, _ALPHA] = f[_ALPHA, _ALPHA_RATE] = h
-        f[_OMEGA, _ALPHA_RATE] = h * h / 2.0
+        f = self._transition_matrix(h)
         qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
         h2, h3 = h * h, h * h * h
         h4, h5 = h3 * h, h3 * h * h
@@ -246,10 +269,35 @@ class VehicleMotionEstimator:
                                      [h3 / 6.0, h2 / 2.0, h]])
         if len(self._transition_cache) >= 64:
             self._transition_cache.clear()
-            self._extrapolation_cache.clear()
         self._transition_cache[key] = (f, q)
-        self._extrapolation_cache[key] = (h, tuple(float(v) for v in q.diagonal()))
         return f, q
+
+    @staticmethod
+    def _transition_matrix(h: float) -> np.ndarray:
+        f = np.eye(_DIM_X)
+        f[_FY, _FY_RATE] = f[_FZ, _FZ_RATE] = f[_OMEGA, _ALPHA] = f[_ALPHA, _ALPHA_RATE] = h
+        f[_OMEGA, _ALPHA_RATE] = h * h / 2.0
+        return f
+
+    def _extrapolation(self, dt: float) -> tuple[np.ndarray, float, tuple[float, ...]]:
+        """(F(h), h, diag Q(h)) for :meth:`estimate_at`, h the quantised dt: the same values as
+        :meth:`_transition`'s (diag Q as the same float products), in a cache of their own. The
+        look-ahead's dt changes every cycle, so this builds no full Q and does not evict the
+        filter's steady-rate entry."""
+        key = round(dt / self.params.dt_resolution_s)
+        cached = self._extrapolation_cache.get(key)
+        if cached is not None:
+            return cached
+        h = key * self.params.dt_resolution_s
+        qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
+        h3 = h * h * h
+        q_f = (qa * (h3 / 3.0), qa * h)
+        cached = (self._transition_matrix(h), h,
+                  q_f + q_f + (qg * (h3 * h * h / 20.0), qg * (h3 / 3.0), qg * h))
+        if len(self._extrapolation_cache) >= 64:
+            self._extrapolation_cache.clear()
+        self._extrapolation_cache[key] = cached
+        return cached
 
     def _initial_channel(self, channel: int, z: float) -> None:
         """(Re-)initialise one channel's block of x and P at measurement z."""
@@ -315,7 +363,7 @@ class VehicleMotionEstimator:
                 f"t_sample {t!r} is before the filter time {self._t_filter!r}: time went backwards")
         if dt > 0.0:
             f_dt, q_dt = self._transition(dt)
-            kf.predict(F=f_dt, Q=q_dt)
+            kf.x, kf.P = kalman_predict(kf.x, kf.P, f_dt, q_dt)
             self._t_filter = t
         # per-channel NIS gate
         x, cov = kf.x, kf.P
@@ -343,11 +391,11 @@ class VehicleMotionEstimator:
             h, r = self._h_r_by_mask[mask]
             rows = self._rows_by_mask[mask]
             if mask == 7:
-                z_column = self._z_column  # filterpy keeps a deep copy (kf.z), never this array
+                z_column = self._z_column  # only read by kalman_update, never kept
                 z_column[0, 0], z_column[1, 0], z_column[2, 0] = z
             else:
                 z_column = np.array([[z[i]] for i in rows])
-            kf.update(z_column, R=r, H=h)
+            kf.x, kf.P = kalman_update(kf.x, kf.P, z_column, r, h, kf.inv)
             self._t_last_accepted = t
         self.update_count += 1
         return all_accepted
@@ -381,7 +429,7 @@ class VehicleMotionEstimator:
             raise ValueError(f"predict_to({t!r}) is before the filter time {self._t_filter!r}")
         if dt > 0.0:
             f_dt, q_dt = self._transition(dt)
-            self.kf.predict(F=f_dt, Q=q_dt)
+            self.kf.x, self.kf.P = kalman_predict(self.kf.x, self.kf.P, f_dt, q_dt)
             self._t_filter = t
 
     def estimate_at(self, t: float) -> VehicleMotionEstimate:
@@ -404,10 +452,9 @@ class VehicleMotionEstimator:
         cov = kf.P
         d0, d1, d2, d3, d4, d5, d6 = cov.diagonal().tolist()
         if dt > 0.0:
-            f_dt, _ = self._transition(dt)
+            f_dt, h, q = self._extrapolation(dt)
             # the state by the matrix product (bit-identical to the filter's own predict)
             fy, fyd, fz, fzd, w, a, ad = (f_dt @ kf.x).ravel().tolist()
-            h, q = self._extrapolation_cache[round(dt / self.params.dt_resolution_s)]
             h2 = h * h
             p01 = float(cov[0, 1]) + float(cov[1, 0])
             p23 = float(cov[2, 3]) + float(cov[3, 2])
