@@ -68,7 +68,7 @@ from .planners import PlannerParams, VehicleInput, make_planner
 from .platform import PlatformLimiter, PlatformLimits
 from .filters import lowpass2
 from .identification import DrivePredictor
-from .trajectory import LagCompensator, LeadAdapter, LegLimits, SetpointGenerator
+from .trajectory import BandLimitedInverse, LagCompensator, LeadAdapter, LegLimits, SetpointGenerator
 
 __all__ = ["FirmwareParams", "FirmwareConfig", "Firmware", "CycleReport", "FaultCode",
            "LoopReport", "run_fixed_rate", "PlanarLegKinematics", "PlanarLegChecker",
@@ -156,6 +156,22 @@ class FirmwareParams:
     the lag inverse (x'' / w_n^2, 2 zeta / w_n x'') each change becomes a step of the setpoint's
     velocity, asking for setpoint accelerations of ~40 m/s^2 and jerks of ~10^4 m/s^3 that Ruckig
     must clip, which made the legs lag the reference by 4 cycles."""
+    output_band_hz: float = 1.5
+    """Corner [Hz] above which the lag inverse and output lead fade out
+    (``firmware_py.trajectory.BandLimitedInverse``; 0: no fading). Above the drives' bandwidth
+    the inverse + lead amplified the reference's fast content (x12 at 8 Hz) the drives cannot
+    follow: on rough floors, sills and vibration 3DOF-FMPA was worse than the flat tray."""
+    output_band_passthrough: float = 0.0
+    """Share (0..1) of the reference above output_band_hz passed to the legs (0: none)."""
+    output_gate_hz: float = 3.0
+    """Spectral gate (0: off, always faded): one gate for all legs on the largest leg reference's
+    velocity content above this corner [Hz] (power tracked with a 0.1 s attack, 0.5 s release):
+    below output_gate_speed_m_s[0] rms the full unfaded inverse + lead is used, above
+    output_gate_speed_m_s[1] the faded one (linear between). HIL, 3DOF-FMPA, seed 0: it peaked at
+    15.5 mm/s on horizontal (the onset) and 10.8 on the wave; on vibration:100 and sill:100 it rose
+    to 64 and 67 mm/s."""
+    output_gate_speed_m_s: tuple[float, float] = (0.016, 0.022)
+    """Thresholds [m/s] of the spectral gate (see output_gate_hz)."""
     drive_bandwidth_hz: float = 3.0
     """Natural frequency of the drives' closed position loop [Hz] (the lag the firmware inverts;
     ``aac identify`` measures it, docs/IDENTIFY.md)."""
@@ -260,6 +276,20 @@ class FirmwareParams:
                 raise ValueError(f"firmware.{name} must lie in [0, 0.5] s, got {value!r}")
         if not (math.isfinite(self.lead_acceleration_hz) and self.lead_acceleration_hz >= 0):
             raise ValueError(f"firmware.lead_acceleration_hz must be >= 0, got {self.lead_acceleration_hz!r}")
+        if not (math.isfinite(self.output_band_hz) and 0.0 <= self.output_band_hz < 0.5 * self.rate_hz):
+            raise ValueError(f"firmware.output_band_hz must lie in [0, rate_hz / 2) Hz, "
+                             f"got {self.output_band_hz!r}")
+        if not (math.isfinite(self.output_band_passthrough) and 0.0 <= self.output_band_passthrough <= 1.0):
+            raise ValueError(f"firmware.output_band_passthrough must lie in [0, 1], "
+                             f"got {self.output_band_passthrough!r}")
+        if not (math.isfinite(self.output_gate_hz) and 0.0 <= self.output_gate_hz < 0.5 * self.rate_hz):
+            raise ValueError(f"firmware.output_gate_hz must lie in [0, rate_hz / 2) Hz, "
+                             f"got {self.output_gate_hz!r}")
+        gate = self.output_gate_speed_m_s
+        if len(gate) != 2 or not all(math.isfinite(v) for v in gate) \
+                or not 0.0 <= self.output_gate_speed_m_s[0] < self.output_gate_speed_m_s[1]:
+            raise ValueError(f"firmware.output_gate_speed_m_s must be [lo, hi] m/s with 0 <= lo < hi, "
+                             f"got {self.output_gate_speed_m_s!r}")
         if self.safe_state not in ("neutral", "hold"):
             raise ValueError(f"firmware.safe_state must be 'neutral' or 'hold', got {self.safe_state!r}")
         if len(self.r_imu_vehicle_m) != 2 or not all(math.isfinite(v) for v in self.r_imu_vehicle_m):
@@ -614,6 +644,8 @@ class Firmware:
                                          p.lead_adaptation_bounds_s) if p.lead_adaptation else None)
         self.drive_predictor = DrivePredictor(p.drive_models(), self.dt_s) if p.lead_adaptation else None
         self._predicting = False  # the predictor follows the targets sent since the last reset
+        self.band_inverse = BandLimitedInverse(p.output_band_hz, p.rate_hz, p.output_band_passthrough,
+                                               p.output_gate_hz, tuple(p.output_gate_speed_m_s))
         self._lead_filters = ([lowpass2(min(p.lead_acceleration_hz, 0.45 * p.rate_hz), p.rate_hz) for _ in range(6)]
                               if p.lead_acceleration_hz > 0 else None)
         self.safe_stop = LegSafeStop(self.setpoints, self.neutral_legs, p.safe_state)
@@ -1114,14 +1146,14 @@ class Firmware:
         else:
             scale_v = scale_a = 1.0
         filters = self._lead_filters
+        band = self.band_inverse
         for i in range(6):
             v = leg_v[i]
             a = leg_a[i] if filters is None else filters[i](leg_a[i])
             leg_a[i] = a
             k_v = scale_v * k_v_legs[i] + extra  # the learnt correction tau u' + kappa u''
             k_a = scale_a * k_a_legs[i] + extra * k_v_legs[i] + kappa
-            u_l[i] = legs[i] + k_v * v + k_a * a
-            u_v[i] = v + k_v * a
+            u_l[i], u_v[i] = band.step(i, legs[i], v, a, k_v, k_a)
         t4 = perf()
         tk[1] = t4
         # ---- trajectory
@@ -1146,6 +1178,7 @@ class Firmware:
         """Last part of a stop: the legs to rest at neutral (leg space), then disable."""
         sp = self.setpoints.ramp_to(self.neutral_legs)
         self._predicting = False  # targets outside the predictor's view
+        self.band_inverse.reset()
         t = time.perf_counter_ns()
         tk[0] = tk[1] = tk[2] = t
         self.actuators.write(sp.position)

@@ -36,7 +36,10 @@ import numpy as np
 from ruckig import (ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError,
                     Synchronization)
 
-__all__ = ["LegLimits", "LegSetpoint", "SetpointGenerator", "LagCompensator", "LeadAdapter"]
+from .filters import highpass2, lowpass2
+
+__all__ = ["LegLimits", "LegSetpoint", "SetpointGenerator", "LagCompensator", "BandLimitedInverse",
+           "LeadAdapter"]
 
 # targets are shrunk by this factor of the limit so rounding never lands on the boundary
 _LIMIT_SAFETY = 0.999
@@ -433,6 +436,128 @@ class LagCompensator:
             v = v + tau * a + tau * tau / 2.0 * jj
             a = a + tau * jj
         return x + self._k_velocity * v + self._k_acceleration * a
+
+
+GATE_ATTACK_S = 0.1
+"""Attack time [s] of the spectral gate's fast-content power (its release is gate_window_s)."""
+
+
+class BandLimitedInverse:
+    """The lag inverse and output lead faded above a corner: ``u = h x + L(y)``, y = (1 - h) x +
+    k_v x' + k_a x'', L a second-order Butterworth low-pass at ``corner_hz``.
+
+    In the Laplace domain the command is ``F(s) x`` with ``F = h + L(s) (1 - h + k_v s + k_a s^2)``:
+    below the corner F is the full inverse + lead ``1 + k_v s + k_a s^2`` (what
+    :class:`LagCompensator` with its transport delay gives, ``feedforward_gains``), above it
+    ``F -> h``: fast reference content is passed with gain ``h`` (``passthrough``, 0..1) instead of
+    being amplified by ``k_v w`` and ``k_a w^2`` (x12 at 8 Hz for the 3 Hz drives with 50 ms of
+    lead), which the drives cannot follow anyway: behind their lag that content only rocked the
+    tray (issue 9). ``passthrough = 0`` low-passes the whole command (the tray stays flat to fast
+    content; the do-no-harm choice, since content the drives follow in the wrong phase harms).
+    ``corner_hz = 0`` switches the fading off (``u = x + k_v x' + k_a x''``).
+
+    Spectral gate (``gate_hz > 0``): the power of the reference velocity above ``gate_hz``
+    (second-order high-pass; attack ``GATE_ATTACK_S``, release ``gate_window_s``), the largest
+    over the legs, sets one weight g for all legs: g = 1 (rms below ``gate_speed_m_s[0]``) gives
+    the full unfaded inverse + lead, g = 0 (above ``gate_speed_m_s[1]``) the faded command, linear
+    between. Slow motion keeps the low-frequency benefit; the faded command alone lags the slow
+    reference (its low-pass) and lost the paper's horizontal and wave figures.
+
+    Scalar per leg, allocation-free (:meth:`step`, legs in order each cycle);
+    :meth:`frequency_response` is the exact discrete response of the faded command (gate
+    closed). The first :meth:`step` after :meth:`reset` primes the
+    filter to the steady state of its input, so activation does not jump.
+    """
+
+    def __init__(self, corner_hz: float, rate_hz: float, passthrough: float = 0.0,
+                 gate_hz: float = 0.0, gate_speed_m_s: tuple[float, float] = (0.016, 0.022),
+                 gate_window_s: float = 0.5, n_legs: int = 6) -> None:
+        _check_positive("BandLimitedInverse", "rate_hz", rate_hz)
+        if not (math.isfinite(corner_hz) and 0.0 <= corner_hz < 0.5 * rate_hz):
+            raise ValueError(f"BandLimitedInverse.corner_hz must lie in [0, {0.5 * rate_hz}) Hz "
+                             f"(0: off), got {corner_hz!r}")
+        if not (math.isfinite(passthrough) and 0.0 <= passthrough <= 1.0):
+            raise ValueError(f"BandLimitedInverse.passthrough must lie in [0, 1], got {passthrough!r}")
+        self.corner_hz = float(corner_hz)
+        self.rate_hz = float(rate_hz)
+        self.dt_s = 1.0 / self.rate_hz
+        self.passthrough = float(passthrough) if corner_hz > 0.0 else 1.0
+        self._filters = ([lowpass2(self.corner_hz, self.rate_hz) for _ in range(n_legs)]
+                         if corner_hz > 0.0 else None)
+        self._last = [0.0] * n_legs
+        self._primed = [False] * n_legs
+        if not (math.isfinite(gate_hz) and 0.0 <= gate_hz < 0.5 * rate_hz):
+            raise ValueError(f"BandLimitedInverse.gate_hz must lie in [0, {0.5 * rate_hz}) Hz "
+                             f"(0: no gate), got {gate_hz!r}")
+        lo, hi = gate_speed_m_s
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo < hi):
+            raise ValueError(f"BandLimitedInverse.gate_speed_m_s must be [lo, hi] with 0 <= lo < hi, "
+                             f"got {gate_speed_m_s!r}")
+        _check_positive("BandLimitedInverse", "gate_window_s", gate_window_s)
+        self.gate_hz = float(gate_hz) if self._filters is not None else 0.0
+        self.gate_speed_m_s = (float(lo), float(hi))
+        self._gate_alpha = min(1.0, self.dt_s / float(gate_window_s))
+        self._gate_attack = min(1.0, self.dt_s / GATE_ATTACK_S)
+        self._gate_filters = ([highpass2(self.gate_hz, self.rate_hz) for _ in range(n_legs)]
+                              if self.gate_hz > 0.0 else None)
+        self._power_fast = [0.0] * n_legs
+        self._gate_power = (float(lo) ** 2, float(hi) ** 2)
+        self.gate = [0.0 if self.gate_hz > 0.0 else 1.0] * n_legs
+
+    def reset(self) -> None:
+        """Forget the history: the next step primes each leg's filter afresh."""
+        self._primed = [False] * len(self._primed)
+        self._power_fast = [0.0] * len(self._primed)
+
+    def step(self, leg: int, position_m: float, velocity_m_s: float, acceleration_m_s2: float,
+             k_v_s: float, k_a_s2: float) -> tuple[float, float]:
+        """(command position [m], its rate [m/s]) for one leg's reference this cycle."""
+        if self._filters is None:
+            return (position_m + k_v_s * velocity_m_s + k_a_s2 * acceleration_m_s2,
+                    velocity_m_s + k_v_s * acceleration_m_s2)
+        h = self.passthrough
+        y = (1.0 - h) * position_m + k_v_s * velocity_m_s + k_a_s2 * acceleration_m_s2
+        filt = self._filters[leg]
+        gates = self._gate_filters
+        if not self._primed[leg]:
+            filt.reset(y)
+            self._last[leg] = y
+            self._primed[leg] = True
+            if gates is not None:
+                gates[leg].reset(velocity_m_s)
+        y_f = filt(y)
+        rate = (y_f - self._last[leg]) / self.dt_s
+        self._last[leg] = y_f
+        u, u_v = h * position_m + y_f, h * velocity_m_s + rate
+        if gates is None:
+            return u, u_v
+        fast = gates[leg](velocity_m_s)
+        p_fast = self._power_fast[leg]
+        e = fast * fast - p_fast   # fast attack (the gate closes within the attack time), slow release
+        self._power_fast[leg] = p_fast + (self._gate_attack if e > 0.0 else self._gate_alpha) * e
+        p_fast = max(self._power_fast)   # one gate for all legs: the platform moves as one
+        lo, hi = self._gate_power
+        g = 1.0 if p_fast <= lo else 0.0 if p_fast >= hi else (hi - p_fast) / (hi - lo)
+        self.gate[leg] = g
+        if g == 0.0:
+            return u, u_v
+        full = position_m + k_v_s * velocity_m_s + k_a_s2 * acceleration_m_s2
+        full_v = velocity_m_s + k_v_s * acceleration_m_s2
+        return u + g * (full - u), u_v + g * (full_v - u_v)
+
+    def frequency_response(self, f_hz, k_v_s: float, k_a_s2: float) -> np.ndarray:
+        """F(e^{j w dt}) of command over reference position at f_hz (array), with the reference's
+        rate and acceleration taken exact (j w x, -w^2 x)."""
+        f = np.asarray(f_hz, dtype=float)
+        jw = 2j * np.pi * f
+        d = 1.0 + k_v_s * jw + k_a_s2 * jw * jw
+        if self._filters is None:
+            return d
+        b = self._filters[0]
+        zi = np.exp(-jw * self.dt_s)
+        lp = (b.b0 + b.b1 * zi + b.b2 * zi * zi) / (1.0 + b.a1 * zi + b.a2 * zi * zi)
+        h = self.passthrough
+        return h + lp * (d - h)
 
 
 class LeadAdapter:
