@@ -158,7 +158,7 @@ def contact_from_tray_force(f_t, f_n, phi_dd, p: ObjectParams) -> ContactForces:
     f_t = np.asarray(f_t, dtype=float)
     f_n = np.asarray(f_n, dtype=float)
     m_r = p.k2 * np.asarray(phi_dd, dtype=float) - f_t * p.dz
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # tiny f_n: mu = inf
         mu = np.where(f_n > 0.0, np.abs(f_t) / np.where(f_n > 0.0, f_n, 1.0), np.inf)
     n_min = f_n / 2.0 - np.abs(m_r) / p.b
     return ContactForces(f_t, f_n, m_r, mu, n_min)
