@@ -60,20 +60,18 @@ from .cost import CostParams
 from .estimator import EstimatorParams, VehicleMotionEstimator
 from .first_motion import first_motion_problems
 from .imu_bias import CalibrationStatus, ImuBiasEstimator, ImuBiasParams
-from .kinematics import (ForwardKinematicsError, GeometryParams, StewartGeometry,
+from .kinematics import (ForwardKinematicsError, GeometryParams, PlanarLegKinematics, StewartGeometry,
                          forward_kinematics, inverse_kinematics, neutral_pose, pose6_to_planar)
 from .lifecycle import LegSafeStop, Lifecycle, LifecycleError
 from .model import ObjectParams, PlanarMotion, contact_vehicle_scalar
 from .planners import PlannerParams, VehicleInput, make_planner
-from .platform import PlatformLimiter, PlatformLimits
+from .platform import PlanarLegChecker, PlatformLimits, ScalarPlatformLimiter
 from .filters import lowpass2
 from .identification import DrivePredictor
 from .trajectory import BandLimitedInverse, LagCompensator, LeadAdapter, LegLimits, SetpointGenerator
 
 __all__ = ["FirmwareParams", "FirmwareConfig", "Firmware", "CycleReport", "FaultCode",
-           "LoopReport", "run_fixed_rate", "PlanarLegKinematics", "PlanarLegChecker",
-           "ScalarPlatformLimiter",
-           "STAGES", "LifecycleError"]
+           "LoopReport", "run_fixed_rate", "STAGES", "LifecycleError"]
 
 STAGES = ("decode", "estimate", "plan", "kinematics", "trajectory", "encode_send")
 """Names of the timed stages of one cycle, in order (plus "total" in stage_times())."""
@@ -360,202 +358,6 @@ class FirmwareConfig:
             limits=getattr(platform, "limits", None) or PlatformLimits(),
             geometry=getattr(platform, "geometry", None) or GeometryParams(),
             leg_rate_max_m_s=getattr(platform, "leg_rate_max_m_s", 0.5))
-
-
-# ---------------------------------------------------------------------------------------------
-# Planar leg kinematics, scalar fast path (checked against firmware_py.kinematics in the tests)
-# ---------------------------------------------------------------------------------------------
-
-class PlanarLegKinematics:
-    """Leg lengths, rates and accelerations of planar poses (0, y2, h0 + z2, theta2, 0, 0).
-
-    Equal to ``inverse_kinematics``, ``jacobian(...) @ rates6`` and ``jacobian @ accs6 +
-    leg_second_order_term`` of :mod:`firmware_py.kinematics` for planar poses, in plain floats
-    (six legs: a few microseconds instead of a few hundred for the general batched code).
-    """
-
-    def __init__(self, geometry: StewartGeometry) -> None:
-        a, b = geometry.platform_joints_m, geometry.base_joints_m
-        self.h0 = float(geometry.h0_m)
-        self._legs = tuple((float(a[i, 0] - b[i, 0]), float(a[i, 1]), float(a[i, 2]),
-                            float(b[i, 1]), float(b[i, 2])) for i in range(6))
-
-    def lengths(self, y: float, z: float, theta: float) -> list[float]:
-        c, s = math.cos(theta), math.sin(theta)
-        zz = self.h0 + z
-        sqrt = math.sqrt
-        out = []
-        for vx, ay, az, by, bz in self._legs:
-            vy = y + c * ay - s * az - by
-            vz = zz + s * ay + c * az - bz
-            out.append(sqrt(vx * vx + vy * vy + vz * vz))
-        return out
-
-    def rates(self, y, z, theta, yd, zd, thd) -> list[float]:
-        """Leg rates J qd [m/s]."""
-        c, s = math.cos(theta), math.sin(theta)
-        zz = self.h0 + z
-        out = []
-        for vx, ay, az, by, bz in self._legs:
-            ry = c * ay - s * az
-            rz = s * ay + c * az
-            vy = y + ry - by
-            vz = zz + rz - bz
-            inv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
-            out.append(((vy * (yd - thd * rz)) + vz * (zd + thd * ry)) * inv)
-        return out
-
-    def full(self, q, qd, qdd, out_l: list, out_v: list, out_a: list) -> None:
-        """Lengths, rates, accelerations of planar (q, qd, qdd) into the three lists (len 6)."""
-        y, z, th = q
-        yd, zd, thd = qd
-        ydd, zdd, thdd = qdd
-        c, s = math.cos(th), math.sin(th)
-        zz = self.h0 + z
-        w2 = thd * thd
-        sqrt = math.sqrt
-        i = 0
-        for vx, ay, az, by, bz in self._legs:
-            ry = c * ay - s * az
-            rz = s * ay + c * az
-            vy = y + ry - by
-            vz = zz + rz - bz
-            length = sqrt(vx * vx + vy * vy + vz * vz)
-            inv = 1.0 / length
-            vdy = yd - thd * rz
-            vdz = zd + thd * ry
-            ld = (vy * vdy + vz * vdz) * inv
-            vddy = ydd - thdd * rz - w2 * ry
-            vddz = zdd + thdd * ry - w2 * rz
-            out_l[i] = length
-            out_v[i] = ld
-            out_a[i] = (vy * vddy + vz * vddz) * inv + (vdy * vdy + vdz * vdz - ld * ld) * inv
-            i += 1
-
-
-class PlanarLegChecker:
-    """Drop-in for :class:`firmware_py.platform.LegChecker` on the scalar fast path."""
-
-    def __init__(self, geometry: StewartGeometry, leg_rate_max_m_s: float, margin_m: float = 0.0):
-        self.kin = PlanarLegKinematics(geometry)
-        self.geometry = geometry
-        self.leg_rate_max_m_s = float(leg_rate_max_m_s)
-        self.margin_m = float(margin_m)
-        self._lo = geometry.leg_min_m + self.margin_m
-        self._hi = geometry.leg_max_m - self.margin_m
-
-    def legs(self, q2) -> np.ndarray:
-        return np.array(self.kin.lengths(float(q2[0]), float(q2[1]), float(q2[2])))
-
-    def in_range(self, q2) -> bool:
-        lo, hi = self._lo, self._hi
-        for length in self.kin.lengths(float(q2[0]), float(q2[1]), float(q2[2])):
-            if length < lo or length > hi:
-                return False
-        return True
-
-    def ok(self, q2, qd2) -> bool:
-        """in_range(q2) and every leg rate within leg_rate_max_m_s: kin.lengths and kin.rates
-        fused into one pass (the same float expressions, so the same decisions)."""
-        y, z, theta = float(q2[0]), float(q2[1]), float(q2[2])
-        yd, zd, thd = float(qd2[0]), float(qd2[1]), float(qd2[2])
-        c, s = math.cos(theta), math.sin(theta)
-        kin = self.kin
-        zz = kin.h0 + z
-        sqrt = math.sqrt
-        lo, hi = self._lo, self._hi
-        for vx, ay, az, by, bz in kin._legs:  # lengths (the in_range part) first, as before
-            vy = y + c * ay - s * az - by
-            vz = zz + s * ay + c * az - bz
-            length = sqrt(vx * vx + vy * vy + vz * vz)
-            if length < lo or length > hi:
-                return False
-        vmax = self.leg_rate_max_m_s
-        for vx, ay, az, by, bz in kin._legs:
-            ry = c * ay - s * az
-            rz = s * ay + c * az
-            vy = y + ry - by
-            vz = zz + rz - bz
-            inv = 1.0 / sqrt(vx * vx + vy * vy + vz * vz)
-            if abs(((vy * (yd - thd * rz)) + vz * (zd + thd * ry)) * inv) > vmax:
-                return False
-        return True
-
-
-class ScalarPlatformLimiter(PlatformLimiter):
-    """:class:`firmware_py.platform.PlatformLimiter` with ``step`` on plain floats.
-
-    The same braking-distance bounds, clamping, integration and leg check (the tests compare
-    it with the numpy original step by step); three axes in a float loop cost a fraction of
-    the numpy calls' fixed overhead.
-    """
-
-    def __init__(self, limits: PlatformLimits, leg_checker=None, translates: bool = True):
-        super().__init__(limits, leg_checker, translates)
-        self._active_l = [bool(a) for a in self.active]
-        self._q_max_l = [float(v) for v in self.q_max]
-        self._qd_max_l = [float(v) for v in self.qd_max]
-        self._a_max_l = [float(v) for v in self.qdd_max]
-        self._zeros3 = np.zeros(3)
-        self._zero_list3 = [0.0, 0.0, 0.0]
-
-    def step(self, qdd_cmd, dt: float) -> PlanarMotion:
-        if len(qdd_cmd) != 3:
-            raise ValueError(f"acceleration command must be 3 finite numbers, got {qdd_cmd!r}")
-        c0, c1, c2 = float(qdd_cmd[0]), float(qdd_cmd[1]), float(qdd_cmd[2])
-        if not (math.isfinite(c0) and math.isfinite(c1) and math.isfinite(c2)):
-            raise ValueError(f"acceleration command must be 3 finite numbers, got {qdd_cmd!r}")
-        cmd = (c0, c1, c2)
-        q, qd = self.state.q.tolist(), self.state.qd.tolist()
-        share = self.BRAKE_SHARE
-        sqrt = math.sqrt
-        qdd = [0.0, 0.0, 0.0]
-        clamped = False
-        for i in range(3):
-            if not self._active_l[i]:
-                continue
-            a_max = self._a_max_l[i]
-            brake = share * a_max
-            qi, vi = q[i], qd[i]
-            coast = qi + vi * dt
-            ad = brake * dt
-            # _max_rate_towards(q_max - coast, v, brake, dt) and its mirror
-            disc = ad * ad + 4.0 * (brake * vi * dt + 2.0 * brake * (self._q_max_l[i] - coast))
-            r_hi = 0.5 * (-ad + sqrt(disc)) if disc >= 0.0 else -math.inf
-            disc = ad * ad + 4.0 * (brake * -vi * dt + 2.0 * brake * (self._q_max_l[i] + coast))
-            r_lo = 0.5 * (-ad + sqrt(disc)) if disc >= 0.0 else -math.inf
-            u_hi = min(self._qd_max_l[i], r_hi)
-            u_lo = max(-self._qd_max_l[i], -r_lo)
-            lo = max(-a_max, (u_lo - vi) / dt)
-            hi = min(a_max, (u_hi - vi) / dt)
-            if lo > hi:
-                lo = hi = min(max(-vi / dt, -a_max), a_max)
-            value = min(max(cmd[i], lo), hi)
-            if value != cmd[i]:
-                clamped = True
-            qdd[i] = value
-        if clamped:
-            self.clamped_steps += 1
-        half = 0.5 * dt * dt
-        q_next = [q[i] + qd[i] * dt + half * qdd[i] for i in range(3)]
-        qd_next = [qd[i] + qdd[i] * dt for i in range(3)]
-        checker = self.leg_checker
-        if checker is not None:
-            stop_next = [q_next[i] + qd_next[i] * abs(qd_next[i]) / (2.0 * share * self._a_max_l[i])
-                         for i in range(3)]
-            if not (checker.ok(q_next, qd_next) and checker.in_range(stop_next)):
-                self.leg_interventions += 1
-                for i in range(3):
-                    a_max = self._a_max_l[i]
-                    qdd[i] = min(max(-qd[i] / dt, -a_max), a_max) if self._active_l[i] else 0.0
-                q_next = [q[i] + qd[i] * dt + half * qdd[i] for i in range(3)]
-                qd_next = [qd[i] + qdd[i] * dt for i in range(3)]
-        # one (3, 3) array per PlanarMotion, its rows the fields (distinct memory each)
-        a = np.array((q, qd, qdd))
-        applied = PlanarMotion(a[0], a[1], a[2])
-        b = np.array((q_next, qd_next, self._zero_list3))
-        self.state = PlanarMotion(b[0], b[1], b[2])
-        return applied
 
 
 # ---------------------------------------------------------------------------------------------

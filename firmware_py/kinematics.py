@@ -26,6 +26,7 @@ import numpy as np
 
 __all__ = [
     "ForwardKinematicsError",
+    "PlanarLegKinematics",
     "GeometryParams",
     "StewartGeometry",
     "WorkspaceError",
@@ -587,3 +588,74 @@ def check_workspace(geom: StewartGeometry, pose6, leg_rates=None, leg_rate_max=N
             raise WorkspaceError(
                 f"leg {int(idx[-1]) + 1} rate {rates[tuple(idx)]:.6f} m/s violates "
                 f"leg_rate_max = {rate_max[tuple(idx)]} m/s{where(idx)}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Planar poses, scalar fast path (the tests check it against the general forms above)
+# ---------------------------------------------------------------------------------------------
+
+class PlanarLegKinematics:
+    """Leg lengths, rates and accelerations of planar poses (0, y2, h0 + z2, theta2, 0, 0).
+
+    Equal to ``inverse_kinematics``, ``jacobian(...) @ rates6`` and ``jacobian @ accs6 +
+    leg_second_order_term`` of :mod:`firmware_py.kinematics` for planar poses, in plain floats
+    (six legs: a few microseconds instead of a few hundred for the general batched code).
+    """
+
+    def __init__(self, geometry: StewartGeometry) -> None:
+        a, b = geometry.platform_joints_m, geometry.base_joints_m
+        self.h0 = float(geometry.h0_m)
+        self._legs = tuple((float(a[i, 0] - b[i, 0]), float(a[i, 1]), float(a[i, 2]),
+                            float(b[i, 1]), float(b[i, 2])) for i in range(6))
+
+    def lengths(self, y: float, z: float, theta: float) -> list[float]:
+        c, s = math.cos(theta), math.sin(theta)
+        zz = self.h0 + z
+        sqrt = math.sqrt
+        out = []
+        for vx, ay, az, by, bz in self._legs:
+            vy = y + c * ay - s * az - by
+            vz = zz + s * ay + c * az - bz
+            out.append(sqrt(vx * vx + vy * vy + vz * vz))
+        return out
+
+    def rates(self, y, z, theta, yd, zd, thd) -> list[float]:
+        """Leg rates J qd [m/s]."""
+        c, s = math.cos(theta), math.sin(theta)
+        zz = self.h0 + z
+        out = []
+        for vx, ay, az, by, bz in self._legs:
+            ry = c * ay - s * az
+            rz = s * ay + c * az
+            vy = y + ry - by
+            vz = zz + rz - bz
+            inv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
+            out.append(((vy * (yd - thd * rz)) + vz * (zd + thd * ry)) * inv)
+        return out
+
+    def full(self, q, qd, qdd, out_l: list, out_v: list, out_a: list) -> None:
+        """Lengths, rates, accelerations of planar (q, qd, qdd) into the three lists (len 6)."""
+        y, z, th = q
+        yd, zd, thd = qd
+        ydd, zdd, thdd = qdd
+        c, s = math.cos(th), math.sin(th)
+        zz = self.h0 + z
+        w2 = thd * thd
+        sqrt = math.sqrt
+        i = 0
+        for vx, ay, az, by, bz in self._legs:
+            ry = c * ay - s * az
+            rz = s * ay + c * az
+            vy = y + ry - by
+            vz = zz + rz - bz
+            length = sqrt(vx * vx + vy * vy + vz * vz)
+            inv = 1.0 / length
+            vdy = yd - thd * rz
+            vdz = zd + thd * ry
+            ld = (vy * vdy + vz * vdz) * inv
+            vddy = ydd - thdd * rz - w2 * ry
+            vddz = zdd + thdd * ry - w2 * rz
+            out_l[i] = length
+            out_v[i] = ld
+            out_a[i] = (vy * vddy + vz * vddz) * inv + (vdy * vdy + vdz * vdz - ld * ld) * inv
+            i += 1

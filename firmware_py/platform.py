@@ -15,9 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .kinematics import PlanarLegKinematics, StewartGeometry
 from .model import PlanarMotion
 
-__all__ = ["PlatformLimits", "PlatformLimiter", "LegChecker"]
+__all__ = ["PlatformLimits", "PlatformLimiter", "LegChecker", "PlanarLegChecker", "ScalarPlatformLimiter"]
 
 
 @dataclass(frozen=True)
@@ -170,4 +171,133 @@ class PlatformLimiter:
             qd_next = qd + qdd * dt
         applied = PlanarMotion(q.copy(), qd.copy(), qdd)
         self.state = PlanarMotion(q_next, qd_next, np.zeros(3))
+        return applied
+
+
+# ---------------------------------------------------------------------------------------------
+# Scalar fast path of the leg checker and the limiter (the tests compare them step by step)
+# ---------------------------------------------------------------------------------------------
+
+class PlanarLegChecker:
+    """Drop-in for :class:`firmware_py.platform.LegChecker` on the scalar fast path."""
+
+    def __init__(self, geometry: StewartGeometry, leg_rate_max_m_s: float, margin_m: float = 0.0):
+        self.kin = PlanarLegKinematics(geometry)
+        self.geometry = geometry
+        self.leg_rate_max_m_s = float(leg_rate_max_m_s)
+        self.margin_m = float(margin_m)
+        self._lo = geometry.leg_min_m + self.margin_m
+        self._hi = geometry.leg_max_m - self.margin_m
+
+    def legs(self, q2) -> np.ndarray:
+        return np.array(self.kin.lengths(float(q2[0]), float(q2[1]), float(q2[2])))
+
+    def in_range(self, q2) -> bool:
+        lo, hi = self._lo, self._hi
+        for length in self.kin.lengths(float(q2[0]), float(q2[1]), float(q2[2])):
+            if length < lo or length > hi:
+                return False
+        return True
+
+    def ok(self, q2, qd2) -> bool:
+        """in_range(q2) and every leg rate within leg_rate_max_m_s: kin.lengths and kin.rates
+        fused into one pass (the same float expressions, so the same decisions)."""
+        y, z, theta = float(q2[0]), float(q2[1]), float(q2[2])
+        yd, zd, thd = float(qd2[0]), float(qd2[1]), float(qd2[2])
+        c, s = math.cos(theta), math.sin(theta)
+        kin = self.kin
+        zz = kin.h0 + z
+        sqrt = math.sqrt
+        lo, hi = self._lo, self._hi
+        for vx, ay, az, by, bz in kin._legs:  # lengths (the in_range part) first, as before
+            vy = y + c * ay - s * az - by
+            vz = zz + s * ay + c * az - bz
+            length = sqrt(vx * vx + vy * vy + vz * vz)
+            if length < lo or length > hi:
+                return False
+        vmax = self.leg_rate_max_m_s
+        for vx, ay, az, by, bz in kin._legs:
+            ry = c * ay - s * az
+            rz = s * ay + c * az
+            vy = y + ry - by
+            vz = zz + rz - bz
+            inv = 1.0 / sqrt(vx * vx + vy * vy + vz * vz)
+            if abs(((vy * (yd - thd * rz)) + vz * (zd + thd * ry)) * inv) > vmax:
+                return False
+        return True
+
+
+class ScalarPlatformLimiter(PlatformLimiter):
+    """:class:`firmware_py.platform.PlatformLimiter` with ``step`` on plain floats.
+
+    The same braking-distance bounds, clamping, integration and leg check (the tests compare
+    it with the numpy original step by step); three axes in a float loop cost a fraction of
+    the numpy calls' fixed overhead.
+    """
+
+    def __init__(self, limits: PlatformLimits, leg_checker=None, translates: bool = True):
+        super().__init__(limits, leg_checker, translates)
+        self._active_l = [bool(a) for a in self.active]
+        self._q_max_l = [float(v) for v in self.q_max]
+        self._qd_max_l = [float(v) for v in self.qd_max]
+        self._a_max_l = [float(v) for v in self.qdd_max]
+        self._zeros3 = np.zeros(3)
+        self._zero_list3 = [0.0, 0.0, 0.0]
+
+    def step(self, qdd_cmd, dt: float) -> PlanarMotion:
+        if len(qdd_cmd) != 3:
+            raise ValueError(f"acceleration command must be 3 finite numbers, got {qdd_cmd!r}")
+        c0, c1, c2 = float(qdd_cmd[0]), float(qdd_cmd[1]), float(qdd_cmd[2])
+        if not (math.isfinite(c0) and math.isfinite(c1) and math.isfinite(c2)):
+            raise ValueError(f"acceleration command must be 3 finite numbers, got {qdd_cmd!r}")
+        cmd = (c0, c1, c2)
+        q, qd = self.state.q.tolist(), self.state.qd.tolist()
+        share = self.BRAKE_SHARE
+        sqrt = math.sqrt
+        qdd = [0.0, 0.0, 0.0]
+        clamped = False
+        for i in range(3):
+            if not self._active_l[i]:
+                continue
+            a_max = self._a_max_l[i]
+            brake = share * a_max
+            qi, vi = q[i], qd[i]
+            coast = qi + vi * dt
+            ad = brake * dt
+            # _max_rate_towards(q_max - coast, v, brake, dt) and its mirror
+            disc = ad * ad + 4.0 * (brake * vi * dt + 2.0 * brake * (self._q_max_l[i] - coast))
+            r_hi = 0.5 * (-ad + sqrt(disc)) if disc >= 0.0 else -math.inf
+            disc = ad * ad + 4.0 * (brake * -vi * dt + 2.0 * brake * (self._q_max_l[i] + coast))
+            r_lo = 0.5 * (-ad + sqrt(disc)) if disc >= 0.0 else -math.inf
+            u_hi = min(self._qd_max_l[i], r_hi)
+            u_lo = max(-self._qd_max_l[i], -r_lo)
+            lo = max(-a_max, (u_lo - vi) / dt)
+            hi = min(a_max, (u_hi - vi) / dt)
+            if lo > hi:
+                lo = hi = min(max(-vi / dt, -a_max), a_max)
+            value = min(max(cmd[i], lo), hi)
+            if value != cmd[i]:
+                clamped = True
+            qdd[i] = value
+        if clamped:
+            self.clamped_steps += 1
+        half = 0.5 * dt * dt
+        q_next = [q[i] + qd[i] * dt + half * qdd[i] for i in range(3)]
+        qd_next = [qd[i] + qdd[i] * dt for i in range(3)]
+        checker = self.leg_checker
+        if checker is not None:
+            stop_next = [q_next[i] + qd_next[i] * abs(qd_next[i]) / (2.0 * share * self._a_max_l[i])
+                         for i in range(3)]
+            if not (checker.ok(q_next, qd_next) and checker.in_range(stop_next)):
+                self.leg_interventions += 1
+                for i in range(3):
+                    a_max = self._a_max_l[i]
+                    qdd[i] = min(max(-qd[i] / dt, -a_max), a_max) if self._active_l[i] else 0.0
+                q_next = [q[i] + qd[i] * dt + half * qdd[i] for i in range(3)]
+                qd_next = [qd[i] + qdd[i] * dt for i in range(3)]
+        # one (3, 3) array per PlanarMotion, its rows the fields (distinct memory each)
+        a = np.array((q, qd, qdd))
+        applied = PlanarMotion(a[0], a[1], a[2])
+        b = np.array((q_next, qd_next, self._zero_list3))
+        self.state = PlanarMotion(b[0], b[1], b[2])
         return applied

@@ -14,8 +14,9 @@ import pytest
 
 from bus.codec import try_decode
 from bus.messages import Controlword, DriveState, FirmwareState
-from firmware_py.app import (Firmware, FirmwareConfig, FirmwareParams, PlanarLegChecker,
-                             PlanarLegKinematics, STAGES, ScalarPlatformLimiter, FaultCode, run_fixed_rate)
+from firmware_py.app import Firmware, FirmwareConfig, FirmwareParams, STAGES, FaultCode, run_fixed_rate
+from firmware_py.kinematics import PlanarLegKinematics
+from firmware_py.platform import PlanarLegChecker, ScalarPlatformLimiter
 from firmware_py.kinematics import (StewartGeometry, inverse_kinematics, jacobian,
                                     leg_second_order_term, planar_to_pose6)
 from firmware_py.lifecycle import Lifecycle, LifecycleError
