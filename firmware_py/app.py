@@ -402,9 +402,7 @@ class Firmware:
             default_table = (tuple(p.node_ids) == DEFAULT_DRIVE_NODES
                              and p.drives.firmware_node_id == DriveBringupParams().firmware_node_id
                              and p.imu.source_address == DEFAULT_IMU_SOURCE_ADDRESS)
-            codec = DEFAULT_CODEC if default_table else Codec(build_table(
-                drive_nodes=p.node_ids, firmware_node_id=p.drives.firmware_node_id,
-                imu_source_address=p.imu.source_address))
+            codec = DEFAULT_CODEC if default_table else self._configured_codec()
         self.codec = codec
         self.dt_s = p.period_s
         self.lookahead_s = p.effective_lookahead_s
@@ -564,9 +562,15 @@ class Firmware:
                 d.heartbeat_timeout_factor * report.heartbeat_producer_ms * 1e-3))
             if report.tpdo_layout != TpdoLayout.standard():  # decode TPDO1 as it is mapped
                 self._tpdo_layouts[report.node] = tuple(report.tpdo_layout)
-                self._use_codec(Codec(build_table(drive_nodes=self.params.node_ids,
-                                                  firmware_node_id=d.firmware_node_id,
-                                                  tpdo1_layouts=self._tpdo_layouts)))
+                self._use_codec(self._configured_codec(self._tpdo_layouts))
+
+    def _configured_codec(self, tpdo1_layouts: dict | None = None) -> Codec:
+        """The message table of the configured drive and firmware node ids, IMU source address
+        and (once read at bring-up) the drives' TPDO1 layouts."""
+        p = self.params
+        return Codec(build_table(drive_nodes=p.node_ids, firmware_node_id=p.drives.firmware_node_id,
+                                 imu_source_address=p.imu.source_address,
+                                 tpdo1_layouts=tpdo1_layouts))
 
     def _use_codec(self, codec: Codec) -> None:
         self.codec = codec

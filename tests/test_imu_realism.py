@@ -215,6 +215,17 @@ def test_firmware_source_address_is_configuration():
         config_from_dict({"firmware": {"imu": {"source_address": 0xFE}}})
 
 
+def test_a_drive_tpdo1_layout_read_at_bring_up_keeps_the_configured_imu_address():
+    """The message table rebuilt for a drive whose TPDO1 is mapped [statusword, position] still
+    decodes the IMU at its configured source address (and no longer at the default one)."""
+    from firmware_py.app import Firmware
+    cfg = config_from_dict({"firmware": {"imu": {"source_address": 0xE2}}})
+    fw = Firmware(cfg, _NullBus(), SimulatedClock())
+    codec = fw._configured_codec({1: (16, 0, 6)})
+    assert codec.table.get("ACC").frame_id & 0xFF == 0xE2
+    assert codec.table.get("ARI").frame_id & 0xFF == 0xE2
+
+
 class _NullBus:
     def recv(self, timeout=None):
         return None
