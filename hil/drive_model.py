@@ -307,12 +307,9 @@ class DriveModel:
         self._a = self._derivative(x, v, self._u(t_to))
         self._prune()
 
-    def _unsaturated(self, x: np.ndarray, v: np.ndarray, u: np.ndarray) -> bool:
-        """No limit acts at this state: every leg inside the stroke, below v_max and a_max."""
-        return self._unsaturated_lists(x.tolist(), v.tolist(), u.tolist())
-
     def _unsaturated_lists(self, xs: list, vs: list, us: list) -> bool:
-        """:meth:`_unsaturated` of plain-float lists (the same arithmetic per leg)."""
+        """No limit acts at this state (plain-float lists, one entry per leg): every leg inside
+        the stroke, below v_max and a_max."""
         p = self.params
         a_max = p.a_max_m_s2
         for x, v, u, wn2, two_zeta_wn in zip(xs, vs, us, self._wn2_legs, self._two_zeta_wn_legs):
