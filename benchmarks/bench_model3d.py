@@ -4,7 +4,7 @@
    the array form on one instant and per instant of a batched run (median of repeated timings,
    microseconds of process CPU time).
 2. The per-step cost of the 6-DOF planners and of the 6-DOF limiter over the turn (median, p99;
-   thread CPU time).
+   thread CPU time); the whole loop's budget is benchmarks/bench_loop3d.py.
 3. The ideal figures of every built-in 3-D scenario (and the planar ones lifted to 6-DOF):
    mu_peak unactuated / washout / fmpa3d, with the tilt and stroke peaks (docs/PHYSICS3D.md).
 """
@@ -20,7 +20,7 @@ import numpy as np
 from firmware_py.model3d import (Motion6, Object3DParams, contact_vehicle3, contact_vehicle3_scalar_fn,
                                  specific_force_vehicle3, vehicle_body_rates)
 from firmware_py.planners3d import VehicleInput3D, make_planner3d
-from firmware_py.platform3d import LegChecker3D, Platform3DLimiter
+from firmware_py.platform3d import ScalarLegChecker3D, ScalarPlatform3DLimiter
 from firmware_py.kinematics import StewartGeometry
 from hil.scenarios3d import SCENARIO3D_NAMES, load_scenario3d
 from tools.simulate3d import Simulation3DSettings, run_simulation3d
@@ -63,8 +63,8 @@ def step_cost() -> None:
     for name in ("washout", "fmpa3d"):
         planner = make_planner3d(name, s.model, s.limits)
         planner.reset(s.dt_s)
-        limiter = Platform3DLimiter(s.limits, LegChecker3D(StewartGeometry.from_params(s.geometry), s.leg_rate_max_m_s,
-                                                           s.limits.leg_margin_m))
+        limiter = ScalarPlatform3DLimiter(s.limits, ScalarLegChecker3D(StewartGeometry.from_params(s.geometry),
+                                                                       s.leg_rate_max_m_s, s.limits.leg_margin_m))
         plan_us, limit_us = [], []
         for k in range(t.size):
             u = VehicleInput3D(float(t[k]), f[k], w[k], a[k])
@@ -76,7 +76,7 @@ def step_cost() -> None:
             plan_us.append((t1 - t0) * 1e6)
             limit_us.append((t2 - t1) * 1e6)
         print(f"| planner {name} | {np.median(plan_us):.0f} | {np.percentile(plan_us, 99):.0f} |")
-    print(f"| 6-DOF limiter (legs through the IK and Jacobian) | {np.median(limit_us):.0f} | {np.percentile(limit_us, 99):.0f} |")
+    print(f"| 6-DOF limiter, scalar (legs through the 6-DOF IK) | {np.median(limit_us):.0f} | {np.percentile(limit_us, 99):.0f} |")
 
 
 def scenario_table(names) -> None:

@@ -26,6 +26,7 @@ import numpy as np
 
 __all__ = [
     "ForwardKinematicsError",
+    "LegKinematics6",
     "PlanarLegKinematics",
     "GeometryParams",
     "StewartGeometry",
@@ -659,3 +660,90 @@ class PlanarLegKinematics:
             out_v[i] = ld
             out_a[i] = (vy * vddy + vz * vddz) * inv + (vdy * vdy + vdz * vdz - ld * ld) * inv
             i += 1
+
+
+# ---------------------------------------------------------------------------------------------
+# 6-DOF poses, scalar fast path (the tests check it against the general forms above)
+# ---------------------------------------------------------------------------------------------
+
+class LegKinematics6:
+    """Leg lengths, rates and accelerations of one 6-DOF pose in plain floats.
+
+    Poses are relative to neutral, ``q2 = (x2, y2, z2, rx2, ry2, rz2)`` (the tray origin at
+    (x2, y2, h0 + z2), R = Rz Ry Rx), with their time derivatives (Euler-angle rates). Equal to
+    ``inverse_kinematics``, ``jacobian(...) @ rates6`` and ``jacobian @ accs6 +
+    leg_second_order_term`` for the pose ``q2 + (0, 0, h0, 0, 0, 0)``: the rotation's
+    derivatives are taken through the body rates, R' a = R (w x a), R'' a = R (alpha x a +
+    w x (w x a)), which is the same quantity in fewer operations (rounding differs at 1e-16).
+    """
+
+    def __init__(self, geometry: StewartGeometry) -> None:
+        a, b = geometry.platform_joints_m, geometry.base_joints_m
+        self.h0 = float(geometry.h0_m)
+        self._legs = tuple(tuple(float(v) for v in (a[i, 0], a[i, 1], a[i, 2], b[i, 0], b[i, 1], b[i, 2]))
+                           for i in range(6))
+
+    @staticmethod
+    def _rotation(rx: float, ry: float, rz: float):
+        sa, ca, sb, cb, sc, cc = (math.sin(rx), math.cos(rx), math.sin(ry), math.cos(ry),
+                                  math.sin(rz), math.cos(rz))
+        return (cc * cb, cc * sb * sa - sc * ca, cc * sb * ca + sc * sa,
+                sc * cb, sc * sb * sa + cc * ca, sc * sb * ca - cc * sa,
+                -sb, cb * sa, cb * ca), (sa, ca, sb, cb)
+
+    def lengths(self, q2) -> list[float]:
+        """Leg lengths [m] of the pose q2 (6 floats)."""
+        x, y, z, rx, ry, rz = q2
+        (r00, r01, r02, r10, r11, r12, r20, r21, r22), _ = self._rotation(rx, ry, rz)
+        z = z + self.h0
+        sqrt = math.sqrt
+        out = []
+        for ax, ay, az, bx, by, bz in self._legs:
+            vx = x + r00 * ax + r01 * ay + r02 * az - bx
+            vy = y + r10 * ax + r11 * ay + r12 * az - by
+            vz = z + r20 * ax + r21 * ay + r22 * az - bz
+            out.append(sqrt(vx * vx + vy * vy + vz * vz))
+        return out
+
+    def full(self, q2, qd2, qdd2=None):
+        """(lengths [m], rates [m/s], accelerations [m/s^2]) of the motion (q2, qd2, qdd2), three
+        lists of 6; without ``qdd2`` the accelerations are None (lengths and rates only)."""
+        x, y, z, rx, ry, rz = q2
+        xd, yd, zd, ad, bd, cd = qd2
+        (r00, r01, r02, r10, r11, r12, r20, r21, r22), (sa, ca, sb, cb) = self._rotation(rx, ry, rz)
+        # body rates of R (model3d.euler_body_rates)
+        wx, wy, wz = ad - cd * sb, bd * ca + cd * cb * sa, cd * cb * ca - bd * sa
+        acc = qdd2 is not None
+        if acc:
+            xdd, ydd, zdd, add, bdd, cdd = qdd2
+            alx = add - cdd * sb - cd * cb * bd
+            aly = bdd * ca - bd * sa * ad + cdd * cb * sa - cd * sb * bd * sa + cd * cb * ca * ad
+            alz = cdd * cb * ca - cd * sb * bd * ca - cd * cb * sa * ad - bdd * sa - bd * ca * ad
+        z = z + self.h0
+        sqrt = math.sqrt
+        lengths, rates, accs = [], [], ([] if acc else None)
+        for ax, ay, az, bx, by, bz in self._legs:
+            vx = x + r00 * ax + r01 * ay + r02 * az - bx
+            vy = y + r10 * ax + r11 * ay + r12 * az - by
+            vz = z + r20 * ax + r21 * ay + r22 * az - bz
+            length = sqrt(vx * vx + vy * vy + vz * vz)
+            inv = 1.0 / length
+            # w x a (body axes), carried to {2}
+            px, py, pz = wy * az - wz * ay, wz * ax - wx * az, wx * ay - wy * ax
+            vdx = xd + r00 * px + r01 * py + r02 * pz
+            vdy = yd + r10 * px + r11 * py + r12 * pz
+            vdz = zd + r20 * px + r21 * py + r22 * pz
+            rate = (vx * vdx + vy * vdy + vz * vdz) * inv
+            lengths.append(length)
+            rates.append(rate)
+            if acc:
+                # alpha x a + w x (w x a)
+                ex = aly * az - alz * ay + wy * pz - wz * py
+                ey = alz * ax - alx * az + wz * px - wx * pz
+                ez = alx * ay - aly * ax + wx * py - wy * px
+                vddx = xdd + r00 * ex + r01 * ey + r02 * ez
+                vddy = ydd + r10 * ex + r11 * ey + r12 * ez
+                vddz = zdd + r20 * ex + r21 * ey + r22 * ez
+                accs.append((vx * vddx + vy * vddy + vz * vddz + vdx * vdx + vdy * vdy + vdz * vdz
+                             - rate * rate) * inv)
+        return lengths, rates, accs

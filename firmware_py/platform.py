@@ -18,7 +18,8 @@ import numpy as np
 from .kinematics import PlanarLegKinematics, StewartGeometry
 from .model import PlanarMotion
 
-__all__ = ["PlatformLimits", "PlatformLimiter", "LegChecker", "PlanarLegChecker", "ScalarPlatformLimiter"]
+__all__ = ["PlatformLimits", "PlatformLimiter", "LegChecker", "PlanarLegChecker", "ScalarPlatformLimiter",
+           "axis_bounds_scalar"]
 
 
 @dataclass(frozen=True)
@@ -178,6 +179,28 @@ class PlatformLimiter:
 # Scalar fast path of the leg checker and the limiter (the tests compare them step by step)
 # ---------------------------------------------------------------------------------------------
 
+def axis_bounds_scalar(q: float, v: float, q_max: float, v_max: float, a_max: float, share: float,
+                       dt: float) -> tuple[float, float]:
+    """:meth:`PlatformLimiter.bounds` for one axis in plain floats: the admissible acceleration
+    interval (lo, hi) for the next step of an axis at position q, rate v, with limits q_max,
+    v_max, a_max and the braking rule at ``share * a_max``."""
+    brake = share * a_max
+    coast = q + v * dt
+    ad = brake * dt
+    # _max_rate_towards(q_max - coast, v, brake, dt) and its mirror
+    disc = ad * ad + 4.0 * (brake * v * dt + 2.0 * brake * (q_max - coast))
+    r_hi = 0.5 * (-ad + math.sqrt(disc)) if disc >= 0.0 else -math.inf
+    disc = ad * ad + 4.0 * (brake * -v * dt + 2.0 * brake * (q_max + coast))
+    r_lo = 0.5 * (-ad + math.sqrt(disc)) if disc >= 0.0 else -math.inf
+    u_hi = min(v_max, r_hi)
+    u_lo = max(-v_max, -r_lo)
+    lo = max(-a_max, (u_lo - v) / dt)
+    hi = min(a_max, (u_hi - v) / dt)
+    if lo > hi:
+        lo = hi = min(max(-v / dt, -a_max), a_max)
+    return lo, hi
+
+
 class PlanarLegChecker:
     """Drop-in for :class:`firmware_py.platform.LegChecker` on the scalar fast path."""
 
@@ -253,28 +276,13 @@ class ScalarPlatformLimiter(PlatformLimiter):
         cmd = (c0, c1, c2)
         q, qd = self.state.q.tolist(), self.state.qd.tolist()
         share = self.BRAKE_SHARE
-        sqrt = math.sqrt
         qdd = [0.0, 0.0, 0.0]
         clamped = False
         for i in range(3):
             if not self._active_l[i]:
                 continue
-            a_max = self._a_max_l[i]
-            brake = share * a_max
-            qi, vi = q[i], qd[i]
-            coast = qi + vi * dt
-            ad = brake * dt
-            # _max_rate_towards(q_max - coast, v, brake, dt) and its mirror
-            disc = ad * ad + 4.0 * (brake * vi * dt + 2.0 * brake * (self._q_max_l[i] - coast))
-            r_hi = 0.5 * (-ad + sqrt(disc)) if disc >= 0.0 else -math.inf
-            disc = ad * ad + 4.0 * (brake * -vi * dt + 2.0 * brake * (self._q_max_l[i] + coast))
-            r_lo = 0.5 * (-ad + sqrt(disc)) if disc >= 0.0 else -math.inf
-            u_hi = min(self._qd_max_l[i], r_hi)
-            u_lo = max(-self._qd_max_l[i], -r_lo)
-            lo = max(-a_max, (u_lo - vi) / dt)
-            hi = min(a_max, (u_hi - vi) / dt)
-            if lo > hi:
-                lo = hi = min(max(-vi / dt, -a_max), a_max)
+            lo, hi = axis_bounds_scalar(q[i], qd[i], self._q_max_l[i], self._qd_max_l[i], self._a_max_l[i],
+                                        share, dt)
             value = min(max(cmd[i], lo), hi)
             if value != cmd[i]:
                 clamped = True

@@ -17,6 +17,10 @@ tray origin at (x2, y2, h0 + z2) in {2}, R_2 = Rz Ry Rx), as in :mod:`firmware_p
   where the platform would come to rest if it braked from there; a pose that fails is replaced by
   the hardest stop the limits allow, and counted.
 
+:class:`ScalarLegChecker3D` and :class:`ScalarPlatform3DLimiter` are the same in plain floats (the
+control loop's fast path, a few tens of microseconds a step instead of a few hundred; the tests
+compare them with the array forms step by step).
+
 Pure: no I/O, no clock. The planar limiter (:mod:`firmware_py.platform`) keeps its planar meaning.
 """
 from __future__ import annotations
@@ -28,9 +32,10 @@ import numpy as np
 
 from . import kinematics as kin
 from .model3d import Motion6
-from .platform import PlatformLimiter, PlatformLimits, _max_rate_towards
+from .platform import PlatformLimiter, PlatformLimits, _max_rate_towards, axis_bounds_scalar
 
-__all__ = ["Platform3DLimits", "LegChecker3D", "Platform3DLimiter", "tilt_angle_rad", "motion_limits_report"]
+__all__ = ["Platform3DLimits", "LegChecker3D", "Platform3DLimiter", "ScalarLegChecker3D", "ScalarPlatform3DLimiter",
+           "tilt_angle_rad", "motion_limits_report"]
 
 #: the box axes (x, y, z, rz) and the tilt axes (rx, ry) of q2
 _BOX = np.array([0, 1, 2, 5])
@@ -231,6 +236,145 @@ class Platform3DLimiter:
                 qd_next = qd + qdd * dt
         applied = Motion6(q.copy(), qd.copy(), qdd)
         self.state = Motion6(q_next, qd_next, np.zeros(6))
+        return applied
+
+
+# ---------------------------------------------------------------------------------------------
+# Scalar fast path of the leg checker and the limiter (the tests compare them step by step)
+# ---------------------------------------------------------------------------------------------
+
+class ScalarLegChecker3D:
+    """Drop-in for :class:`LegChecker3D` in plain floats (:class:`firmware_py.kinematics.LegKinematics6`)."""
+
+    def __init__(self, geometry: kin.StewartGeometry, leg_rate_max_m_s: float, margin_m: float = 0.0):
+        self.geometry = geometry
+        self.kin = kin.LegKinematics6(geometry)
+        self.leg_rate_max_m_s = float(leg_rate_max_m_s)
+        self.margin_m = float(margin_m)
+        self._lo = geometry.leg_min_m + self.margin_m
+        self._hi = geometry.leg_max_m - self.margin_m
+
+    def legs(self, q2) -> np.ndarray:
+        """Leg lengths [m] of one pose q2 (6,)."""
+        return np.array(self.kin.lengths([float(v) for v in q2]))
+
+    def leg_rates(self, q2, qd2) -> np.ndarray:
+        return np.array(self.kin.full([float(v) for v in q2], [float(v) for v in qd2])[1])
+
+    def in_range(self, q2) -> bool:
+        lo, hi = self._lo, self._hi
+        for length in self.kin.lengths(q2):
+            if length < lo or length > hi:
+                return False
+        return True
+
+    def ok(self, q2, qd2) -> bool:
+        lengths, rates, _ = self.kin.full(q2, qd2)
+        lo, hi, vmax = self._lo, self._hi, self.leg_rate_max_m_s
+        for length in lengths:
+            if length < lo or length > hi:
+                return False
+        for rate in rates:
+            if rate > vmax or rate < -vmax:
+                return False
+        return True
+
+
+class ScalarPlatform3DLimiter(Platform3DLimiter):
+    """:class:`Platform3DLimiter` with ``step`` on plain floats: the same box bounds
+    (:func:`firmware_py.platform.axis_bounds_scalar`), tilt cone rules, integration and leg check."""
+
+    def __init__(self, limits: Platform3DLimits = Platform3DLimits(), leg_checker=None):
+        super().__init__(limits, leg_checker)
+        q_max, qd_max, qdd_max = (a.tolist() for a in limits.box_arrays())
+        self._box_l = tuple(zip((0, 1, 2, 5), q_max, qd_max, qdd_max))
+        self._acc_max_l = self._acc_max.tolist()
+        self._zeros6 = [0.0] * 6
+
+    def _tilt_acceleration_scalar(self, t0: float, t1: float, v0: float, v1: float, a0: float, a1: float,
+                                  dt: float) -> tuple[float, float]:
+        """:meth:`Platform3DLimiter._tilt_acceleration` and its guard on floats."""
+        lim = self.limits
+        a_max, w_max, t_max = lim.tilt_acc_max_rad_s2, lim.tilt_rate_max_rad_s, lim.tilt_max_rad
+        hypot = math.hypot
+        norm = hypot(a0, a1)
+        if norm > a_max:
+            a0, a1 = a0 * (a_max / norm), a1 * (a_max / norm)
+        radius = hypot(t0, t1)
+        u0 = None
+        if radius > 1e-12:
+            u0, u1 = t0 / radius, t1 / radius
+        else:
+            speed = hypot(v0, v1)
+            if speed > 1e-12:
+                u0, u1 = v0 / speed, v1 / speed
+        if u0 is not None:
+            v_r = v0 * u0 + v1 * u1
+            v_t_sq = max(v0 * v0 + v1 * v1 - v_r * v_r, 0.0)
+            centripetal = v_t_sq / radius if radius > 1e-12 else 0.0
+            coast = radius + v_r * dt
+            brake = self.BRAKE_SHARE * a_max
+            ad = brake * dt
+            disc = ad * ad + 4.0 * (brake * v_r * dt + 2.0 * brake * (t_max - coast))
+            u_hi = min(w_max, 0.5 * (-ad + math.sqrt(disc))) if disc >= 0.0 else -math.inf
+            hi_r = max((u_hi - v_r) / dt, -a_max) if u_hi != -math.inf else -a_max
+            a_r = a0 * u0 + a1 * u1 + centripetal
+            if a_r > hi_r:
+                a0, a1 = a0 + (hi_r - a_r) * u0, a1 + (hi_r - a_r) * u1
+        half = 0.5 * dt * dt
+        for _ in range(2):
+            n0, n1 = v0 + a0 * dt, v1 + a1 * dt
+            speed = hypot(n0, n1)
+            if speed > w_max:
+                a0, a1 = (n0 * (w_max / speed) - v0) / dt, (n1 * (w_max / speed) - v1) / dt
+            e0, e1 = t0 + v0 * dt + half * a0, t1 + v1 * dt + half * a1
+            r_end = hypot(e0, e1)
+            if r_end > t_max:
+                k = 1.0 - t_max / r_end
+                a0, a1 = a0 - k * e0 / half, a1 - k * e1 / half
+        return a0, a1
+
+    def step(self, qdd_cmd, dt: float) -> Motion6:
+        if len(qdd_cmd) != 6:
+            raise ValueError(f"acceleration command must be 6 finite numbers, got {qdd_cmd!r}")
+        cmd = [float(v) for v in qdd_cmd]
+        for v in cmd:
+            if v - v != 0.0:
+                raise ValueError(f"acceleration command must be 6 finite numbers, got {qdd_cmd!r}")
+        if not (dt > 0.0):
+            raise ValueError(f"dt must be > 0, got {dt!r}")
+        q, qd = self.state.q.tolist(), self.state.qd.tolist()
+        share = self.BRAKE_SHARE
+        qdd = [0.0] * 6
+        bounds = []
+        for i, q_max, v_max, a_max in self._box_l:
+            lo, hi = axis_bounds_scalar(q[i], qd[i], q_max, v_max, a_max, share, dt)
+            bounds.append((i, lo, hi))
+            qdd[i] = min(max(cmd[i], lo), hi)
+        qdd[3], qdd[4] = self._tilt_acceleration_scalar(q[3], q[4], qd[3], qd[4], cmd[3], cmd[4], dt)
+        for i in range(6):
+            if abs(qdd[i] - cmd[i]) > 1e-12 * (1.0 + abs(cmd[i])):
+                self.clamped_steps += 1
+                break
+        half = 0.5 * dt * dt
+        q_next = [q[i] + qd[i] * dt + half * qdd[i] for i in range(6)]
+        qd_next = [qd[i] + qdd[i] * dt for i in range(6)]
+        checker = self.leg_checker
+        if checker is not None:
+            acc = self._acc_max_l
+            stop_next = [q_next[i] + qd_next[i] * abs(qd_next[i]) / (2.0 * share * acc[i]) for i in range(6)]
+            if not (checker.ok(q_next, qd_next) and checker.in_range(stop_next)):
+                self.leg_interventions += 1
+                for i, lo, hi in bounds:
+                    qdd[i] = min(max(-qd[i] / dt, lo), hi)
+                qdd[3], qdd[4] = self._tilt_acceleration_scalar(q[3], q[4], qd[3], qd[4], -qd[3] / dt,
+                                                                -qd[4] / dt, dt)
+                q_next = [q[i] + qd[i] * dt + half * qdd[i] for i in range(6)]
+                qd_next = [qd[i] + qdd[i] * dt for i in range(6)]
+        a = np.array((q, qd, qdd))
+        applied = Motion6(a[0], a[1], a[2])
+        b = np.array((q_next, qd_next, self._zeros6))
+        self.state = Motion6(b[0], b[1], b[2])
         return applied
 
 

@@ -10,10 +10,11 @@ import pytest
 
 from firmware_py.kinematics import rotation_matrix
 from firmware_py.model import PlanarMotion, specific_force_vehicle
-from firmware_py.model3d import Motion6
+from firmware_py.model3d import Motion6, euler_body_rates
 from firmware_py.planners.base import VehicleInput
 from firmware_py.planners.pendulum import PendulumParams, VirtualPendulum
 from firmware_py.planners.washout import WashoutPlanner
+from firmware_py.planners3d.fmpa3d import normal_terms
 from firmware_py.planners3d import (Fmpa3DParams, Fmpa3DPlanner, SphericalPendulum, VehicleInput3D,
                                     Washout3DPlanner, make_planner3d, tilt_towards)
 from hil.scenarios3d import load_scenario3d
@@ -80,6 +81,49 @@ def test_spherical_pendulum_swings_like_the_planar_one_in_the_plane():
     assert np.abs(bobs2).max() > 0.01  # it swings
     np.testing.assert_allclose(bobs3[:, 1:], bobs2, atol=5e-4)
     assert np.all(bobs3[:, 0] == 0.0)
+
+
+def test_normal_terms_equal_the_rotation_and_body_rate_forms():
+    """fmpa3d's scalar tray normal and its derivatives: R_2 e_z (kinematics.rotation_matrix),
+    R_2 (w2 x e_z) and R_2 (a2 x e_z + w2 x (w2 x e_z)) with model3d.euler_body_rates, and the
+    first derivative against a central difference."""
+    rng = np.random.default_rng(3)
+    e_z = np.array([0.0, 0.0, 1.0])
+    for _ in range(30):
+        (rx, ry), rate, acc = 0.4 * rng.normal(size=2), rng.normal(size=2), 10.0 * rng.normal(size=2)
+        angles = np.array([rx, ry, 0.0])
+        rot = rotation_matrix(rx, ry, 0.0)
+        w2, a2 = euler_body_rates(angles, np.array([*rate, 0.0]), np.array([*acc, 0.0]))
+        n, n_d, n_dd = normal_terms(rx, ry, *rate, *acc)
+        np.testing.assert_allclose(n, rot[:, 2], atol=1e-15)
+        np.testing.assert_allclose(n_d, rot @ np.cross(w2, e_z), atol=1e-14)
+        np.testing.assert_allclose(n_dd, rot @ (np.cross(a2, e_z) + np.cross(w2, np.cross(w2, e_z))), atol=1e-13)
+        h = 1e-6
+        fd = (rotation_matrix(rx + rate[0] * h, ry + rate[1] * h, 0.0)[:, 2]
+              - rotation_matrix(rx - rate[0] * h, ry - rate[1] * h, 0.0)[:, 2]) / (2 * h)
+        np.testing.assert_allclose(n_d, fd, atol=1e-8)
+
+
+def test_spherical_pendulum_rests_along_the_specific_force_and_swings_at_its_frequency():
+    """Under a constant tilted specific force the rod points along -f (no motion); displaced a
+    little under gravity it swings at sqrt(g / l) (damping off), staying on the sphere."""
+    p = PendulumParams(damping=1e-9)
+    pend = SphericalPendulum(p, 9.81)
+    f = np.array([1.0, -2.0, 9.5])
+    pend.reset(f)
+    for _ in range(200):
+        pend.step(f, np.zeros(3), np.zeros(3), DT)
+    np.testing.assert_allclose(pend.d, -f / np.linalg.norm(f), atol=1e-12)
+    pend.reset(np.array([0.02, 0.0, 9.81]))
+    xs = []
+    for _ in range(4000):
+        pend.step(np.array([0.0, 0.0, 9.81]), np.zeros(3), np.zeros(3), DT)
+        xs.append(pend.d[0])
+        assert abs(np.linalg.norm(pend.d) - 1.0) < 1e-12
+    xs = np.array(xs)
+    crossings = np.flatnonzero((xs[:-1] < 0) & (xs[1:] >= 0))
+    period = np.mean(np.diff(crossings)) * DT
+    assert period == pytest.approx(2 * math.pi * math.sqrt(p.length_m / 9.81), rel=0.01)
 
 
 @pytest.fixture(scope="module")

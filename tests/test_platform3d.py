@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from firmware_py.kinematics import StewartGeometry
+from firmware_py import kinematics as kin
+from firmware_py.kinematics import LegKinematics6, StewartGeometry
 from firmware_py.model import PlanarMotion
 from firmware_py.model3d import Motion6
 from firmware_py.platform import LegChecker, PlatformLimiter, PlatformLimits
@@ -15,6 +16,8 @@ from firmware_py.platform3d import (
     LegChecker3D,
     Platform3DLimiter,
     Platform3DLimits,
+    ScalarLegChecker3D,
+    ScalarPlatform3DLimiter,
     motion_limits_report,
     tilt_angle_rad,
 )
@@ -149,3 +152,71 @@ def test_bad_limits_name_the_field(field, value):
 def test_bad_commands_are_refused(cmd):
     with pytest.raises(ValueError, match="6 finite numbers"):
         Platform3DLimiter().step(cmd, DT)
+
+
+# ---------------------------------------------------------------------------------------------
+# The scalar fast paths against the array forms
+# ---------------------------------------------------------------------------------------------
+
+def test_scalar_leg_kinematics_equal_the_array_forms():
+    """LegKinematics6: lengths, J qd and J qdd + h of random 6-DOF motions (kinematics' array forms)."""
+    rng = np.random.default_rng(11)
+    fast = LegKinematics6(GEOM)
+    neutral = np.array([0.0, 0.0, GEOM.h0_m, 0.0, 0.0, 0.0])
+    for _ in range(50):
+        q = rng.normal(size=6) * [0.03, 0.03, 0.03, 0.3, 0.3, 0.2]
+        qd, qdd = rng.normal(size=6), 5.0 * rng.normal(size=6)
+        pose = q + neutral
+        jac = kin.jacobian(GEOM, pose)
+        lengths, rates, accs = fast.full(q.tolist(), qd.tolist(), qdd.tolist())
+        np.testing.assert_allclose(lengths, kin.inverse_kinematics(GEOM, pose), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(fast.lengths(q.tolist()), lengths, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(rates, jac @ qd, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(accs, jac @ qdd + kin.leg_second_order_term(GEOM, pose, qd), rtol=0, atol=1e-12)
+        assert fast.full(q.tolist(), qd.tolist())[2] is None
+
+
+@pytest.mark.parametrize("seed, scale, stroke", [(1, 5.0, 0.05), (2, 40.0, 0.05), (3, 400.0, 0.05), (4, 40.0, 0.12)])
+def test_scalar_limiter_steps_like_the_array_limiter(seed, scale, stroke):
+    """ScalarPlatform3DLimiter with ScalarLegChecker3D against Platform3DLimiter with LegChecker3D,
+    step by step from the same state, on random bang-bang commands that reach the cone, the box,
+    the rates and (stroke 12 cm) the legs: the same accelerations, states and counts."""
+    rng = np.random.default_rng(seed)
+    limits = Platform3DLimits(stroke_max_m=stroke)
+    n = 400
+    holds = rng.integers(1, 40, n)
+    cmd = np.repeat(rng.normal(size=(n, 6)) * scale * np.array([0.2, 0.2, 0.2, 1.0, 1.0, 0.5]), holds, axis=0)[:n]
+    ref = Platform3DLimiter(limits, LegChecker3D(GEOM, LEG_RATE, limits.leg_margin_m))
+    fast = ScalarPlatform3DLimiter(limits, ScalarLegChecker3D(GEOM, LEG_RATE, limits.leg_margin_m))
+    for k, c in enumerate(cmd):
+        a, b = ref.step(c, DT), fast.step(c.tolist(), DT)
+        np.testing.assert_allclose(b.qdd, a.qdd, rtol=1e-9, atol=1e-9, err_msg=f"step {k}")
+        np.testing.assert_allclose(fast.state.q, ref.state.q, rtol=0, atol=1e-12, err_msg=f"step {k}")
+        np.testing.assert_allclose(fast.state.qd, ref.state.qd, rtol=0, atol=1e-10, err_msg=f"step {k}")
+        fast.state = ref.state  # the same start for the next step: no drift between the forms
+    assert (fast.clamped_steps, fast.leg_interventions) == (ref.clamped_steps, ref.leg_interventions)
+    assert ref.clamped_steps > 0
+    if stroke > 0.1:
+        assert ref.leg_interventions > 0
+
+
+def test_scalar_leg_checker_decides_like_the_array_checker():
+    rng = np.random.default_rng(5)
+    ref, fast = LegChecker3D(GEOM, LEG_RATE, 0.002), ScalarLegChecker3D(GEOM, LEG_RATE, 0.002)
+    outcomes = set()
+    for _ in range(300):
+        q = (rng.normal(size=6) * [0.06, 0.06, 0.06, 0.4, 0.4, 0.2]).tolist()
+        qd = (rng.normal(size=6) * 0.3).tolist()
+        assert fast.in_range(q) == ref.in_range(q)
+        assert fast.ok(q, qd) == ref.ok(q, qd)
+        outcomes.add((ref.in_range(q), ref.ok(q, qd)))
+        np.testing.assert_allclose(fast.legs(q), ref.legs(q), atol=1e-14)
+        np.testing.assert_allclose(fast.leg_rates(q, qd), ref.leg_rates(q, qd), atol=1e-13)
+    assert outcomes == {(False, False), (True, False), (True, True)}
+
+
+def test_scalar_limiter_refuses_bad_commands():
+    with pytest.raises(ValueError, match="6 finite numbers"):
+        ScalarPlatform3DLimiter().step([0.0, 0.0, 0.0, math.inf, 0.0, 0.0], DT)
+    with pytest.raises(ValueError, match="6 finite numbers"):
+        ScalarPlatform3DLimiter().step([0.0] * 5, DT)

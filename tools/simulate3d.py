@@ -26,7 +26,8 @@ from firmware_py.model import ContactForces
 from firmware_py.model3d import (Contact3D, Motion6, Object3DParams, contact_world3, specific_force_vehicle3,
                                  vehicle_body_rates)
 from firmware_py.planners3d import PLANNER3D_NAMES, Planner3D, VehicleInput3D, make_planner3d
-from firmware_py.platform3d import LegChecker3D, Platform3DLimiter, Platform3DLimits, motion_limits_report
+from firmware_py.platform3d import (LegChecker3D, Platform3DLimits, ScalarLegChecker3D, ScalarPlatform3DLimiter,
+                                   motion_limits_report)
 from hil.scenarios3d import VehicleTrajectory3D, load_scenario3d
 from hil.scoring import score
 from hil.vehicle import ScenarioError
@@ -108,7 +109,9 @@ def run_simulation3d(scenario: VehicleTrajectory3D, planner: Planner3D,
     omega, alpha = vehicle_body_rates(vehicle)
     geometry = StewartGeometry.from_params(s.geometry)
     checker = LegChecker3D(geometry, s.leg_rate_max_m_s, s.limits.leg_margin_m)
-    limiter = Platform3DLimiter(s.limits, checker)
+    # the control loop's scalar fast path (the same steps as Platform3DLimiter with LegChecker3D)
+    limiter = ScalarPlatform3DLimiter(s.limits, ScalarLegChecker3D(geometry, s.leg_rate_max_m_s,
+                                                                   s.limits.leg_margin_m))
     planner.reset(s.dt_s)
     q, qd, qdd = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6))
     step_s = np.empty(n)

@@ -41,13 +41,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..filters import lowpass2
-from ..model3d import Motion6, Object3DParams, euler_body_rates
+from ..model3d import Motion6, Object3DParams
 from ..planners.pendulum import PendulumParams
 from ..platform3d import Platform3DLimits
-from ..kinematics import rotation_matrix
 from .base import Planner3D, VehicleInput3D, tilt_towards
 
-__all__ = ["Fmpa3DParams", "SphericalPendulum", "Fmpa3DPlanner"]
+__all__ = ["Fmpa3DParams", "SphericalPendulum", "Fmpa3DPlanner", "normal_terms"]
 
 
 @dataclass(frozen=True)
@@ -88,6 +87,8 @@ class SphericalPendulum:
 
         l d'' = F - (F . d) d - l |d'|^2 d - 2 zeta w_p l d',  w_p = sqrt(g / l),
         F = -f_pivot - alpha x b - 2 omega x b' - omega x (omega x b),  b = l d.
+
+    Plain floats (the control loop's form): ``d``, ``d_d``, ``d_dd`` are 3-tuples.
     """
 
     def __init__(self, params: PendulumParams, g: float):
@@ -97,32 +98,77 @@ class SphericalPendulum:
 
     def reset(self, f_pivot=None) -> None:
         if f_pivot is None:
-            self.d = np.array([0.0, 0.0, -1.0])
+            self.d = (0.0, 0.0, -1.0)
         else:
-            f = np.asarray(f_pivot, dtype=float)
-            self.d = -f / np.linalg.norm(f)
-        self.d_d = np.zeros(3)
-        self.d_dd = np.zeros(3)
+            fx, fy, fz = (float(v) for v in f_pivot)
+            norm = math.sqrt(fx * fx + fy * fy + fz * fz)
+            self.d = (-fx / norm, -fy / norm, -fz / norm)
+        self.d_d = (0.0, 0.0, 0.0)
+        self.d_dd = (0.0, 0.0, 0.0)
 
     def step(self, f_pivot, omega, alpha, dt: float) -> None:
+        """Advance by dt [s] under the pivot's specific force and the vehicle's body rates
+        (vehicle axes, 3 numbers each)."""
         l = self.p.length_m
-        b, b_d = l * self.d, l * self.d_d
-        force = -np.asarray(f_pivot) - np.cross(alpha, b) - 2.0 * np.cross(omega, b_d) - np.cross(omega, np.cross(omega, b))
-        tangential = force - (force @ self.d) * self.d
-        self.d_dd = (tangential / l - (self.d_d @ self.d_d) * self.d
-                     - 2.0 * self.p.damping * self.omega_p * self.d_d)
+        fx, fy, fz = f_pivot
+        wx, wy, wz = omega
+        ax, ay, az = alpha
+        dx, dy, dz = self.d
+        ex, ey, ez = self.d_d
+        bx, by, bz = l * dx, l * dy, l * dz
+        vx, vy, vz = l * ex, l * ey, l * ez
+        # omega x b, then omega x (omega x b)
+        cx, cy, cz = wy * bz - wz * by, wz * bx - wx * bz, wx * by - wy * bx
+        gx = -fx - (ay * bz - az * by) - 2.0 * (wy * vz - wz * vy) - (wy * cz - wz * cy)
+        gy = -fy - (az * bx - ax * bz) - 2.0 * (wz * vx - wx * vz) - (wz * cx - wx * cz)
+        gz = -fz - (ax * by - ay * bx) - 2.0 * (wx * vy - wy * vx) - (wx * cy - wy * cx)
+        along = gx * dx + gy * dy + gz * dz
+        speed_sq = ex * ex + ey * ey + ez * ez
+        damp = 2.0 * self.p.damping * self.omega_p
+        ddx = (gx - along * dx) / l - speed_sq * dx - damp * ex
+        ddy = (gy - along * dy) / l - speed_sq * dy - damp * ey
+        ddz = (gz - along * dz) / l - speed_sq * dz - damp * ez
+        self.d_dd = (ddx, ddy, ddz)
         # semi-implicit Euler, then back onto the sphere
-        d_d = self.d_d + self.d_dd * dt
-        d = self.d + d_d * dt
-        d /= np.linalg.norm(d)
-        self.d = d
-        self.d_d = d_d - (d_d @ d) * d
+        ex, ey, ez = ex + ddx * dt, ey + ddy * dt, ez + ddz * dt
+        dx, dy, dz = dx + ex * dt, dy + ey * dt, dz + ez * dt
+        norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+        dx, dy, dz = dx / norm, dy / norm, dz / norm
+        radial = ex * dx + ey * dy + ez * dz
+        self.d = (dx, dy, dz)
+        self.d_d = (ex - radial * dx, ey - radial * dy, ez - radial * dz)
+
+    def bob_floats(self):
+        """The bob's displacement from rest l (d - (0, 0, -1)), its velocity and acceleration [m,
+        m/s, m/s^2], vehicle axes, as three 3-tuples."""
+        l = self.p.length_m
+        d, e, a = self.d, self.d_d, self.d_dd
+        return ((l * d[0], l * d[1], l * (d[2] + 1.0)), (l * e[0], l * e[1], l * e[2]),
+                (l * a[0], l * a[1], l * a[2]))
 
     def bob(self):
-        """The bob's displacement from rest l (d - (0, 0, -1)), its velocity and acceleration [m,
-        m/s, m/s^2], vehicle axes."""
-        l = self.p.length_m
-        return l * (self.d + np.array([0.0, 0.0, 1.0])), l * self.d_d, l * self.d_dd
+        """:meth:`bob_floats` as three arrays (3,)."""
+        return tuple(np.array(v) for v in self.bob_floats())
+
+
+def normal_terms(rx: float, ry: float, rxd: float, ryd: float, rxdd: float, rydd: float):
+    """The tray normal n = R_2 e_z of the tilt (rx, ry) with yaw 0, and its first two time
+    derivatives, vehicle axes, three 3-tuples (plain floats; R_2 = Ry Rx, n' = R_2 (w2 x e_z),
+    n'' = R_2 (a2 x e_z + w2 x (w2 x e_z)) with w2, a2 the body rates of
+    :func:`firmware_py.model3d.euler_body_rates`)."""
+    sa, ca, sb, cb = math.sin(rx), math.cos(rx), math.sin(ry), math.cos(ry)
+    # body rates for yaw 0: u = rx', v = ry' cos rx, w = -ry' sin rx
+    u, v, w = rxd, ryd * ca, -ryd * sa
+    du = rxdd
+    dv = rydd * ca - ryd * sa * rxd
+    # R_2 = Ry(ry) Rx(rx): columns (cb, 0, -sb), (sb sa, ca, cb sa), (sb ca, -sa, cb ca)
+    n = (sb * ca, -sa, cb * ca)
+    # w2 x e_z = (v, -u, 0)
+    n_d = (cb * v - sb * sa * u, -ca * u, -sb * v - cb * sa * u)
+    # a2 x e_z + w2 x (w2 x e_z) = (dv + u w, v w - du, -(u^2 + v^2))
+    gx, gy, gz = dv + u * w, v * w - du, -(u * u + v * v)
+    n_dd = (cb * gx + sb * sa * gy + sb * ca * gz, ca * gy - sa * gz, -sb * gx + cb * sa * gy + cb * ca * gz)
+    return n, n_d, n_dd
 
 
 class Fmpa3DPlanner(Planner3D):
@@ -140,8 +186,8 @@ class Fmpa3DPlanner(Planner3D):
         self._w0 = float(np.sum(h**2 / 2.0))
         self._w1 = float(np.sum(h**3 / 2.0))
         self._den = float(np.sum(h**4 / 4.0))
-        self._pivot = np.array([0.0, 0.0, model.h0 + model.dz + params.pendulum.length_m])
-        self._q_rest = np.array([0.0, 0.0, model.h0 + model.dz])
+        self._pivot_z = model.h0 + model.dz + params.pendulum.length_m
+        self._q_rest_z = model.h0 + model.dz
 
     def reset(self, dt_s: float) -> None:
         super().reset(dt_s)
@@ -153,70 +199,80 @@ class Fmpa3DPlanner(Planner3D):
                               else [lowpass2(min(p.target_lp_hz, 0.45 * fs), fs) for _ in range(3)])
         self.pendulum = SphericalPendulum(p.pendulum, self.model.g)
         self.target_prev = None
-        self.residual = np.zeros((2, 3))  # the residual channel's reference position and rate
+        self.residual = ([0.0] * 3, [0.0] * 3)  # the residual channel's reference position and rate
         self._first = True
 
-    def _normal_terms(self, tau, tau_d, tau_dd):
-        """n = R_2 e_z (yaw 0) and its first two time derivatives."""
-        angles = np.array([tau[0], tau[1], 0.0])
-        rot = rotation_matrix(*angles)
-        w2, a2 = euler_body_rates(angles, np.array([tau_d[0], tau_d[1], 0.0]), np.array([tau_dd[0], tau_dd[1], 0.0]))
-        e_z = np.array([0.0, 0.0, 1.0])
-        return rot[:, 2], rot @ np.cross(w2, e_z), rot @ (np.cross(a2, e_z) + np.cross(w2, np.cross(w2, e_z)))
-
     def step(self, u: VehicleInput3D, state: Motion6) -> np.ndarray:
+        """One step in plain floats (the control loop's budget, benchmarks/bench_loop3d.py)."""
         dt, p = self.dt_s, self.params
-        f = np.asarray(u.f_vehicle, dtype=float)
-        w = np.asarray(u.omega1_rad_s, dtype=float)
-        al = np.asarray(u.alpha1_rad_s2, dtype=float)
-        # the pendulum: driven by the pivot's specific force (low-passed), the vehicle's rotation
-        f_pivot = f + np.cross(al, self._pivot) + np.cross(w, np.cross(w, self._pivot))
+        fx, fy, fz = (float(v) for v in u.f_vehicle)
+        wx, wy, wz = (float(v) for v in u.omega1_rad_s)
+        ax, ay, az = (float(v) for v in u.alpha1_rad_s2)
+        # the pendulum: driven by the pivot's specific force (low-passed), the vehicle's rotation;
+        # pivot at (0, 0, pz): alpha x P + omega x (omega x P)
+        pz = self._pivot_z
+        f_pivot = (fx + ay * pz + wx * wz * pz, fy - ax * pz + wy * wz * pz, fz - (wx * wx + wy * wy) * pz)
         if self._first:
             for filt, x0 in zip(self.drive, f_pivot):
-                filt.reset(float(x0))
+                filt.reset(x0)
             self.pendulum.reset(f_pivot)
-        f_pivot = np.array([filt(float(v)) for filt, v in zip(self.drive, f_pivot)])
-        self.pendulum.step(f_pivot, w, al, dt)
-        bob, bob_d, bob_dd = self.pendulum.bob()
+        d0, d1, d2 = self.drive
+        self.pendulum.step((d0(f_pivot[0]), d1(f_pivot[1]), d2(f_pivot[2])), (wx, wy, wz), (ax, ay, az), dt)
+        bob, bob_d, bob_dd = self.pendulum.bob_floats()
         # the target: the tray normal along the specific force at Q (Q moves with the bob)
-        s = self._q_rest + bob
-        f_q = f + np.cross(al, s) + np.cross(w, np.cross(w, s)) + 2.0 * np.cross(w, bob_d) + bob_dd
+        sx, sy, sz = bob[0], bob[1], self._q_rest_z + bob[2]
+        cx, cy, cz = wy * sz - wz * sy, wz * sx - wx * sz, wx * sy - wy * sx
+        f_q = (fx + (ay * sz - az * sy) + (wy * cz - wz * cy) + 2.0 * (wy * bob_d[2] - wz * bob_d[1]) + bob_dd[0],
+               fy + (az * sx - ax * sz) + (wz * cx - wx * cz) + 2.0 * (wz * bob_d[0] - wx * bob_d[2]) + bob_dd[1],
+               fz + (ax * sy - ay * sx) + (wx * cy - wy * cx) + 2.0 * (wx * bob_d[1] - wy * bob_d[0]) + bob_dd[2])
         if self.target_filter is not None:
             if self._first:
                 for filt, x0 in zip(self.target_filter, f_q):
-                    filt.reset(float(x0))
-            f_q = np.array([filt(float(v)) for filt, v in zip(self.target_filter, f_q)])
-        target = np.array(tilt_towards(f_q[0], f_q[1], f_q[2], self.limits.tilt_max_rad))
+                    filt.reset(x0)
+            f_q = tuple(filt(v) for filt, v in zip(self.target_filter, f_q))
+        tx, ty = tilt_towards(f_q[0], f_q[1], f_q[2], self.limits.tilt_max_rad)
         if self._first:
-            self.target_prev = target
+            self.target_prev = (tx, ty)
             for filt in self.rate_filter:
                 filt.reset(0.0)
             self._first = False
-        target_d = np.array([filt(float(v)) for filt, v in zip(self.rate_filter, (target - self.target_prev) / dt)])
-        self.target_prev = target
+        r0, r1 = self.rate_filter
+        txd, tyd = r0((tx - self.target_prev[0]) / dt), r1((ty - self.target_prev[1]) / dt)
+        self.target_prev = (tx, ty)
         # the FMPA's look-ahead choice, in closed form (module docstring)
-        tau, tau_d = state.q[3:5], state.qd[3:5]
-        a_tilt = (self._w0 * (target - tau) + self._w1 * (target_d - tau_d)) / self._den
+        q, qd = state.q.tolist(), state.qd.tolist()
+        w0, w1, den = self._w0, self._w1, self._den
+        a_x = (w0 * (tx - q[3]) + w1 * (txd - qd[3])) / den
+        a_y = (w0 * (ty - q[4]) + w1 * (tyd - qd[4])) / den
         # within the tilt's acceleration limit, so that the turn about Q below is the one applied
-        norm = math.hypot(a_tilt[0], a_tilt[1])
-        if norm > self.limits.tilt_acc_max_rad_s2:
-            a_tilt = a_tilt * (self.limits.tilt_acc_max_rad_s2 / norm)
+        norm = math.hypot(a_x, a_y)
+        a_lim = self.limits.tilt_acc_max_rad_s2
+        if norm > a_lim:
+            a_x, a_y = a_x * (a_lim / norm), a_y * (a_lim / norm)
         # turning about Q: the origin follows r (e_z - n) and its derivatives
-        n, n_d, n_dd = self._normal_terms(tau, tau_d, a_tilt)
+        n, n_d, n_dd = normal_terms(q[3], q[4], qd[3], qd[4], a_x, a_y)
         r = self.r
-        o = r * (np.array([0.0, 0.0, 1.0]) - n)
-        ref, ref_d, ref_dd = bob + o, bob_d - r * n_d, bob_dd - r * n_dd
+        ref = [bob[0] - r * n[0], bob[1] - r * n[1], bob[2] + r * (1.0 - n[2])]
+        ref_d = [bob_d[i] - r * n_d[i] for i in range(3)]
+        ref_dd = [bob_dd[i] - r * n_dd[i] for i in range(3)]
         if p.residual_return_hz is not None:
             # translation takes what the tilt does not: the tangential specific force at Q left by
             # the current tilt, cancelled, with a return to centre
-            res = f_q - (f_q @ n) * n
+            along = f_q[0] * n[0] + f_q[1] * n[1] + f_q[2] * n[2]
             w_c = 2.0 * math.pi * p.residual_return_hz
-            a_res = -res - w_c * w_c * self.residual[0] - 2.0 * w_c * self.residual[1]
-            ref, ref_d, ref_dd = ref + self.residual[0], ref_d + self.residual[1], ref_dd + a_res
-            self.residual[0] += self.residual[1] * dt + 0.5 * a_res * dt * dt
-            self.residual[1] += a_res * dt
+            pos, vel = self.residual
+            half = 0.5 * dt * dt
+            for i in range(3):
+                a_res = -(f_q[i] - along * n[i]) - w_c * w_c * pos[i] - 2.0 * w_c * vel[i]
+                ref[i] += pos[i]
+                ref_d[i] += vel[i]
+                ref_dd[i] += a_res
+                pos[i] += vel[i] * dt + half * a_res
+                vel[i] += a_res * dt
         w_t = 2.0 * math.pi * p.pendulum.tracking_hz
-        a_trans = ref_dd + w_t * w_t * (ref - state.q[:3]) + 2.0 * w_t * (ref_d - state.qd[:3])
+        k_p, k_d = w_t * w_t, 2.0 * w_t
         w_y = 2.0 * math.pi * p.yaw_hold_hz
-        a_yaw = -w_y * w_y * state.q[5] - 2.0 * w_y * state.qd[5]
-        return np.array([a_trans[0], a_trans[1], a_trans[2], a_tilt[0], a_tilt[1], a_yaw])
+        return np.array([ref_dd[0] + k_p * (ref[0] - q[0]) + k_d * (ref_d[0] - qd[0]),
+                         ref_dd[1] + k_p * (ref[1] - q[1]) + k_d * (ref_d[1] - qd[1]),
+                         ref_dd[2] + k_p * (ref[2] - q[2]) + k_d * (ref_d[2] - qd[2]),
+                         a_x, a_y, -w_y * w_y * q[5] - 2.0 * w_y * qd[5]])
