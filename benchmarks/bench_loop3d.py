@@ -58,7 +58,7 @@ def cycle_times(scenario_name: str, planner_name: str, array: bool = False, repe
                 legs = (kin.inverse_kinematics(geometry, pose), jac @ ref.qd,
                         jac @ ref.qdd + kin.leg_second_order_term(geometry, pose, ref.qd))
             else:
-                legs = fast_kin.full(ref.q.tolist(), ref.qd.tolist(), ref.qdd.tolist())
+                legs = fast_kin.motion(ref.q.tolist(), ref.qd.tolist(), ref.qdd.tolist())
             c1, w1 = time.thread_time(), time.perf_counter()
             cpu.append((c1 - c0) * 1e6)
             wall.append((w1 - w0) * 1e6)

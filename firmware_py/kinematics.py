@@ -675,10 +675,12 @@ class LegKinematics6:
     leg_second_order_term`` for the pose ``q2 + (0, 0, h0, 0, 0, 0)``: the rotation's
     derivatives are taken through the body rates, R' a = R (w x a), R'' a = R (alpha x a +
     w x (w x a)), which is the same quantity in fewer operations (rounding differs at 1e-16).
+    ``full`` has :class:`PlanarLegKinematics`'s interface.
     """
 
     def __init__(self, geometry: StewartGeometry) -> None:
         a, b = geometry.platform_joints_m, geometry.base_joints_m
+        self.geometry = geometry
         self.h0 = float(geometry.h0_m)
         self._legs = tuple(tuple(float(v) for v in (a[i, 0], a[i, 1], a[i, 2], b[i, 0], b[i, 1], b[i, 2]))
                            for i in range(6))
@@ -705,7 +707,16 @@ class LegKinematics6:
             out.append(sqrt(vx * vx + vy * vy + vz * vz))
         return out
 
-    def full(self, q2, qd2, qdd2=None):
+    def full(self, q, qd, qdd, out_l: list, out_v: list, out_a: list) -> None:
+        """Lengths [m], rates [m/s], accelerations [m/s^2] of (q2, qd2, qdd2) (6 floats each) into
+        the three lists (len 6)."""
+        out_l[:], out_v[:], out_a[:] = self.motion(q, qd, qdd)
+
+    def lengths_rates(self, q2, qd2) -> tuple[list[float], list[float]]:
+        """Leg lengths [m] and rates [m/s] of (q2, qd2)."""
+        return self.motion(q2, qd2)[:2]
+
+    def motion(self, q2, qd2, qdd2=None):
         """(lengths [m], rates [m/s], accelerations [m/s^2]) of the motion (q2, qd2, qdd2), three
         lists of 6; without ``qdd2`` the accelerations are None (lengths and rates only)."""
         x, y, z, rx, ry, rz = q2

@@ -259,7 +259,7 @@ class ScalarLegChecker3D:
         return np.array(self.kin.lengths([float(v) for v in q2]))
 
     def leg_rates(self, q2, qd2) -> np.ndarray:
-        return np.array(self.kin.full([float(v) for v in q2], [float(v) for v in qd2])[1])
+        return np.array(self.kin.motion([float(v) for v in q2], [float(v) for v in qd2])[1])
 
     def in_range(self, q2) -> bool:
         lo, hi = self._lo, self._hi
@@ -269,7 +269,7 @@ class ScalarLegChecker3D:
         return True
 
     def ok(self, q2, qd2) -> bool:
-        lengths, rates, _ = self.kin.full(q2, qd2)
+        lengths, rates, _ = self.kin.motion(q2, qd2)
         lo, hi, vmax = self._lo, self._hi, self.leg_rate_max_m_s
         for length in lengths:
             if length < lo or length > hi:

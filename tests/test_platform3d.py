@@ -168,12 +168,15 @@ def test_scalar_leg_kinematics_equal_the_array_forms():
         qd, qdd = rng.normal(size=6), 5.0 * rng.normal(size=6)
         pose = q + neutral
         jac = kin.jacobian(GEOM, pose)
-        lengths, rates, accs = fast.full(q.tolist(), qd.tolist(), qdd.tolist())
+        lengths, rates, accs = fast.motion(q.tolist(), qd.tolist(), qdd.tolist())
         np.testing.assert_allclose(lengths, kin.inverse_kinematics(GEOM, pose), rtol=0, atol=1e-14)
         np.testing.assert_allclose(fast.lengths(q.tolist()), lengths, rtol=0, atol=1e-15)
         np.testing.assert_allclose(rates, jac @ qd, rtol=0, atol=1e-13)
         np.testing.assert_allclose(accs, jac @ qdd + kin.leg_second_order_term(GEOM, pose, qd), rtol=0, atol=1e-12)
-        assert fast.full(q.tolist(), qd.tolist())[2] is None
+        assert fast.motion(q.tolist(), qd.tolist())[2] is None
+        out = [[0.0] * 6 for _ in range(3)]
+        fast.full(q.tolist(), qd.tolist(), qdd.tolist(), *out)
+        assert out == [lengths, rates, accs]
 
 
 @pytest.mark.parametrize("seed, scale, stroke", [(1, 5.0, 0.05), (2, 40.0, 0.05), (3, 400.0, 0.05), (4, 40.0, 0.12)])
