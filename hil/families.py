@@ -1,7 +1,7 @@
 """Generated scenario families: seeded vehicle motions for campaigns (issue 8, item 6).
 
 A family scenario is named ``FAMILY:SEED`` (``rough:7``, ``sill:3``, ``vibration:0``, ``accel:12``,
-``ramp:5``): the family's parameters come from the configuration's ``[scenario.FAMILY]`` table
+``ramp:5``; the 3-D families ``turn:4``, ``sill-left:3``, ``sill-right:3``): the family's parameters come from the configuration's ``[scenario.FAMILY]`` table
 (frozen dataclasses below, every key with a documented default), the seed (an integer >= 0) draws
 what is random in it. The same seed and parameters give the same trajectory, bit for bit, on any
 machine (numpy's PCG64 stream seeded by ``SeedSequence([seed, family salt])``, so ``rough:7`` and
@@ -26,10 +26,19 @@ Families:
 - ``ramp``: a ramp up (or down) of ``slope_deg`` with smooth transitions of ``transition_m``
   (quintic smoothstep in slope) at the foot and at the top, then a level plateau.
 
-The floor families (rough, sill, ramp) drive a two-axle vehicle at constant horizontal speed over
-the floor profile z(x): axles ``wheelbase_m`` apart, the base centre midway between them, heave =
-the mean of the axle heights, pitch = atan((z_front - z_rear) / wheelbase) (the horizontal axle
-separation is taken as the wheelbase: slopes are small). Positions and their first two time
+The floor families (rough, sill, ramp) drive a two-axle, four-wheel vehicle at constant horizontal
+speed over the floor profile z(x) (:func:`four_wheel_motion`): axles ``wheelbase_m`` apart, wheels
+``track_m`` apart on each axle, the base centre midway between them; each axle's height is the mean
+of its two wheels', each side's the mean of its two wheels'; heave = the mean of the axle
+heights, pitch = atan((z_front - z_rear) / wheelbase), roll = atan((z_left - z_right) / track)
+(horizontal wheel separations are taken as the wheelbase and track: slopes are small). The planar
+families lay the profile under both sides (roll 0: the planar motion). The 3-D families
+``sill-left`` and ``sill-right`` are the ``sill`` family's bumps (the same seed draws the same
+bumps) under the left or right wheels only, which rolls the vehicle as well
+(:class:`hil.scenarios3d.FloorDrive3D`); ``turn`` is the built-in turn with a random radius,
+speed and direction (:class:`hil.scenarios3d.TurnFamily`, ``[scenario.turn-family]``). The 3-D
+families run through the 3-D path only (``hil.scenarios3d.load_scenario3d``); the planar
+``load_scenario`` refuses them with a message that says so. Positions and their first two time
 derivatives are analytic (no numerical differentiation): every trajectory is C2 or smoother.
 
 ``spread`` (rough has none: its randomness is the spectrum) draws each geometric or dynamic
@@ -46,7 +55,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 __all__ = [
-    "FAMILY_NAMES", "ISO8608_GD_N0_M3", "ISO8608_N0_CYCLES_M",
+    "FAMILY_NAMES", "FAMILY3D_NAMES", "ISO8608_GD_N0_M3", "ISO8608_N0_CYCLES_M", "four_wheel_motion",
+    "family_table", "is_family3d",
     "RoughParams", "SillParams", "VibrationParams", "AccelParams", "RampParams", "FamilyParams",
     "iso8608_psd", "parse_family_spec", "make_family",
 ]
@@ -57,7 +67,8 @@ ISO8608_N0_CYCLES_M = 0.1
 ISO8608_GD_N0_M3 = {c: 16e-6 * 4.0**i for i, c in enumerate("ABCDEFGH")}
 """Geometric mean of each ISO 8608 class's Gd(n0) [m^3]: A 16e-6, B 64e-6, C 256e-6, ..."""
 
-_SALT = {"rough": 0x5EED01, "sill": 0x5EED02, "vibration": 0x5EED03, "accel": 0x5EED04, "ramp": 0x5EED05}
+_SALT = {"rough": 0x5EED01, "sill": 0x5EED02, "vibration": 0x5EED03, "accel": 0x5EED04, "ramp": 0x5EED05,
+         "turn": 0x5EED06}
 
 
 def _fail(msg: str):
@@ -143,7 +154,10 @@ class SillParams:
         (0.20 with a 4 cm top: 8 cm ramps, a bevelled sill under a small tyre; a sharp edge under
         a 10 cm wheel is nearer 4 cm and lifts a loose object off at 0.8 m/s);
     top_m: the flat top within it [m] (0: a cable protector, a hump); the two ramps share the rest.
-    speed_m_s: horizontal speed [m/s]; wheelbase_m: axle distance [m].
+    speed_m_s: horizontal speed [m/s]; wheelbase_m: axle distance [m]; track_m: the distance
+        between the left and right wheels [m] (``sill-left`` / ``sill-right`` only: a bump under
+        one side rolls the vehicle by about height / (2 track) while one axle is on it, height /
+        track while both are).
     count: number of bumps; first_m: where the first one starts [m] (the front axle starts at
         wheelbase / 2 ahead of the vehicle's origin at x = 0); spacing_m: between bump starts [m]
         (the seed adds up to half a spacing).
@@ -156,6 +170,7 @@ class SillParams:
     top_m: float = 0.04
     speed_m_s: float = 0.8
     wheelbase_m: float = 0.8
+    track_m: float = 0.6
     count: int = 1
     first_m: float = 1.0
     spacing_m: float = 3.0
@@ -165,7 +180,8 @@ class SillParams:
     def validate(self) -> "SillParams":
         _check("sill", positive=dict(height_m=self.height_m, length_m=self.length_m,
                                      speed_m_s=self.speed_m_s, wheelbase_m=self.wheelbase_m,
-                                     spacing_m=self.spacing_m, duration_s=self.duration_s),
+                                     track_m=self.track_m, spacing_m=self.spacing_m,
+                                     duration_s=self.duration_s),
                nonneg=dict(top_m=self.top_m, first_m=self.first_m))
         _check_spread("sill", self.spread)
         if self.top_m >= self.length_m:
@@ -281,6 +297,24 @@ class FamilyParams:
 
 
 FAMILY_NAMES = ("rough", "sill", "vibration", "accel", "ramp")
+"""The planar families (hil.vehicle.load_scenario plays them)."""
+
+FAMILY3D_NAMES = ("turn", "sill-left", "sill-right")
+"""The 3-D families (hil.scenarios3d.load_scenario3d plays them)."""
+
+_TABLE = {"turn": "turn_family", "sill-left": "sill", "sill-right": "sill"}
+
+
+def family_table(name: str) -> str:
+    """The ``[scenario.X]`` table (field name) a family reads: its own name, ``sill`` for
+    sill-left / sill-right, ``turn_family`` (``[scenario.turn-family]``) for turn."""
+    return _TABLE.get(name, name)
+
+
+def is_family3d(spec: str) -> bool:
+    """Whether ``spec`` is ``FAMILY:SEED`` of a 3-D family (no error for anything else)."""
+    m = _SPEC.match(spec.strip())
+    return m is not None and m.group(1) in FAMILY3D_NAMES
 
 
 # ---------------------------------------------------------------------------------- helpers
@@ -324,6 +358,36 @@ def _motion(q, qd, qdd):
     return PlanarMotion(np.stack(q, -1), np.stack(qd, -1), np.stack(qdd, -1))
 
 
+def _atan_derivatives(u, ud, udd):
+    """atan(u) and its time derivatives from u, u', u''."""
+    s = 1.0 + u * u
+    return np.arctan(u), ud / s, udd / s - 2.0 * u * ud * ud / (s * s)
+
+
+def four_wheel_motion(v: float, wheelbase_m: float, track_m: float, front_left, front_right, rear_left,
+                      rear_right):
+    """Heave, pitch and roll of a four-wheel vehicle driven at horizontal speed v [m/s] over the
+    floor, each a triple (value, d/dt, d2/dt2) [m or rad and their rates].
+
+    Each wheel's argument is the floor under it, (z, dz/dx, d2z/dx2) [m, -, 1/m] along the path;
+    the time derivatives follow from x' = v. Axle heights and side heights are the means of their
+    two wheels; heave = the axles' mean, pitch = atan((z_front - z_rear) / wheelbase), roll =
+    atan((z_left - z_right) / track) (positive: the left side high, the vehicle's normal tilted
+    to its right, +x). The same profile under both sides gives roll 0 and the planar motion bit
+    for bit (the mean of two equal floats is exact).
+    """
+    zf = [0.5 * (a + b) for a, b in zip(front_left, front_right)]
+    zr = [0.5 * (a + b) for a, b in zip(rear_left, rear_right)]
+    heave = (0.5 * (zf[0] + zr[0]), 0.5 * v * (zf[1] + zr[1]), 0.5 * v * v * (zf[2] + zr[2]))
+    pitch = _atan_derivatives((zf[0] - zr[0]) / wheelbase_m, v * (zf[1] - zr[1]) / wheelbase_m,
+                              v * v * (zf[2] - zr[2]) / wheelbase_m)
+    zl = [0.5 * (a + b) for a, b in zip(front_left, rear_left)]
+    zs = [0.5 * (a + b) for a, b in zip(front_right, rear_right)]
+    roll = _atan_derivatives((zl[0] - zs[0]) / track_m, v * (zl[1] - zs[1]) / track_m,
+                             v * v * (zl[2] - zs[2]) / track_m)
+    return heave, pitch, roll
+
+
 # ---------------------------------------------------------------------------------- trajectories
 
 from hil.vehicle import VehicleTrajectory  # noqa: E402  (after the parameter classes: see _fail)
@@ -348,31 +412,38 @@ class _FamilyTrajectory(VehicleTrajectory):
 
 
 class FloorDrive(_FamilyTrajectory):
-    """A two-axle vehicle at constant horizontal speed over a floor profile z(x) (module doc)."""
+    """A two-axle, four-wheel vehicle at constant horizontal speed over a floor profile z(x)
+    (module doc, :func:`four_wheel_motion`); the planar families have the profile under both sides."""
 
     speed_m_s: float
     wheelbase_m: float
+    track_m: float = 0.6
 
     def floor(self, x_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The floor's height z(x) [m] and its derivatives dz/dx, d2z/dx2 at positions x [m]."""
         raise NotImplementedError
 
+    def floor_motion(self, t_s, side: str = "both"):
+        """(y [m], heave, pitch, roll) at times t with the profile under ``side``'s wheels
+        ("both", "left" or "right"; the other side on level floor); each of heave, pitch, roll a
+        (value, d/dt, d2/dt2) triple."""
+        t = np.asarray(t_s, dtype=float)
+        y = self.speed_m_s * t
+        front = self.floor(y + 0.5 * self.wheelbase_m)
+        rear = self.floor(y - 0.5 * self.wheelbase_m)
+        if side == "both":
+            wheels = (front, front, rear, rear)
+        else:
+            level = (np.zeros_like(t),) * 3
+            wheels = (front, level, rear, level) if side == "left" else (level, front, level, rear)
+        return (y,) + four_wheel_motion(self.speed_m_s, self.wheelbase_m, self.track_m, *wheels)
+
     def sample(self, t_s):
         t = np.asarray(t_s, dtype=float)
-        v, wb = self.speed_m_s, self.wheelbase_m
-        y = v * t
-        zf, zf1, zf2 = self.floor(y + 0.5 * wb)
-        zr, zr1, zr2 = self.floor(y - 0.5 * wb)
-        heave, heave_d, heave_dd = 0.5 * (zf + zr), 0.5 * v * (zf1 + zr1), 0.5 * v * v * (zf2 + zr2)
-        u = (zf - zr) / wb
-        ud = v * (zf1 - zr1) / wb
-        udd = v * v * (zf2 - zr2) / wb
-        s = 1.0 + u * u
-        theta = np.arctan(u)
-        theta_d = ud / s
-        theta_dd = udd / s - 2.0 * u * ud * ud / (s * s)
+        y, heave, pitch, _ = self.floor_motion(t)
         zero = np.zeros_like(t)
-        return _motion((y, heave, theta), (zero + v, heave_d, theta_d), (zero, heave_dd, theta_dd))
+        v = self.speed_m_s
+        return _motion((y, heave[0], pitch[0]), (zero + v, heave[1], pitch[1]), (zero, heave[2], pitch[2]))
 
 
 class RoughFloor(FloorDrive):
@@ -421,7 +492,7 @@ class SillCrossing(FloorDrive):
 
     def __init__(self, p: SillParams, seed: int) -> None:
         super().__init__(p, seed)
-        self.speed_m_s, self.wheelbase_m = p.speed_m_s, p.wheelbase_m
+        self.speed_m_s, self.wheelbase_m, self.track_m = p.speed_m_s, p.wheelbase_m, p.track_m
         rng = _rng("sill", seed)
         bumps = []
         x0 = p.first_m
@@ -585,7 +656,7 @@ class AccelBrake(_FamilyTrajectory):
 _CLASSES = {"rough": RoughFloor, "sill": SillCrossing, "vibration": FloorVibration,
             "accel": AccelBrake, "ramp": RampDrive}
 
-_SPEC = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*):(.*)$")
+_SPEC = re.compile(r"^([A-Za-z_][A-Za-z0-9_-]*):(.*)$")
 
 
 def parse_family_spec(spec: str) -> tuple[str, int] | None:
@@ -595,16 +666,21 @@ def parse_family_spec(spec: str) -> tuple[str, int] | None:
     if m is None:
         return None
     name, seed_text = m.group(1), m.group(2).strip()
-    if name not in _CLASSES:
-        raise _fail(f"unknown scenario family {name!r} in {spec!r} (families: {', '.join(FAMILY_NAMES)}; "
-                    f"syntax FAMILY:SEED, e.g. rough:7)")
+    if name not in _CLASSES and name not in FAMILY3D_NAMES:
+        raise _fail(f"unknown scenario family {name!r} in {spec!r} (families: "
+                    f"{', '.join(FAMILY_NAMES + FAMILY3D_NAMES)}; syntax FAMILY:SEED, e.g. rough:7)")
     if not re.fullmatch(r"\d+", seed_text):
         raise _fail(f"scenario {spec!r}: the seed must be an integer >= 0 (syntax FAMILY:SEED, e.g. {name}:7)")
     return name, int(seed_text)
 
 
 def make_family(name: str, seed: int, params: FamilyParams = FamilyParams()) -> VehicleTrajectory:
-    """The family ``name``'s trajectory for ``seed`` with its parameters from ``params``."""
+    """The planar family ``name``'s trajectory for ``seed`` with its parameters from ``params``
+    (a 3-D family: a ScenarioError that points to the 3-D path)."""
+    if name in FAMILY3D_NAMES:
+        raise _fail(f"scenario {name}:{seed} is a 3-D family (it turns or rolls the vehicle): the planar "
+                    f"runner cannot play it; aac simulate runs it through the 3-D path "
+                    f"(hil.scenarios3d.load_scenario3d)")
     if name not in _CLASSES:
         raise _fail(f"unknown scenario family {name!r} (families: {', '.join(FAMILY_NAMES)})")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:

@@ -8,6 +8,11 @@ rz1 = yaw / heading, 0 along +y) and their first two time derivatives (Euler-ang
 :meth:`VehicleTrajectory3D.state` adds R_1 and the angular velocity and acceleration, in vehicle
 (body) axes, what a gyro reads, and in world axes.
 
+Generated 3-D families (``FAMILY:SEED``, hil/families.py): ``turn:SEED`` (:class:`TurnFamily`: the
+turn with a random radius, speed and direction, ``[scenario.turn-family]``), ``sill-left:SEED`` and
+``sill-right:SEED`` (:class:`FloorDrive3D`: the ``sill`` family's bumps under one side's wheels,
+``[scenario.sill]``).
+
 The path scenarios drive along a curvature profile kappa(s) over the path length s at a path speed
 v(t) on level ground: heading psi' = v kappa, lateral acceleration v^2 kappa (to the left for
 kappa > 0), psi'' = v' kappa + v^2 dkappa/ds. Curvature and speed are analytic, so are s(t) and
@@ -27,6 +32,7 @@ import numpy as np
 
 from firmware_py.kinematics import rotation_matrix
 from firmware_py.model3d import Motion6, euler_body_rates
+from hil.families import FAMILY3D_NAMES, FloorDrive, SillCrossing, four_wheel_motion, parse_family_spec
 from hil.vehicle import (SCENARIO_NAMES, CsvTrajectory, ScenarioError, ScenarioParams,
                          VehicleTrajectory, load_scenario)
 
@@ -39,6 +45,7 @@ __all__ = [
     "SlalomParams",
     "SideSillParams",
     "BrakeInTurnParams",
+    "TurnFamilyParams",
     "Scenario3DParams",
     "PathScenario",
     "TurnScenario",
@@ -46,6 +53,9 @@ __all__ = [
     "SlalomScenario",
     "BrakeInTurnScenario",
     "SideSillScenario",
+    "TurnFamily",
+    "FloorDrive3D",
+    "make_family3d",
     "CsvTrajectory3D",
     "load_scenario3d",
     "is_scenario3d",
@@ -276,16 +286,58 @@ class SideSillParams:
 
 
 @dataclass(frozen=True)
+class TurnFamilyParams:
+    """``[scenario.turn-family]``: the ``turn:SEED`` family, the ``turn`` scenario (clothoid entry,
+    arc, clothoid exit) with a drawn speed, radius and direction.
+
+    v_min_m_s, v_max_m_s: the speed is drawn uniformly in between [m/s] (AGVs: 0.8 to 2.5).
+    radius_min_m, radius_max_m: the radius is drawn log-uniformly in between [m], then raised to
+        v^2 / a_lat_max_m_s2 if the lateral acceleration would exceed a_lat_max_m_s2 [m/s^2]
+        (4: the flat tray needs mu = 0.41, beyond any loose object's grip).
+    clothoid_s: each clothoid's duration [s] (shortened if the two would turn more than the turn).
+    turn_deg: the heading change [deg]; direction: "left", "right" or "random" (drawn).
+    lead_in_s, run_out_s: straight driving before and after [s].
+    """
+
+    v_min_m_s: float = 0.8
+    v_max_m_s: float = 2.5
+    radius_min_m: float = 1.0
+    radius_max_m: float = 6.0
+    a_lat_max_m_s2: float = 4.0
+    clothoid_s: float = 0.5
+    turn_deg: float = 90.0
+    direction: str = "random"
+    lead_in_s: float = 1.0
+    run_out_s: float = 1.0
+
+    def validate(self, section: str = "turn-family") -> None:
+        _positive(section, v_min_m_s=self.v_min_m_s, v_max_m_s=self.v_max_m_s, radius_min_m=self.radius_min_m,
+                  radius_max_m=self.radius_max_m, a_lat_max_m_s2=self.a_lat_max_m_s2,
+                  clothoid_s=self.clothoid_s, turn_deg=self.turn_deg)
+        _non_negative(section, lead_in_s=self.lead_in_s, run_out_s=self.run_out_s)
+        _choice(section, "direction", self.direction, ("left", "right", "random"))
+        if self.v_max_m_s < self.v_min_m_s:
+            raise ScenarioError(f"scenario.{section}.v_max_m_s ({self.v_max_m_s}) must be >= v_min_m_s ({self.v_min_m_s})")
+        if self.radius_max_m < self.radius_min_m:
+            raise ScenarioError(f"scenario.{section}.radius_max_m ({self.radius_max_m}) must be >= radius_min_m "
+                                f"({self.radius_min_m})")
+        if self.turn_deg > 360.0:
+            raise ScenarioError(f"scenario.{section}.turn_deg must be at most 360, got {self.turn_deg!r}")
+
+
+@dataclass(frozen=True)
 class Scenario3DParams:
     """Parameters of the built-in 3-D scenarios (the configuration's ``[scenario.turn]``,
     ``[scenario.lane-change]``, ``[scenario.slalom]``, ``[scenario.side-sill]``,
-    ``[scenario.brake-in-turn]``: :class:`tools.config.ScenarioSection`)."""
+    ``[scenario.brake-in-turn]``: :class:`tools.config.ScenarioSection`) and of the turn family
+    (``[scenario.turn-family]``)."""
 
     turn: TurnParams = field(default_factory=TurnParams)
     lane_change: LaneChangeParams = field(default_factory=LaneChangeParams)
     slalom: SlalomParams = field(default_factory=SlalomParams)
     side_sill: SideSillParams = field(default_factory=SideSillParams)
     brake_in_turn: BrakeInTurnParams = field(default_factory=BrakeInTurnParams)
+    turn_family: TurnFamilyParams = field(default_factory=TurnFamilyParams)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -488,12 +540,6 @@ class SlalomScenario(PathScenario):
                          {**asdict(p), "manoeuvre_end_s": manoeuvre_s})
 
 
-def _atan_derivatives(u, u_d, u_dd):
-    """atan(u) and its time derivatives from u, u', u''."""
-    den = 1.0 + u * u
-    return np.arctan(u), u_d / den, u_dd / den - 2.0 * u * u_d**2 / den**2
-
-
 class SideSillScenario(VehicleTrajectory3D):
     """The ``side-sill`` scenario (:class:`SideSillParams`)."""
 
@@ -523,19 +569,87 @@ class SideSillScenario(VehicleTrajectory3D):
     def sample(self, t_s) -> Motion6:
         p = self.p
         t = np.clip(np.asarray(t_s, dtype=float), self.t_start_s, self.t_end_s)
-        v = p.v_m_s
-        y = v * t
-        front = [d * v**k for k, d in enumerate(self._bump(y + 0.5 * p.wheelbase_m))]
-        rear = [d * v**k for k, d in enumerate(self._bump(y - 0.5 * p.wheelbase_m))]
-        sign = 1.0 if p.side == "left" else -1.0   # z_left - z_right = sign * (the sill side's mean)
-        heave = [(f + r) / 4.0 for f, r in zip(front, rear)]
-        pitch = _atan_derivatives(*((f - r) / (2.0 * p.wheelbase_m) for f, r in zip(front, rear)))
-        roll = _atan_derivatives(*(sign * (f + r) / (2.0 * p.track_m) for f, r in zip(front, rear)))
-        zero = np.zeros_like(t)
-        q = np.stack([zero, y, heave[0], pitch[0], roll[0], zero], -1)
-        qd = np.stack([zero, np.full_like(t, v), heave[1], pitch[1], roll[1], zero], -1)
-        qdd = np.stack([zero, zero, heave[2], pitch[2], roll[2], zero], -1)
-        return Motion6(q, qd, qdd)
+        y = p.v_m_s * t
+        front, rear = self._bump(y + 0.5 * p.wheelbase_m), self._bump(y - 0.5 * p.wheelbase_m)
+        level = (np.zeros_like(t),) * 3
+        wheels = (front, level, rear, level) if p.side == "left" else (level, front, level, rear)
+        return _floor_motion6(y, p.v_m_s, four_wheel_motion(p.v_m_s, p.wheelbase_m, p.track_m, *wheels))
+
+
+def _floor_motion6(y, v: float, heave_pitch_roll) -> Motion6:
+    """The 6-DOF motion of a vehicle driving straight along +y at v over a floor: (0, y, heave,
+    pitch, roll, 0) and its derivatives (:func:`hil.families.four_wheel_motion`'s triples)."""
+    heave, pitch, roll = heave_pitch_roll
+    zero = np.zeros_like(y)
+    return Motion6(np.stack([zero, y, heave[0], pitch[0], roll[0], zero], -1),
+                   np.stack([zero, zero + v, heave[1], pitch[1], roll[1], zero], -1),
+                   np.stack([zero, zero, heave[2], pitch[2], roll[2], zero], -1))
+
+
+# ---------------------------------------------------------------------------------------------
+# Generated 3-D families
+# ---------------------------------------------------------------------------------------------
+
+class FloorDrive3D(VehicleTrajectory3D):
+    """A planar floor family's drive (:class:`hil.families.FloorDrive`) with its profile under
+    one side's wheels only (``side`` "left" or "right"): the four-wheel model's heave, pitch and
+    roll. ``sill-left:SEED`` / ``sill-right:SEED`` are the ``sill`` family's (same bumps as
+    ``sill:SEED``)."""
+
+    def __init__(self, drive: FloorDrive, side: str):
+        if side not in ("left", "right"):
+            raise ScenarioError(f"FloorDrive3D: side must be 'left' or 'right', got {side!r}")
+        self.drive, self.side = drive, side
+        self.name = f"{drive.family}-{side}:{drive.seed}"
+        self.t_start_s, self.t_end_s = drive.t_start_s, drive.t_end_s
+
+    def params(self) -> dict:
+        return {**self.drive.params(), "family": f"{self.drive.family}-{self.side}", "side": self.side}
+
+    def sample(self, t_s) -> Motion6:
+        t = np.clip(np.asarray(t_s, dtype=float), self.t_start_s, self.t_end_s)
+        y, heave, pitch, roll = self.drive.floor_motion(t, self.side)
+        return _floor_motion6(y, self.drive.speed_m_s, (heave, pitch, roll))
+
+
+class TurnFamily(TurnScenario):
+    """``turn:SEED``: the turn scenario with a speed, radius and direction drawn from the seed
+    (:class:`TurnFamilyParams`; numpy's PCG64 seeded by ``SeedSequence([seed, salt])`` as the
+    planar families, so the same seed gives the same turn on any machine)."""
+
+    def __init__(self, p: TurnFamilyParams, seed: int):
+        from hil.families import _rng
+
+        p.validate()
+        rng = _rng("turn", seed)
+        v = float(rng.uniform(p.v_min_m_s, p.v_max_m_s))
+        radius = float(math.exp(rng.uniform(math.log(p.radius_min_m), math.log(p.radius_max_m))))
+        left = bool(rng.random() < 0.5)  # drawn even when the direction is given (keeps the stream)
+        radius = max(radius, v * v / p.a_lat_max_m_s2)
+        direction = p.direction if p.direction != "random" else ("left" if left else "right")
+        # the two clothoids turn v clothoid_s / R together: at most 90 % of the turn
+        clothoid_s = min(p.clothoid_s, 0.9 * math.radians(p.turn_deg) * radius / v)
+        turn = TurnParams(lead_in_s=p.lead_in_s, v_m_s=v, a_lat_m_s2=v * v / radius, clothoid_s=clothoid_s,
+                          turn_deg=p.turn_deg, direction=direction, run_out_s=p.run_out_s)
+        super().__init__(turn)
+        self.seed = int(seed)
+        self.name = f"turn:{self.seed}"
+        self._params = {"family": "turn", "seed": self.seed, **asdict(p), "v_m_s_drawn": v, "radius_m_drawn": radius,
+                        "direction_drawn": direction, "a_lat_m_s2_drawn": v * v / radius,
+                        "clothoid_s_used": clothoid_s, "manoeuvre_end_s": self._params["manoeuvre_end_s"]}
+
+
+def make_family3d(name: str, seed: int, params: "Scenario3DParams" = None,
+                  planar_params: ScenarioParams = ScenarioParams()) -> VehicleTrajectory3D:
+    """The 3-D family ``name`` (:data:`hil.families.FAMILY3D_NAMES`) for ``seed``."""
+    params = Scenario3DParams() if params is None else params
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScenarioError(f"scenario {name}: the seed must be an integer >= 0, got {seed!r}")
+    if name == "turn":
+        return TurnFamily(params.turn_family, seed)
+    if name in ("sill-left", "sill-right"):
+        return FloorDrive3D(SillCrossing(planar_params.families().sill, seed), name.split("-")[1])
+    raise ScenarioError(f"unknown 3-D scenario family {name!r} (3-D families: {', '.join(FAMILY3D_NAMES)})")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -599,10 +713,15 @@ class CsvTrajectory3D(CsvTrajectory, VehicleTrajectory3D):
 
 
 def is_scenario3d(spec: str) -> bool:
-    """Whether ``spec`` needs the 3-D runner: a built-in 3-D scenario, or a trajectory file whose
+    """Whether ``spec`` needs the 3-D runner: a built-in 3-D scenario, a 3-D family
+    (``turn:SEED``, ``sill-left:SEED``, ``sill-right:SEED``), or a trajectory file whose
     header names a 6-DOF-only column (x1, rx1, ry1, rz1 or their derivatives). A planar file, a
     planar scenario, or a file that cannot be read is not (the planar reader then reports it)."""
     if spec in SCENARIO3D_NAMES:
+        return True
+    from hil.families import is_family3d
+
+    if is_family3d(spec):
         return True
     if not spec.lower().endswith(".csv"):
         return False
@@ -620,7 +739,7 @@ def is_scenario3d(spec: str) -> bool:
 def load_scenario3d(spec: str, params: Scenario3DParams = Scenario3DParams(),
                     planar_params: ScenarioParams = ScenarioParams()) -> VehicleTrajectory3D:
     """A 3-D scenario by name (``turn``, ``lane-change``, ``slalom``, ``side-sill``,
-    ``brake-in-turn``), a trajectory file (6-DOF or planar ``.csv``), or anything
+    ``brake-in-turn``), a 3-D family (``turn:SEED``, ``sill-left:SEED``, ``sill-right:SEED``), a trajectory file (6-DOF or planar ``.csv``), or anything
     :func:`hil.vehicle.load_scenario` accepts (the planar scenarios, lifted to 6-DOF).
     Raises ScenarioError naming the scenario, the file or the parameter."""
     builders = {"turn": lambda: TurnScenario(params.turn),
@@ -630,6 +749,9 @@ def load_scenario3d(spec: str, params: Scenario3DParams = Scenario3DParams(),
                 "brake-in-turn": lambda: BrakeInTurnScenario(params.brake_in_turn)}
     if spec in builders:
         return builders[spec]()
+    family = parse_family_spec(spec) if ":" in spec and not Path(spec).exists() else None
+    if family is not None and family[0] in FAMILY3D_NAMES:
+        return make_family3d(family[0], family[1], params, planar_params)
     if spec.lower().endswith(".csv") or Path(spec).exists():
         return CsvTrajectory3D(spec)
     if spec in SCENARIO_NAMES or ":" in spec:  # the planar built-ins and generated families

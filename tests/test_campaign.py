@@ -386,3 +386,59 @@ def test_unreachable_scheduler_exits_3(tmp_path, capsys, monkeypatch):
     assert main(["campaign", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"), "--quiet",
                  "--scheduler", f"tcp://127.0.0.1:{port}"]) == 3
     assert "cannot reach the Dask scheduler" in capsys.readouterr().err
+
+
+TINY3D = """
+[campaign]
+name = "tiny3d"
+planners = ["fmpa3"]
+seeds = [0]
+scenarios = ["turn:1", "sill-left:0..1"]
+
+[config.scenario.turn-family]
+lead_in_s = 0.3
+run_out_s = 0.3
+
+[config.scenario.sill]
+first_m = 0.2
+duration_s = 2.5
+"""
+
+
+def test_3d_families_run_through_the_3d_path(tmp_path):
+    """turn:SEED and sill-left:SEED in a campaign: loaded by the 3-D loader, run by the 3-D hook
+    (runner simulate3d: the ideal 3-D run of aac simulate), paired with the unactuated baseline,
+    the command line an aac simulate one; the fmpa3 rows are better than the flat tray."""
+    spec_file = tmp_path / "tiny3d.toml"
+    spec_file.write_text(TINY3D)
+    spec = load_spec(spec_file)
+    assert spec.scenarios == ["turn:1", "sill-left:0", "sill-left:1"]
+    out = tmp_path / "out"
+    run_campaign(spec, out, workers=0, quiet=True, report=False)
+    rows = read_rows(out)
+    assert len(rows) == 6 and all(r["outcome"] == "ok" and r["runner"] == "simulate3d" for r in rows)
+    assert {r["family"] for r in rows} == {"turn", "sill-left"}
+    runs = [r for r in rows if r["role"] == "run"]
+    assert all(0.0 < r["mu_ratio"] < 0.8 for r in runs), [(r["scenario"], r["mu_ratio"]) for r in runs]
+    assert all(shlex.split(r["command"])[:4] == ["aac", "simulate", "--scenario", r["scenario"]] for r in runs)
+    assert all(r["baseline_mu_peak"] > r["mu_peak"] for r in runs)
+
+
+def test_3d_family_keys_hash_their_own_tables():
+    from tools.campaign_spec import run_key
+    from tools.config import Config, config_to_dict
+
+    d = config_to_dict(Config())
+    changed = json.loads(json.dumps(d))
+    changed["scenario"]["turn_family"]["v_max_m_s"] = 2.0
+    assert run_key(changed, "turn:1", "fmpa3", 0) != run_key(d, "turn:1", "fmpa3", 0)
+    assert run_key(changed, "sill-left:1", "fmpa3", 0) == run_key(d, "sill-left:1", "fmpa3", 0)
+    changed["scenario"]["sill"]["track_m"] = 0.5
+    assert run_key(changed, "sill-right:1", "fmpa3", 0) != run_key(d, "sill-right:1", "fmpa3", 0)
+    changed["scenario"]["side_sill"]["height_m"] = 0.03
+    assert run_key(changed, "side-sill", "fmpa3", 0) != run_key(d, "side-sill", "fmpa3", 0)
+    # fmpa3 runs as fmpa3d on a 3-D scenario: its table, not fmpa3's
+    other = json.loads(json.dumps(d))
+    other["planner"]["fmpa3d"]["yaw_hold_hz"] = 3.0
+    assert run_key(other, "turn:1", "fmpa3", 0) != run_key(d, "turn:1", "fmpa3", 0)
+    assert run_key(other, "rough:1", "fmpa3", 0) == run_key(d, "rough:1", "fmpa3", 0)

@@ -48,7 +48,9 @@ class CampaignSection:
     baseline: the planner every run is paired with on the same world and seed ("unactuated"), or
         "none". seeds: the HIL noise seeds (``aac hil --seed``) each point runs with.
     scenarios: built-in names, trajectory files (relative to the spec) and families
-        ``FAMILY:SEED`` or ``FAMILY:A..B`` (seeds A to B inclusive).
+        ``FAMILY:SEED`` or ``FAMILY:A..B`` (seeds A to B inclusive); the 3-D ones (``turn:SEED``,
+        ``sill-left:SEED``, ``sill-right:SEED``, the built-in 3-D scenarios, 6-DOF files) run
+        through the 3-D path (:func:`tools.campaign.run_scenario3d`).
     config: a configuration file (relative to the spec) under the inline ``[config]``.
     """
 
@@ -270,7 +272,7 @@ def _parse_factor(key: str, value) -> Factor:
     return Factor(key, **kw)
 
 
-_RANGE = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*):(\d+)\.\.(\d+)$")
+_RANGE = re.compile(r"^([A-Za-z_][A-Za-z0-9_-]*):(\d+)\.\.(\d+)$")
 
 
 def expand_scenarios(entries, base_dir: Path | None) -> list[str]:
@@ -325,20 +327,26 @@ _PLANNER_SECTION = {"unactuated": None, "washout": "washout", "oca": "oca", "gma
 
 def _relevant(config_dict: dict, scenario: str, planner: str) -> dict:
     """The resolved configuration less what the run cannot read: of ``[scenario]`` only the
-    table of its own scenario or family (load_scenario reads no other), of ``[planner]`` only the
-    planner's own table (make_planner reads no other; unactuated reads none). So the baseline of
+    table of its own scenario or family (load_scenario reads no other; ``sill-left`` / ``sill-right``
+    read ``sill``, ``turn:SEED`` reads ``turn_family``), of ``[planner]`` only the planner's own
+    table (make_planner reads no other; unactuated reads none; fmpa3 on a 3-D scenario reads
+    ``fmpa3d``). So the baseline of
     a campaign that sweeps a planner parameter, or a family's parameter, is one run, not many."""
-    from hil.families import parse_family_spec
+    from hil.families import family_table, parse_family_spec
+    from hil.scenarios3d import SCENARIO3D_NAMES, is_scenario3d
 
     out = dict(config_dict)
     try:
         family = parse_family_spec(scenario)
     except ValueError:
         family = None
-    own = family[0] if family else scenario if scenario in ("horizontal", "wave") else None
+    builtin = ("horizontal", "wave") + SCENARIO3D_NAMES
+    own = (family_table(family[0]) if family else scenario.replace("-", "_") if scenario in builtin else None)
     out["scenario"] = {own: config_dict["scenario"][own]} if own in config_dict.get("scenario", {}) else {}
     if planner in _PLANNER_SECTION:
         section = _PLANNER_SECTION[planner]
+        if section == "fmpa3" and is_scenario3d(scenario):
+            section = "fmpa3d"  # fmpa3 runs as fmpa3d on a 3-D scenario ([planner.fmpa3d])
         out["planner"] = {section: config_dict["planner"][section]} if section else {}
     return out
 
@@ -402,8 +410,20 @@ def spec_from_dict(table: dict, path: Path | None = None, text_hash: str = "") -
     return spec
 
 
+def check_scenario(scenario: str, config) -> None:
+    """Load ``scenario`` as its run will (3-D scenarios through :func:`hil.scenarios3d.
+    load_scenario3d`): a ScenarioError names what is wrong."""
+    from hil.scenarios3d import is_scenario3d, load_scenario3d
+    from hil.vehicle import load_scenario
+
+    if is_scenario3d(scenario):
+        load_scenario3d(scenario, config.scenario.scenarios3d(), config.scenario)
+    else:
+        load_scenario(scenario, config.scenario)
+
+
 def _build_tasks(spec: CampaignSpec) -> list[RunTask]:
-    from hil.vehicle import ScenarioError, load_scenario
+    from hil.vehicle import ScenarioError
 
     c = spec.campaign
     tasks: list[RunTask] = []
@@ -422,7 +442,7 @@ def _build_tasks(spec: CampaignSpec) -> list[RunTask]:
             sc_id = (scenario, json.dumps(resolved["scenario"], sort_keys=True, default=_json_default))
             if sc_id not in checked:
                 try:
-                    load_scenario(scenario, config.scenario)
+                    check_scenario(scenario, config)
                 except ScenarioError as exc:
                     raise ConfigError(f"campaign.scenarios: {exc}") from exc
                 checked.add(sc_id)

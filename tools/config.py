@@ -16,8 +16,9 @@ a :class:`ConfigError` that names the file and the dotted key.
                         reads [planner.washout])
     [scenario.NAME]     horizontal, wave, and the families rough, sill, vibration, accel, ramp
                                                  (hil.vehicle.ScenarioParams, hil/families.py);
-                        3-D: turn, lane-change, slalom, side-sill, brake-in-turn (hil.scenarios3d;
-                        a key's '-' may be written '_': [scenario.lane_change] is the same table)
+                        3-D: turn, lane-change, slalom, side-sill, brake-in-turn and the turn
+                        family's turn-family (hil.scenarios3d; a key's '-' may be written '_':
+                        [scenario.lane_change] is the same table)
     [simulation]        dt_s, imu lever arm
     [firmware]          rate, planner, timeouts, look-ahead (firmware_py.app.FirmwareParams)
     [firmware.imu]      IMU plausibility limits  (hal.imu.ImuParams)
@@ -57,7 +58,7 @@ from firmware_py.trajectory import LegLimits
 from hal.canbus import BusParams
 from hil.harness import HilParams
 from hil.scenarios3d import (BrakeInTurnParams, LaneChangeParams, Scenario3DParams, SideSillParams,
-                             SlalomParams, TurnParams)
+                             SlalomParams, TurnFamilyParams, TurnParams)
 from hil.vehicle import ScenarioParams
 
 __all__ = ["ConfigError", "Config", "load_config", "config_from_dict", "config_to_dict"]
@@ -96,16 +97,18 @@ class ScenarioSection(ScenarioParams):
     (:class:`hil.vehicle.ScenarioParams`) and the 3-D scenarios' (:mod:`hil.scenarios3d`):
     ``[scenario.turn]``, ``[scenario.lane-change]``, ``[scenario.slalom]``,
     ``[scenario.side-sill]``, ``[scenario.brake-in-turn]`` (``[scenario.brake-in-turn.turn]``
-    its turn)."""
+    its turn), and the 3-D turn family's ``[scenario.turn-family]``."""
 
     turn: TurnParams = field(default_factory=TurnParams)
     lane_change: LaneChangeParams = field(default_factory=LaneChangeParams)
     slalom: SlalomParams = field(default_factory=SlalomParams)
     side_sill: SideSillParams = field(default_factory=SideSillParams)
     brake_in_turn: BrakeInTurnParams = field(default_factory=BrakeInTurnParams)
+    turn_family: TurnFamilyParams = field(default_factory=TurnFamilyParams)
 
     def scenarios3d(self) -> Scenario3DParams:
-        return Scenario3DParams(self.turn, self.lane_change, self.slalom, self.side_sill, self.brake_in_turn)
+        return Scenario3DParams(self.turn, self.lane_change, self.slalom, self.side_sill, self.brake_in_turn,
+                                self.turn_family)
 
 
 @dataclass(frozen=True)
