@@ -64,6 +64,7 @@ class Fmpa3DParams:
     rotate_about_m: float | None = None
     yaw_hold_hz: float = 2.0
     residual_return_hz: float | None = 0.5
+    rotation_cancel_hz: float | None = 2.5
     pendulum: PendulumParams = field(default_factory=PendulumParams)
 
     def __post_init__(self) -> None:
@@ -75,6 +76,9 @@ class Fmpa3DParams:
                 raise ValueError(f"planner.fmpa3d.{name} must be a positive number, got {value!r}")
         if self.residual_return_hz is not None and not (math.isfinite(self.residual_return_hz) and self.residual_return_hz > 0):
             raise ValueError(f"planner.fmpa3d.residual_return_hz must be a positive number, got {self.residual_return_hz!r}")
+        if self.rotation_cancel_hz is not None and not (math.isfinite(self.rotation_cancel_hz)
+                                                         and self.rotation_cancel_hz > 0):
+            raise ValueError(f"planner.fmpa3d.rotation_cancel_hz must be a positive number, got {self.rotation_cancel_hz!r}")
         if self.target_lp_hz is not None and not (math.isfinite(self.target_lp_hz) and self.target_lp_hz > 0):
             raise ValueError(f"planner.fmpa3d.target_lp_hz must be a positive number, got {self.target_lp_hz!r}")
         if self.rotate_about_m is not None and not (math.isfinite(self.rotate_about_m) and self.rotate_about_m >= 0):
@@ -200,6 +204,8 @@ class Fmpa3DPlanner(Planner3D):
         self.pendulum = SphericalPendulum(p.pendulum, self.model.g)
         self.target_prev = None
         self.residual = ([0.0] * 3, [0.0] * 3)  # the residual channel's reference position and rate
+        self.cancel = [0.0] * 4  # the counter-rotation c (about x, y) and its rate c'
+        self._phi = [0.0] * 4  # the vehicle's pitch and roll from its rates, and l' (the low-pass's rate)
         self._first = True
 
     def step(self, u: VehicleInput3D, state: Motion6) -> np.ndarray:
@@ -208,6 +214,23 @@ class Fmpa3DPlanner(Planner3D):
         fx, fy, fz = (float(v) for v in u.f_vehicle)
         wx, wy, wz = (float(v) for v in u.omega1_rad_s)
         ax, ay, az = (float(v) for v in u.alpha1_rad_s2)
+        q, qd = state.q.tolist(), state.qd.tolist()
+        cx_, cy_, cxd, cyd = self.cancel
+        cxdd = cydd = 0.0
+        if p.rotation_cancel_hz is not None:
+            # the counter-rotation c = l - phi (module docstring): phi the vehicle's pitch and roll
+            # from its body rates, l their critically damped low-pass; the FMPA below sees the
+            # vehicle with c taken out: its rates and accelerations less -c', -c'', its specific
+            # force turned back by c (f + phi_c x f, phi_c = -c)
+            w_c = 2.0 * math.pi * p.rotation_cancel_hz
+            phx, phy, lxd, lyd = self._phi
+            lxdd = w_c * w_c * (phx - (cx_ + phx)) - 2.0 * w_c * lxd
+            lydd = w_c * w_c * (phy - (cy_ + phy)) - 2.0 * w_c * lyd
+            cxdd, cydd = lxdd - ax, lydd - ay
+            self._phi = [phx + wx * dt + 0.5 * ax * dt * dt, phy + wy * dt + 0.5 * ay * dt * dt,
+                         lxd + lxdd * dt, lyd + lydd * dt]
+            fx, fy, fz = fx - cy_ * fz, fy + cx_ * fz, fz + cy_ * fx - cx_ * fy
+            wx, wy, ax, ay = wx + cxd, wy + cyd, ax + cxdd, ay + cydd
         # the pendulum: driven by the pivot's specific force (low-passed), the vehicle's rotation;
         # pivot at (0, 0, pz): alpha x P + omega x (omega x P)
         pz = self._pivot_z
@@ -239,11 +262,12 @@ class Fmpa3DPlanner(Planner3D):
         r0, r1 = self.rate_filter
         txd, tyd = r0((tx - self.target_prev[0]) / dt), r1((ty - self.target_prev[1]) / dt)
         self.target_prev = (tx, ty)
-        # the FMPA's look-ahead choice, in closed form (module docstring)
-        q, qd = state.q.tolist(), state.qd.tolist()
+        # the FMPA's look-ahead choice, in closed form (module docstring), on the tilt less the
+        # counter-rotation; the counter-rotation's acceleration added
         w0, w1, den = self._w0, self._w1, self._den
-        a_x = (w0 * (tx - q[3]) + w1 * (txd - qd[3])) / den
-        a_y = (w0 * (ty - q[4]) + w1 * (tyd - qd[4])) / den
+        fq3, fq4, fqd3, fqd4 = q[3] - cx_, q[4] - cy_, qd[3] - cxd, qd[4] - cyd
+        a_x = (w0 * (tx - fq3) + w1 * (txd - fqd3)) / den + cxdd
+        a_y = (w0 * (ty - fq4) + w1 * (tyd - fqd4)) / den + cydd
         # within the tilt's acceleration limit, so that the turn about Q below is the one applied
         norm = math.hypot(a_x, a_y)
         a_lim = self.limits.tilt_acc_max_rad_s2
@@ -255,9 +279,24 @@ class Fmpa3DPlanner(Planner3D):
         ref = [bob[0] - r * n[0], bob[1] - r * n[1], bob[2] + r * (1.0 - n[2])]
         ref_d = [bob_d[i] - r * n_d[i] for i in range(3)]
         ref_dd = [bob_dd[i] - r * n_dd[i] for i in range(3)]
+        n_res = n
+        if p.rotation_cancel_hz is not None:
+            # Q stays where the vehicle's rotation less c would leave it: o = c x (0, 0, h0 + dz)
+            sq = self._q_rest_z
+            ref[0] += sq * cy_
+            ref[1] -= sq * cx_
+            ref_d[0] += sq * cyd
+            ref_d[1] -= sq * cxd
+            ref_dd[0] += sq * cydd
+            ref_dd[1] -= sq * cxdd
+            half = 0.5 * dt * dt
+            self.cancel = [cx_ + cxd * dt + half * cxdd, cy_ + cyd * dt + half * cydd, cxd + cxdd * dt,
+                           cyd + cydd * dt]
+            n_res = normal_terms(q[3] - cx_, q[4] - cy_, 0.0, 0.0, 0.0, 0.0)[0]  # the FMPA's own tilt
         if p.residual_return_hz is not None:
             # translation takes what the tilt does not: the tangential specific force at Q left by
             # the current tilt, cancelled, with a return to centre
+            n = n_res
             along = f_q[0] * n[0] + f_q[1] * n[1] + f_q[2] * n[2]
             w_c = 2.0 * math.pi * p.residual_return_hz
             pos, vel = self.residual
