@@ -265,6 +265,12 @@ class SideSillParams:
     z_rear) / wheelbase), roll ry1 = atan((z_left - z_right) / track) (each side's, each axle's
     mean). Defaults: 0.8 m/s, a 2 cm sill 0.3 m long (a door threshold with ramps), track 0.6 m,
     wheelbase 0.8 m, left side; the front wheel reaches the sill after ``lead_in_s``.
+
+    ``profile``: "sin2" (default) h sin^2(pi u / l): its curvature steps where each wheel meets
+    and leaves the sill, so the vehicle's roll and pitch accelerations step (2.9 rad/s^2 with the
+    defaults), a step of about 1.3 m/s^2 sideways at an object 0.45 m above the base that no
+    planner can cancel before it has seen it (docs/PHYSICS3D.md); "sin4" h sin^4(pi u / l):
+    curvature continuous (a sharper bump of the same height and length).
     """
 
     lead_in_s: float = 1.0
@@ -274,6 +280,7 @@ class SideSillParams:
     track_m: float = 0.6
     wheelbase_m: float = 0.8
     side: str = "left"
+    profile: str = "sin2"
     run_out_s: float = 1.0
     duration_s: float | None = None
 
@@ -282,6 +289,7 @@ class SideSillParams:
         _positive(section, v_m_s=self.v_m_s, height_m=self.height_m, length_m=self.length_m,
                   track_m=self.track_m, wheelbase_m=self.wheelbase_m)
         _choice(section, "side", self.side, ("left", "right"))
+        _choice(section, "profile", self.profile, ("sin2", "sin4"))
         _duration(section, self.duration_s)
 
 
@@ -562,6 +570,11 @@ class SideSillScenario(VehicleTrajectory3D):
         u = y - self.y_sill
         on = (u >= 0.0) & (u <= p.length_m)
         k = math.pi / p.length_m
+        if p.profile == "sin4":
+            sn, cs = np.sin(k * u), np.cos(k * u)
+            return (np.where(on, p.height_m * sn**4, 0.0),
+                    np.where(on, 4.0 * p.height_m * k * sn**3 * cs, 0.0),
+                    np.where(on, 4.0 * p.height_m * k * k * sn**2 * (3.0 * cs**2 - sn**2), 0.0))
         return (np.where(on, p.height_m * np.sin(k * u) ** 2, 0.0),
                 np.where(on, p.height_m * k * np.sin(2 * k * u), 0.0),
                 np.where(on, 2 * p.height_m * k * k * np.cos(2 * k * u), 0.0))

@@ -207,11 +207,25 @@ def test_the_3d_parameters_load_through_the_configurations_generic_loader():
         _build(Scenario3DParams, {"turn": {"speed": 1.0}}, "scenario")
 
 
-def test_fmpa3d_does_no_harm_on_the_side_sill():
-    """The weak case (docs/PHYSICS3D.md): roll and pitch steps the tilt cannot follow. With the
-    residual translation channel fmpa3d stays below the flat tray (without it: 0.236 vs 0.165)."""
+def test_fmpa3d_meets_the_03x_goal_on_the_side_sill_in_ideal_simulation():
+    """The counter-rotation channel (docs/PHYSICS3D.md): in ideal simulation fmpa3d stays below
+    0.3x the flat tray on the side sill (without it: 0.143 against 0.165), within every limit."""
     scenario = load_scenario3d("side-sill")
     m0 = run_simulation3d(scenario, make_planner3d("unactuated"), SETTINGS).metrics
     m3 = run_simulation3d(scenario, make_planner3d("fmpa3d", SETTINGS.model, SETTINGS.limits), SETTINGS).metrics
-    assert m3["mu_peak"] < m0["mu_peak"]
+    off = run_simulation3d(scenario, make_planner3d("fmpa3d", SETTINGS.model, SETTINGS.limits,
+                                                    fmpa3d=Fmpa3DParams(rotation_cancel_hz=None)), SETTINGS).metrics
+    assert m3["mu_peak"] <= 0.3 * m0["mu_peak"] and off["mu_peak"] > 0.5 * m0["mu_peak"]
     assert not m3["limits_exceeded"] and m3["stroke_peak_m"] < 0.8 * SETTINGS.limits.stroke_max_m
+
+
+def test_the_counter_rotation_leaves_level_driving_bit_for_bit():
+    """On level ground (no pitch or roll of the vehicle) the counter-rotation stays 0: the turn's
+    commands are the same bits with the channel on and off."""
+    scenario = load_scenario3d("turn")
+    runs = [run_simulation3d(scenario, make_planner3d("fmpa3d", SETTINGS.model, SETTINGS.limits,
+                                                      fmpa3d=Fmpa3DParams(rotation_cancel_hz=hz)), SETTINGS)
+            for hz in (None, 2.5)]
+    assert np.array_equal(runs[0].platform.qdd, runs[1].platform.qdd)
+    with pytest.raises(ValueError, match="planner.fmpa3d.rotation_cancel_hz"):
+        Fmpa3DParams(rotation_cancel_hz=0.0)

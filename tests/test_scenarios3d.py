@@ -31,6 +31,7 @@ RIGHT = {
     "turn": TurnScenario(TurnParams(direction="right")),
     "lane-change": LaneChangeScenario(LaneChangeParams(direction="right")),
     "side-sill": SideSillScenario(SideSillParams(side="right")),
+    "side-sill-sin4": SideSillScenario(SideSillParams(side="right", profile="sin4")),
 }
 
 
@@ -44,6 +45,10 @@ def _lateral_forward(m: Motion6):
 @pytest.mark.parametrize("name", list(SCENARIOS) + [f"{n} (right)" for n in RIGHT])
 def test_derivatives_and_rates_are_consistent_with_finite_differences(name):
     sc = SCENARIOS.get(name) or RIGHT[name.split(" ")[0]]
+    if name.startswith("side-sill-sin4"):  # curvature continuous: no step in the acceleration
+        fine = np.linspace(0.9, 3.0, 20001)
+        acc = sc.sample(fine).qdd
+        assert np.max(np.abs(np.diff(acc, axis=0))) < 0.02  # sin2: a 2.3 rad/s^2 step
     rng = np.random.default_rng(5)
     h = 1e-5
     t = np.sort(rng.uniform(sc.t_start_s + 0.01, sc.t_end_s - 0.01, 400))
@@ -85,7 +90,8 @@ def test_turn_is_a_clothoid_arc_clothoid_at_the_set_lateral_acceleration():
 def test_right_hand_versions_mirror_the_left():
     t = np.linspace(0.0, 3.0, 301)
     for name, right in RIGHT.items():
-        left, mirrored = SCENARIOS[name].sample(t), right.sample(t)
+        base = SideSillScenario(SideSillParams(profile="sin4")) if name == "side-sill-sin4" else SCENARIOS[name]
+        left, mirrored = base.sample(t), right.sample(t)
         mirror = np.array([-1, 1, 1, 1, -1, -1])  # x, ry, rz change sign
         np.testing.assert_allclose(mirrored.q, left.q * mirror, atol=1e-9, err_msg=name)
         np.testing.assert_allclose(mirrored.qdd, left.qdd * mirror, atol=1e-9, err_msg=name)
