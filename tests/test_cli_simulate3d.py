@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -260,3 +261,19 @@ def test_help_names_the_3d_scenarios_and_planners(capsys):
     out = " ".join(capsys.readouterr().out.split())
     for text in ("lane-change", "brake-in-turn", "fmpa3d", "no 3-D form", "rx1"):
         assert text in out, text
+
+
+def test_plot_run3d_takes_a_hil_runs_columns_with_a_lift_off(tmp_path):
+    """plot_run3d (the HIL's 3-D figure too) with only the columns it names, mu = inf where the
+    object lifts off and no vehicle attitude columns: a figure, no error."""
+    from tools.simulate3d import plot_run3d
+
+    t = np.linspace(0.0, 2.0, 401)
+    f_n = 9.81 - 12.0 * np.exp(-((t - 1.0) / 0.05) ** 2)  # lifts off near t = 1 s
+    f_tx, f_ty = 0.3 * np.sin(3 * t), 0.2 * np.cos(2 * t)
+    mu = np.where(f_n > 0, np.hypot(f_tx, f_ty) / np.where(f_n > 0, f_n, 1.0), np.inf)
+    cols = {"t": t, "x1": -np.sin(t), "y1": np.cos(t) * 0 + t, "rz1": 0.3 * t, "mu": mu, "f_tx": f_tx,
+            "f_ty": f_ty, "f_n": f_n, "rx2": 0.1 * np.sin(t), "ry2": -0.1 * np.sin(t)}
+    path = tmp_path / "plot.png"
+    plot_run3d(path, cols, "hil run", 0.3, {"t": t, "mu": 2 * mu}, math.radians(25.0))
+    assert path.stat().st_size > 10_000

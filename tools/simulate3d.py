@@ -166,24 +166,43 @@ def summary3d(r: Simulation3DResult) -> dict:
 
 def plot_run3d(path: Path, cols: dict[str, np.ndarray], title: str, mu_s: float,
                unactuated: dict[str, np.ndarray] | None = None, tilt_max_rad: float | None = None) -> None:
-    """Three panels: the path from above (the vehicle's origin, heading arrows); mu(t) on the
-    project's log axis (:func:`tools.report._mu_axis`: mu_s marked, peaks in the legend) with its
-    tangential components |f_tx| / f_n and |f_ty| / f_n and the unactuated run's mu
-    (``unactuated``: {"t", "mu"}); the tray's tilt vector (rx2, ry2) and its norm against the cone."""
+    """The figure of a 3-D run (ideal or HIL), three panels:
+
+    - the path from above: the vehicle's origin (x1, y1) coloured by mu on the log axis, heading
+      arrows, the start and where mu peaks;
+    - mu(t) on the project's log axis (:func:`tools.report._mu_axis`: mu_s marked, peaks in the
+      legend) with its two tangential components |f_tx| / f_n (sideways) and |f_ty| / f_n
+      (fore-aft), and the unactuated run's mu (``unactuated``: {"t", "mu"});
+    - the tray's tilt vector (rx2, ry2) and its norm against the cone (``tilt_max_rad``), with the
+      vehicle's pitch and roll (rx1, ry1) for reference (the tray counter-rotates them on sills).
+
+    ``cols``: the trajectory.csv columns of :func:`columns3d` (t, x1, y1, rz1, rx1, ry1, mu, f_tx,
+    f_ty, f_n, rx2, ry2); a HIL run passes its own columns of the same names."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
 
     t = cols["t"]
     fig = plt.figure(figsize=(13, 7.5), constrained_layout=True)
     grid = fig.add_gridspec(2, 2, width_ratios=(1, 1.7))
     ax_top = fig.add_subplot(grid[:, 0])
-    ax_top.plot(cols["x1"], cols["y1"], color="k", lw=1.5)
+    mu = np.asarray(cols["mu"], dtype=float)
+    finite = np.isfinite(mu)
+    shown = np.clip(np.where(finite, mu, np.nan), 1e-4, None)
+    ax_top.plot(cols["x1"], cols["y1"], color="0.8", lw=4.0, zorder=1)
+    points = ax_top.scatter(cols["x1"], cols["y1"], c=shown, s=6, cmap="viridis", zorder=2,
+                            norm=LogNorm(vmin=1e-4, vmax=max(1e-3, float(np.nanmax(shown)) if finite.any() else 1.0)))
+    fig.colorbar(points, ax=ax_top, label="mu (log)", shrink=0.6)
     every = max(1, t.size // 25)
     psi = cols["rz1"][::every]
     ax_top.quiver(cols["x1"][::every], cols["y1"][::every], -np.sin(psi), np.cos(psi), angles="xy",
                   color="tab:blue", width=0.005, scale=14)
     ax_top.plot(cols["x1"][:1], cols["y1"][:1], "o", color="tab:green", label="start")
+    if finite.any():
+        k = int(np.nanargmax(np.where(finite, mu, np.nan)))
+        ax_top.plot(cols["x1"][k], cols["y1"][k], "x", color="tab:red", ms=10, mew=2,
+                    label=f"mu peak {fmt_mu(mu[k])} at {t[k]:.2f} s")
     ax_top.set_aspect("equal", adjustable="datalim")
     ax_top.set(xlabel="x1 [m] (right)", ylabel="y1 [m] (forward)", title="path, top view (arrows: heading)")
     ax_top.legend(loc="best", fontsize=8)
@@ -207,6 +226,9 @@ def plot_run3d(path: Path, cols: dict[str, np.ndarray], title: str, mu_s: float,
     ax_tilt.plot(t, cols["rx2"] * deg, color="tab:blue", label="rx2 (about x: pitch)")
     ax_tilt.plot(t, cols["ry2"] * deg, color="tab:purple", label="ry2 (about y: roll)")
     ax_tilt.plot(t, np.hypot(cols["rx2"], cols["ry2"]) * deg, color="k", lw=1.4, label="|tilt|")
+    if "rx1" in cols and "ry1" in cols and (np.any(cols["rx1"] != 0) or np.any(cols["ry1"] != 0)):
+        ax_tilt.plot(t, cols["rx1"] * deg, color="tab:blue", lw=0.8, ls=":", label="vehicle pitch rx1")
+        ax_tilt.plot(t, cols["ry1"] * deg, color="tab:purple", lw=0.8, ls=":", label="vehicle roll ry1")
     if tilt_max_rad is not None:
         ax_tilt.axhline(tilt_max_rad * deg, color="tab:orange", ls="--", lw=1, label="tilt cone")
     ax_tilt.set(xlabel="t [s]", ylabel="tray tilt [deg]", title="tilt vector (relative to the vehicle)")
