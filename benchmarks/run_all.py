@@ -7,7 +7,8 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 BENCHMARKS = ("bench_simulate.py", "bench_planners.py", "bench_offline.py", "bench_hil.py", "bench_mpc.py",
-              "bench_model3d.py", "bench_loop3d.py")
+              "bench_model3d.py", "bench_loop3d.py",
+              "bench_latency3d.py")
 
 if __name__ == "__main__":
     for name in BENCHMARKS:

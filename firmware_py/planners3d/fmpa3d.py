@@ -29,6 +29,16 @@ the object's centre of mass, and translation from a spherical pendulum (DESIGN.m
   0.0084, lane-change 0.0199 -> 0.0124, side-sill 0.236 -> 0.143 (unactuated 0.165),
   brake-in-turn 0.028 -> 0.037, horizontal 0.0106 -> 0.0069; a 0.2 Hz return runs the sill into
   the stroke (0.77).
+- Counter-rotation (``rotation_cancel_hz``, 2.5 Hz; None: off): the vehicle's pitch and roll
+  phi1, integrated from its body rates, split into a critically damped low-pass l and the rest
+  c = l - phi1. The tray turns by c (its acceleration c'' = l'' - alpha1 fed forward, no lag),
+  its origin moves by c x (0, 0, h0 + dz) so that Q stays where it was, and the FMPA above works
+  on the vehicle with c taken out (rates less -c', specific force turned back by c). Floor bumps
+  (pitch and roll at a few Hz) are cancelled kinematically, where tilting into their lever-arm
+  accelerations saturated the tilt. Measured (ideal, mu_peak, without -> with): side-sill 0.143
+  -> 0.0178 (unactuated 0.165), wave 0.0091 -> 0.0083; level driving gives the same bits (c = 0).
+  Below 2 Hz the channel takes the wave's 0.5 Hz pitch too and its lever arm runs the
+  translation into the stroke (1.5 Hz: 0.59).
 - The tray's yaw is held at 0.
 
 The cone, the box and the legs are the limiter's (:mod:`firmware_py.platform3d`).
@@ -55,7 +65,8 @@ class Fmpa3DParams:
     the target tilt's rate estimate [Hz]), rotate_about_m (the tray's turning point above its
     surface [m]; None: the object's centre of mass, dz), yaw_hold_hz (PD that holds rz2 = 0),
     residual_return_hz (the residual translation's return to centre [Hz]; None: no residual
-    channel), target_lp_hz (a low-pass on the target's input [Hz]; None: the input itself),
+    channel), rotation_cancel_hz (the counter-rotation's crossover [Hz]; None: off), target_lp_hz
+    (a low-pass on the target's input [Hz]; None: the input itself),
     pendulum (length, damping, drive low-pass, tracking: ``[planner.fmpa3d.pendulum]``)."""
 
     horizon_points_s: tuple[float, ...] = (0.03, 0.06)
