@@ -173,9 +173,11 @@ class Platform3DLimiter:
             u = tau_d / speed if speed > 1e-12 else None
         if u is not None:
             v_r = float(tau_d @ u)
-            # moving along the edge also carries the tilt outwards: r'' = a_r + v_t^2 / r
+            # moving along the edge also carries the tilt outwards: r'' = a_r + v_t^2 / r, with r
+            # at least half the cone (near the centre the split into v_r and v_t is singular:
+            # v_t^2 / r grew without bound and braked a tilt passing the centre far from the edge)
             v_t_sq = max(float(tau_d @ tau_d) - v_r * v_r, 0.0)
-            centripetal = v_t_sq / radius if radius > 1e-12 else 0.0
+            centripetal = v_t_sq / max(radius, 0.5 * t_max)
             coast = radius + v_r * dt
             u_hi = min(w_max, float(_max_rate_towards(np.array(t_max - coast), np.array(v_r),
                                                       np.array(self.BRAKE_SHARE * a_max), dt)))
@@ -311,7 +313,7 @@ class ScalarPlatform3DLimiter(Platform3DLimiter):
         if u0 is not None:
             v_r = v0 * u0 + v1 * u1
             v_t_sq = max(v0 * v0 + v1 * v1 - v_r * v_r, 0.0)
-            centripetal = v_t_sq / radius if radius > 1e-12 else 0.0
+            centripetal = v_t_sq / max(radius, 0.5 * t_max)
             coast = radius + v_r * dt
             brake = self.BRAKE_SHARE * a_max
             ad = brake * dt

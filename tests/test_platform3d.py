@@ -223,3 +223,16 @@ def test_scalar_limiter_refuses_bad_commands():
         ScalarPlatform3DLimiter().step([0.0, 0.0, 0.0, math.inf, 0.0, 0.0], DT)
     with pytest.raises(ValueError, match="6 finite numbers"):
         ScalarPlatform3DLimiter().step([0.0] * 5, DT)
+
+
+@pytest.mark.parametrize("make", [lambda: Platform3DLimiter(LIMITS), lambda: ScalarPlatform3DLimiter(LIMITS)])
+def test_a_tilt_passing_near_the_centre_is_not_braked(make):
+    """Moving sideways 0.1 mrad from the centre, far from the cone's edge: the command passes
+    unchanged (the radial rule's v_t^2 / r once grew without bound there: fmpa3d on sill-left:0
+    got -207 rad/s^2 for 0 commanded and mu 1.86)."""
+    limiter = make()
+    limiter.reset(Motion6(np.array([0.0, 0.0, 0.0, 1e-4, 0.0, 0.0]), np.array([0.0, 0.0, 0.0, 0.0, 0.25, 0.0]),
+                          np.zeros(6)))
+    applied = limiter.step(np.array([0.0, 0.0, 0.0, 1.0, -2.0, 0.0]), DT)
+    np.testing.assert_allclose(applied.qdd[3:5], [1.0, -2.0], atol=1e-12)
+    assert limiter.clamped_steps == 0

@@ -12,8 +12,9 @@ the object's centre of mass, and translation from a spherical pendulum (DESIGN.m
   this is the FMPA's look-ahead search on mu^2, solved in closed form rather than by Brent's
   method (with look-ahead points 30 and 60 ms it acts as a PD law of about 4 Hz, damping 0.7),
   capped at the tilt acceleration limit so that the turn about Q below is computed for the
-  acceleration actually applied. It is not the planar FMPA's search over L (whose other terms,
-  normal force, tipping, limits, are left to the limiter here).
+  acceleration actually applied (and, likewise, so that the rate stays within the rate limit at
+  the step's end: brake-in-turn 0.037 -> 0.023). It is not the planar FMPA's search over L
+  (whose other terms, normal force, tipping, limits, are left to the limiter here).
 - Turning about Q: the tray origin adds r (e_z - n) with n = R_2 e_z the tray normal (planar:
   y2 = r sin theta2, z2 = r (1 - cos theta2)), r = dz by default, so the tilt does not push the
   object sideways.
@@ -279,11 +280,17 @@ class Fmpa3DPlanner(Planner3D):
         fq3, fq4, fqd3, fqd4 = q[3] - cx_, q[4] - cy_, qd[3] - cxd, qd[4] - cyd
         a_x = (w0 * (tx - fq3) + w1 * (txd - fqd3)) / den + cxdd
         a_y = (w0 * (ty - fq4) + w1 * (tyd - fqd4)) / den + cydd
-        # within the tilt's acceleration limit, so that the turn about Q below is the one applied
+        # within the tilt's acceleration limit and, at the step's end, its rate limit (the
+        # limiter's rate guard), so that the turn about Q below is the one applied
         norm = math.hypot(a_x, a_y)
         a_lim = self.limits.tilt_acc_max_rad_s2
         if norm > a_lim:
             a_x, a_y = a_x * (a_lim / norm), a_y * (a_lim / norm)
+        w_max = self.limits.tilt_rate_max_rad_s
+        v0, v1 = qd[3] + a_x * dt, qd[4] + a_y * dt
+        speed = math.hypot(v0, v1)
+        if speed > w_max:
+            a_x, a_y = (v0 * (w_max / speed) - qd[3]) / dt, (v1 * (w_max / speed) - qd[4]) / dt
         # turning about Q: the origin follows r (e_z - n) and its derivatives
         n, n_d, n_dd = normal_terms(q[3], q[4], qd[3], qd[4], a_x, a_y)
         r = self.r
