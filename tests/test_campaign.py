@@ -350,7 +350,8 @@ def test_resume_refuses_a_changed_spec(tiny, tmp_path):
 
 
 def test_shipped_specs_are_valid():
-    for name, at_least in (("smoke.toml", 20), ("robustness.toml", 500), ("tuning.toml", 10)):
+    for name, at_least in (("smoke.toml", 20), ("robustness.toml", 500), ("tuning.toml", 10),
+                           ("families3d.toml", 60)):
         spec = load_spec(ROOT / "campaigns" / name)
         assert len(spec.tasks) >= at_least, name
 
