@@ -32,7 +32,9 @@ Robustness:
   with Q(t - t_filter) and `age_s` = t - time of the last accepted measurement tells the caller
   when to call the estimate stale.
 - outliers: per-channel normalised innovation squared (NIS, chi-square with 1 DOF) gate;
-  a gated channel is left out of the update and counted in `rejected_count`. After
+  a gated channel is left out of the update and counted in `rejected_count`. The gate's
+  variance adapts to a sustained excess of the innovations (`gate_adapt_s`: vibration is signal,
+  not outliers). After
   `max_consecutive_rejections` in a row on one channel the measurement is taken as a real step
   (e.g. a bump, not a spike): the channel is re-initialised at the measurement, counted in
   `reinitialised_count`.
@@ -94,6 +96,14 @@ class EstimatorParams:
     """Std of alpha1' at initialisation [rad/s^3]."""
     gate_nis_threshold: float = 25.0
     """Per-channel NIS gate (chi-square, 1 DOF): 25 = a 5-sigma innovation."""
+    gate_adapt_s: float = 0.5
+    """Averaging time [s] of each channel's excess innovation variance (beyond the model's
+    P + R), added to the gate's variance (0: a fixed gate). A spike adds at most its clipped
+    share; a sustained band the constant-jerk model cannot follow (a floor vibrating at 8 Hz)
+    widens the gate instead of being rejected sample after sample and re-initialised at its
+    peaks, which biased f_y by +-0.3 m/s^2 for seconds and made 3DOF-FMPA tilt the tray 40 mrad
+    on a vibrating floor (HIL vibration:100, seed 100: mu_peak 0.127 against 0.086 unactuated
+    with the fixed gate, 0.086 with this one)."""
     max_consecutive_rejections: int = 4
     """After this many gated samples in a row a channel is re-initialised at the measurement
     (20 ms at 200 Hz: longer than a spike, shorter than the 3 Hz platform reacts to)."""
@@ -107,7 +117,7 @@ class EstimatorParams:
             "initial_alpha_std_rad_s2", "initial_alpha_rate_std_rad_s3", "gate_nis_threshold",
             "dt_resolution_s",
         )
-        non_negative = ("accel_quantisation_m_s2", "accel_extra_noise_std_m_s2",
+        non_negative = ("accel_quantisation_m_s2", "accel_extra_noise_std_m_s2", "gate_adapt_s",
                         "gyro_quantisation_rad_s")
         for name in positive:
             value = getattr(self, name)
@@ -232,6 +242,7 @@ class VehicleMotionEstimator:
         self._consecutive_rejections = [0, 0, 0]
         self.rejected_count = 0
         self.reinitialised_count = 0
+        self._excess_innovation_var = [0.0, 0.0, 0.0]
         self.update_count = 0
 
     @property
@@ -371,6 +382,18 @@ class VehicleMotionEstimator:
         variances = (float(cov[_FY, _FY]) + self._r_f, float(cov[_FZ, _FZ]) + self._r_f,
                      float(cov[_OMEGA, _OMEGA]) + self._r_w)
         gate = self._gate
+        adapt_s = self.params.gate_adapt_s
+        if adapt_s > 0.0:
+            # adaptive gate: the gate's variance includes each channel's tracked excess innovation
+            # variance; each innovation enters clipped at the gate, so one spike moves it little
+            share = min(1.0, dt / adapt_s)
+            excess = self._excess_innovation_var
+            variances = tuple(v + e for v, e in zip(variances, excess))
+            for i in range(3):
+                innovation = z[i] - predicted[i]
+                seen = min(innovation * innovation, gate * variances[i])
+                model_var = variances[i] - excess[i]
+                excess[i] += share * (max(seen - model_var, 0.0) - excess[i])
         mask = 0
         all_accepted = True
         for i in range(3):

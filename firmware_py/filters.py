@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["Biquad", "lowpass2", "highpass2", "lowpass1", "highpass1"]
+__all__ = ["Biquad", "lowpass2", "highpass2", "lowpass1", "highpass1", "SpectralGate"]
 
 
 class Biquad:
@@ -63,3 +63,63 @@ def highpass1(f_hz: float, fs_hz: float) -> Biquad:
     """First-order high-pass as a degenerate biquad."""
     k = _check(f_hz, fs_hz)
     return Biquad(1 / (1 + k), -1 / (1 + k), 0.0, (k - 1) / (1 + k), 0.0)
+
+
+class SpectralGate:
+    """A weight in [0, 1] from the power of some signals above a corner: 1 (open) while their
+    combined rms above ``corner_hz`` stays below ``rms_lo``, 0 (closed) above ``rms_hi``, linear
+    between. Each channel goes through a second-order high-pass; the squared outputs are summed
+    and tracked by a first-order average that rises with ``attack_s`` and falls with
+    ``release_s`` (a short burst barely moves it, a sustained band closes it within ~attack_s).
+
+    Units of ``rms_lo`` / ``rms_hi`` are the channels' own (all channels alike). No I/O, scalar
+    per sample. Raises ValueError for a corner outside (0, fs/2) or thresholds not 0 <= lo < hi.
+    """
+
+    __slots__ = ("_filters", "_attack", "_release", "_lo2", "_hi2", "power", "weight", "_primed")
+
+    def __init__(self, corner_hz: float, fs_hz: float, rms_lo: float, rms_hi: float,
+                 attack_s: float = 0.1, release_s: float = 1.0, n_channels: int = 1) -> None:
+        if not (math.isfinite(rms_lo) and math.isfinite(rms_hi) and 0.0 <= rms_lo < rms_hi):
+            raise ValueError(f"gate thresholds must be 0 <= lo < hi, got ({rms_lo!r}, {rms_hi!r})")
+        for name, v in (("attack_s", attack_s), ("release_s", release_s)):
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"gate {name} must be > 0, got {v!r}")
+        if not (isinstance(n_channels, int) and n_channels >= 1):
+            raise ValueError(f"gate n_channels must be an int >= 1, got {n_channels!r}")
+        self._filters = [highpass2(corner_hz, fs_hz) for _ in range(n_channels)]
+        dt = 1.0 / fs_hz
+        self._attack = min(1.0, dt / attack_s)
+        self._release = min(1.0, dt / release_s)
+        self._lo2, self._hi2 = rms_lo * rms_lo, rms_hi * rms_hi
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the history: open, and the next sample primes the high-passes (no start-up step)."""
+        self.power = 0.0
+        self.weight = 1.0
+        self._primed = False
+
+    def step(self, *values: float) -> float:
+        """Feed one sample of every channel; returns the new weight."""
+        filters = self._filters
+        if not self._primed:
+            for filt, v in zip(filters, values):
+                filt.reset(v)
+            self._primed = True
+        p = 0.0
+        for filt, v in zip(filters, values):
+            y = filt(v)
+            p += y * y
+        power = self.power
+        power += (self._attack if p > power else self._release) * (p - power)
+        self.power = power
+        lo2, hi2 = self._lo2, self._hi2
+        if power <= lo2:
+            self.weight = 1.0
+        elif power >= hi2:
+            self.weight = 0.0
+        else:
+            rms = math.sqrt(power)
+            self.weight = (hi2 ** 0.5 - rms) / (hi2 ** 0.5 - lo2 ** 0.5)
+        return self.weight

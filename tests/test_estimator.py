@@ -311,3 +311,31 @@ def test_extrapolation_terms_are_the_transition_bit_for_bit(dt):
     f, q = est._transition(dt)
     assert np.array_equal(f_x, f) and q_diag == tuple(q.diagonal().tolist())
     assert h == round(dt / est.params.dt_resolution_s) * est.params.dt_resolution_s
+
+
+def _vibration_run(params):
+    """Standing on a floor that vibrates at 8 Hz: f_z +-1.5 m/s^2, omega +-0.05 rad/s, f_y small."""
+    est = VehicleMotionEstimator(params)
+    rng = np.random.default_rng(7)
+    errors = []
+    for k in range(int(4.0 / DT)):
+        t = k * DT
+        s = math.sin(2 * math.pi * 8.0 * t)
+        f = np.array([0.1 * s, G + 1.5 * s]) + rng.normal(0.0, 0.02, 2)
+        est.update(t, f, 0.05 * math.cos(2 * math.pi * 8.0 * t))
+        if t > 1.0:
+            errors.append(est.estimate_at(t).f_imu_vehicle - np.array([0.1 * s, G + 1.5 * s]))
+    return est, np.array(errors)
+
+
+def test_vibration_is_signal_not_outliers_with_the_adaptive_gate():
+    """A fixed gate rejects a sustained 8 Hz band sample after sample and re-initialises at its
+    peaks, which biases the estimate; the adaptive gate tracks it (what made the 3DOF-FMPA tilt
+    the tray on vibrating floors)."""
+    fixed, fixed_err = _vibration_run(EstimatorParams(gate_adapt_s=0.0))
+    adaptive, adaptive_err = _vibration_run(EstimatorParams())
+    assert fixed.reinitialised_count > 10  # the failure this guards against is real
+    assert adaptive.reinitialised_count <= 3  # at the abrupt onset only
+    assert adaptive.rejected_count < 0.02 * adaptive.update_count
+    assert np.max(np.abs(adaptive_err[:, 1])) < 0.5 * np.max(np.abs(fixed_err[:, 1]))
+    assert abs(np.mean(adaptive_err[:, 1])) < 0.05

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_py.filters import Biquad, highpass1, highpass2, lowpass1, lowpass2
+from firmware_py.filters import Biquad, SpectralGate, highpass1, highpass2, lowpass1, lowpass2
 
 FS = 200.0
 MINUS_3DB = 1.0 / math.sqrt(2.0)
@@ -104,3 +104,58 @@ def test_biquad_is_a_direct_form_ii_transposed_section():
     f = Biquad(1.0, 0.5, 0.0, 0.25, 0.0)
     out = [f(1.0), f(0.0), f(0.0), f(0.0)]
     np.testing.assert_allclose(out, [1.0, 0.25, -0.0625, 0.015625])
+
+
+def _gate_run(gate, signal):
+    return np.array([gate.step(v) for v in signal])
+
+
+def test_spectral_gate_stays_open_below_its_corner_and_closes_on_a_sustained_band():
+    fs = 200.0
+    t = np.arange(0.0, 3.0, 1.0 / fs)
+    # 1 Hz at 2 m/s^2 (a vehicle's manoeuvre) is far below a 4 Hz corner: stays open
+    slow = _gate_run(SpectralGate(4.0, fs, 0.15, 0.3, attack_s=0.05), 2.0 * np.cos(2 * math.pi * 1.0 * t))
+    assert slow.min() == 1.0
+    # 8 Hz at 0.6 m/s^2 rms (a vibrating floor): closed within a few attack times, and stays closed
+    fast = _gate_run(SpectralGate(4.0, fs, 0.15, 0.3, attack_s=0.05),
+                     0.6 * math.sqrt(2) * np.sin(2 * math.pi * 8.0 * t))
+    closed_at = t[np.argmax(fast == 0.0)]
+    assert fast[-1] == 0.0 and closed_at < 0.2 and np.all(fast[t > 0.3] == 0.0)
+
+
+def test_spectral_gate_weight_is_linear_in_rms_between_the_thresholds():
+    fs = 200.0
+    gate = SpectralGate(4.0, fs, 0.2, 0.4, attack_s=0.05, release_s=0.05)
+    t = np.arange(0.0, 3.0, 1.0 / fs)
+    w = _gate_run(gate, 0.3 * math.sqrt(2) * np.sin(2 * math.pi * 20.0 * t))  # 0.3 rms, well above 4 Hz
+    assert abs(np.mean(w[t > 2.0]) - 0.5) < 0.08  # halfway between 0.2 and 0.4
+
+
+def test_spectral_gate_short_burst_barely_moves_it_and_release_reopens():
+    fs = 200.0
+    gate = SpectralGate(4.0, fs, 0.15, 0.3, attack_s=0.1, release_s=0.5)
+    burst = np.zeros(int(2.0 * fs))
+    burst[100] = 1.0  # one 1 m/s^2 sample: a spike, not a band
+    w = _gate_run(gate, burst)
+    assert w.min() > 0.5 and w[-1] == 1.0  # never closes, and opens again
+    t = np.arange(0.0, 4.0, 1.0 / fs)
+    sustained = np.where(t < 1.0, 1.0 * np.sin(2 * math.pi * 10.0 * t), 0.0)
+    w = _gate_run(gate, sustained)
+    assert w[int(0.9 * fs)] == 0.0 and w[-1] == 1.0  # closed during, open again after the release
+
+
+def test_spectral_gate_reset_and_bad_parameters():
+    gate = SpectralGate(4.0, 200.0, 0.1, 0.2, n_channels=2)
+    gate.step(5.0, 5.0)  # first sample primes the filters: a constant input is no band
+    assert gate.step(5.0, 5.0) == 1.0 and gate.power == 0.0
+    gate.reset()
+    assert gate.weight == 1.0 and gate.power == 0.0
+    for kwargs, match in (({"rms_lo": 0.3, "rms_hi": 0.2}, "0 <= lo < hi"),
+                          ({"rms_lo": -1.0, "rms_hi": 0.2}, "0 <= lo < hi"),
+                          ({"attack_s": 0.0}, "attack_s"), ({"release_s": math.nan}, "release_s"),
+                          ({"n_channels": 0}, "n_channels")):
+        args = {"rms_lo": 0.1, "rms_hi": 0.2, **kwargs}
+        with pytest.raises(ValueError, match=match):
+            SpectralGate(4.0, 200.0, **args)
+    with pytest.raises(ValueError, match="corner"):
+        SpectralGate(150.0, 200.0, 0.1, 0.2)

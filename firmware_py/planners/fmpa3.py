@@ -10,6 +10,19 @@ The vehicle's signals (specific force f, pitch acceleration alpha1) are split at
   -f_z,mid, double-integrated with a return-to-centre spring so it cannot drift), plus the
   translation that turns the tray about the object's centre of mass (below).
 
+Do no harm (the quiet gate, ``quiet_gate_hz`` > 0): a :class:`~firmware_py.filters.SpectralGate` on
+the vehicle's heave force f_z and the rotation's push at the object (h0 + dz) alpha1 above
+``quiet_gate_hz`` (4 Hz) blends the planner's input from the input itself (gate open: what follows)
+to its low band (``quiet_band_hz``, 1 Hz; gate closed) and scales the mid band by the same weight.
+Rough floors, sills and vibration put a sustained band there that the 3 Hz drives cannot follow:
+the FMPA's tilt search chased it at its full tilt acceleration, and what the drives made of that
+was a low-frequency tilt wander of 10-40 mrad against a 5 mrad floor pitch (HIL vibration:100,
+seed 100: mu_peak 0.150, unactuated 0.086; with the gate and the estimator's adaptive gate 0.086).
+The paper's scenarios and smooth driving never open it (their band stays below 0.1 m/s^2 rms;
+horizontal and wave results are bit-identical). In ideal simulation, where the platform follows
+everything, the gate gives up what a perfect platform could do (vibration:5 0.013 without the
+gate, 0.038 with it, 0.037 unactuated): the gate describes the drives, not the physics.
+
 Where we depart from the paper's figure, and why (measured with ``aac simulate``, ideal):
 
 - The FMPA sees the input itself, not its low band. Our FMPA evaluates the full model including
@@ -32,7 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..cost import CostParams
-from ..filters import lowpass2
+from ..filters import SpectralGate, lowpass2
 from ..model import ObjectParams, PlanarMotion
 from ..platform import PlatformLimits
 from .base import Planner, VehicleInput
@@ -48,12 +61,22 @@ class Fmpa3Params:
     point above its surface ``rotate_about_m`` [m] (omit: the object's centre of mass, dz); the FMPA
     and pendulum parts take their parameters from ``[planner.fmpa3.fmpa]`` and
     ``[planner.fmpa3.pendulum]`` (the FMPA here looks ahead 30 and 60 ms: without the sideways push
-    nothing forces the look-ahead past 0.1 s)."""
+    nothing forces the look-ahead past 0.1 s).
+
+    The quiet gate (module docstring): ``quiet_gate_hz`` its corner [Hz] (0: off),
+    ``quiet_gate_m_s2`` the rms [m/s^2] of the band where it starts to close and where it is shut,
+    ``quiet_band_hz`` the low band kept when shut [Hz], ``quiet_attack_s`` / ``quiet_release_s``
+    how fast it closes and reopens [s]."""
 
     low_hz: float = 1.5
     mid_hz: float = 3.0
     heave_return_hz: float = 0.5
     rotate_about_m: float | None = None
+    quiet_gate_hz: float = 4.0
+    quiet_gate_m_s2: tuple[float, float] = (0.15, 0.3)
+    quiet_band_hz: float = 1.0
+    quiet_attack_s: float = 0.05
+    quiet_release_s: float = 1.0
     fmpa: FmpaParams = field(default_factory=lambda: FmpaParams(horizon_points_s=(0.03, 0.06)))
     pendulum: PendulumParams = field(default_factory=PendulumParams)
 
@@ -61,6 +84,16 @@ class Fmpa3Params:
         if self.rotate_about_m is not None and not (math.isfinite(self.rotate_about_m) and self.rotate_about_m >= 0):
             raise ValueError(f"planner.fmpa3.rotate_about_m must be >= 0, got {self.rotate_about_m!r}")
         for name in ("low_hz", "mid_hz", "heave_return_hz"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"planner.fmpa3.{name} must be a positive number, got {value!r}")
+        if not (math.isfinite(self.quiet_gate_hz) and self.quiet_gate_hz >= 0.0):
+            raise ValueError(f"planner.fmpa3.quiet_gate_hz must be >= 0 (0: no gate), got {self.quiet_gate_hz!r}")
+        lo, hi = self.quiet_gate_m_s2
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo < hi):
+            raise ValueError(f"planner.fmpa3.quiet_gate_m_s2 must be [lo, hi] with 0 <= lo < hi, "
+                             f"got {self.quiet_gate_m_s2!r}")
+        for name in ("quiet_band_hz", "quiet_attack_s", "quiet_release_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"planner.fmpa3.{name} must be a positive number, got {value!r}")
@@ -93,18 +126,38 @@ class Fmpa3Planner(Planner):
         self.pendulum.reset(dt_s)
         self.predictor = InputPredictor(dt_s, p.fmpa.rate_filter_hz)
         self.heave = (0.0, 0.0)  # heave reference z [m] and z' [m/s]
+        self.quiet = [lowpass2(min(p.quiet_band_hz, 0.45 * fs), fs) for _ in range(3)]
+        self.gate = (SpectralGate(min(p.quiet_gate_hz, 0.45 * fs), fs, *p.quiet_gate_m_s2,
+                                  attack_s=p.quiet_attack_s, release_s=p.quiet_release_s, n_channels=2)
+                     if p.quiet_gate_hz > 0.0 else None)
+        self.open = self.open_min = 1.0
         self._first = True
 
     def step(self, u: VehicleInput, state: PlanarMotion) -> np.ndarray:
         dt, p = self.dt_s, self.params
         x = (float(u.f_vehicle[0]), float(u.f_vehicle[1]), float(u.alpha1_rad_s2))
         if self._first:
-            for filt, x0 in zip(self.low + self.mid, x + x):
+            for filt, x0 in zip(self.low + self.mid + self.quiet, x + x + x):
                 filt.reset(x0)
             self._first = False
+        # Do no harm: where the vehicle's motion has a sustained band the drives cannot follow
+        # (rough floors, sills, vibration), the planner sees only the input's low band and drops the
+        # mid band, so it stops chasing what the tray cannot follow (see the module docstring).
+        quiet = [filt(v) for filt, v in zip(self.quiet, x)]
+        if self.gate is not None:
+            w = self.open = self.gate.step(x[1], (self.model.h0 + self.model.dz) * x[2])
+            self.open_min = min(self.open_min, w)
+        else:
+            w = 1.0
+        if w < 1.0:
+            x = tuple(q + w * (v - q) for q, v in zip(quiet, x))
+            rate = u.f_vehicle_rate
+            u = VehicleInput(u.t_s, np.array(x[:2]), u.omega1_rad_s, x[2],
+                             None if rate is None else w * np.asarray(rate),
+                             None if u.alpha1_rate_rad_s3 is None else w * u.alpha1_rate_rad_s3)
         low = [filt(v) for filt, v in zip(self.low, x)]
         upto_mid = [filt(v) for filt, v in zip(self.mid, x)]
-        mid = [b - a for a, b in zip(low, upto_mid)]
+        mid = [w * (b - a) for a, b in zip(low, upto_mid)]
         # Translation: pendulum on low + mid, minus the mid-band heave.
         self.pendulum.drive_pendulum(u)
         w_c = 2.0 * math.pi * p.heave_return_hz
@@ -139,4 +192,4 @@ class Fmpa3Planner(Planner):
         return np.array([trans[0] + pivot_acc[0], trans[1] + pivot_acc[1], alpha])
 
     def diagnostics(self) -> dict:
-        return self.core.diagnostics()
+        return {**self.core.diagnostics(), "quiet_gate_open_min": self.open_min}
