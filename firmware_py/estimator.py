@@ -45,7 +45,8 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-__all__ = ["EstimatorParams", "VehicleMotionEstimate", "VehicleMotionEstimator"]
+__all__ = ["EstimatorParams", "VehicleMotionEstimate", "VehicleMotionEstimator", "VehicleMotionEstimate3D",
+           "VehicleMotionEstimator3D"]
 
 STANDARD_GRAVITY_M_S2 = 9.80665
 
@@ -489,3 +490,179 @@ class VehicleMotionEstimator:
     def _require_initialised(self) -> None:
         if not self._initialised:
             raise RuntimeError("VehicleMotionEstimator has no sample yet: call update() first")
+
+
+# ---------------------------------------------------------------------------------------------
+# The 3-D estimator: all three axes of the accelerometer and the gyro
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class VehicleMotionEstimate3D:
+    """The vehicle's motion at time `t_s` as seen at the IMU, vehicle axes {2} (x right,
+    y forward, z up; rates: x pitch, y roll, z yaw). Arrays (3,) are read-only."""
+
+    t_s: float
+    f_imu_vehicle: np.ndarray        # specific force at the IMU [m/s^2]
+    f_imu_rate_vehicle: np.ndarray   # its time derivative [m/s^3]
+    omega1_rad_s: np.ndarray         # angular velocity (body axes) [rad/s]
+    alpha1_rad_s2: np.ndarray        # its derivative [rad/s^2]
+    alpha1_rate_rad_s3: np.ndarray   # the second derivative [rad/s^3]
+    age_s: float                     # t_s - time of the last accepted measurement [s]
+    f_imu_std_vehicle: np.ndarray    # 1-sigma of f_imu_vehicle [m/s^2]
+    omega1_std_rad_s: np.ndarray     # 1-sigma of omega1_rad_s [rad/s]
+
+
+class VehicleMotionEstimator3D:
+    """The planar filter's model on all six IMU channels: per force axis (value, rate) driven by
+    white d2f/dt2, per gyro axis (omega, alpha, alpha') driven by white alpha''; 15 states.
+
+    The blocks are independent and each is measured in its first state, so the joint Kalman
+    filter is exactly six small filters; they run stacked (numpy over the three axes of each
+    kind). The blocks' F(dt) and Q(dt) are the planar :class:`VehicleMotionEstimator`'s own
+    (its force block and its rate block: one model, one implementation), the measurement noise,
+    NIS gate, re-initialisation after ``max_consecutive_rejections``, ``shift`` and
+    ``estimate_at`` behave as there, per channel. For motion in the vehicle's y-z plane the
+    (f_y, f_z, omega_x) channels follow the planar filter's equations (tested)."""
+
+    def __init__(self, params: EstimatorParams | None = None) -> None:
+        self._model = VehicleMotionEstimator(params)   # F(dt), Q(dt) and the noise model
+        self.params = self._model.params
+        self._r = np.array([self._model._r_f] * 3 + [self._model._r_w] * 3)
+        self._gate = float(self.params.gate_nis_threshold)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything; the next `update` initialises the filter."""
+        self._initialised = False
+        self._t_filter = math.nan
+        self._t_last_accepted = math.nan
+        self._xf = np.zeros((3, 2))          # per force axis: (f, f')
+        self._pf = np.zeros((3, 2, 2))
+        self._xw = np.zeros((3, 3))          # per gyro axis: (omega, alpha, alpha')
+        self._pw = np.zeros((3, 3, 3))
+        self._rejections = np.zeros(6, dtype=int)
+        self.rejected_count = 0
+        self.reinitialised_count = 0
+        self.update_count = 0
+
+    @property
+    def is_initialised(self) -> bool:
+        return self._initialised
+
+    @property
+    def t_filter_s(self) -> float:
+        return self._t_filter
+
+    @property
+    def t_last_accepted_s(self) -> float:
+        return self._t_last_accepted
+
+    def _blocks(self, dt: float):
+        """(F_f, Q_f, F_w, Q_w) for dt: the planar filter's force and rate blocks."""
+        f, q = self._model._transition(dt)
+        return f[0:2, 0:2], q[0:2, 0:2], f[4:7, 4:7], q[4:7, 4:7]
+
+    def _initial_channel(self, i: int, z: float) -> None:
+        p = self.params
+        if i < 3:
+            self._xf[i] = (z, 0.0)
+            self._pf[i] = np.diag([self._r[i], p.initial_f_rate_std_m_s3 ** 2])
+        else:
+            j = i - 3
+            self._xw[j] = (z, 0.0, 0.0)
+            self._pw[j] = np.diag([self._r[i], p.initial_alpha_std_rad_s2 ** 2,
+                                   p.initial_alpha_rate_std_rad_s3 ** 2])
+
+    @staticmethod
+    def _vector(name: str, v) -> np.ndarray:
+        a = np.asarray(v, dtype=float)
+        if a.shape != (3,):
+            raise ValueError(f"{name} must have shape (3,) (x, y, z), got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} must be finite, got {v!r}")
+        return a
+
+    def update(self, t_sample: float, f_imu, omega1) -> bool:
+        """Predict to `t_sample` [s] and fuse one sample: f_imu (3,) [m/s^2] and omega1 (3,)
+        [rad/s], vehicle axes. True when every channel passed the gate. ValueError on
+        non-finite input, a wrong shape or a time before the filter's."""
+        t = float(t_sample)
+        if not math.isfinite(t):
+            raise ValueError(f"t_sample must be finite, got {t!r}")
+        z = np.concatenate((self._vector("f_imu", f_imu), self._vector("omega1", omega1)))
+        if not self._initialised:
+            for i in range(6):
+                self._initial_channel(i, float(z[i]))
+            self._initialised = True
+            self._t_filter = self._t_last_accepted = t
+            self.update_count += 1
+            return True
+        dt = t - self._t_filter
+        if dt < 0.0:
+            raise ValueError(
+                f"t_sample {t!r} is before the filter time {self._t_filter!r}: time went backwards")
+        if dt > 0.0:
+            ff, qf, fw, qw = self._blocks(dt)
+            self._xf = self._xf @ ff.T
+            self._pf = ff @ self._pf @ ff.T + qf
+            self._xw = self._xw @ fw.T
+            self._pw = fw @ self._pw @ fw.T + qw
+            self._t_filter = t
+        predicted = np.concatenate((self._xf[:, 0], self._xw[:, 0]))
+        s = np.concatenate((self._pf[:, 0, 0], self._pw[:, 0, 0])) + self._r
+        y = z - predicted
+        accepted = y * y <= self._gate * s
+        rejected = ~accepted
+        self._rejections[accepted] = 0
+        n_rejected = int(np.count_nonzero(rejected))
+        if n_rejected:
+            self.rejected_count += n_rejected
+            self._rejections[rejected] += 1
+        gain = np.where(accepted, 1.0 / s, 0.0)
+        for x, cov, sl in ((self._xf, self._pf, slice(0, 3)), (self._xw, self._pw, slice(3, 6))):
+            k = cov[:, :, 0] * gain[sl, None]                    # (3, n): Kalman gains
+            x += k * y[sl, None]
+            # P - K S K^T (the scalar-measurement update; equal to the Joseph form)
+            cov -= (k[:, :, None] * k[:, None, :]) * s[sl, None, None]
+        if accepted.any():
+            self._t_last_accepted = t
+        for i in np.flatnonzero(self._rejections >= self.params.max_consecutive_rejections):
+            self._initial_channel(int(i), float(z[i]))
+            self._rejections[i] = 0
+            self.reinitialised_count += 1
+            self._t_last_accepted = t
+        self.update_count += 1
+        return n_rejected == 0
+
+    def shift(self, d_f, d_omega) -> None:
+        """Add constant offsets (3,) to the measured force [m/s^2] and rate [rad/s] states (see
+        :meth:`VehicleMotionEstimator.shift`). No-op before the first sample."""
+        d_f, d_omega = self._vector("d_f", d_f), self._vector("d_omega", d_omega)
+        if self._initialised:
+            self._xf[:, 0] += d_f
+            self._xw[:, 0] += d_omega
+
+    def estimate_at(self, t: float) -> VehicleMotionEstimate3D:
+        """The state extrapolated to `t` [s] (>= filter time), the filter untouched."""
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"t must be finite, got {t!r}")
+        if not self._initialised:
+            raise RuntimeError("VehicleMotionEstimator3D has no sample yet: call update() first")
+        dt = t - self._t_filter
+        if dt < 0.0:
+            raise ValueError(f"estimate_at({t!r}) is before the filter time {self._t_filter!r}")
+        if dt > 0.0:
+            ff, qf, fw, qw = self._blocks(dt)
+            xf, xw = self._xf @ ff.T, self._xw @ fw.T
+            var_f = np.einsum("ij,ajk,ik->a", ff[:1], self._pf, ff[:1]) + qf[0, 0]
+            var_w = np.einsum("ij,ajk,ik->a", fw[:1], self._pw, fw[:1]) + qw[0, 0]
+        else:
+            xf, xw = self._xf, self._xw
+            var_f, var_w = self._pf[:, 0, 0], self._pw[:, 0, 0]
+        values = _readonly(np.concatenate((xf.T.ravel(), xw.T.ravel(), np.sqrt(var_f), np.sqrt(var_w))))
+        return VehicleMotionEstimate3D(
+            t_s=t, f_imu_vehicle=values[0:3], f_imu_rate_vehicle=values[3:6],
+            omega1_rad_s=values[6:9], alpha1_rad_s2=values[9:12], alpha1_rate_rad_s3=values[12:15],
+            age_s=t - self._t_last_accepted, f_imu_std_vehicle=values[15:18],
+            omega1_std_rad_s=values[18:21])

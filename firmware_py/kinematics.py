@@ -27,6 +27,7 @@ import numpy as np
 __all__ = [
     "ForwardKinematicsError",
     "PlanarLegKinematics",
+    "LegKinematics6",
     "GeometryParams",
     "StewartGeometry",
     "WorkspaceError",
@@ -659,3 +660,28 @@ class PlanarLegKinematics:
             out_v[i] = ld
             out_a[i] = (vy * vddy + vz * vddz) * inv + (vdy * vdy + vdz * vdz - ld * ld) * inv
             i += 1
+
+
+class LegKinematics6:
+    """Leg lengths, rates and accelerations of 6-DOF platform coordinates q2 = (x2, y2, z2, rx2,
+    ry2, rz2) (z2 from the neutral height h0; rates are the coordinates' time derivatives): the
+    firmware's full inverse kinematics, ``inverse_kinematics``, ``jacobian @ qd2`` and
+    ``jacobian @ qdd2 + leg_second_order_term`` of one pose (the single-pose fast path of
+    :func:`_ik_jac`). The same ``full`` interface as :class:`PlanarLegKinematics`."""
+
+    def __init__(self, geometry: StewartGeometry) -> None:
+        self.geometry = geometry
+        self.h0 = float(geometry.h0_m)
+
+    def full(self, q, qd, qdd, out_l: list, out_v: list, out_a: list) -> None:
+        """Lengths [m], rates [m/s], accelerations [m/s^2] of (q2, qd2, qdd2) (6 each) into the
+        three lists (len 6)."""
+        pose = np.array(q, dtype=float)
+        pose[2] += self.h0
+        rates = np.asarray(qd, dtype=float)
+        ik = _ik_jac(self.geometry, pose)
+        jac = ik[2]
+        out_l[:] = ik[0].tolist()
+        out_v[:] = (jac @ rates).tolist()
+        out_a[:] = (jac @ np.asarray(qdd, dtype=float)
+                    + leg_second_order_term(self.geometry, pose, rates, _ik=ik)).tolist()

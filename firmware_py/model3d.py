@@ -47,6 +47,7 @@ __all__ = [
     "vehicle_body_rates",
     "object_position_world3",
     "specific_force_vehicle3",
+    "base_specific_force3_scalar",
     "base_specific_force3",
     "specific_force_at_point3",
     "contact_from_tray3",
@@ -467,3 +468,16 @@ def contact_vehicle3_scalar(f_base, omega1, alpha1, q2, qd2, qdd2, p: Object3DPa
     """Scalar twin of :func:`contact_vehicle3` for one instant (see
     :func:`contact_vehicle3_scalar_fn`; hot loops should hold that function instead)."""
     return contact_vehicle3_scalar_fn(p)(f_base, omega1, alpha1, q2, qd2, qdd2)
+
+
+def base_specific_force3_scalar(f_imu, omega1, alpha1, r_imu):
+    """Scalar twin of :func:`base_specific_force3` for one instant (3-sequences of floats ->
+    a 3-tuple): f_O = f_P - (alpha x r + omega x (omega x r)) [m/s^2], vehicle axes."""
+    fx, fy, fz = f_imu
+    wx, wy, wz = omega1
+    ax, ay, az = alpha1
+    rx, ry, rz = r_imu
+    cx, cy, cz = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx     # omega x r
+    return (fx - (ay * rz - az * ry) - (wy * cz - wz * cy),
+            fy - (az * rx - ax * rz) - (wz * cx - wx * cz),
+            fz - (ax * ry - ay * rx) - (wx * cy - wy * cx))
