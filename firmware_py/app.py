@@ -57,15 +57,18 @@ from hal.drive_bringup import (BringupSequencer, DriveBringup, DriveBringupError
 from hal.imu import ImuParams, ImuSource
 
 from .cost import CostParams
-from .estimator import EstimatorParams, VehicleMotionEstimator
+from .estimator import EstimatorParams, VehicleMotionEstimator, VehicleMotionEstimator3D
 from .first_motion import first_motion_problems
 from .imu_bias import CalibrationStatus, ImuBiasEstimator, ImuBiasParams
-from .kinematics import (ForwardKinematicsError, GeometryParams, PlanarLegKinematics, StewartGeometry,
-                         forward_kinematics, inverse_kinematics, neutral_pose, pose6_to_planar)
+from .kinematics import (ForwardKinematicsError, GeometryParams, LegKinematics6, PlanarLegKinematics,
+                         StewartGeometry, forward_kinematics, inverse_kinematics, neutral_pose, pose6_to_planar)
 from .lifecycle import LegSafeStop, Lifecycle, LifecycleError
 from .model import ObjectParams, PlanarMotion, contact_vehicle_scalar
+from .model3d import Motion6, Object3DParams, base_specific_force3_scalar, contact_vehicle3_scalar_fn
 from .planners import PlannerParams, VehicleInput, make_planner
+from .planners3d import Fmpa3DParams, VehicleInput3D, make_planner3d
 from .platform import PlanarLegChecker, PlatformLimits, ScalarPlatformLimiter
+from .platform3d import LegChecker3D, Platform3DLimiter, Platform3DLimits
 from .filters import lowpass2
 from .identification import DrivePredictor
 from .trajectory import BandLimitedInverse, LagCompensator, LeadAdapter, LegLimits, SetpointGenerator
@@ -126,7 +129,13 @@ class FirmwareParams:
     rate_hz: float = 200.0
     """Control rate [Hz]."""
     planner: str = "fmpa3"
-    """Online planner name (see firmware_py.planners.PLANNER_NAMES)."""
+    """Online planner name: a planar one (firmware_py.planners.PLANNER_NAMES) or, with
+    ``motion = "3d"``, a 6-DOF one (firmware_py.planners3d.PLANNER3D_NAMES)."""
+    motion: str = "auto"
+    """"planar": the planar firmware (y2, z2, theta2; the IMU's f_y, f_z, omega_x); "3d": the
+    6-DOF firmware (all six IMU channels, a 6-DOF planner, the 6-DOF limiter and the full
+    inverse kinematics, docs/HIL3D.md); "auto": "3d" for a planner that only exists in 6-DOF
+    (fmpa3d), else "planar". ``aac hil`` on a 3-D scenario sets "3d"."""
     imu_max_age_s: float = 0.02
     """An IMU reading older than this is stale (3 ms latency + 3 lost samples)."""
     imu_hold_s: float = 0.5
@@ -204,9 +213,9 @@ class FirmwareParams:
     horizontal, seed 100; (0.9, 0.45) left 0.045-0.070 over seeds 101-103, (0.8, 0.3) 0.045-0.058
     at no cost on the wave), see docs/IDENTIFY.md. ``aac identify`` writes (1, 1): the model is
     measured. Without lead_adaptation the model's gains are used throughout."""
-    r_imu_vehicle_m: tuple[float, float] = (0.2, -0.1)
-    """IMU mount point relative to the base centre, vehicle frame (y, z) [m] (the HIL's default
-    IMU sits there too: set yours)."""
+    r_imu_vehicle_m: tuple[float, ...] = (0.2, -0.1)
+    """IMU mount point relative to the base centre, vehicle frame: (y, z) or (x, y, z) [m] (the
+    planar firmware uses y, z; the HIL's default IMU sits there too: set yours)."""
     lever_arm_alpha_rate: bool = False
     """Carry the force RATE to the base centre with the alpha1' J r term too. Off: alpha1' is
     the filter's noisiest state (a third derivative of the pitch); through a 0.22 m lever arm it
@@ -290,8 +299,9 @@ class FirmwareParams:
                              f"got {self.output_gate_speed_m_s!r}")
         if self.safe_state not in ("neutral", "hold"):
             raise ValueError(f"firmware.safe_state must be 'neutral' or 'hold', got {self.safe_state!r}")
-        if len(self.r_imu_vehicle_m) != 2 or not all(math.isfinite(v) for v in self.r_imu_vehicle_m):
-            raise ValueError(f"firmware.r_imu_vehicle_m must be 2 finite numbers, got {self.r_imu_vehicle_m!r}")
+        if len(self.r_imu_vehicle_m) not in (2, 3) or not all(math.isfinite(v) for v in self.r_imu_vehicle_m):
+            raise ValueError("firmware.r_imu_vehicle_m must be 2 (y, z) or 3 (x, y, z) finite numbers, "
+                             f"got {self.r_imu_vehicle_m!r}")
         if len(self.node_ids) != 6 or len(set(self.node_ids)) != 6 \
                 or not all(isinstance(n, int) and 1 <= n <= 127 for n in self.node_ids):
             raise ValueError(f"firmware.node_ids must be 6 distinct ids in 1..127, got {self.node_ids!r}")
@@ -302,10 +312,32 @@ class FirmwareParams:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"firmware.{name} must be an integer >= 1, got {value!r}")
+        if self.motion not in ("auto", "planar", "3d"):
+            raise ValueError(f"firmware.motion must be 'auto', 'planar' or '3d', got {self.motion!r}")
         from .planners import PLANNER_NAMES
-        if self.planner not in PLANNER_NAMES:
+        from .planners3d import PLANNER3D_NAMES
+        if self.is_3d:
+            if self.planner not in PLANNER3D_NAMES:
+                raise ValueError(f"firmware.planner {self.planner!r} has no 6-DOF form (firmware.motion "
+                                 f"'3d'): choose one of {', '.join(PLANNER3D_NAMES)}")
+        elif self.planner not in PLANNER_NAMES:
+            hint = " (a 6-DOF planner: set firmware.motion = '3d')" if self.planner in PLANNER3D_NAMES else ""
             raise ValueError(f"firmware.planner {self.planner!r} unknown: choose one of "
-                             f"{', '.join(PLANNER_NAMES)}")
+                             f"{', '.join(PLANNER_NAMES)}{hint}")
+
+    @property
+    def is_3d(self) -> bool:
+        """Whether the 6-DOF firmware runs (see ``motion``)."""
+        if self.motion == "auto":
+            from .planners import PLANNER_NAMES
+            return self.planner not in PLANNER_NAMES and self.planner == "fmpa3d"
+        return self.motion == "3d"
+
+    @property
+    def r_imu_vehicle_3d_m(self) -> tuple[float, float, float]:
+        """The IMU's mount point (x, y, z) [m] (x = 0 when only (y, z) is given)."""
+        r = tuple(float(v) for v in self.r_imu_vehicle_m)
+        return r if len(r) == 3 else (0.0,) + r
 
     @property
     def period_s(self) -> float:
@@ -338,6 +370,11 @@ class FirmwareConfig:
     limits: PlatformLimits = field(default_factory=PlatformLimits)
     geometry: GeometryParams = field(default_factory=GeometryParams)
     leg_rate_max_m_s: float = 0.5
+    model3d: Object3DParams | None = None
+    """The 3-D object (None: the planar object's 3-D form, Object3DParams.from_planar)."""
+    limits3d: Platform3DLimits | None = None
+    """The 6-DOF limits (None: the planar limits' 6-DOF form, Platform3DLimits.from_planar)."""
+    fmpa3d: Fmpa3DParams = field(default_factory=Fmpa3DParams)
 
     @classmethod
     def from_config(cls, config: Any) -> "FirmwareConfig":
@@ -357,7 +394,16 @@ class FirmwareConfig:
             model=model,
             limits=getattr(platform, "limits", None) or PlatformLimits(),
             geometry=getattr(platform, "geometry", None) or GeometryParams(),
-            leg_rate_max_m_s=getattr(platform, "leg_rate_max_m_s", 0.5))
+            leg_rate_max_m_s=getattr(platform, "leg_rate_max_m_s", 0.5),
+            model3d=config.model3d_params() if hasattr(config, "model3d_params") else None,
+            limits3d=config.limits3d() if hasattr(config, "limits3d") else None,
+            fmpa3d=getattr(getattr(config, "planner", None), "fmpa3d", None) or Fmpa3DParams())
+
+    def object3d(self) -> Object3DParams:
+        return self.model3d if self.model3d is not None else Object3DParams.from_planar(self.model)
+
+    def platform3d_limits(self) -> Platform3DLimits:
+        return self.limits3d if self.limits3d is not None else Platform3DLimits.from_planar(self.limits)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -428,15 +474,30 @@ class Firmware:
         self._tpdo_layouts: dict[int, tuple[int, int, int]] = {}
         self._t_enable = math.nan
         self.dispatcher.attach(self.actuators)
-        self.estimator = VehicleMotionEstimator(cfg.estimator)
         self.imu_bias = ImuBiasEstimator(p.imu_bias, cfg.model.g, cfg.estimator.sample_rate_hz)
-        self.planner = make_planner(p.planner, cfg.planner, cfg.model, cfg.cost, cfg.limits,
-                                    self.geometry, cfg.leg_rate_max_m_s)
+        self.is_3d = p.is_3d
+        if self.is_3d:
+            # the 6-DOF firmware: the same stages on all six IMU channels and six coordinates
+            self.model3d = cfg.object3d()
+            limits3d = cfg.platform3d_limits()
+            self.estimator = VehicleMotionEstimator3D(cfg.estimator)
+            self.planner = make_planner3d(p.planner, self.model3d, limits3d, cfg.planner.washout, cfg.fmpa3d)
+            self.kin = LegKinematics6(self.geometry)
+            self.limiter = Platform3DLimiter(
+                limits3d, LegChecker3D(self.geometry, cfg.leg_rate_max_m_s, limits3d.leg_margin_m))
+            self._qdd_max = self.limiter._acc_max
+            self._contact3 = contact_vehicle3_scalar_fn(self.model3d)
+            self._r_imu3 = p.r_imu_vehicle_3d_m
+        else:
+            self.estimator = VehicleMotionEstimator(cfg.estimator)
+            self.planner = make_planner(p.planner, cfg.planner, cfg.model, cfg.cost, cfg.limits,
+                                        self.geometry, cfg.leg_rate_max_m_s)
+            self.kin = PlanarLegKinematics(self.geometry)
+            self.limiter = ScalarPlatformLimiter(
+                cfg.limits, PlanarLegChecker(self.geometry, cfg.leg_rate_max_m_s, cfg.limits.leg_margin_m),
+                translates=self.planner.translates)
+            self._qdd_max = self.limiter.qdd_max
         self.planner.reset(self.dt_s)
-        self.kin = PlanarLegKinematics(self.geometry)
-        self.limiter = ScalarPlatformLimiter(
-            cfg.limits, PlanarLegChecker(self.geometry, cfg.leg_rate_max_m_s, cfg.limits.leg_margin_m),
-            translates=self.planner.translates)
         self.setpoints = SetpointGenerator(cfg.actuator, self.dt_s, 6)
         self.lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping)
         self.lags = [LagCompensator(f, z, p.output_lead_s + d) for f, z, d in p.drive_models()]
@@ -451,7 +512,7 @@ class Firmware:
         self.safe_stop = LegSafeStop(self.setpoints, self.neutral_legs, p.safe_state)
         self.lifecycle = Lifecycle()
         self.model = cfg.model
-        self._r_y, self._r_z = (float(v) for v in p.r_imu_vehicle_m)
+        self._r_y, self._r_z = (float(v) for v in p.r_imu_vehicle_m[-2:])
         self._lever_alpha_rate = bool(p.lever_arm_alpha_rate)
         # preallocated work lists (no per-cycle array allocation on the kinematics path)
         self._legs = [0.0] * 6
@@ -459,7 +520,7 @@ class Firmware:
         self._leg_a = [0.0] * 6
         self._u_l = [0.0] * 6
         self._u_v = [0.0] * 6
-        self._qdd = np.zeros(3)
+        self._qdd = np.zeros(6 if self.is_3d else 3)
         # per leg: inverse lag of the reference d ahead (d = output lead + the drive's delay):
         # x(t+d) + k_v x'(t+d) + k_a x''(t+d), to second order (LagCompensator.feedforward_gains)
         gains = [lag.feedforward_gains(p.lag_compensation) for lag in self.lags]
@@ -778,6 +839,11 @@ class Firmware:
                 if not bias.usable:
                     continue
                 fc, wc = bias.correct(f3, w3)
+                if self.is_3d:
+                    if bias.calibrated and not was_calibrated:
+                        est.shift([fc[i] - f3[i] for i in range(3)], [wc[i] - w3[i] for i in range(3)])
+                    est.update(r.t_sample_s, fc, wc)
+                    continue
                 if bias.calibrated and not was_calibrated:
                     # the correction starts now: move the filter onto the corrected readings
                     est.shift(fc[1] - f3[1], fc[2] - f3[2], wc[0] - w3[0])
@@ -785,7 +851,14 @@ class Firmware:
         latest = self.imu.latest
         fresh = latest is not None and est.is_initialised and bias.usable and not latest.is_stale(
             now + self._backlog_cycles * self.dt_s, self.params.imu_max_age_s)
-        if fresh:
+        if fresh and self.is_3d:
+            t_pred = max(now + self.lookahead_s, est.t_filter_s)
+            e = est.estimate_at(t_pred)
+            self._last_estimate = e
+            # carried from the IMU to the base centre (rigid body: alpha x r + omega x (omega x r))
+            self._last_f_base = base_specific_force3_scalar(e.f_imu_vehicle.tolist(), e.omega1_rad_s.tolist(),
+                                                            e.alpha1_rad_s2.tolist(), self._r_imu3)
+        elif fresh:
             t_pred = now + self.lookahead_s
             if t_pred < est.t_filter_s:
                 t_pred = est.t_filter_s
@@ -852,15 +925,23 @@ class Firmware:
     def _start_active(self, now: float) -> None:
         legs = self.actuators.positions_m.copy()
         self.setpoints.reset(legs)
-        q0 = np.zeros(3)
-        try:
-            pose = forward_kinematics(self.geometry, legs)
-            q0 = pose6_to_planar(pose, self.geometry.h0_m)
-            if not self.planner.translates:
-                q0[:2] = 0.0
-        except ForwardKinematicsError:
-            pass
-        self.limiter.reset(PlanarMotion(q0, np.zeros(3), np.zeros(3)))
+        if self.is_3d:   # the 6-DOF reference starts at the pose the legs hold
+            q0 = np.zeros(6)
+            try:
+                q0 = forward_kinematics(self.geometry, legs) - neutral_pose(self.geometry)
+            except ForwardKinematicsError:
+                pass
+            self.limiter.reset(Motion6(q0, np.zeros(6), np.zeros(6)))
+        else:
+            q0 = np.zeros(3)
+            try:
+                pose = forward_kinematics(self.geometry, legs)
+                q0 = pose6_to_planar(pose, self.geometry.h0_m)
+                if not self.planner.translates:
+                    q0[:2] = 0.0
+            except ForwardKinematicsError:
+                pass
+            self.limiter.reset(PlanarMotion(q0, np.zeros(3), np.zeros(3)))
         self.planner.reset(self.dt_s)
         self._predicting = False
         self._activating = False
@@ -904,18 +985,23 @@ class Firmware:
             self._t_stale_since = None
             self._mode = "track"
             e = self._last_estimate
-            u = VehicleInput(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2,
-                             np.array(self._last_f_base_rate), e.alpha1_rate_rad_s3)
-            command = self.planner.step(u, state)
-            if command.__class__ is np.ndarray and command.dtype == np.float64 \
-                    and command.shape == (3,):
-                c0, c1, c2 = command.tolist()
-                finite = c0 - c0 == 0.0 and c1 - c1 == 0.0 and c2 - c2 == 0.0  # no nan / inf
+            if self.is_3d:
+                u3 = VehicleInput3D(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2)
+                command = self.planner.step(u3, state)
+                finite = np.shape(command) == (6,) and bool(np.all(np.isfinite(command)))
             else:
-                finite = command.shape == (3,) and bool(np.all(np.isfinite(command)))
+                u = VehicleInput(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2,
+                                 np.array(self._last_f_base_rate), e.alpha1_rate_rad_s3)
+                command = self.planner.step(u, state)
+                if command.__class__ is np.ndarray and command.dtype == np.float64 \
+                        and command.shape == (3,):
+                    c0, c1, c2 = command.tolist()
+                    finite = c0 - c0 == 0.0 and c1 - c1 == 0.0 and c2 - c2 == 0.0  # no nan / inf
+                else:
+                    finite = command.shape == (3,) and bool(np.all(np.isfinite(command)))
             if not finite:
                 self.planner_errors += 1
-                command = np.zeros(3)
+                command = np.zeros(qdd.shape[0])
             qdd[:] = command
         else:
             self._was_tracking = False
@@ -923,7 +1009,7 @@ class Firmware:
                 self._t_stale_since = now
             if now - self._t_stale_since < p.imu_hold_s:
                 self._mode = "hold"
-                np.clip(-state.qd / dt, -lim.qdd_max, lim.qdd_max, out=qdd)
+                np.clip(-state.qd / dt, -self._qdd_max, self._qdd_max, out=qdd)
             else:
                 self._mode = "ramp"
                 self._ramp_command(state, qdd)
@@ -972,13 +1058,14 @@ class Firmware:
                 self._predicting = True
             self.drive_predictor.push(sp.position.tolist())
         q = ref.q
+        if self.is_3d:   # the planar part (y2, z2, rx2)
+            return sp.position, (float(q[1]), float(q[2]), float(q[3]))
         return sp.position, (float(q[0]), float(q[1]), float(q[2]))
 
     def _ramp_command(self, state: PlanarMotion, out: np.ndarray) -> None:
         """Critically damped ramp to neutral (limited by the limiter downstream)."""
         w = self._wn_stop
-        np.clip(-w * w * state.q - 2.0 * w * state.qd, -self.limiter.qdd_max, self.limiter.qdd_max,
-                out=out)
+        np.clip(-w * w * state.q - 2.0 * w * state.qd, -self._qdd_max, self._qdd_max, out=out)
 
     def _finish_stop(self, now: float, tk: list) -> tuple:
         """Last part of a stop: the legs to rest at neutral (leg space), then disable."""
@@ -1018,7 +1105,14 @@ class Firmware:
         self._t_next_status = now + period if self._t_next_status == -math.inf or \
             now - self._t_next_status > period else self._t_next_status + period
         mu = None
-        if fresh and self.state is FirmwareState.ACTIVE and self._mode == "track":
+        if fresh and self.state is FirmwareState.ACTIVE and self._mode == "track" and self.is_3d:
+            s = self.limiter.state
+            e = self._last_estimate
+            c = self._contact3(self._last_f_base, e.omega1_rad_s.tolist(), e.alpha1_rad_s2.tolist(),
+                               s.q.tolist(), s.qd.tolist(), (0.0,) * 6)
+            if math.isfinite(c[3]) and c[2] > 0.0:
+                mu = min(c[3], 65.534)
+        elif fresh and self.state is FirmwareState.ACTIVE and self._mode == "track":
             s = self.limiter.state
             e = self._last_estimate
             fy, fz = self._last_f_base

@@ -31,7 +31,7 @@ import numpy as np
 
 from .model import ContactForces
 
-__all__ = ["CostParams", "performance", "performance_scalar", "performance_scalar_fn"]
+__all__ = ["CostParams", "performance", "performance3d", "performance_scalar", "performance_scalar_fn"]
 
 _F_N_FLOOR = 1e-3  # m/s^2: keeps f_t / f_n finite at lift-off (where L is huge anyway)
 
@@ -94,6 +94,17 @@ def performance(
         + cp.c11 * np.arctan(cp.c12 * (np.abs(theta2_d) - cp.theta2_rate_limit))
         + cp.c13 * np.arctan(cp.c14 * (np.asarray(stroke) - cp.stroke_limit))
     )
+
+
+def performance3d(f_tx, f_ty, f_n, m_x, mu, n_min, q2, qd2, mu_s: float, cp: CostParams) -> np.ndarray:
+    """L of a 6-DOF run (arrays over time): the friction terms on the tangential magnitude
+    |(f_tx, f_ty)| (the 3-D mu), the tilt terms on the tilt vector's norm |(rx2, ry2)| and rate,
+    the stroke term on the largest translation |x2|, |y2|, |z2|. ``q2``, ``qd2``: (N, 6)
+    platform coordinates and their derivatives. For planar motion it is :func:`performance`."""
+    q2, qd2 = np.asarray(q2, dtype=float), np.asarray(qd2, dtype=float)
+    tangential = ContactForces(np.hypot(f_tx, f_ty), f_n, m_x, mu, n_min)
+    return performance(tangential, np.hypot(q2[:, 3], q2[:, 4]), np.hypot(qd2[:, 3], qd2[:, 4]), mu_s, cp,
+                       np.max(np.abs(q2[:, :3]), axis=1))
 
 
 @functools.lru_cache(maxsize=16)

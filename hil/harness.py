@@ -42,6 +42,7 @@ import numpy as np
 from bus.codec import DEFAULT_CODEC
 from firmware_py.kinematics import inverse_kinematics, neutral_pose
 from firmware_py.model import PlanarMotion
+from firmware_py.model3d import Motion6, specific_force_vehicle3, vehicle_body_rates
 from hal.clock import SimulatedClock, ZeroedMonotonicClock
 from hil.drive_model import DriveModelParams
 from hil.drive_node import DriveBank, DriveNodeParams, Outbox
@@ -49,7 +50,8 @@ from hil.imu_model import ImuModelParams
 from hil.imu_node import ImuNode
 from hil.lockstep_bus import LockstepChannel
 from hil.plant import Plant, PlantRecord
-from hil.scoring import score, trajectory_columns
+from hil.scenarios3d import VehicleTrajectory3D
+from hil.scoring import score, score3d, trajectory_columns, trajectory_columns3d
 
 __all__ = ["HilParams", "HilResult", "HilWorld", "run_hil", "hil_metrics", "percentiles_us",
            "BusCapture", "connect_sdo", "ImuVariationParams"]
@@ -116,8 +118,9 @@ class HilParams:
     bringup_s: HIL time before the scenario starts, for the firmware's handshake [s]; rounded to
         whole control periods.
     shutdown_s: HIL time after the scenario for ``request_stop`` to take effect (not recorded) [s].
-    imu_lever_arm_m: the IMU's mount point relative to the base centre, vehicle frame (y, z) [m]
-        (the default equals the firmware's default ``r_imu_vehicle_m``).
+    imu_lever_arm_m: the IMU's mount point relative to the base centre, vehicle frame (y, z) or
+        (x, y, z) [m] (the default equals the firmware's default ``r_imu_vehicle_m``; the planar
+        HIL uses y, z, the 3-D HIL all three, x = 0 when two are given).
     imu / drive / drives: the sensor model, the actuator mechanics and the drives' bus behaviour.
     imu_variation: the unit's clock, biases and unknown mount tilt, drawn per seed.
     imu_axes, imu_source_address: the emulated IMU's mount mapping and J1939 source address;
@@ -134,7 +137,7 @@ class HilParams:
     duration_s: float = 0.0
     bringup_s: float = 1.0
     shutdown_s: float = 0.1
-    imu_lever_arm_m: tuple[float, float] = (0.2, -0.1)
+    imu_lever_arm_m: tuple[float, ...] = (0.2, -0.1)
     imu: ImuModelParams = field(default_factory=ImuModelParams)
     imu_variation: ImuVariationParams = field(default_factory=ImuVariationParams)
     imu_axes: str = ""
@@ -149,6 +152,12 @@ class HilParams:
     def __post_init__(self) -> None:
         self.validate()
 
+    @property
+    def imu_lever_arm_3d_m(self) -> tuple[float, float, float]:
+        """(x, y, z) of ``imu_lever_arm_m`` [m] (x = 0 when only (y, z) is given)."""
+        r = tuple(float(v) for v in self.imu_lever_arm_m)
+        return r if len(r) == 3 else (0.0,) + r
+
     def validate(self) -> "HilParams":
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"hil.seed must be an integer >= 0, got {self.seed!r}")
@@ -159,8 +168,9 @@ class HilParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"hil.{name} must be a finite number >= 0, got {v!r}")
-        if len(self.imu_lever_arm_m) != 2 or not all(math.isfinite(v) for v in self.imu_lever_arm_m):
-            raise ValueError(f"hil.imu_lever_arm_m must be two finite numbers, got {self.imu_lever_arm_m!r}")
+        if len(self.imu_lever_arm_m) not in (2, 3) or not all(math.isfinite(v) for v in self.imu_lever_arm_m):
+            raise ValueError("hil.imu_lever_arm_m must be 2 (y, z) or 3 (x, y, z) finite numbers, "
+                             f"got {self.imu_lever_arm_m!r}")
         self.imu.validate()
         if self.imu_axes:
             from hal.imu import axes_matrix
@@ -231,10 +241,17 @@ class BusCapture:
 
 
 class HilWorld:
-    """The emulated world around the firmware: drives, IMU, plant, and the outbox they share."""
+    """The emulated world around the firmware: drives, IMU, plant, and the outbox they share.
+
+    A 3-D scenario (:class:`hil.scenarios3d.VehicleTrajectory3D`) makes a 3-D world: the
+    vehicle's motion is a 6-DOF :class:`Motion6` of scalars, the IMU reads the 3-D model's
+    specific force at the 3-D lever arm and the body rates (all six axes), and the plant scores
+    the 6-DOF pose with the 3-D model's world form (docs/HIL3D.md)."""
 
     def __init__(self, scenario, config, params: HilParams, seed: int, bus: can.BusABC) -> None:
         self.scenario = scenario
+        self.is_3d = isinstance(scenario, VehicleTrajectory3D)
+        self._motion = Motion6 if self.is_3d else PlanarMotion
         self.params = params
         self.bus = bus
         self.period_s = 1.0 / params.control_rate_hz
@@ -243,9 +260,12 @@ class HilWorld:
         self.model_params = config.model_params()
         self.geometry = config.geometry()
         start = scenario.sample(np.array([scenario.t_start_s]))
-        self._start = PlanarMotion(start.q[0], start.qd[0], start.qdd[0])
+        self._start = self._motion(start.q[0], start.qd[0], start.qdd[0])
         self._cache: tuple[float, PlanarMotion] | None = None
         self._grid: dict[float, PlanarMotion] = {}
+        self.model3d = config.model3d_params() if self.is_3d else None
+        self._r_imu3 = np.array(params.imu_lever_arm_3d_m)
+        self._imu_grid: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self.outbox = Outbox()
         legs0 = inverse_kinematics(self.geometry, neutral_pose(self.geometry))
         firmware = getattr(config, "firmware", None)  # the same node ids as the firmware's
@@ -264,8 +284,9 @@ class HilWorld:
         self.imu = ImuNode(self.outbox, self.vehicle_at, self.model_params, imu_params=unit,
                            rng=np.random.default_rng(seed), lever_arm_m=params.imu_lever_arm_m,
                            axes=axes, mount_tilt_rad=tilt, source_address=sa,
-                           priority=params.imu_priority)
-        self.plant = Plant(self.geometry, self.model_params, config.cost)
+                           priority=params.imu_priority,
+                           reading_at=self.imu_reading3d if self.is_3d else None)
+        self.plant = Plant(self.geometry, self.model_params, config.cost, model3d=self.model3d)
         self.frames_sent = 0
         self.frames_from_firmware = 0
         self.unknown_frames = 0
@@ -284,11 +305,21 @@ class HilWorld:
         ts = np.array([self.scenario_time(t) for t in times])
         moving = ts >= self.scenario.t_start_s
         m = self.scenario.sample(np.minimum(ts[moving], self.scenario.t_end_s))
+        motion = self._motion
         j = 0
         for t, is_moving in zip(times, moving):
             if is_moving:
-                self._grid[t] = PlanarMotion(m.q[j], m.qd[j], m.qdd[j])
+                self._grid[t] = motion(m.q[j], m.qd[j], m.qdd[j])
                 j += 1
+        if self.is_3d:   # the IMU's ideal readings on its own grid, in one vectorised call
+            t_imu = [float(t) for t in self.imu.model.sample_times(0.0, t_hil_end + 1e-9)]
+            rows = [self.vehicle_at(t) for t in t_imu]
+            if rows:
+                v = Motion6(np.array([r.q for r in rows]), np.array([r.qd for r in rows]),
+                            np.array([r.qdd for r in rows]))
+                f = specific_force_vehicle3(v, self._r_imu3, self.model3d)
+                w = vehicle_body_rates(v)[0]
+                self._imu_grid = {t: (f[i], w[i]) for i, t in enumerate(t_imu)}
 
     def vehicle_at(self, t_hil: float) -> PlanarMotion:
         """The vehicle's true motion at HIL time t (held at its initial state before the start)."""
@@ -301,12 +332,22 @@ class HilWorld:
         s = self._start
         if ts < self.scenario.t_start_s:
             dt = ts - self.scenario.t_start_s
-            motion = PlanarMotion(s.q + s.qd * dt, s.qd.copy(), np.zeros(3))
+            motion = self._motion(s.q + s.qd * dt, s.qd.copy(), np.zeros_like(s.q))
         else:
             m = self.scenario.sample(np.array([min(ts, self.scenario.t_end_s)]))
-            motion = PlanarMotion(m.q[0], m.qd[0], m.qdd[0])
+            motion = self._motion(m.q[0], m.qd[0], m.qdd[0])
         self._cache = (t_hil, motion)
         return motion
+
+    def imu_reading3d(self, t_hil: float) -> tuple[np.ndarray, np.ndarray]:
+        """3-D: what an ideal IMU at the lever arm reads at HIL time t, vehicle axes: (specific
+        force (3,) [m/s^2], angular rate (3,) [rad/s]) (precomputed on the IMU's grid)."""
+        hit = self._imu_grid.get(t_hil)
+        if hit is not None:
+            return hit
+        m = self.vehicle_at(t_hil)
+        v = Motion6(np.asarray(m.q)[None], np.asarray(m.qd)[None], np.asarray(m.qdd)[None])
+        return (specific_force_vehicle3(v, self._r_imu3, self.model3d)[0], vehicle_body_rates(v)[0][0])
 
     def advance(self, t: float, record: bool, t_scenario: float | None = None) -> None:
         """Step 1 of the loop: world to t, frames due sent in time order. ``t_scenario`` is the
@@ -407,7 +448,10 @@ class HilResult:
     def columns(self) -> dict[str, np.ndarray]:
         """trajectory.csv: the simulate columns (platform = the ACTUAL pose), legs, commanded legs."""
         r = self.record
-        cols = trajectory_columns(r.t_s, r.vehicle, r.platform, r.contact, r.cost, r.legs_m)
+        if r.contact3d is not None:
+            cols = trajectory_columns3d(r.t_s, r.vehicle6, r.platform6, r.contact3d, r.cost, r.legs_m)
+        else:
+            cols = trajectory_columns(r.t_s, r.vehicle, r.platform, r.contact, r.cost, r.legs_m)
         cols.update({f"cmd_leg{i + 1}": self.cmd_legs_m[:, i] for i in range(self.cmd_legs_m.shape[1])})
         return cols
 
@@ -427,6 +471,23 @@ def default_firmware_factory(config, planner_name: str, bus: can.BusABC, clock) 
     return Firmware(fw_config, bus, clock)
 
 
+def firmware_config3d(planner_name: str, config):
+    """(the 6-DOF planner's name, the configuration with ``firmware.motion = "3d"``) for a run on
+    a 3-D scenario: a planar planner name maps to its 3-D twin (fmpa3 -> fmpa3d, unactuated and
+    washout keep their names: ``tools.simulate3d.PLANNER3D_OF``); ValueError naming the 3-D
+    planners for a planner without one."""
+    from firmware_py.planners3d import PLANNER3D_NAMES
+    twins = {"unactuated": "unactuated", "washout": "washout", "fmpa3": "fmpa3d", "fmpa3d": "fmpa3d"}
+    if planner_name not in twins:
+        raise ValueError(f"planner {planner_name!r} has no 3-D form: for a 3-D scenario use one of "
+                         f"{', '.join(PLANNER3D_NAMES)} (fmpa3 runs as fmpa3d)")
+    name3d = twins[planner_name]
+    firmware = getattr(config, "firmware", None)
+    if firmware is not None and dataclasses.is_dataclass(config):
+        config = dataclasses.replace(config, firmware=dataclasses.replace(firmware, motion="3d", planner=name3d))
+    return name3d, config
+
+
 def connect_sdo(firmware, world: HilWorld) -> None:
     """Give a firmware that has no SDO link (``sdo_session is None``: the real firmware) the
     emulated drives' in-process SDO session: its bring-up is answered synchronously."""
@@ -442,10 +503,18 @@ def _stats_of_stage_times(stage_times) -> dict:
             for name, samples in dict(stage_times).items()}
 
 
-def hil_metrics(record: PlantRecord, cmd: np.ndarray, model_params) -> dict:
+def hil_metrics(record: PlantRecord, cmd: np.ndarray, model_params, model3d=None, limits3d=None) -> dict:
     """summary.json ``metrics`` of a HIL run: :func:`hil.scoring.score` plus the leg range,
-    tilt rate, stroke, off-plane motion and the peak tracking error (cmd: latched targets)."""
-    metrics = score(record.contact, record.platform.q[:, 2], model_params)
+    tilt rate, stroke, off-plane motion and the peak tracking error (cmd: latched targets).
+    A 3-D record (``record.contact3d``; ``model3d`` its Object3DParams): :func:`hil.scoring.score3d`
+    and, with ``limits3d``, the 6-DOF motion's peaks (``platform3d.motion_limits_report``)."""
+    if record.contact3d is not None:
+        metrics = score3d(record.contact3d, record.platform6, model3d)
+        if limits3d is not None:
+            from firmware_py.platform3d import motion_limits_report
+            metrics.update(motion_limits_report(record.platform6, limits3d))
+    else:
+        metrics = score(record.contact, record.platform.q[:, 2], model_params)
     legs_all = record.legs_m
     stroke = np.max(np.abs(record.platform.q[:, :2]), axis=1)
     metrics.update({
@@ -489,6 +558,8 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
     """
     params: HilParams = getattr(config, "hil", None) or HilParams()
     seed = params.seed if seed is None else int(seed)
+    if isinstance(scenario, VehicleTrajectory3D):
+        planner_name, config = firmware_config3d(planner_name, config)
     factory = firmware_factory or default_firmware_factory
     period = 1.0 / params.control_rate_hz
     duration = params.duration_s if params.duration_s > 0 else scenario.duration_s
@@ -575,7 +646,8 @@ def run_hil(scenario, planner_name: str, config, seed: int | None = None, realti
             b.shutdown()
 
     record = world.plant.record()
-    metrics = hil_metrics(record, cmd, world.model_params)
+    metrics = hil_metrics(record, cmd, world.model_params, world.model3d,
+                          config.limits3d() if world.is_3d and hasattr(config, "limits3d") else None)
     counters = dict(getattr(firmware, "counters", {}) or {})
     stage_fn = getattr(firmware, "stage_times", None)
     stage_stats = _stats_of_stage_times(stage_fn() if callable(stage_fn) else None)

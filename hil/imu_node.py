@@ -15,7 +15,10 @@ the lockstep HIL's simulated clock), and carry the latency in ``measurement_late
 unavailable sample (dropout) sends no frames.
 
 ``motion_at(t_hil)`` supplies the vehicle motion (a :class:`PlanarMotion` of scalars); the harness
-maps HIL time to scenario time and holds the vehicle still during the bring-up.
+maps HIL time to scenario time and holds the vehicle still during the bring-up. In 3-D the
+harness gives ``reading_at(t_hil) -> (f (3,), omega (3,))`` instead: the 3-D model's ideal
+reading at the 3-D lever arm in vehicle axes (``model3d.specific_force_vehicle3`` and the body
+rates); the mount, the sensor model and the frames are the same.
 """
 from __future__ import annotations
 
@@ -56,14 +59,16 @@ class ImuNode:
                  lever_arm_m: tuple[float, float] = (0.0, 0.0), codec: Codec | None = None,
                  t0: float = 0.0, axes: str = DEFAULT_IMU_AXES,
                  mount_tilt_rad=(0.0, 0.0, 0.0), source_address: int = DEFAULT_IMU_SOURCE_ADDRESS,
-                 priority: int = DEFAULT_IMU_PRIORITY) -> None:
+                 priority: int = DEFAULT_IMU_PRIORITY,
+                 reading_at: Callable[[float], tuple[np.ndarray, np.ndarray]] | None = None) -> None:
         self.outbox = outbox
         self.motion_at = motion_at
+        self.reading_at = reading_at
         self.object_params = model_params
         self.model = ImuModel(imu_params, rng)
         self.params = self.model.params
         self.lever_arm_m = np.asarray(lever_arm_m, dtype=float)
-        self._lever_arm = tuple(self.lever_arm_m.reshape(2).tolist())
+        self._lever_arm = tuple(self.lever_arm_m.reshape(-1)[-2:].tolist())   # the planar (y, z)
         self._g = float(model_params.g)
         self.codec = codec if codec is not None else imu_codec(source_address, priority)
         self.r_mount = mount_rotation(axes, mount_tilt_rad)
@@ -95,8 +100,11 @@ class ImuNode:
 
     def ideal_signal_reading(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(f (3,) [m/s^2], omega (3,) [rad/s]) along the IMU's signal axes at HIL time t."""
-        f2, omega = self.ideal_reading(t)
         r = self._r_vehicle_to_signal
+        if self.reading_at is not None:
+            f3, w3 = self.reading_at(t)
+            return r @ f3, r @ w3
+        f2, omega = self.ideal_reading(t)
         return r @ np.array([0.0, f2[0], f2[1]]), r @ np.array([omega, 0.0, 0.0])
 
     def advance(self, t: float) -> None:

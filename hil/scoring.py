@@ -5,9 +5,10 @@ import math
 
 import numpy as np
 
-from firmware_py.model import ContactForces, ObjectParams
+from firmware_py.model import ContactForces, ObjectParams, PlanarMotion
+from firmware_py.model3d import Contact3D, Motion6, Object3DParams, planar_contact
 
-__all__ = ["score"]
+__all__ = ["score", "score3d", "trajectory_columns", "trajectory_columns3d"]
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -50,4 +51,36 @@ def trajectory_columns(t_s, vehicle, platform, contact: ContactForces, cost, leg
     }
     cols.update({f"leg{i + 1}": legs_m[:, i] for i in range(legs_m.shape[1])})
     cols.update({"theta2_d": p.qd[:, 2], "theta2_dd": p.qdd[:, 2], "ay1": v.qdd[:, 0], "az1": v.qdd[:, 1]})
+    return cols
+
+
+def score3d(contact: Contact3D, platform: Motion6, p: Object3DParams) -> dict:
+    """The metrics of a 3-D run: :func:`score` on the planar columns (mu, f_n, n_min in their
+    3-D meaning; theta2_peak = the largest |rx2|), plus spin_margin_min, spun (the base's
+    friction could not hold the yaw moment) and the peaks of |f_tx| / f_n and |f_ty| / f_n."""
+    metrics = score(planar_contact(contact), np.asarray(platform.q)[:, 3], p.planar())
+    f_n = np.where(contact.f_n > 0, contact.f_n, np.nan)
+    with np.errstate(invalid="ignore"):
+        mu_tx, mu_ty = np.abs(contact.f_tx / f_n), np.abs(contact.f_ty / f_n)
+    metrics.update({"spin_margin_min": float(np.min(contact.spin_margin)),
+                    "spun": bool(np.any(contact.spin_margin < 0.0)),
+                    "mu_tx_peak": float(np.nanmax(mu_tx)) if np.isfinite(mu_tx).any() else None,
+                    "mu_ty_peak": float(np.nanmax(mu_ty)) if np.isfinite(mu_ty).any() else None})
+    return metrics
+
+
+def trajectory_columns3d(t_s, vehicle: Motion6, platform: Motion6, contact: Contact3D, cost,
+                         legs_m) -> dict[str, np.ndarray]:
+    """The trajectory.csv columns of a 3-D run: the planar ones (:func:`trajectory_columns`:
+    y, z and theta = rx of vehicle and platform; f_t = f_ty, m_r = m_x; mu and n_min in their 3-D
+    meaning), then x1, rx1, ry1, rz1, x2, rx2, ry2, rz2, f_tx, f_ty, m_y, m_z, spin_margin, ax1."""
+    v, q = vehicle, platform
+    planar = [1, 2, 3]
+    cols = trajectory_columns(t_s, PlanarMotion(v.q[:, planar], v.qd[:, planar], v.qdd[:, planar]),
+                              PlanarMotion(q.q[:, planar], q.qd[:, planar], q.qdd[:, planar]),
+                              planar_contact(contact), cost, legs_m)
+    cols.update({"x1": v.q[:, 0], "rx1": v.q[:, 3], "ry1": v.q[:, 4], "rz1": v.q[:, 5],
+                 "x2": q.q[:, 0], "rx2": q.q[:, 3], "ry2": q.q[:, 4], "rz2": q.q[:, 5],
+                 "f_tx": contact.f_tx, "f_ty": contact.f_ty, "m_y": contact.m_y, "m_z": contact.m_z,
+                 "spin_margin": contact.spin_margin, "ax1": v.qdd[:, 0]})
     return cols
