@@ -10,6 +10,12 @@ Writes, all-or-nothing (:func:`tools.report.staged_output`):
 - DIR/bus.log: the whole bus in candump format (``cantools decode bus/aac.dbc < bus.log``);
 - DIR/plot.png: mu(t) of the HIL run against the ideal simulation of the same planner, theta2, ...;
 - DIR/legs.png: commanded vs actual leg lengths.
+
+A 3-D scenario (``turn``, ``lane-change``, ..., a 6-DOF trajectory file: ``is_scenario3d``) runs
+the 6-DOF firmware (``firmware.motion = "3d"``; a planar planner name maps to its 3-D twin,
+fmpa3 -> fmpa3d) against the 3-D HIL world; trajectory.csv gains the 3-D columns, the ideal
+reference is the 3-D ideal simulation (tools/simulate3d.py) and plot.png is its 3-D plot
+(docs/HIL3D.md).
 """
 from __future__ import annotations
 
@@ -26,7 +32,7 @@ from .progress import Progress
 from .report import plot_run, staged_output, unactuated_reference, write_csv, write_json
 from .simulate import SimulationResult, SolveProgressBar, simulate
 
-__all__ = ["hil_command", "run_hil_spec", "hil_summary", "gap_to_ideal", "plot_legs", "legs_figure",
+__all__ = ["hil_command", "run_hil_spec", "load_hil_scenario", "hil_summary", "gap_to_ideal", "plot_legs", "legs_figure",
            "write_hil_run"]
 
 
@@ -143,19 +149,86 @@ def write_hil_run(out_dir: Path, result: HilResult, ideal: SimulationResult | No
     plot_legs(staging / "legs.png", cols, title + ": legs")
 
 
+def load_hil_scenario(scenario_spec: str, config: Config):
+    """The scenario named by ``scenario_spec``: a 3-D one (``hil.scenarios3d.is_scenario3d``)
+    as a :class:`hil.scenarios3d.VehicleTrajectory3D`, anything else as a planar trajectory."""
+    from hil.scenarios3d import is_scenario3d, load_scenario3d
+    if is_scenario3d(scenario_spec):
+        return load_scenario3d(scenario_spec, config.scenario.scenarios3d(), config.scenario)
+    return load_scenario(scenario_spec, config.scenario)
+
+
 def run_hil_spec(scenario_spec: str, planner_name: str, config: Config, seed: int | None = None,
                  realtime: bool = False, progress=None, bus_log: Path | None = None) -> HilResult:
     """The run behind ``aac hil`` (and each run of ``aac campaign``): the scenario named by
-    ``scenario_spec`` with the configuration's parameters, the firmware running ``planner_name``."""
-    scenario = load_scenario(scenario_spec, config.scenario)
+    ``scenario_spec`` with the configuration's parameters, the firmware running ``planner_name``
+    (on a 3-D scenario: its 6-DOF twin, :func:`hil.harness.firmware_config3d`)."""
+    scenario = load_hil_scenario(scenario_spec, config)
     return run_hil(scenario, planner_name, config, seed=seed, realtime=realtime, progress=progress,
                    bus_log=bus_log)
+
+
+def _hil3d_command(scenario, scenario_spec: str, planner_name: str, out_dir: Path, config: Config,
+                   seed: int | None, realtime: bool, quiet: bool, ideal: bool) -> int:
+    """``aac hil`` on a 3-D scenario: the 6-DOF firmware, the 3-D ideal run as the reference."""
+    from firmware_py.model3d import Motion6, contact_world3
+    from firmware_py.planners3d import make_planner3d
+    from hil.harness import firmware_config3d
+
+    from .exit_codes import EXIT_BAD_INPUT
+    from .simulate3d import plot_run3d, run_simulation3d, settings_from_config
+
+    try:
+        name3d, _ = firmware_config3d(planner_name, config)
+    except ValueError as exc:
+        print(f"aac hil: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    settings = settings_from_config(config)
+    reference = None
+    if ideal:
+        planner = make_planner3d(name3d, settings.model, settings.limits, config.planner.washout,
+                                 config.planner.fmpa3d)
+        reference = run_simulation3d(scenario, planner, settings)
+    with staged_output(out_dir) as staging:
+        bus_log = staging / "bus.log"
+        result = run_hil(scenario, planner_name, config, seed=seed, realtime=realtime,
+                         progress=Progress("hil", enabled=not quiet), bus_log=bus_log)
+        cols = result.columns()
+        summary = hil_summary(result, None)
+        summary["model"] = "3-D"
+        summary["planner_requested"] = planner_name
+        summary["planner"] = name3d
+        if reference is not None:
+            m_i = reference.metrics
+            summary["hil"]["gap_to_ideal"] = {
+                "mu_peak_ideal": m_i.get("mu_peak"), "mu_peak_hil": result.metrics.get("mu_peak"),
+                "mu_peak_gap": (None if m_i.get("mu_peak") is None or result.metrics.get("mu_peak") is None
+                                else float(result.metrics["mu_peak"] - m_i["mu_peak"]))}
+        write_csv(staging / "trajectory.csv", cols)
+        write_json(staging / "summary.json", summary)
+        still = contact_world3(result.record.vehicle6, Motion6.zeros(result.t_s.shape), settings.model)
+        title = f"{name3d} on {scenario.name} (HIL, 3-D)"
+        plot_run3d(staging / "plot.png", cols, title, settings.model.mu_s,
+                   {"t": result.t_s, "mu": np.asarray(still.mu, dtype=float)}, settings.limits.tilt_max_rad)
+        plot_legs(staging / "legs.png", cols, title + ": legs")
+    if not quiet:
+        m = result.metrics
+        mu = "inf (lift-off)" if m["mu_peak"] is None else f"{m['mu_peak']:.4f}"
+        ideal_mu = reference.metrics["mu_peak"] if reference is not None else None
+        ideal_txt = "" if ideal_mu is None else f" (ideal {ideal_mu:.4f})"
+        speed = result.timing.get("speed_x_realtime")
+        print(f"{scenario.name} / {name3d} HIL (3-D): mu_peak {mu}{ideal_txt}, tilt_peak "
+              f"{np.degrees(m['tilt_peak_rad']):.1f} deg, {speed:.2f}x real time; wrote {out_dir}", file=sys.stderr)
+    return 0
 
 
 def hil_command(scenario_spec: str, planner_name: str, out_dir: Path, config: Config,
                 seed: int | None = None, realtime: bool = False, quiet: bool = False,
                 ideal: bool = True) -> int:
-    scenario = load_scenario(scenario_spec, config.scenario)  # bad input fails before any work
+    scenario = load_hil_scenario(scenario_spec, config)  # bad input fails before any work
+    from hil.scenarios3d import VehicleTrajectory3D
+    if isinstance(scenario, VehicleTrajectory3D):
+        return _hil3d_command(scenario, scenario_spec, planner_name, out_dir, config, seed, realtime, quiet, ideal)
     reference = simulate(scenario, planner_name, config, solve_progress=SolveProgressBar(
         f"{planner_name} solve (ideal reference)", enabled=not quiet)) if ideal else None
     with staged_output(out_dir) as staging:
