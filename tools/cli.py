@@ -180,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "DIR/trajectory.csv, DIR/summary.json, DIR/bus.log (candump), "
                                    "DIR/plot.png and DIR/legs.png.",
                        epilog=run_epilog, formatter_class=_Formatter)
-    _add_common_run_args(p, "fmpa3")
+    _add_common_run_args(p, "fmpa3", three_d=True)   # 3-D: the 6-DOF firmware (docs/HIL3D.md)
     p.add_argument("--seed", type=nonnegative_int, default=None, metavar="N",
                    help="seed of the emulated sensor noise (default: hil.seed of the configuration)")
     p.add_argument("--realtime", action="store_true",

@@ -149,11 +149,13 @@ def write_hil_run(out_dir: Path, result: HilResult, ideal: SimulationResult | No
     plot_legs(staging / "legs.png", cols, title + ": legs")
 
 
-def load_hil_scenario(scenario_spec: str, config: Config):
-    """The scenario named by ``scenario_spec``: a 3-D one (``hil.scenarios3d.is_scenario3d``)
-    as a :class:`hil.scenarios3d.VehicleTrajectory3D`, anything else as a planar trajectory."""
+def load_hil_scenario(scenario_spec: str, config: Config, planner_name: str = ""):
+    """The scenario named by ``scenario_spec``: a 3-D one (``hil.scenarios3d.is_scenario3d``), or
+    any scenario with the 6-DOF-only planner ``fmpa3d`` (a planar one lifted to 6-DOF, as ``aac
+    simulate`` does), as a :class:`hil.scenarios3d.VehicleTrajectory3D`; anything else as a planar
+    trajectory."""
     from hil.scenarios3d import is_scenario3d, load_scenario3d
-    if is_scenario3d(scenario_spec):
+    if is_scenario3d(scenario_spec) or planner_name == "fmpa3d":
         return load_scenario3d(scenario_spec, config.scenario.scenarios3d(), config.scenario)
     return load_scenario(scenario_spec, config.scenario)
 
@@ -163,7 +165,7 @@ def run_hil_spec(scenario_spec: str, planner_name: str, config: Config, seed: in
     """The run behind ``aac hil`` (and each run of ``aac campaign``): the scenario named by
     ``scenario_spec`` with the configuration's parameters, the firmware running ``planner_name``
     (on a 3-D scenario: its 6-DOF twin, :func:`hil.harness.firmware_config3d`)."""
-    scenario = load_hil_scenario(scenario_spec, config)
+    scenario = load_hil_scenario(scenario_spec, config, planner_name)
     return run_hil(scenario, planner_name, config, seed=seed, realtime=realtime, progress=progress,
                    bus_log=bus_log)
 
@@ -225,7 +227,7 @@ def _hil3d_command(scenario, scenario_spec: str, planner_name: str, out_dir: Pat
 def hil_command(scenario_spec: str, planner_name: str, out_dir: Path, config: Config,
                 seed: int | None = None, realtime: bool = False, quiet: bool = False,
                 ideal: bool = True) -> int:
-    scenario = load_hil_scenario(scenario_spec, config)  # bad input fails before any work
+    scenario = load_hil_scenario(scenario_spec, config, planner_name)  # bad input fails before any work
     from hil.scenarios3d import VehicleTrajectory3D
     if isinstance(scenario, VehicleTrajectory3D):
         return _hil3d_command(scenario, scenario_spec, planner_name, out_dir, config, seed, realtime, quiet, ideal)
