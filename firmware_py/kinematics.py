@@ -665,23 +665,57 @@ class PlanarLegKinematics:
 class LegKinematics6:
     """Leg lengths, rates and accelerations of 6-DOF platform coordinates q2 = (x2, y2, z2, rx2,
     ry2, rz2) (z2 from the neutral height h0; rates are the coordinates' time derivatives): the
-    firmware's full inverse kinematics, ``inverse_kinematics``, ``jacobian @ qd2`` and
-    ``jacobian @ qdd2 + leg_second_order_term`` of one pose (the single-pose fast path of
-    :func:`_ik_jac`). The same ``full`` interface as :class:`PlanarLegKinematics`."""
+    firmware's full inverse kinematics in plain floats (the same ``full`` interface as
+    :class:`PlanarLegKinematics`). Equal to ``inverse_kinematics``, ``jacobian @ qd2`` and
+    ``jacobian @ qdd2 + leg_second_order_term`` (tested). With R = Rz Ry Rx and the platform's
+    body rates w, alpha (the Euler-rate formula of ``model3d.euler_body_rates``): R' a = R (w x a),
+    R'' a = R (alpha x a + w x (w x a)); per leg v = p + R a - b, l = |v|, l' = v . v' / l,
+    l'' = (v . v'' + |v'|^2 - l'^2) / l."""
 
     def __init__(self, geometry: StewartGeometry) -> None:
         self.geometry = geometry
         self.h0 = float(geometry.h0_m)
+        a, b = geometry.platform_joints_m, geometry.base_joints_m
+        self._legs = tuple((float(a[i, 0]), float(a[i, 1]), float(a[i, 2]),
+                            float(b[i, 0]), float(b[i, 1]), float(b[i, 2])) for i in range(6))
 
     def full(self, q, qd, qdd, out_l: list, out_v: list, out_a: list) -> None:
         """Lengths [m], rates [m/s], accelerations [m/s^2] of (q2, qd2, qdd2) (6 each) into the
         three lists (len 6)."""
-        pose = np.array(q, dtype=float)
-        pose[2] += self.h0
-        rates = np.asarray(qd, dtype=float)
-        ik = _ik_jac(self.geometry, pose)
-        jac = ik[2]
-        out_l[:] = ik[0].tolist()
-        out_v[:] = (jac @ rates).tolist()
-        out_a[:] = (jac @ np.asarray(qdd, dtype=float)
-                    + leg_second_order_term(self.geometry, pose, rates, _ik=ik)).tolist()
+        x, y, z, ra, rb, rc = q
+        xd, yd, zd, ad, bd, cd = qd
+        xdd, ydd, zdd, add, bdd, cdd = qdd
+        z += self.h0
+        sa, ca, sb, cb, sc, cc = math.sin(ra), math.cos(ra), math.sin(rb), math.cos(rb), math.sin(rc), math.cos(rc)
+        r00, r01, r02 = cc * cb, cc * sb * sa - sc * ca, cc * sb * ca + sc * sa
+        r10, r11, r12 = sc * cb, sc * sb * sa + cc * ca, sc * sb * ca - cc * sa
+        r20, r21, r22 = -sb, cb * sa, cb * ca
+        # body rates of the platform (model3d.euler_body_rates)
+        wx, wy, wz = ad - cd * sb, bd * ca + cd * cb * sa, cd * cb * ca - bd * sa
+        ax = add - cdd * sb - cd * cb * bd
+        ay = bdd * ca - bd * sa * ad + cdd * cb * sa - cd * sb * bd * sa + cd * cb * ca * ad
+        az = cdd * cb * ca - cd * sb * bd * ca - cd * cb * sa * ad - bdd * sa - bd * ca * ad
+        sqrt = math.sqrt
+        i = 0
+        for px, py, pz, bx, by, bz in self._legs:
+            # w x a, and alpha x a + w x (w x a), body axes
+            ex, ey, ez = wy * pz - wz * py, wz * px - wx * pz, wx * py - wy * px
+            gx = ay * pz - az * py + wy * ez - wz * ey
+            gy = az * px - ax * pz + wz * ex - wx * ez
+            gz = ax * py - ay * px + wx * ey - wy * ex
+            vx = x + r00 * px + r01 * py + r02 * pz - bx
+            vy = y + r10 * px + r11 * py + r12 * pz - by
+            vz = z + r20 * px + r21 * py + r22 * pz - bz
+            vdx = xd + r00 * ex + r01 * ey + r02 * ez
+            vdy = yd + r10 * ex + r11 * ey + r12 * ez
+            vdz = zd + r20 * ex + r21 * ey + r22 * ez
+            vddx = xdd + r00 * gx + r01 * gy + r02 * gz
+            vddy = ydd + r10 * gx + r11 * gy + r12 * gz
+            vddz = zdd + r20 * gx + r21 * gy + r22 * gz
+            length = sqrt(vx * vx + vy * vy + vz * vz)
+            inv = 1.0 / length
+            ld = (vx * vdx + vy * vdy + vz * vdz) * inv
+            out_l[i] = length
+            out_v[i] = ld
+            out_a[i] = (vx * vddx + vy * vddy + vz * vddz + vdx * vdx + vdy * vdy + vdz * vdz - ld * ld) * inv
+            i += 1
