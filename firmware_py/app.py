@@ -179,6 +179,12 @@ class FirmwareParams:
     to 64 and 67 mm/s."""
     output_gate_speed_m_s: tuple[float, float] = (0.016, 0.022)
     """Thresholds [m/s] of the spectral gate (see output_gate_hz)."""
+    output_gate_speed_3d_m_s: tuple[float, float] | None = (0.03, 0.045)
+    """The gate's thresholds for the 6-DOF firmware (None: output_gate_speed_m_s). Wider: the
+    6-DOF planners' references carry more leg velocity above the gate's corner (their tilt-rate
+    jitter, and rolling moves the legs faster), which closed the planar thresholds' gate for most
+    of a turn and made the legs trail by about 110 ms (HIL lane change, fmpa3d, seed 5: 0.152 ->
+    0.073 with docs/hil3d.toml, docs/HIL3D.md)."""
     drive_bandwidth_hz: float = 3.0
     """Natural frequency of the drives' closed position loop [Hz] (the lag the firmware inverts;
     ``aac identify`` measures it, docs/IDENTIFY.md)."""
@@ -292,11 +298,12 @@ class FirmwareParams:
         if not (math.isfinite(self.output_gate_hz) and 0.0 <= self.output_gate_hz < 0.5 * self.rate_hz):
             raise ValueError(f"firmware.output_gate_hz must lie in [0, rate_hz / 2) Hz, "
                              f"got {self.output_gate_hz!r}")
-        gate = self.output_gate_speed_m_s
-        if len(gate) != 2 or not all(math.isfinite(v) for v in gate) \
-                or not 0.0 <= self.output_gate_speed_m_s[0] < self.output_gate_speed_m_s[1]:
-            raise ValueError(f"firmware.output_gate_speed_m_s must be [lo, hi] m/s with 0 <= lo < hi, "
-                             f"got {self.output_gate_speed_m_s!r}")
+        for name in ("output_gate_speed_m_s", "output_gate_speed_3d_m_s"):
+            gate = getattr(self, name)
+            if gate is None and name.endswith("3d_m_s"):
+                continue
+            if len(gate) != 2 or not all(math.isfinite(v) for v in gate) or not 0.0 <= gate[0] < gate[1]:
+                raise ValueError(f"firmware.{name} must be [lo, hi] m/s with 0 <= lo < hi, got {gate!r}")
         if self.safe_state not in ("neutral", "hold"):
             raise ValueError(f"firmware.safe_state must be 'neutral' or 'hold', got {self.safe_state!r}")
         if len(self.r_imu_vehicle_m) not in (2, 3) or not all(math.isfinite(v) for v in self.r_imu_vehicle_m):
@@ -506,7 +513,9 @@ class Firmware:
         self.drive_predictor = DrivePredictor(p.drive_models(), self.dt_s) if p.lead_adaptation else None
         self._predicting = False  # the predictor follows the targets sent since the last reset
         self.band_inverse = BandLimitedInverse(p.output_band_hz, p.rate_hz, p.output_band_passthrough,
-                                               p.output_gate_hz, tuple(p.output_gate_speed_m_s))
+                                               p.output_gate_hz, tuple(
+                                                   p.output_gate_speed_3d_m_s if self.is_3d and
+                                                   p.output_gate_speed_3d_m_s is not None else p.output_gate_speed_m_s))
         self._lead_filters = ([lowpass2(min(p.lead_acceleration_hz, 0.45 * p.rate_hz), p.rate_hz) for _ in range(6)]
                               if p.lead_acceleration_hz > 0 else None)
         self.safe_stop = LegSafeStop(self.setpoints, self.neutral_legs, p.safe_state)

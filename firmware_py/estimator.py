@@ -39,6 +39,7 @@ Robustness:
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -87,6 +88,12 @@ class EstimatorParams:
     gyro_process_noise_psd: float = 500.0
     """Density of the white alpha1'' driving the rate channel [(rad/s^4)^2/Hz]; bandwidth
     (q / (r dt))^(1/6) ~ 56 rad/s (9 Hz) with the default gyro noise."""
+    gyro_process_noise_psd_3d: float | None = 20.0
+    """The same density for the 3-D filter (:class:`VehicleMotionEstimator3D`; None: as the
+    planar one). Lower (about 6 Hz): in 6-DOF the planner carries the force to the object's centre
+    of mass with alpha1 about x and y through a 0.35 m lever, and that noise became tilt-rate
+    jitter (HIL turn, fmpa3d, seed 5: 0.139 with 500, 0.096 with 20 and the 3-D gate,
+    docs/HIL3D.md)."""
     initial_f_rate_std_m_s3: float = 5.0
     """Std of the force rate at initialisation [m/s^3]."""
     initial_alpha_std_rad_s2: float = 2.0
@@ -110,6 +117,10 @@ class EstimatorParams:
         )
         non_negative = ("accel_quantisation_m_s2", "accel_extra_noise_std_m_s2",
                         "gyro_quantisation_rad_s")
+        g3 = self.gyro_process_noise_psd_3d
+        if g3 is not None and not (isinstance(g3, (int, float)) and math.isfinite(g3) and g3 > 0):
+            raise ValueError(f"EstimatorParams.gyro_process_noise_psd_3d must be a finite number > 0 "
+                             f"or None, got {g3!r}")
         for name in positive:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -521,10 +532,14 @@ class VehicleMotionEstimator3D:
     kind). The blocks' F(dt) and Q(dt) are the planar :class:`VehicleMotionEstimator`'s own
     (its force block and its rate block: one model, one implementation), the measurement noise,
     NIS gate, re-initialisation after ``max_consecutive_rejections``, ``shift`` and
-    ``estimate_at`` behave as there, per channel. For motion in the vehicle's y-z plane the
-    (f_y, f_z, omega_x) channels follow the planar filter's equations (tested)."""
+    ``estimate_at`` behave as there, per channel (the rate blocks' process noise is
+    ``gyro_process_noise_psd_3d``). For motion in the vehicle's y-z plane and the same process
+    noise the (f_y, f_z, omega_x) channels follow the planar filter's equations (tested)."""
 
     def __init__(self, params: EstimatorParams | None = None) -> None:
+        params = (params or EstimatorParams()).validate()
+        if params.gyro_process_noise_psd_3d is not None:
+            params = dataclasses.replace(params, gyro_process_noise_psd=params.gyro_process_noise_psd_3d)
         self._model = VehicleMotionEstimator(params)   # F(dt), Q(dt) and the noise model
         self.params = self._model.params
         self._r = np.array([self._model._r_f] * 3 + [self._model._r_w] * 3)

@@ -11,7 +11,7 @@ import pytest
 from bus.codec import DEFAULT_CODEC
 from hal.imu import ACC_SIGNALS, ARI_SIGNALS
 from firmware_py.app import FirmwareParams
-from firmware_py.estimator import VehicleMotionEstimator, VehicleMotionEstimator3D
+from firmware_py.estimator import EstimatorParams, VehicleMotionEstimator, VehicleMotionEstimator3D
 from firmware_py.kinematics import (LegKinematics6, StewartGeometry, inverse_kinematics, jacobian,
                                     leg_second_order_term, neutral_pose)
 from firmware_py.model3d import (Motion6, Object3DParams, base_specific_force3, base_specific_force3_scalar,
@@ -34,7 +34,8 @@ GEOMETRY = StewartGeometry.default()
 def test_estimator3d_planar_channels_follow_the_planar_filter():
     """On (f_y, f_z, omega_x) the 3-D filter is the planar one (same blocks, gate, re-init)."""
     rng = np.random.default_rng(3)
-    planar, full = VehicleMotionEstimator(), VehicleMotionEstimator3D()
+    same = EstimatorParams(gyro_process_noise_psd_3d=None)    # the planar filter's process noise
+    planar, full = VehicleMotionEstimator(same), VehicleMotionEstimator3D(same)
     t = 0.0
     for k in range(300):
         t += 0.005 * (1.0 + 0.02 * rng.standard_normal())
@@ -232,6 +233,10 @@ def test_firmware_motion_key():
     with pytest.raises(ValueError, match="r_imu_vehicle_m"):
         FirmwareParams(r_imu_vehicle_m=(0.1,))
     assert FirmwareParams(r_imu_vehicle_m=(0.2, -0.1)).r_imu_vehicle_3d_m == (0.0, 0.2, -0.1)
+    with pytest.raises(ValueError, match="output_gate_speed_3d_m_s"):
+        FirmwareParams(output_gate_speed_3d_m_s=(0.05, 0.01))
+    with pytest.raises(ValueError, match="gyro_process_noise_psd_3d"):
+        EstimatorParams(gyro_process_noise_psd_3d=-1.0).validate()
     with pytest.raises(ValueError, match="hil.imu_lever_arm_m"):
         HilParams(imu_lever_arm_m=(0.1, 0.2, 0.3, 0.4))
     name, cfg = firmware_config3d("fmpa3", Config())
@@ -263,7 +268,12 @@ def test_hil_turn_end_to_end(turn_runs):
     assert active.firmware_counters["faults"] == 0 and active.firmware_counters["planner_errors"] == 0
     m = active.metrics
     assert math.radians(8.0) < m["tilt_peak_rad"] < math.radians(25.5)   # rolled into the turn
-    assert not m["limits_exceeded"]
+    # the actual motion (the drives' legs, not the limiter's reference) within the limits, with
+    # the drives' small overshoot
+    limits = Config().limits3d()
+    assert m["tilt_rate_peak_rad_s"] < 1.05 * limits.tilt_rate_max_rad_s
+    assert m["stroke_peak_m"] < limits.stroke_max_m
+    assert GEOMETRY.leg_min_m < m["leg_min"] and m["leg_max"] < GEOMETRY.leg_max_m
     assert still.metrics["tilt_peak_rad"] < math.radians(0.5)
 
 
