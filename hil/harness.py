@@ -392,6 +392,7 @@ class HilWorld:
         initial state before it). Forgets the precomputed grid (:meth:`precompute` again)."""
         self.t_offset_s = self.scenario.t_start_s - float(t_hil_start)
         self._grid.clear()
+        self._imu_grid.clear()
         self._cache = None
 
     def pump(self, t: float) -> int:

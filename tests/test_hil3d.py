@@ -183,6 +183,8 @@ def test_hil_world_imu_reading_is_the_3d_model_at_the_lever_arm():
     world._imu_grid.clear()
     np.testing.assert_allclose(world.imu_reading3d(t_sample)[0], f_grid, atol=1e-12)
     assert abs(world.imu_reading3d(2.5)[0][0]) > 1.0     # the turn's lateral force reaches the IMU
+    world.schedule_motion(5.0)                          # the motion now starts later: no stale grid
+    assert abs(world.imu_reading3d(2.5)[0][0]) < 1e-9
 
 
 # ---------------------------------------------------------------------------------------------
