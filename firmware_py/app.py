@@ -68,7 +68,7 @@ from .model3d import Motion6, Object3DParams, base_specific_force3_scalar, conta
 from .planners import PlannerParams, VehicleInput, make_planner
 from .planners3d import Fmpa3DParams, VehicleInput3D, make_planner3d
 from .platform import PlanarLegChecker, PlatformLimits, ScalarPlatformLimiter
-from .platform3d import LegChecker3D, Platform3DLimiter, Platform3DLimits
+from .platform3d import Platform3DLimits, ScalarLegChecker3D, ScalarPlatform3DLimiter
 from .filters import lowpass2
 from .identification import DrivePredictor
 from .trajectory import BandLimitedInverse, LagCompensator, LeadAdapter, LegLimits, SetpointGenerator
@@ -490,8 +490,8 @@ class Firmware:
             self.estimator = VehicleMotionEstimator3D(cfg.estimator)
             self.planner = make_planner3d(p.planner, self.model3d, limits3d, cfg.planner.washout, cfg.fmpa3d)
             self.kin = LegKinematics6(self.geometry)
-            self.limiter = Platform3DLimiter(
-                limits3d, LegChecker3D(self.geometry, cfg.leg_rate_max_m_s, limits3d.leg_margin_m))
+            self.limiter = ScalarPlatform3DLimiter(
+                limits3d, ScalarLegChecker3D(self.geometry, cfg.leg_rate_max_m_s, limits3d.leg_margin_m))
             self._qdd_max = self.limiter._acc_max
             self._contact3 = contact_vehicle3_scalar_fn(self.model3d)
             self._r_imu3 = p.r_imu_vehicle_3d_m
