@@ -21,12 +21,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 import math
+import operator
 
 import numpy as np
 
 __all__ = [
     "ForwardKinematicsError",
     "PlanarLegKinematics",
+    "PoseKinematics",
     "GeometryParams",
     "StewartGeometry",
     "WorkspaceError",
@@ -659,3 +661,161 @@ class PlanarLegKinematics:
             out_v[i] = ld
             out_a[i] = (vy * vddy + vz * vddz) * inv + (vdy * vdy + vdz * vdz - ld * ld) * inv
             i += 1
+
+
+# ---------------------------------------------------------------------------------------------
+# One 6-DOF pose, scalar fast path (the tests check it against the array forms above)
+# ---------------------------------------------------------------------------------------------
+
+def _inverse6(rows: list, max_condition: float) -> list | None:
+    """The inverse (six lists) of the 6x6 ``rows``; None when it is singular or its 1-norm
+    condition number exceeds ``max_condition`` (the caller falls back to the array form)."""
+    try:
+        inv = np.linalg.inv(rows).tolist()
+    except np.linalg.LinAlgError:
+        return None
+    norm = max([sum(col) for col in zip(*[list(map(abs, r)) for r in rows])])
+    norm_inv = max([sum(col) for col in zip(*[list(map(abs, r)) for r in inv])])
+    return inv if norm * norm_inv <= max_condition else None
+
+
+def _matvec(rows: list, vector: list) -> list:
+    mul = operator.mul
+    return [sum(map(mul, r, vector)) for r in rows]
+
+
+def _floats(values) -> list:
+    """Plain floats of a sequence or a numpy array."""
+    if isinstance(values, np.ndarray):
+        return values.astype(float, copy=False).ravel().tolist()
+    return [float(v) for v in values]
+
+
+class PoseKinematics:
+    """Forward kinematics and pose derivatives of one 6-DOF pose in plain floats: what
+    :func:`forward_kinematics_with_ik` followed by :func:`pose_derivatives_from_legs` gives,
+    for the HIL plant's once-per-step call (six legs: tens of microseconds instead of a few
+    hundred for the batched numpy code).
+
+    Same Newton iteration (start, step limit 0.05 m / 0.2 rad, tolerance floor), same maths in
+    another form: the rotation partials as cross products with the Euler axes in {2}
+    (dR/drx a = e_x' x R a with e_x' = Rz Ry e_x, e_y' = Rz e_y, e_z), the second-order term
+    from the angular velocity (alpha x r + w x (w x r)); one 6x6 inverse (numpy's, with the
+    same 1-norm condition check) per Newton step and one for both derivative solves. The result agrees with the array forms to rounding
+    (a few ulps of the pose; ``tests/test_hil_speed.py``), not bit for bit. Anything unusual
+    (lengths outside the limits or not finite, a near-singular Jacobian, no convergence) is
+    handed to the array forms, which raise their ForwardKinematicsError.
+    """
+
+    def __init__(self, geometry: StewartGeometry) -> None:
+        self.geometry = geometry
+        a, b = geometry.platform_joints_m, geometry.base_joints_m
+        self._legs = tuple(tuple(float(x) for x in (*a[i], *b[i])) for i in range(6))
+        self._low = geometry.leg_min_m
+        self._high = geometry.leg_max_m
+        self._reach_m = 2.0 * (geometry.leg_max_m + float(np.max(np.abs(b)))
+                               + float(np.max(np.abs(a))))
+
+    def _legs_at(self, q):
+        """Per leg (length, unit leg u, r = R a, r x u) at pose q (six floats), and the Euler
+        axes (e_x', e_y') in {2}."""
+        x, y, z, rx, ry, rz = q
+        cx, sx, cy, sy, cz, sz = (math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry),
+                                  math.cos(rz), math.sin(rz))
+        r00, r01, r02 = cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx
+        r10, r11, r12 = sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx
+        r20, r21, r22 = -sy, cy * sx, cy * cx
+        sqrt = math.sqrt
+        out = []
+        for ax, ay, az, bx, by, bz in self._legs:
+            px = r00 * ax + r01 * ay + r02 * az
+            py = r10 * ax + r11 * ay + r12 * az
+            pz = r20 * ax + r21 * ay + r22 * az
+            vx, vy, vz = x + px - bx, y + py - by, z + pz - bz
+            length = sqrt(vx * vx + vy * vy + vz * vz)
+            ux, uy, uz = vx / length, vy / length, vz / length
+            out.append((length, ux, uy, uz, px, py, pz,
+                        py * uz - pz * uy, pz * ux - px * uz, px * uy - py * ux))
+        return out, (cz * cy, sz * cy, -sy), (-sz, cz), (cx, sx, cy, sy, cz, sz)
+
+    @staticmethod
+    def _jacobian_rows(legs, ex, ey) -> list:
+        """J rows [u, e_x'.(r x u), e_y'.(r x u), e_z.(r x u)] (legs from :meth:`_legs_at`)."""
+        ex0, ex1, ex2 = ex
+        ey0, ey1 = ey
+        return [[ux, uy, uz, ex0 * wx + ex1 * wy + ex2 * wz, ey0 * wx + ey1 * wy, wz]
+                for _, ux, uy, uz, _, _, _, wx, wy, wz in legs]
+
+    def solve(self, leg_lengths, leg_rates, leg_accs, initial_pose, tol_m: float = 1e-12,
+              max_iter: int = 50, max_condition: float = 1e10):
+        """(pose6, pose6_rates, pose6_accs) as three lists of six floats for leg lengths [m],
+        rates [m/s], accelerations [m/s^2] (six each), Newton from ``initial_pose`` (six
+        floats). Raises ForwardKinematicsError as the array forms do."""
+        target = _floats(leg_lengths)
+        q = _floats(initial_pose)
+        ok = (len(target) == 6 and len(q) == 6 and all(map(math.isfinite, target))
+              and all(map(math.isfinite, q)))
+        result = self._solve(target, q, tol_m, max_iter, max_condition) if ok and min(target) >= self._low \
+            and max(target) <= self._high else None
+        if result is not None:
+            q, legs, ex, ey, trig = result
+            try:
+                j_inv = np.linalg.inv(self._jacobian_rows(legs, ex, ey)).tolist()
+            except np.linalg.LinAlgError:
+                j_inv = None
+            if j_inv is not None:
+                return (q, *self._derivatives(legs, ex, ey, trig, j_inv, leg_rates, leg_accs))
+        # the array forms decide (and raise their errors)
+        pose, ik = forward_kinematics_with_ik(self.geometry, np.asarray(leg_lengths, dtype=float),
+                                              np.asarray(initial_pose, dtype=float), tol_m=tol_m,
+                                              max_iter=max_iter, max_condition=max_condition)
+        qd, qdd = pose_derivatives_from_legs(self.geometry, pose, leg_rates, leg_accs, _ik=ik)
+        return pose.tolist(), qd.tolist(), qdd.tolist()
+
+    def _solve(self, target: list, q: list, tol_m: float, max_iter: int, max_condition: float):
+        tol = max(float(tol_m), 8.0 * _EPS * max(target))
+        reach = self._reach_m
+        for _ in range(max_iter + 1):
+            legs, ex, ey, trig = self._legs_at(q)
+            residual = [leg[0] - t for leg, t in zip(legs, target)]
+            residual_max = max(map(abs, residual))
+            if not math.isfinite(residual_max):
+                return None
+            if residual_max <= tol:
+                return q, legs, ex, ey, trig
+            if max(map(abs, q[:3])) > reach or max(map(abs, q[3:])) > 2.0 * math.pi:
+                return None
+            j_inv = _inverse6(self._jacobian_rows(legs, ex, ey), max_condition)
+            if j_inv is None:
+                return None
+            step = _matvec(j_inv, residual)
+            scale = max(1.0, max(map(abs, step[:3])) / 0.05, max(map(abs, step[3:])) / 0.2)
+            q = [qi - si / scale for qi, si in zip(q, step)]
+        return None
+
+    @staticmethod
+    def _derivatives(legs, ex, ey, trig, j_inv, leg_rates, leg_accs) -> tuple[list, list]:
+        """(pose6_rates, pose6_accs): qd = J^-1 rates, qdd = J^-1 (accs - h(qd))."""
+        qd = _matvec(j_inv, _floats(leg_rates))
+        pxd, pyd, pzd, wx, wy, wz = qd
+        cx, sx, cy, sy, cz, sz = trig
+        ex0, ex1, ex2 = ex
+        ey0, ey1 = ey
+        # angular velocity in {2} and its part from the axes' motion (rates held)
+        ox, oy, oz = wx * ex0 + wy * ey0, wx * ex1 + wy * ey1, wx * ex2 + wz
+        ax_ = wx * (-sz * cy * wz - cz * sy * wy) - wy * cz * wz
+        ay_ = wx * (cz * cy * wz - sz * sy * wy) - wy * sz * wz
+        az_ = wx * (-cy * wy)
+        rhs = []
+        for (length, ux, uy, uz, px, py, pz, _, _, _), acc in zip(legs, _floats(leg_accs)):
+            # r' = w x r, r'' (second-order part) = alpha x r + w x (w x r)
+            rdx, rdy, rdz = oy * pz - oz * py, oz * px - ox * pz, ox * py - oy * px
+            vdx, vdy, vdz = pxd + rdx, pyd + rdy, pzd + rdz
+            rddx = ay_ * pz - az_ * py + oy * rdz - oz * rdy
+            rddy = az_ * px - ax_ * pz + oz * rdx - ox * rdz
+            rddz = ax_ * py - ay_ * px + ox * rdy - oy * rdx
+            along = ux * vdx + uy * vdy + uz * vdz
+            h = ((vdx * vdx + vdy * vdy + vdz * vdz) - along * along) / length \
+                + ux * rddx + uy * rddy + uz * rddz
+            rhs.append(acc - h)
+        return qd, _matvec(j_inv, rhs)

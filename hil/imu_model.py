@@ -178,6 +178,13 @@ class _Faults:
 _FLOAT64 = np.dtype(np.float64)
 
 
+def _clip_float(x: float, lo: float, hi: float) -> float:
+    """np.minimum(np.maximum(x, lo), hi) for one float (NaN stays NaN)."""
+    if x != x:
+        return x
+    return hi if x > hi else (lo if x < lo else x)
+
+
 def _in_any(windows, t):
     return bool(windows) and any(t0 <= t < t1 for t0, t1 in windows)
 
@@ -212,8 +219,9 @@ class ImuModel:
             raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         self._rng = rng
         p = self.params
-        self._accel_bias = np.array(p.accel_bias_3d_m_s2, dtype=float)
-        self._gyro_bias = np.array(p.gyro_bias_3d_rad_s, dtype=float)
+        # the biases now per sensor axis, plain floats (the per-sample maths runs on floats)
+        self._accel_bias = np.array(p.accel_bias_3d_m_s2, dtype=float).tolist()
+        self._gyro_bias = np.array(p.gyro_bias_3d_rad_s, dtype=float).tolist()
         self._t_last = math.nan
         self._last_good: tuple[np.ndarray, np.ndarray] | None = None
         self._faults = _Faults()
@@ -274,7 +282,7 @@ class ImuModel:
     @property
     def accel_bias_m_s2(self) -> np.ndarray:
         """The accelerometer bias now, planar part (y, z) [m/s^2]."""
-        return self._accel_bias[1:].copy()
+        return np.array(self._accel_bias[1:])
 
     @property
     def gyro_bias_rad_s(self) -> float:
@@ -284,12 +292,12 @@ class ImuModel:
     @property
     def accel_bias_3d_m_s2(self) -> np.ndarray:
         """The accelerometer bias now per sensor axis (3,) [m/s^2]."""
-        return self._accel_bias.copy()
+        return np.array(self._accel_bias)
 
     @property
     def gyro_bias_3d_rad_s(self) -> np.ndarray:
         """The gyro bias now per sensor axis (3,) [rad/s]."""
-        return self._gyro_bias.copy()
+        return np.array(self._gyro_bias)
 
     def sample(self, t: float, f_true_vehicle, omega_true: float) -> ImuSample:
         """The planar form: true (f_y, f_z) [m/s^2] and x rate [rad/s] at t (see module doc)."""
@@ -310,34 +318,43 @@ class ImuModel:
             raise ValueError(f"t must be finite, got {t!r}")
         if t < self._t_last:
             raise ValueError(f"sample time {t!r} is before the previous {self._t_last!r}")
-        f_true = _vector3(f_true_sensor, "f_true_sensor", None)
-        w_true = _vector3(omega_true_sensor, "omega_true_sensor", None)
+        f_true = _vector3(f_true_sensor, "f_true_sensor", None).tolist()
+        w_true = _vector3(omega_true_sensor, "omega_true_sensor", None).tolist()
 
         # the same draws every sample, in a fixed order (see module doc)
-        white = self._rng.standard_normal(6)
-        walk = self._rng.standard_normal(6)
-        u_dropout = self._rng.random()
+        rng = self._rng
+        white = rng.standard_normal(6).tolist()
+        walk = rng.standard_normal(6).tolist()
+        u_dropout = rng.random()
 
+        # Per axis in plain floats: the operations (and their order) of the array form, so the
+        # same bits (IEEE sums and products; round() and np.round both round half to even;
+        # min/max clip like np.minimum/np.maximum for the finite values met here).
         dt = 0.0 if math.isnan(self._t_last) else t - self._t_last
         self._t_last = t
         if dt > 0.0:
             root_dt = math.sqrt(dt)
-            self._accel_bias = self._accel_bias + p.accel_bias_random_walk_m_s2_rt_s * root_dt * walk[:3]
-            self._gyro_bias = self._gyro_bias + p.gyro_bias_random_walk_rad_s_rt_s * root_dt * walk[3:]
-        f = f_true + self._accel_bias + p.accel_noise_std_m_s2 * white[:3]
-        w = w_true + self._gyro_bias + p.gyro_noise_std_rad_s * white[3:]
+            ka = p.accel_bias_random_walk_m_s2_rt_s * root_dt
+            kg = p.gyro_bias_random_walk_rad_s_rt_s * root_dt
+            self._accel_bias = [b + ka * n for b, n in zip(self._accel_bias, walk[:3])]
+            self._gyro_bias = [b + kg * n for b, n in zip(self._gyro_bias, walk[3:])]
+        na, ng = p.accel_noise_std_m_s2, p.gyro_noise_std_rad_s
+        f = [x + b + na * n for x, b, n in zip(f_true, self._accel_bias, white[:3])]
+        w = [x + b + ng * n for x, b, n in zip(w_true, self._gyro_bias, white[3:])]
         for spike in self._faults.spikes:
             if not spike.fired and t >= spike.t:
                 spike.fired = True
-                f = f + spike.f_offset
-                w = w + spike.omega_offset
-        # np.minimum(np.maximum()) is np.clip's result (NaN too) at a fraction of its overhead
-        f = np.minimum(np.maximum(f, -p.accel_full_scale_m_s2), p.accel_full_scale_m_s2)
-        w = np.minimum(np.maximum(w, -p.gyro_full_scale_rad_s), p.gyro_full_scale_rad_s)
-        if p.accel_quantisation_m_s2 > 0:
-            f = np.round(f / p.accel_quantisation_m_s2) * p.accel_quantisation_m_s2
-        if p.gyro_quantisation_rad_s > 0:
-            w = np.round(w / p.gyro_quantisation_rad_s) * p.gyro_quantisation_rad_s
+                f = [x + o for x, o in zip(f, spike.f_offset.tolist())]
+                w = [x + o for x, o in zip(w, spike.omega_offset.tolist())]
+        fs, gs = p.accel_full_scale_m_s2, p.gyro_full_scale_rad_s
+        f = [_clip_float(x, -fs, fs) for x in f]
+        w = [_clip_float(x, -gs, gs) for x in w]
+        qa, qg = p.accel_quantisation_m_s2, p.gyro_quantisation_rad_s
+        if qa > 0:
+            f = [round(x / qa) * qa for x in f]
+        if qg > 0:
+            w = [round(x / qg) * qg for x in w]
+        f, w = np.array(f), np.array(w)
 
         self.sample_count += 1
         t_publish = t + p.latency_s

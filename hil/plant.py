@@ -14,8 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_py.cost import CostParams, performance
-from firmware_py.kinematics import (StewartGeometry, forward_kinematics_with_ik, neutral_pose,
-                                    pose_derivatives_from_legs)
+from firmware_py.kinematics import PoseKinematics, StewartGeometry, neutral_pose
 from firmware_py.model import ContactForces, ObjectParams, PlanarMotion, contact_world
 
 __all__ = ["PlantRecord", "Plant"]
@@ -45,8 +44,10 @@ class Plant:
         self.model_params = model_params
         self.cost_params = cost_params or CostParams()
         self.pose6 = neutral_pose(geometry)
-        self._rates = np.zeros(6)
-        self._accs = np.zeros(6)
+        self._kin = PoseKinematics(geometry)
+        self._pose = self.pose6.tolist()   # plain floats of the last pose6 and its derivatives
+        self._rates = [0.0] * 6
+        self._accs = [0.0] * 6
         self._t_last: float | None = None
         self._rows: list[tuple] = []
         self.fk_failures = 0
@@ -54,25 +55,27 @@ class Plant:
     def pose_from_legs(self, lengths, rates, accs, dt_s: float = 0.0):
         """(pose6, pose6_rates, pose6_accs) of the actual legs. Newton starts from the previous
         pose carried ``dt_s`` ahead by its rates and accelerations (one iteration instead of
-        two at the HIL's 5 ms steps; the result is the same to the 1e-10 m tolerance)."""
-        guess = self.pose6 + dt_s * (self._rates + 0.5 * dt_s * self._accs) if dt_s > 0 else self.pose6
-        pose, ik = forward_kinematics_with_ik(self.geometry, np.asarray(lengths, dtype=float),
-                                              guess, tol_m=1e-10)
-        self.pose6 = pose
-        qd, qdd = pose_derivatives_from_legs(self.geometry, pose, rates, accs, _ik=ik)
-        self._rates, self._accs = qd, qdd
-        return pose, qd, qdd
+        two at the HIL's 5 ms steps; the result is the same to the 1e-10 m tolerance). Runs
+        ``kinematics.PoseKinematics`` (plain floats; the array forms' results to rounding)."""
+        guess = self.pose6.tolist()
+        if dt_s > 0:
+            guess = [q + dt_s * (v + 0.5 * dt_s * a)
+                     for q, v, a in zip(guess, self._rates, self._accs)]
+        pose, qd, qdd = self._kin.solve(lengths, rates, accs, guess, tol_m=1e-10)
+        self._pose, self._rates, self._accs = pose, qd, qdd
+        self.pose6 = np.array(pose)
+        return self.pose6, np.array(qd), np.array(qdd)
 
     def step(self, t_s: float, vehicle: PlanarMotion, lengths, rates, accs,
              record: bool = True) -> None:
         """One step at (scenario) time ``t_s`` with the vehicle's true motion (scalars)."""
         dt = 0.0 if self._t_last is None else min(max(t_s - self._t_last, 0.0), 0.05)
         self._t_last = float(t_s)
-        pose, qd, qdd = self.pose_from_legs(lengths, rates, accs, dt)
-        if record:
+        self.pose_from_legs(lengths, rates, accs, dt)
+        if record:  # the pose lists are fresh per step: kept as they are
             self._rows.append((float(t_s), np.asarray(vehicle.q, float).copy(),
                                np.asarray(vehicle.qd, float).copy(), np.asarray(vehicle.qdd, float).copy(),
-                               pose.copy(), qd.copy(), qdd.copy(), np.asarray(lengths, float).copy()))
+                               self._pose, self._rates, self._accs, np.asarray(lengths, float).copy()))
 
     def __len__(self) -> int:
         return len(self._rows)

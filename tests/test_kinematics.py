@@ -460,3 +460,50 @@ def test_leg_margins():
     expected = min(neutral[0] - GEOM.leg_min_m, GEOM.leg_max_m - neutral[0])
     np.testing.assert_allclose(margins, expected)
     assert leg_margins(GEOM, box_grid(n=3)).shape == (3 * 3 * 5, 6)
+
+
+# --- the one-pose scalar form (the HIL plant's) against the array forms --------------------------
+
+@settings(derandomize=True, deadline=None, max_examples=200)
+@given(offset6, st.tuples(*(st.floats(-2e-3, 2e-3) for _ in range(6))),
+       st.tuples(*(st.floats(-0.5, 0.5) for _ in range(6))),
+       st.tuples(*(st.floats(-8.0, 8.0) for _ in range(6))))
+def test_pose_kinematics_equals_fk_and_pose_derivatives(offset, guess_offset, leg_rates, leg_accs):
+    """PoseKinematics.solve gives forward_kinematics_with_ik + pose_derivatives_from_legs to a
+    few ulps (the same Newton steps, the maths in another order)."""
+    from firmware_py.kinematics import PoseKinematics, forward_kinematics_with_ik
+
+    truth = pose_from_offset(offset)
+    legs = inverse_kinematics(GEOM, truth)
+    guess = truth + np.asarray(guess_offset)
+    pose, ik = forward_kinematics_with_ik(GEOM, legs, guess, tol_m=1e-10)
+    qd, qdd = pose_derivatives_from_legs(GEOM, pose, leg_rates, leg_accs, _ik=ik)
+    got = PoseKinematics(GEOM).solve(legs, leg_rates, leg_accs, guess, tol_m=1e-10)
+    np.testing.assert_allclose(got[0], pose, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(got[1], qd, rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(got[2], qdd, rtol=1e-11, atol=1e-11)
+
+
+def test_pose_kinematics_hands_the_hard_cases_to_the_array_forms():
+    """Out-of-limit, non-finite and unreachable lengths raise what forward_kinematics raises;
+    a start far from the pose still converges; a near-singular geometry raises 'singular'."""
+    from firmware_py.kinematics import PoseKinematics
+
+    pk = PoseKinematics(GEOM)
+    z = np.zeros(6)
+    legs = inverse_kinematics(GEOM, neutral_pose(GEOM))
+    with pytest.raises(ForwardKinematicsError, match="outside limits"):
+        pk.solve(np.r_[legs[:5], GEOM.leg_max_m + 0.01], z, z, neutral_pose(GEOM))
+    with pytest.raises(ForwardKinematicsError, match="finite"):
+        pk.solve(np.r_[legs[:5], np.nan], z, z, neutral_pose(GEOM))
+    with pytest.raises(ForwardKinematicsError, match="unreachable|converge|diverged|singular"):
+        pk.solve([GEOM.leg_min_m] * 3 + [GEOM.leg_max_m] * 3, z, z, neutral_pose(GEOM))
+    truth = pose_from_offset((0.03, -0.02, 0.01, 0.1, -0.05, 0.08))
+    pose, qd, qdd = pk.solve(inverse_kinematics(GEOM, truth), z, z, neutral_pose(GEOM))
+    np.testing.assert_allclose(pose, truth, atol=1e-9)
+    assert qd == pytest.approx([0.0] * 6, abs=1e-15)
+    plat = np.zeros((6, 3))
+    g = StewartGeometry(GEOM.base_joints_m, plat, H0, GEOM.leg_min_m, GEOM.leg_max_m)
+    with pytest.raises(ForwardKinematicsError, match="singular"):
+        PoseKinematics(g).solve(inverse_kinematics(g, neutral_pose(g) + [0.01, 0, 0, 0, 0, 0]),
+                                z, z, neutral_pose(g))
