@@ -34,6 +34,7 @@ __all__ = [
     "WorkspaceError",
     "check_workspace",
     "forward_kinematics",
+    "forward_kinematics_batch",
     "forward_kinematics_with_ik",
     "in_workspace",
     "inverse_kinematics",
@@ -540,6 +541,70 @@ def forward_kinematics_with_ik(geom: StewartGeometry, leg_lengths, initial_pose=
         f"or the initial pose is too far away")
 
 
+def forward_kinematics_batch(geom: StewartGeometry, leg_lengths, initial_pose=None, tol_m=1e-12,
+                             max_iter=30, max_condition=1e10):
+    """(poses (N, 6), the ``_ik_jac`` tuple at them) for leg lengths (N, 6) [m]: the rows'
+    :func:`forward_kinematics_with_ik`, Newton on all rows at once (the same step limit and
+    tolerance), then one Newton step more for every row, so each pose is the exact one to
+    rounding whatever its start. ``initial_pose``: (6,) or (N, 6) (default neutral).
+
+    A row that is not finite, lies outside the limits, meets a near-singular Jacobian or does
+    not converge in ``max_iter`` steps is solved alone by :func:`forward_kinematics_with_ik`
+    from its start (which raises its ForwardKinematicsError where it fails).
+    """
+    target = np.asarray(leg_lengths, dtype=float)
+    if target.ndim != 2 or target.shape[1] != 6:
+        raise ForwardKinematicsError(f"leg_lengths must have shape (N, 6), got {target.shape}")
+    n = target.shape[0]
+    start = np.broadcast_to(neutral_pose(geom) if initial_pose is None
+                            else np.asarray(initial_pose, dtype=float), (n, 6)).copy()
+    q = start.copy()
+    tol = np.maximum(float(tol_m), 8.0 * _EPS * target.max(axis=1, initial=0.0))
+    reach_m = 2.0 * (geom.leg_max_m + float(np.max(np.abs(geom.base_joints_m)))
+                     + float(np.max(np.abs(geom.platform_joints_m))))
+    alone = ~np.all(np.isfinite(target), axis=1) | ~np.all(np.isfinite(q), axis=1)
+    alone |= np.any((target < geom.leg_min_m) | (target > geom.leg_max_m), axis=1)
+    q[alone] = neutral_pose(geom)
+    active = ~alone
+    polished = np.zeros(n, dtype=bool)
+    for _ in range(max_iter + 2):
+        if not active.any():
+            break
+        idx = np.flatnonzero(active)
+        qa = q[idx]
+        lengths, _, jac, _, _ = _ik_jac(geom, qa)
+        residual = lengths - target[idx]
+        done = np.abs(residual).max(axis=1) <= tol[idx]
+        bad = (np.abs(qa[:, :3]).max(axis=1) > reach_m) | (np.abs(qa[:, 3:]).max(axis=1) > 2 * math.pi)
+        bad |= ~np.isfinite(residual).all(axis=1)
+        try:
+            jac_inv = np.linalg.inv(jac)
+        except np.linalg.LinAlgError:  # some row singular: those rows alone (found row by row)
+            jac_inv = np.full_like(jac, np.nan)
+            for k in range(len(idx)):
+                try:
+                    jac_inv[k] = np.linalg.inv(jac[k])
+                except np.linalg.LinAlgError:
+                    pass
+        cond = np.abs(jac).sum(axis=1).max(axis=1) * np.abs(jac_inv).sum(axis=1).max(axis=1)
+        bad |= ~(cond <= max_condition)
+        step = np.einsum("nij,nj->ni", jac_inv, residual)
+        scale = np.maximum(1.0, np.maximum(np.abs(step[:, :3]).max(axis=1) / 0.05,
+                                           np.abs(step[:, 3:]).max(axis=1) / 0.2))
+        ok = ~bad
+        finished = ok & done & polished[idx]   # converged and took their one step more
+        move = ok & ~finished
+        q[idx[move]] = qa[move] - step[move] / scale[move, None]
+        polished[idx[move & done]] = True
+        alone[idx[bad]] = True
+        active[idx[bad | finished]] = False
+    alone |= active  # not converged in max_iter
+    for i in np.flatnonzero(alone):
+        q[i] = forward_kinematics_with_ik(geom, target[i], start[i], tol_m=tol_m,
+                                          max_condition=max_condition)[0]
+    return q, _ik_jac(geom, q)
+
+
 # ---------------------------------------------------------------------------------------------
 # Workspace
 # ---------------------------------------------------------------------------------------------
@@ -667,13 +732,17 @@ class PlanarLegKinematics:
 # One 6-DOF pose, scalar fast path (the tests check it against the array forms above)
 # ---------------------------------------------------------------------------------------------
 
-def _inverse6(rows: list, max_condition: float) -> list | None:
+def _inverse6(rows: list, max_condition: float, norm_bound: float) -> list | None:
     """The inverse (six lists) of the 6x6 ``rows``; None when it is singular or its 1-norm
-    condition number exceeds ``max_condition`` (the caller falls back to the array form)."""
+    condition number exceeds ``max_condition`` (the caller falls back to the array form).
+    ``norm_bound`` >= the 1-norm of ``rows``: ||A||_1 ||A^-1||_1 <= norm_bound * 6 max|A^-1_ij|
+    decides at once in the usual, well-conditioned case; else the exact 1-norms decide."""
     try:
         inv = np.linalg.inv(rows).tolist()
     except np.linalg.LinAlgError:
         return None
+    if 6.0 * norm_bound * max([max(map(abs, r)) for r in inv]) <= max_condition:
+        return inv
     norm = max([sum(col) for col in zip(*[list(map(abs, r)) for r in rows])])
     norm_inv = max([sum(col) for col in zip(*[list(map(abs, r)) for r in inv])])
     return inv if norm * norm_inv <= max_condition else None
@@ -715,6 +784,8 @@ class PoseKinematics:
         self._high = geometry.leg_max_m
         self._reach_m = 2.0 * (geometry.leg_max_m + float(np.max(np.abs(b)))
                                + float(np.max(np.abs(a))))
+        # |J_ij| <= max(1, |a_i|) (unit legs; |e . (r x u)| <= |r| = |a_i|): a 1-norm bound
+        self._norm_bound = 6.0 * max(1.0, float(np.max(np.linalg.norm(a, axis=1))))
 
     def _legs_at(self, q):
         """Per leg (length, unit leg u, r = R a, r x u) at pose q (six floats), and the Euler
@@ -785,7 +856,7 @@ class PoseKinematics:
                 return q, legs, ex, ey, trig
             if max(map(abs, q[:3])) > reach or max(map(abs, q[3:])) > 2.0 * math.pi:
                 return None
-            j_inv = _inverse6(self._jacobian_rows(legs, ex, ey), max_condition)
+            j_inv = _inverse6(self._jacobian_rows(legs, ex, ey), max_condition, self._norm_bound)
             if j_inv is None:
                 return None
             step = _matvec(j_inv, residual)

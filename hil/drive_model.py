@@ -176,10 +176,11 @@ class DriveModel:
         self._x = x.copy()
         self._v = np.zeros(self.n_legs)
         self._knot_times: list[float] = [self._t]
-        self._knot_values: list[np.ndarray] = [x.copy()]
+        self._knot_values: list[list] = [x.tolist()]  # per knot, plain floats per leg
         self._t_last_sync = math.nan
         self._initialised = True
-        self._a = self._derivative(self._x, self._v, self._u(self._t))
+        self._a = np.array(self._derivative_lists(self._x.tolist(), self._v.tolist(),
+                                                  self._u_list(self._t)))
 
     def set_target(self, t: float, target_lengths) -> None:
         """Take a CSP target [m] at SYNC time `t` [s] (non-decreasing between calls)."""
@@ -192,7 +193,7 @@ class DriveModel:
             raise ValueError(f"set_target time {t!r} is before the previous SYNC "
                              f"{self._t_last_sync!r}: time went backwards")
         period = p.nominal_cycle_s if math.isnan(self._t_last_sync) else t - self._t_last_sync
-        start = self._demand(t)
+        start = self._demand_list(t)
         # drop any interpolation not yet finished (a SYNC earlier than the last period)
         keep = bisect.bisect_right(self._knot_times, t)
         del self._knot_times[keep:], self._knot_values[keep:]
@@ -200,36 +201,27 @@ class DriveModel:
         self._knot_values.append(start)
         if period > 0.0:
             self._knot_times.append(t + period)
-            self._knot_values.append(target)
+            self._knot_values.append(target.tolist())
         else:  # two targets at one instant: the later one replaces the earlier
-            self._knot_values[-1] = target
+            self._knot_values[-1] = target.tolist()
         self._t_last_sync = t
 
     # ------------------------------------------------------------- the model
     def _demand(self, t: float) -> np.ndarray:
         """CSP demand position at drive time t (before the transport delay) [m]."""
-        times = self._knot_times
-        i = bisect.bisect_right(times, t)
-        if i == 0:
-            return self._knot_values[0].copy()
-        if i == len(times):
-            return self._knot_values[-1].copy()
-        t0, t1 = times[i - 1], times[i]
-        v0, v1 = self._knot_values[i - 1], self._knot_values[i]
-        return v0 + (v1 - v0) * ((t - t0) / (t1 - t0))
+        return np.array(self._demand_list(t))
 
     def _demand_list(self, t: float) -> list:
-        """:meth:`_demand` as a list of plain floats (the same arithmetic per leg)."""
+        """:meth:`_demand` as a list of plain floats: v0 + (v1 - v0) * frac per leg."""
         times = self._knot_times
         i = bisect.bisect_right(times, t)
         if i == 0:
-            return self._knot_values[0].tolist()
+            return self._knot_values[0][:]
         if i == len(times):
-            return self._knot_values[-1].tolist()
+            return self._knot_values[-1][:]
         t0, t1 = times[i - 1], times[i]
         frac = (t - t0) / (t1 - t0)
-        return [a + (b - a) * frac
-                for a, b in zip(self._knot_values[i - 1].tolist(), self._knot_values[i].tolist())]
+        return [a + (b - a) * frac for a, b in zip(self._knot_values[i - 1], self._knot_values[i])]
 
     def _u(self, t: float) -> np.ndarray:
         delays = self._leg_delays
@@ -251,6 +243,21 @@ class DriveModel:
         a = np.where(((x >= p.length_max_m) & (a > 0.0)) | ((x <= p.length_min_m) & (a < 0.0)),
                      0.0, a)
         return a
+
+    def _derivative_lists(self, xs: list, vs: list, us: list) -> list:
+        """:meth:`_derivative` on plain-float lists per leg (the same operations per leg)."""
+        p = self.params
+        a_max, v_max = p.a_max_m_s2, p.v_max_m_s
+        x_max, x_min = p.length_max_m, p.length_min_m
+        out = []
+        for x, v, u, wn2, two_zeta_wn in zip(xs, vs, us, self._wn2_legs, self._two_zeta_wn_legs):
+            a = wn2 * (u - x) - two_zeta_wn * v
+            a = -a_max if a < -a_max else (a_max if a > a_max else a)  # a is finite here
+            if (v >= v_max and a > 0.0) or (v <= -v_max and a < 0.0) \
+                    or (x >= x_max and a > 0.0) or (x <= x_min and a < 0.0):
+                a = 0.0
+            out.append(a)
+        return out
 
     def _saturate(self, x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p = self.params
@@ -302,9 +309,8 @@ class DriveModel:
             x, v = self._saturate(x, v)
             xs, vs = x.tolist(), v.tolist()
             start_free = self._unsaturated_lists(xs, vs, u1)
-        x, v = np.array(xs), np.array(vs)
-        self._x, self._v, self._t = x, v, t_to
-        self._a = self._derivative(x, v, self._u(t_to))
+        self._x, self._v, self._t = np.array(xs), np.array(vs), t_to
+        self._a = np.array(self._derivative_lists(xs, vs, self._u_list(t_to)))
         self._prune()
 
     def _unsaturated_lists(self, xs: list, vs: list, us: list) -> bool:

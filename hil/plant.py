@@ -1,8 +1,9 @@
 """The plant: the actual leg motion of the emulated drives -> tray pose -> forces on the object.
 
-Per control step: the six actual leg lengths, rates and accelerations (from the drive models) go
-through forward kinematics (Newton from the previous pose) to the tray's 6-DOF pose, and through
-``pose_derivatives_from_legs`` to its rates and accelerations. The planar part (y2, z2, theta2) and
+Per control step the six actual leg lengths, rates and accelerations (from the drive models) are
+kept; :meth:`Plant.record` takes them through forward kinematics (Newton on all rows at once,
+``forward_kinematics_batch``) to the tray's 6-DOF pose, and through ``pose_derivatives_from_legs``
+to its rates and accelerations (nothing in the loop reads the pose: the IMU is on the vehicle). The planar part (y2, z2, theta2) and
 the true vehicle motion give the object's contact forces in the world form (``contact_world``, the
 HIL's truth): f_t, f_n, m_r, mu, n_min, and the cost L. The out-of-plane part (x, ry, rz) is kept
 too: the symmetric legs of a planar command leave it at ~0, a faulty leg does not.
@@ -14,12 +15,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_py.cost import CostParams, performance
-from firmware_py.kinematics import PoseKinematics, StewartGeometry, neutral_pose
+from firmware_py.kinematics import (PoseKinematics, StewartGeometry, forward_kinematics_batch,
+                                    neutral_pose, pose_derivatives_from_legs)
 from firmware_py.model import ContactForces, ObjectParams, PlanarMotion, contact_world
 
 __all__ = ["PlantRecord", "Plant"]
 
 _PLANAR = [1, 2, 3]  # pose6 indices of y, z, rx
+# a pose change between two recorded rows no motion of the tray makes in a step (2 m/s, 10 rad/s
+# at 5 ms): the batch found another branch of the forward kinematics there
+_JUMP_M, _JUMP_RAD = 0.01, 0.05
 
 
 @dataclass
@@ -36,46 +41,81 @@ class PlantRecord:
 
 
 class Plant:
-    """Legs -> FK -> pose and derivatives -> contact forces; :meth:`step` once per control step."""
+    """Legs -> FK -> pose and derivatives -> contact forces; :meth:`step` once per control step.
+
+    The recorded steps are solved at once in :meth:`record` (``forward_kinematics_batch``; nothing
+    in the loop reads them). :attr:`pose6` is solved on demand: the latest step's pose, Newton
+    from the pose solved last (``kinematics.PoseKinematics``)."""
 
     def __init__(self, geometry: StewartGeometry, model_params: ObjectParams,
                  cost_params: CostParams | None = None) -> None:
         self.geometry = geometry
         self.model_params = model_params
         self.cost_params = cost_params or CostParams()
-        self.pose6 = neutral_pose(geometry)
+        self._pose6 = neutral_pose(geometry)
         self._kin = PoseKinematics(geometry)
-        self._pose = self.pose6.tolist()   # plain floats of the last pose6 and its derivatives
-        self._rates = [0.0] * 6
+        self._rates = [0.0] * 6   # plain floats: the derivatives of the pose solved last
         self._accs = [0.0] * 6
         self._t_last: float | None = None
+        self._t_solved: float | None = None
+        self._pending: tuple | None = None   # (t, lengths, rates, accs) not yet solved
         self._rows: list[tuple] = []
         self.fk_failures = 0
+
+    @property
+    def pose6(self) -> np.ndarray:
+        """The tray's pose6 at the latest step (solved now if not yet)."""
+        if self._pending is not None:
+            t, lengths, rates, accs = self._pending
+            self._pending = None
+            dt = 0.0 if self._t_solved is None else min(max(t - self._t_solved, 0.0), 0.05)
+            self.pose_from_legs(lengths, rates, accs, dt)
+            self._t_solved = t
+        return self._pose6
+
+    @pose6.setter
+    def pose6(self, value) -> None:
+        self._pending = None
+        self._pose6 = np.array(value, dtype=float)
 
     def pose_from_legs(self, lengths, rates, accs, dt_s: float = 0.0):
         """(pose6, pose6_rates, pose6_accs) of the actual legs. Newton starts from the previous
         pose carried ``dt_s`` ahead by its rates and accelerations (one iteration instead of
         two at the HIL's 5 ms steps; the result is the same to the 1e-10 m tolerance). Runs
         ``kinematics.PoseKinematics`` (plain floats; the array forms' results to rounding)."""
-        guess = self.pose6.tolist()
+        guess = self._pose6.tolist()
         if dt_s > 0:
             guess = [q + dt_s * (v + 0.5 * dt_s * a)
                      for q, v, a in zip(guess, self._rates, self._accs)]
         pose, qd, qdd = self._kin.solve(lengths, rates, accs, guess, tol_m=1e-10)
-        self._pose, self._rates, self._accs = pose, qd, qdd
-        self.pose6 = np.array(pose)
-        return self.pose6, np.array(qd), np.array(qdd)
+        self._rates, self._accs = qd, qdd
+        self._pending = None
+        self._pose6 = np.array(pose)
+        return self._pose6, np.array(qd), np.array(qdd)
 
     def step(self, t_s: float, vehicle: PlanarMotion, lengths, rates, accs,
              record: bool = True) -> None:
-        """One step at (scenario) time ``t_s`` with the vehicle's true motion (scalars)."""
-        dt = 0.0 if self._t_last is None else min(max(t_s - self._t_last, 0.0), 0.05)
+        """One step at (scenario) time ``t_s`` with the vehicle's true motion (scalars) and the
+        legs' lengths [m], rates [m/s], accelerations [m/s^2] (six each)."""
         self._t_last = float(t_s)
-        self.pose_from_legs(lengths, rates, accs, dt)
-        if record:  # the pose lists are fresh per step: kept as they are
-            self._rows.append((float(t_s), np.asarray(vehicle.q, float).copy(),
+        lengths = np.array(lengths, dtype=float)
+        rates = np.array(rates, dtype=float)
+        accs = np.array(accs, dtype=float)
+        self._pending = (self._t_last, lengths, rates, accs)
+        if record:
+            self._rows.append((self._t_last, np.asarray(vehicle.q, float).copy(),
                                np.asarray(vehicle.qd, float).copy(), np.asarray(vehicle.qdd, float).copy(),
-                               self._pose, self._rates, self._accs, np.asarray(lengths, float).copy()))
+                               lengths, rates, accs))
+
+    def _solve_in_turn(self, t, legs, rates, accs):
+        """The recorded rows one after the other, each Newton from the one before (the branch
+        a continuous motion stays on; for the rare run where the batch's starts at neutral
+        land on another branch somewhere)."""
+        solver = Plant(self.geometry, self.model_params, self.cost_params)
+        out = [solver.pose_from_legs(legs[k], rates[k], accs[k],
+                                     min(max(t[k] - t[k - 1], 0.0), 0.05) if k else 0.0)
+               for k in range(len(t))]
+        return tuple(np.array(c) for c in zip(*out))
 
     def __len__(self) -> int:
         return len(self._rows)
@@ -88,10 +128,14 @@ class Plant:
         cols = list(zip(*self._rows))
         t = np.array(cols[0])
         vehicle = PlanarMotion(np.array(cols[1]), np.array(cols[2]), np.array(cols[3]))
-        pose = np.array(cols[4])
+        legs, rates, accs = np.array(cols[4]), np.array(cols[5]), np.array(cols[6])
+        pose, ik = forward_kinematics_batch(self.geometry, legs, tol_m=1e-10)
+        pose_rates, pose_accs = pose_derivatives_from_legs(self.geometry, pose, rates, accs, _ik=ik)
+        jump = np.abs(np.diff(pose, axis=0)) if len(pose) > 1 else np.zeros((0, 6))
+        if np.any(jump[:, :3] > _JUMP_M) or np.any(jump[:, 3:] > _JUMP_RAD):
+            pose, pose_rates, pose_accs = self._solve_in_turn(t, legs, rates, accs)
         q2 = pose[:, _PLANAR] - np.array([0.0, h0, 0.0])
-        platform = PlanarMotion(q2, np.array(cols[5])[:, _PLANAR], np.array(cols[6])[:, _PLANAR])
-        legs = np.array(cols[7])
+        platform = PlanarMotion(q2, pose_rates[:, _PLANAR], pose_accs[:, _PLANAR])
         contact = contact_world(vehicle, platform, self.model_params)
         stroke = np.max(np.abs(q2[:, :2]), axis=1)
         cost = performance(contact, q2[:, 2], platform.qd[:, 2], self.model_params.mu_s,

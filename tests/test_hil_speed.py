@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_py import kinematics as kin
+from firmware_py.model import PlanarMotion
 from hil.drive_model import DriveModel, DriveModelParams
 from hil.harness import HilParams, run_hil
 from hil.lockstep_bus import LockstepChannel
@@ -221,3 +222,29 @@ def test_bad_hil_speed_keys():
     with pytest.raises(ConfigError, match="integrator"):
         config_from_dict({"hil": {"drive": {"integrator": "euler"}}})
     assert dataclasses.replace(HilParams(), bus_interface="virtual").bus_interface == "virtual"
+
+
+def test_plant_record_solves_the_rows_as_the_step_by_step_pose_does():
+    """The plant's record (all rows at once) gives what the per-step solve gives (pose6 read
+    every step, Newton from the step before) to the FK tolerance; reading pose6 does not change
+    the record."""
+    geom, params = Config().geometry(), Config().model_params()
+    batch, stepped = Plant(geom, params), Plant(geom, params)
+    rng = np.random.default_rng(5)
+    pose = kin.neutral_pose(geom)
+    poses = []
+    for k in range(80):
+        qd = np.r_[1e-3, 0.2, 0.1, 0.8, 0.02, -0.03] * np.cos(0.05 * k)
+        pose = pose + 0.005 * qd + rng.normal(0, 1e-6, 6)
+        legs = kin.inverse_kinematics(geom, pose)
+        rates = kin.jacobian(geom, pose) @ qd
+        accs = rng.normal(0, 0.5, 6)
+        vehicle = PlanarMotion(np.zeros(3), np.zeros(3), np.zeros(3))
+        for plant in (batch, stepped):
+            plant.step(0.005 * k, vehicle, legs, rates, accs)
+        poses.append(stepped.pose6.copy())
+    a, b = batch.record(), stepped.record()
+    assert np.array_equal(a.pose6, b.pose6) and np.array_equal(a.platform.qdd, b.platform.qdd)
+    np.testing.assert_allclose(a.pose6, np.array(poses), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(a.pose6, kin.forward_kinematics_batch(geom, a.legs_m)[0], atol=1e-15)
+    np.testing.assert_allclose(batch.pose6, stepped.pose6, rtol=0, atol=1e-10)  # cold vs warm start

@@ -507,3 +507,51 @@ def test_pose_kinematics_hands_the_hard_cases_to_the_array_forms():
     with pytest.raises(ForwardKinematicsError, match="singular"):
         PoseKinematics(g).solve(inverse_kinematics(g, neutral_pose(g) + [0.01, 0, 0, 0, 0, 0]),
                                 z, z, neutral_pose(g))
+
+
+# --- all rows at once (the HIL plant's record) --------------------------------------------------
+
+@settings(derandomize=True, deadline=None, max_examples=30)
+@given(st.lists(offset6, min_size=1, max_size=12))
+def test_fk_batch_equals_fk_row_by_row(offsets):
+    """forward_kinematics_batch gives every row's pose (exact to rounding: one Newton step more
+    than the tolerance needs) and the _ik_jac tuple at it."""
+    from firmware_py.kinematics import _ik_jac, forward_kinematics_batch
+
+    truth = np.array([pose_from_offset(o) for o in offsets])
+    legs = inverse_kinematics(GEOM, truth)
+    poses, ik = forward_kinematics_batch(GEOM, legs, tol_m=1e-10)
+    np.testing.assert_allclose(poses, truth, rtol=0, atol=1e-13)
+    for row, lengths in zip(poses, legs):
+        np.testing.assert_allclose(row, forward_kinematics(GEOM, lengths, tol_m=1e-14), rtol=0,
+                                   atol=1e-13)
+    for got, fresh in zip(ik, _ik_jac(GEOM, poses)):
+        assert np.array_equal(got, fresh)
+
+
+def test_fk_batch_hands_bad_rows_to_the_single_form():
+    """A row outside the limits within limit_tol_m is solved alone; a non-finite or unreachable
+    row raises the single form's error; a batch that starts at the truth stays there."""
+    from firmware_py.kinematics import forward_kinematics_batch
+
+    good = inverse_kinematics(GEOM, pose_from_offset((0.01, 0.02, -0.01, 0.1, 0.0, -0.05)))
+    near = inverse_kinematics(GEOM, neutral_pose(GEOM) + [0, 0, GEOM.leg_max_m, 0, 0, 0])
+    poses, _ = forward_kinematics_batch(GEOM, np.array([good, good]))
+    assert np.allclose(inverse_kinematics(GEOM, poses), good, atol=1e-12)
+    with pytest.raises(ForwardKinematicsError, match="finite"):
+        forward_kinematics_batch(GEOM, np.array([good, np.r_[good[:5], np.nan]]))
+    with pytest.raises(ForwardKinematicsError, match="outside limits"):
+        forward_kinematics_batch(GEOM, np.array([good, np.r_[good[:5], GEOM.leg_max_m + 0.01]]))
+    with pytest.raises(ForwardKinematicsError, match="unreachable|converge|diverged|singular"):
+        forward_kinematics_batch(GEOM, np.array([good, [GEOM.leg_min_m] * 3 + [GEOM.leg_max_m] * 3]))
+    edge = np.r_[good[:5], GEOM.leg_max_m + 5e-4]   # within limit_tol_m: solved alone, no error
+    try:
+        expected = forward_kinematics(GEOM, edge)
+    except ForwardKinematicsError:
+        expected = None
+    if expected is not None:
+        poses, _ = forward_kinematics_batch(GEOM, np.array([good, edge]))
+        np.testing.assert_allclose(poses[1], expected, atol=1e-9)
+    with pytest.raises(ForwardKinematicsError, match="shape"):
+        forward_kinematics_batch(GEOM, good)
+    assert near.shape == (6,)
