@@ -286,7 +286,8 @@ class Codec:
                 raise
             raise EncodeError(compiled.message.name, sig.name if sig else None,
                               f"bad value {values.get(sig.name) if sig else ''!r}: {exc}") from None
-        return can.Message(arbitration_id=compiled.frame_id, is_extended_id=compiled.is_extended,
+        # positional (timestamp, arbitration_id, is_extended_id): cheaper than keywords per frame
+        return can.Message(0.0, compiled.frame_id, compiled.is_extended,
                            dlc=compiled.dlc, data=payload.to_bytes(compiled.dlc, "little"))
 
     # ---- decode ------------------------------------------------------------------------------

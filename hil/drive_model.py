@@ -168,6 +168,14 @@ class DriveModel:
             raise ValueError(f"{name} must be finite, got {a.tolist()}")
         return a
 
+    def _lengths_list(self, name: str, value) -> list:
+        """:meth:`_lengths` as a list of plain floats (the same checks)."""
+        if value.__class__ is np.ndarray and value.shape == (self.n_legs,) and value.dtype == float:
+            out = value.tolist()
+            if all(map(math.isfinite, out)):
+                return out
+        return self._lengths(name, value).tolist()
+
     def reset(self, lengths, t: float = 0.0) -> None:
         """Drives at rest at `lengths` [m] (clamped into the stroke) at time `t` [s]."""
         p = self.params
@@ -187,8 +195,9 @@ class DriveModel:
         self._require_initialised()
         t = _finite_time("t", t)
         p = self.params
-        target = _clip(self._lengths("target_lengths", target_lengths),
-                         p.length_min_m, p.length_max_m)
+        target = self._lengths_list("target_lengths", target_lengths)
+        lo, hi = p.length_min_m, p.length_max_m
+        target = [hi if x > hi else (lo if x < lo else x) for x in target]  # _clip, per leg
         if not math.isnan(self._t_last_sync) and t < self._t_last_sync:
             raise ValueError(f"set_target time {t!r} is before the previous SYNC "
                              f"{self._t_last_sync!r}: time went backwards")
@@ -201,9 +210,9 @@ class DriveModel:
         self._knot_values.append(start)
         if period > 0.0:
             self._knot_times.append(t + period)
-            self._knot_values.append(target.tolist())
+            self._knot_values.append(target)
         else:  # two targets at one instant: the later one replaces the earlier
-            self._knot_values[-1] = target.tolist()
+            self._knot_values[-1] = target
         self._t_last_sync = t
 
     # ------------------------------------------------------------- the model
@@ -287,14 +296,28 @@ class DriveModel:
         xs, vs = self._x.tolist(), self._v.tolist()
         u1 = self._u_list(t0)
         start_free = self._unsaturated_lists(xs, vs, u1)
+        # No knot of the delayed demand strictly inside the whole span (a narrower margin than
+        # _exact_substep's, so none inside any substep either): every exact substep is one piece.
+        delay, times = self._delay_s, self._knot_times
+        one_piece = exact is not None and self._leg_delays is None and (
+            bisect.bisect_right(times, t0 - delay + 0.5e-12)
+            >= bisect.bisect_left(times, t0 + (n - 1) * h + h - delay - 0.5e-12))
+        demand, apply, free = self._demand_list, self._apply, self._unsaturated_lists
         for k in range(n):
             t = t0 + k * h
-            u0, u1 = u1, self._u_list(t + h)
-            if exact is not None and start_free:
-                xn, vn = self._exact_substep(xs, vs, t, h, u0, u1, exact)
-                if self._unsaturated_lists(xn, vn, u1):
+            if one_piece and start_free:  # the common case, as below without the detours
+                u0, u1 = u1, demand(t + h - delay)
+                xn, vn = apply(exact, xs, vs, u0, u1, h)
+                if free(xn, vn, u1):
                     xs, vs = xn, vn
                     continue
+            else:
+                u0, u1 = u1, self._u_list(t + h)
+                if exact is not None and start_free:
+                    xn, vn = self._exact_substep(xs, vs, t, h, u0, u1, exact)
+                    if free(xn, vn, u1):
+                        xs, vs = xn, vn
+                        continue
             x, v = np.array(xs), np.array(vs)
             um = self._u(t + h / 2)
             a1 = self._derivative(x, v, np.array(u0))
@@ -317,10 +340,10 @@ class DriveModel:
         """No limit acts at this state (plain-float lists, one entry per leg): every leg inside
         the stroke, below v_max and a_max."""
         p = self.params
-        a_max = p.a_max_m_s2
+        a_max, v_max = p.a_max_m_s2, p.v_max_m_s
         for x, v, u, wn2, two_zeta_wn in zip(xs, vs, us, self._wn2_legs, self._two_zeta_wn_legs):
             a = wn2 * (u - x) - two_zeta_wn * v
-            if not (abs(v) < p.v_max_m_s and abs(a) < a_max):
+            if not (-v_max < v < v_max and -a_max < a < a_max):
                 return False
         return max(xs) < p.length_max_m and min(xs) > p.length_min_m
 
@@ -351,12 +374,11 @@ class DriveModel:
         """(x, v) after the exact step ``c`` of ``length`` [s] with the demand going linearly from
         u0 to u1 (per leg, plain floats)."""
         f00, f01, f10, f11, g0x, g0v, g1x, g1v = c
-        x_out, v_out = [], []
-        for x, v, ua, ub in zip(xs, vs, u0, u1):
-            slope = (ub - ua) / length
-            x_out.append(f00 * x + f01 * v + g0x * ua + g1x * slope)
-            v_out.append(f10 * x + f11 * v + g0v * ua + g1v * slope)
-        return x_out, v_out
+        slopes = [(ub - ua) / length for ua, ub in zip(u0, u1)]
+        return ([f00 * x + f01 * v + g0x * ua + g1x * slope
+                 for x, v, ua, slope in zip(xs, vs, u0, slopes)],
+                [f10 * x + f11 * v + g0v * ua + g1v * slope
+                 for x, v, ua, slope in zip(xs, vs, u0, slopes)])
 
     def _exact_step(self, h: float) -> tuple:
         """Coefficients of the exact step of length h of x'' = wn^2 (u - x) - 2 zeta wn x' with

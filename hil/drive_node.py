@@ -825,8 +825,8 @@ class DriveBank:
                 continue  # event-driven: only on change
             st.last_tpdo = data
             due = t + params.tpdo_delay_s + params.tpdo_stagger_s * st.index
-            self.outbox.put(due, can.Message(arbitration_id=0x180 + st.node, is_extended_id=False,
-                                             data=data, check=False))
+            # positional (timestamp, arbitration_id, is_extended_id): cheaper than keywords
+            self.outbox.put(due, can.Message(0.0, 0x180 + st.node, False, data=data))
             st.counters["tpdo"] += 1
 
     def _slot_value(self, st: DriveNodeState, kind: int, position, demand) -> int:

@@ -323,8 +323,8 @@ class ImuModel:
 
         # the same draws every sample, in a fixed order (see module doc)
         rng = self._rng
-        white = rng.standard_normal(6).tolist()
-        walk = rng.standard_normal(6).tolist()
+        draws = rng.standard_normal(12).tolist()  # the stream of two draws of six: white, walk
+        white, walk = draws[:6], draws[6:]
         u_dropout = rng.random()
 
         # Per axis in plain floats: the operations (and their order) of the array form, so the

@@ -20,6 +20,8 @@ import can
 
 __all__ = ["LockstepChannel", "LockstepBus"]
 
+_Message = can.Message
+
 
 class LockstepChannel:
     """The buses that see each other's frames."""
@@ -48,12 +50,14 @@ class LockstepBus(can.BusABC):
             raise can.CanOperationError("the lockstep bus is shut down")
         for bus in self._link.buses:
             if bus is not self:
-                bus._queue.append(can.Message(
-                    timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
-                    is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-                    is_error_frame=msg.is_error_frame, channel=self._link.name, dlc=msg.dlc,
-                    data=bytearray(msg.data), is_fd=msg.is_fd, is_rx=True, bitrate_switch=msg.bitrate_switch,
-                    error_state_indicator=msg.error_state_indicator, check=False))
+                # Message's parameters in their documented order (positional: half the cost of
+                # keywords): timestamp, arbitration_id, is_extended_id, is_remote_frame,
+                # is_error_frame, channel, dlc, data, is_fd, is_rx, bitrate_switch,
+                # error_state_indicator
+                bus._queue.append(_Message(
+                    msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame,
+                    msg.is_error_frame, self._link.name, msg.dlc, bytearray(msg.data), msg.is_fd,
+                    True, msg.bitrate_switch, msg.error_state_indicator))
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """The next queued frame that passes the filters, or None when the queue is empty: what
