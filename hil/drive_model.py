@@ -172,8 +172,12 @@ class DriveModel:
         """:meth:`_lengths` as a list of plain floats (the same checks)."""
         if value.__class__ is np.ndarray and value.shape == (self.n_legs,) and value.dtype == float:
             out = value.tolist()
-            if all(map(math.isfinite, out)):
-                return out
+        elif value.__class__ is list and len(value) == self.n_legs:
+            out = [float(v) for v in value]
+        else:
+            out = None
+        if out is not None and all(map(math.isfinite, out)):
+            return out
         return self._lengths(name, value).tolist()
 
     def reset(self, lengths, t: float = 0.0) -> None:
@@ -296,16 +300,19 @@ class DriveModel:
         xs, vs = self._x.tolist(), self._v.tolist()
         u1 = self._u_list(t0)
         start_free = self._unsaturated_lists(xs, vs, u1)
-        # No knot of the delayed demand strictly inside the whole span (a narrower margin than
-        # _exact_substep's, so none inside any substep either): every exact substep is one piece.
+        # The knots of the delayed demand inside the span (a wider net than _exact_substep's
+        # margins): a substep none of them cuts is one exact piece (_exact_substep's own test).
         delay, times = self._delay_s, self._knot_times
-        one_piece = exact is not None and self._leg_delays is None and (
-            bisect.bisect_right(times, t0 - delay + 0.5e-12)
-            >= bisect.bisect_left(times, t0 + (n - 1) * h + h - delay - 0.5e-12))
+        direct = exact is not None and self._leg_delays is None
+        inner = times[bisect.bisect_right(times, t0 - delay + 0.5e-12):
+                      bisect.bisect_left(times, t0 + (n - 1) * h + h - delay - 0.5e-12)] \
+            if direct else ()
         demand, apply, free = self._demand_list, self._apply, self._unsaturated_lists
         for k in range(n):
             t = t0 + k * h
-            if one_piece and start_free:  # the common case, as below without the detours
+            if direct and start_free and not any(
+                    t - delay + 1e-12 < knot < t + h - delay - 1e-12 for knot in inner):
+                # the common case, as below without the detours
                 u0, u1 = u1, demand(t + h - delay)
                 xn, vn = apply(exact, xs, vs, u0, u1, h)
                 if free(xn, vn, u1):

@@ -778,7 +778,7 @@ class DriveBank:
         self.advance(t)
         self.sync_times.append(t)
         p = self.model.params
-        targets = self._hold.copy()
+        targets = self._hold.tolist()  # plain floats: the model takes a list as it takes an array
         position = self.position
         enabled = DriveState.OPERATION_ENABLED
         for st in self.states.values():
@@ -795,7 +795,7 @@ class DriveBank:
                 st.latched_target_m = clamped
                 targets[st.index] = clamped
             elif st.state is DriveState.QUICK_STOP_ACTIVE:
-                targets[st.index] = self._hold[st.index]
+                targets[st.index] = float(self._hold[st.index])
             if st.stuck_position_m is not None:
                 targets[st.index] = st.stuck_position_m
         self.model.set_target(t, targets)
