@@ -118,11 +118,11 @@ class ImuNode:
 
     def _queue(self, s: ImuSample) -> None:
         lat = self._latency_signal
-        f, w = s.f_measured_3d, s.omega_measured_3d
-        acc = {name: float(f[i]) for i, name in enumerate(ACC_SIGNALS)}
+        # the readings, then the fixed part (figures of merit, latency)
+        acc = dict(zip(ACC_SIGNALS, s.f_measured_3d.tolist()))
         acc.update({name + "_fom": _FOM_OK for name in ACC_SIGNALS})
         acc["measurement_latency"] = lat
-        ari = {name: float(w[i]) for i, name in enumerate(ARI_SIGNALS)}
+        ari = dict(zip(ARI_SIGNALS, s.omega_measured_3d.tolist()))
         ari.update({name + "_fom": _FOM_OK for name in ARI_SIGNALS})
         ari["measurement_latency"] = lat
         self.outbox.put(s.t_publish, self.codec.encode("ACC", acc))
