@@ -10,14 +10,20 @@ runs the wave scenario (default 20 s) at 200 Hz through the HIL on the simulated
   ``stage_times()`` (plus the harness's wall-clock measure of the whole ``cycle()`` call).
 
 Figures depend on the machine and its load (docs/CONTRACTS.md): they are reported, never asserted.
+One BLAS thread (as the campaign's workers run): the figures are for one core.
 """
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import sys
-import time
-from pathlib import Path
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy is imported
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
