@@ -307,16 +307,16 @@ class DriveModel:
         inner = times[bisect.bisect_right(times, t0 - delay + 0.5e-12):
                       bisect.bisect_left(times, t0 + (n - 1) * h + h - delay - 0.5e-12)] \
             if direct else ()
-        demand, apply, free = self._demand_list, self._apply, self._unsaturated_lists
+        demand, free = self._demand_list, self._unsaturated_lists
         for k in range(n):
             t = t0 + k * h
             if direct and start_free and not any(
                     t - delay + 1e-12 < knot < t + h - delay - 1e-12 for knot in inner):
                 # the common case, as below without the detours
                 u0, u1 = u1, demand(t + h - delay)
-                xn, vn = apply(exact, xs, vs, u0, u1, h)
-                if free(xn, vn, u1):
-                    xs, vs = xn, vn
+                step = self._apply_if_free(exact, xs, vs, u0, u1, h)
+                if step is not None:
+                    xs, vs = step
                     continue
             else:
                 u0, u1 = u1, self._u_list(t + h)
@@ -375,6 +375,25 @@ class DriveModel:
             xs, vs = self._apply(self._exact_step(b - a), xs, vs, ua, ub, b - a)
             ua = ub
         return xs, vs
+
+    def _apply_if_free(self, c, xs: list, vs: list, u0: list, u1: list, length: float):
+        """:meth:`_apply` then :meth:`_unsaturated_lists` at its end, in one pass per leg: the
+        new (x, v) lists, or None when a limit acts there (the same operations, the same bits)."""
+        f00, f01, f10, f11, g0x, g0v, g1x, g1v = c
+        p = self.params
+        a_max, v_max, x_max, x_min = p.a_max_m_s2, p.v_max_m_s, p.length_max_m, p.length_min_m
+        x_out, v_out = [], []
+        for x, v, ua, ub, wn2, two_zeta_wn in zip(xs, vs, u0, u1, self._wn2_legs,
+                                                 self._two_zeta_wn_legs):
+            slope = (ub - ua) / length
+            xn = f00 * x + f01 * v + g0x * ua + g1x * slope
+            vn = f10 * x + f11 * v + g0v * ua + g1v * slope
+            a = wn2 * (ub - xn) - two_zeta_wn * vn
+            if not (-v_max < vn < v_max and -a_max < a < a_max and x_min < xn < x_max):
+                return None
+            x_out.append(xn)
+            v_out.append(vn)
+        return x_out, v_out
 
     @staticmethod
     def _apply(c, xs: list, vs: list, u0: list, u1: list, length: float) -> tuple[list, list]:
