@@ -575,7 +575,8 @@ def forward_kinematics_batch(geom: StewartGeometry, leg_lengths, initial_pose=No
         lengths, _, jac, _, _ = _ik_jac(geom, qa)
         residual = lengths - target[idx]
         done = np.abs(residual).max(axis=1) <= tol[idx]
-        bad = (np.abs(qa[:, :3]).max(axis=1) > reach_m) | (np.abs(qa[:, 3:]).max(axis=1) > 2 * math.pi)
+        bad = ((np.abs(qa[:, :3]).max(axis=1) > reach_m)
+               | (np.abs(qa[:, 3:]).max(axis=1) > 2 * math.pi))
         bad |= ~np.isfinite(residual).all(axis=1)
         try:
             jac_inv = np.linalg.inv(jac)
@@ -763,17 +764,18 @@ def _floats(values) -> list:
 class PoseKinematics:
     """Forward kinematics and pose derivatives of one 6-DOF pose in plain floats: what
     :func:`forward_kinematics_with_ik` followed by :func:`pose_derivatives_from_legs` gives,
-    for the HIL plant's once-per-step call (six legs: tens of microseconds instead of a few
-    hundred for the batched numpy code).
+    for a once-per-step caller (the HIL plant's ``pose6``; 3-4x faster than the numpy forms on
+    one pose).
 
     Same Newton iteration (start, step limit 0.05 m / 0.2 rad, tolerance floor), same maths in
     another form: the rotation partials as cross products with the Euler axes in {2}
     (dR/drx a = e_x' x R a with e_x' = Rz Ry e_x, e_y' = Rz e_y, e_z), the second-order term
     from the angular velocity (alpha x r + w x (w x r)); one 6x6 inverse (numpy's, with the
-    same 1-norm condition check) per Newton step and one for both derivative solves. The result agrees with the array forms to rounding
-    (a few ulps of the pose; ``tests/test_hil_speed.py``), not bit for bit. Anything unusual
-    (lengths outside the limits or not finite, a near-singular Jacobian, no convergence) is
-    handed to the array forms, which raise their ForwardKinematicsError.
+    same 1-norm condition check) per Newton step and one for both derivative solves. The result
+    agrees with the array forms to rounding (a few ulps; ``tests/test_kinematics.py``), not bit
+    for bit. Anything unusual (lengths outside the limits or not finite, a near-singular
+    Jacobian, no convergence) is handed to the array forms, which raise their
+    ForwardKinematicsError.
     """
 
     def __init__(self, geometry: StewartGeometry) -> None:
@@ -826,8 +828,8 @@ class PoseKinematics:
         q = _floats(initial_pose)
         ok = (len(target) == 6 and len(q) == 6 and all(map(math.isfinite, target))
               and all(map(math.isfinite, q)))
-        result = self._solve(target, q, tol_m, max_iter, max_condition) if ok and min(target) >= self._low \
-            and max(target) <= self._high else None
+        ok = ok and min(target) >= self._low and max(target) <= self._high
+        result = self._solve(target, q, tol_m, max_iter, max_condition) if ok else None
         if result is not None:
             q, legs, ex, ey, trig = result
             try:

@@ -3,10 +3,11 @@
 Per control step the six actual leg lengths, rates and accelerations (from the drive models) are
 kept; :meth:`Plant.record` takes them through forward kinematics (Newton on all rows at once,
 ``forward_kinematics_batch``) to the tray's 6-DOF pose, and through ``pose_derivatives_from_legs``
-to its rates and accelerations (nothing in the loop reads the pose: the IMU is on the vehicle). The planar part (y2, z2, theta2) and
-the true vehicle motion give the object's contact forces in the world form (``contact_world``, the
-HIL's truth): f_t, f_n, m_r, mu, n_min, and the cost L. The out-of-plane part (x, ry, rz) is kept
-too: the symmetric legs of a planar command leave it at ~0, a faulty leg does not.
+to its rates and accelerations (nothing in the loop reads the pose: the IMU is on the vehicle).
+The planar part (y2, z2, theta2) and the true vehicle motion give the object's contact forces in
+the world form (``contact_world``, the HIL's truth): f_t, f_n, m_r, mu, n_min, and the cost L.
+The out-of-plane part (x, ry, rz) is kept too: the symmetric legs of a planar command leave it at
+~0, a faulty leg does not.
 """
 from __future__ import annotations
 

@@ -248,3 +248,24 @@ def test_plant_record_solves_the_rows_as_the_step_by_step_pose_does():
     np.testing.assert_allclose(a.pose6, np.array(poses), rtol=0, atol=1e-10)
     np.testing.assert_allclose(a.pose6, kin.forward_kinematics_batch(geom, a.legs_m)[0], atol=1e-15)
     np.testing.assert_allclose(batch.pose6, stepped.pose6, rtol=0, atol=1e-10)  # cold vs warm start
+
+
+def test_plant_record_falls_back_to_the_step_by_step_chain_on_a_pose_jump(monkeypatch):
+    """A jump between rows (here: any change counts as one) makes the record solve the rows in
+    turn, each from the one before: the same poses and derivatives to the FK tolerance."""
+    import hil.plant as plant_module
+
+    geom, params = Config().geometry(), Config().model_params()
+    plant = Plant(geom, params)
+    pose = kin.neutral_pose(geom)
+    for k in range(30):
+        qd = np.r_[0.0, 0.2, 0.1, 0.8, 0.0, 0.0] * np.sin(0.1 * k)
+        pose = pose + 0.005 * qd
+        plant.step(0.005 * k, PlanarMotion(np.zeros(3), np.zeros(3), np.zeros(3)),
+                   kin.inverse_kinematics(geom, pose), kin.jacobian(geom, pose) @ qd, np.zeros(6))
+    batch = plant.record()
+    monkeypatch.setattr(plant_module, "_JUMP_M", -1.0)
+    in_turn = plant.record()
+    np.testing.assert_allclose(in_turn.pose6, batch.pose6, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(in_turn.platform.qd, batch.platform.qd, rtol=0, atol=1e-9)
+    assert not np.array_equal(in_turn.pose6, batch.pose6)  # the other path did run

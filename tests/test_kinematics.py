@@ -535,7 +535,6 @@ def test_fk_batch_hands_bad_rows_to_the_single_form():
     from firmware_py.kinematics import forward_kinematics_batch
 
     good = inverse_kinematics(GEOM, pose_from_offset((0.01, 0.02, -0.01, 0.1, 0.0, -0.05)))
-    near = inverse_kinematics(GEOM, neutral_pose(GEOM) + [0, 0, GEOM.leg_max_m, 0, 0, 0])
     poses, _ = forward_kinematics_batch(GEOM, np.array([good, good]))
     assert np.allclose(inverse_kinematics(GEOM, poses), good, atol=1e-12)
     with pytest.raises(ForwardKinematicsError, match="finite"):
@@ -543,15 +542,18 @@ def test_fk_batch_hands_bad_rows_to_the_single_form():
     with pytest.raises(ForwardKinematicsError, match="outside limits"):
         forward_kinematics_batch(GEOM, np.array([good, np.r_[good[:5], GEOM.leg_max_m + 0.01]]))
     with pytest.raises(ForwardKinematicsError, match="unreachable|converge|diverged|singular"):
-        forward_kinematics_batch(GEOM, np.array([good, [GEOM.leg_min_m] * 3 + [GEOM.leg_max_m] * 3]))
-    edge = np.r_[good[:5], GEOM.leg_max_m + 5e-4]   # within limit_tol_m: solved alone, no error
-    try:
-        expected = forward_kinematics(GEOM, edge)
-    except ForwardKinematicsError:
-        expected = None
-    if expected is not None:
-        poses, _ = forward_kinematics_batch(GEOM, np.array([good, edge]))
-        np.testing.assert_allclose(poses[1], expected, atol=1e-9)
+        forward_kinematics_batch(GEOM, np.array([good, [GEOM.leg_min_m] * 3
+                                                 + [GEOM.leg_max_m] * 3]))
+    # a pure lift whose legs end 0.5 mm beyond leg_max_m (within limit_tol_m): solved alone
+    lo, hi = 0.0, 0.3
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        legs = inverse_kinematics(GEOM, neutral_pose(GEOM) + [0, 0, mid, 0, 0, 0])
+        lo, hi = (mid, hi) if legs.max() < GEOM.leg_max_m + 5e-4 else (lo, mid)
+    edge = inverse_kinematics(GEOM, neutral_pose(GEOM) + [0, 0, lo, 0, 0, 0])
+    assert edge.max() > GEOM.leg_max_m
+    poses, _ = forward_kinematics_batch(GEOM, np.array([good, edge]))
+    np.testing.assert_allclose(poses[1], forward_kinematics(GEOM, edge), atol=1e-9)
+    np.testing.assert_allclose(poses[1][2], H0 + lo, atol=1e-9)
     with pytest.raises(ForwardKinematicsError, match="shape"):
         forward_kinematics_batch(GEOM, good)
-    assert near.shape == (6,)
