@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 import math
+import operator
 
 import numpy as np
 
@@ -28,11 +29,13 @@ __all__ = [
     "ForwardKinematicsError",
     "LegKinematics6",
     "PlanarLegKinematics",
+    "PoseKinematics",
     "GeometryParams",
     "StewartGeometry",
     "WorkspaceError",
     "check_workspace",
     "forward_kinematics",
+    "forward_kinematics_batch",
     "forward_kinematics_with_ik",
     "in_workspace",
     "inverse_kinematics",
@@ -539,6 +542,71 @@ def forward_kinematics_with_ik(geom: StewartGeometry, leg_lengths, initial_pose=
         f"or the initial pose is too far away")
 
 
+def forward_kinematics_batch(geom: StewartGeometry, leg_lengths, initial_pose=None, tol_m=1e-12,
+                             max_iter=30, max_condition=1e10):
+    """(poses (N, 6), the ``_ik_jac`` tuple at them) for leg lengths (N, 6) [m]: the rows'
+    :func:`forward_kinematics_with_ik`, Newton on all rows at once (the same step limit and
+    tolerance), then one Newton step more for every row, so each pose is the exact one to
+    rounding whatever its start. ``initial_pose``: (6,) or (N, 6) (default neutral).
+
+    A row that is not finite, lies outside the limits, meets a near-singular Jacobian or does
+    not converge in ``max_iter`` steps is solved alone by :func:`forward_kinematics_with_ik`
+    from its start (which raises its ForwardKinematicsError where it fails).
+    """
+    target = np.asarray(leg_lengths, dtype=float)
+    if target.ndim != 2 or target.shape[1] != 6:
+        raise ForwardKinematicsError(f"leg_lengths must have shape (N, 6), got {target.shape}")
+    n = target.shape[0]
+    start = np.broadcast_to(neutral_pose(geom) if initial_pose is None
+                            else np.asarray(initial_pose, dtype=float), (n, 6)).copy()
+    q = start.copy()
+    tol = np.maximum(float(tol_m), 8.0 * _EPS * target.max(axis=1, initial=0.0))
+    reach_m = 2.0 * (geom.leg_max_m + float(np.max(np.abs(geom.base_joints_m)))
+                     + float(np.max(np.abs(geom.platform_joints_m))))
+    alone = ~np.all(np.isfinite(target), axis=1) | ~np.all(np.isfinite(q), axis=1)
+    alone |= np.any((target < geom.leg_min_m) | (target > geom.leg_max_m), axis=1)
+    q[alone] = neutral_pose(geom)
+    active = ~alone
+    polished = np.zeros(n, dtype=bool)
+    for _ in range(max_iter + 2):
+        if not active.any():
+            break
+        idx = np.flatnonzero(active)
+        qa = q[idx]
+        lengths, _, jac, _, _ = _ik_jac(geom, qa)
+        residual = lengths - target[idx]
+        done = np.abs(residual).max(axis=1) <= tol[idx]
+        bad = ((np.abs(qa[:, :3]).max(axis=1) > reach_m)
+               | (np.abs(qa[:, 3:]).max(axis=1) > 2 * math.pi))
+        bad |= ~np.isfinite(residual).all(axis=1)
+        try:
+            jac_inv = np.linalg.inv(jac)
+        except np.linalg.LinAlgError:  # some row singular: those rows alone (found row by row)
+            jac_inv = np.full_like(jac, np.nan)
+            for k in range(len(idx)):
+                try:
+                    jac_inv[k] = np.linalg.inv(jac[k])
+                except np.linalg.LinAlgError:
+                    pass
+        cond = np.abs(jac).sum(axis=1).max(axis=1) * np.abs(jac_inv).sum(axis=1).max(axis=1)
+        bad |= ~(cond <= max_condition)
+        step = np.einsum("nij,nj->ni", jac_inv, residual)
+        scale = np.maximum(1.0, np.maximum(np.abs(step[:, :3]).max(axis=1) / 0.05,
+                                           np.abs(step[:, 3:]).max(axis=1) / 0.2))
+        ok = ~bad
+        finished = ok & done & polished[idx]   # converged and took their one step more
+        move = ok & ~finished
+        q[idx[move]] = qa[move] - step[move] / scale[move, None]
+        polished[idx[move & done]] = True
+        alone[idx[bad]] = True
+        active[idx[bad | finished]] = False
+    alone |= active  # not converged in max_iter
+    for i in np.flatnonzero(alone):
+        q[i] = forward_kinematics_with_ik(geom, target[i], start[i], tol_m=tol_m,
+                                          max_condition=max_condition)[0]
+    return q, _ik_jac(geom, q)
+
+
 # ---------------------------------------------------------------------------------------------
 # Workspace
 # ---------------------------------------------------------------------------------------------
@@ -663,6 +731,7 @@ class PlanarLegKinematics:
 
 
 # ---------------------------------------------------------------------------------------------
+
 # 6-DOF poses, scalar fast path (the tests check it against the general forms above)
 # ---------------------------------------------------------------------------------------------
 
@@ -758,3 +827,167 @@ class LegKinematics6:
                 accs.append((vx * vddx + vy * vddy + vz * vddz + vdx * vdx + vdy * vdy + vdz * vdz
                              - rate * rate) * inv)
         return lengths, rates, accs
+
+# One 6-DOF pose, scalar fast path (the tests check it against the array forms above)
+# ---------------------------------------------------------------------------------------------
+
+def _inverse6(rows: list, max_condition: float, norm_bound: float) -> list | None:
+    """The inverse (six lists) of the 6x6 ``rows``; None when it is singular or its 1-norm
+    condition number exceeds ``max_condition`` (the caller falls back to the array form).
+    ``norm_bound`` >= the 1-norm of ``rows``: ||A||_1 ||A^-1||_1 <= norm_bound * 6 max|A^-1_ij|
+    decides at once in the usual, well-conditioned case; else the exact 1-norms decide."""
+    try:
+        inv = np.linalg.inv(rows).tolist()
+    except np.linalg.LinAlgError:
+        return None
+    if 6.0 * norm_bound * max([max(map(abs, r)) for r in inv]) <= max_condition:
+        return inv
+    norm = max([sum(col) for col in zip(*[list(map(abs, r)) for r in rows])])
+    norm_inv = max([sum(col) for col in zip(*[list(map(abs, r)) for r in inv])])
+    return inv if norm * norm_inv <= max_condition else None
+
+
+def _matvec(rows: list, vector: list) -> list:
+    mul = operator.mul
+    return [sum(map(mul, r, vector)) for r in rows]
+
+
+def _floats(values) -> list:
+    """Plain floats of a sequence or a numpy array."""
+    if isinstance(values, np.ndarray):
+        return values.astype(float, copy=False).ravel().tolist()
+    return [float(v) for v in values]
+
+
+class PoseKinematics:
+    """Forward kinematics and pose derivatives of one 6-DOF pose in plain floats: what
+    :func:`forward_kinematics_with_ik` followed by :func:`pose_derivatives_from_legs` gives,
+    for a once-per-step caller (the HIL plant's ``pose6``; 3-4x faster than the numpy forms on
+    one pose).
+
+    Same Newton iteration (start, step limit 0.05 m / 0.2 rad, tolerance floor), same maths in
+    another form: the rotation partials as cross products with the Euler axes in {2}
+    (dR/drx a = e_x' x R a with e_x' = Rz Ry e_x, e_y' = Rz e_y, e_z), the second-order term
+    from the angular velocity (alpha x r + w x (w x r)); one 6x6 inverse (numpy's, with the
+    same 1-norm condition check) per Newton step and one for both derivative solves. The result
+    agrees with the array forms to rounding (a few ulps; ``tests/test_kinematics.py``), not bit
+    for bit. Anything unusual (lengths outside the limits or not finite, a near-singular
+    Jacobian, no convergence) is handed to the array forms, which raise their
+    ForwardKinematicsError.
+    """
+
+    def __init__(self, geometry: StewartGeometry) -> None:
+        self.geometry = geometry
+        a, b = geometry.platform_joints_m, geometry.base_joints_m
+        self._legs = tuple(tuple(float(x) for x in (*a[i], *b[i])) for i in range(6))
+        self._low = geometry.leg_min_m
+        self._high = geometry.leg_max_m
+        self._reach_m = 2.0 * (geometry.leg_max_m + float(np.max(np.abs(b)))
+                               + float(np.max(np.abs(a))))
+        # |J_ij| <= max(1, |a_i|) (unit legs; |e . (r x u)| <= |r| = |a_i|): a 1-norm bound
+        self._norm_bound = 6.0 * max(1.0, float(np.max(np.linalg.norm(a, axis=1))))
+
+    def _legs_at(self, q):
+        """Per leg (length, unit leg u, r = R a, r x u) at pose q (six floats), and the Euler
+        axes (e_x', e_y') in {2}."""
+        x, y, z, rx, ry, rz = q
+        cx, sx, cy, sy, cz, sz = (math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry),
+                                  math.cos(rz), math.sin(rz))
+        r00, r01, r02 = cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx
+        r10, r11, r12 = sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx
+        r20, r21, r22 = -sy, cy * sx, cy * cx
+        sqrt = math.sqrt
+        out = []
+        for ax, ay, az, bx, by, bz in self._legs:
+            px = r00 * ax + r01 * ay + r02 * az
+            py = r10 * ax + r11 * ay + r12 * az
+            pz = r20 * ax + r21 * ay + r22 * az
+            vx, vy, vz = x + px - bx, y + py - by, z + pz - bz
+            length = sqrt(vx * vx + vy * vy + vz * vz)
+            ux, uy, uz = vx / length, vy / length, vz / length
+            out.append((length, ux, uy, uz, px, py, pz,
+                        py * uz - pz * uy, pz * ux - px * uz, px * uy - py * ux))
+        return out, (cz * cy, sz * cy, -sy), (-sz, cz), (cx, sx, cy, sy, cz, sz)
+
+    @staticmethod
+    def _jacobian_rows(legs, ex, ey) -> list:
+        """J rows [u, e_x'.(r x u), e_y'.(r x u), e_z.(r x u)] (legs from :meth:`_legs_at`)."""
+        ex0, ex1, ex2 = ex
+        ey0, ey1 = ey
+        return [[ux, uy, uz, ex0 * wx + ex1 * wy + ex2 * wz, ey0 * wx + ey1 * wy, wz]
+                for _, ux, uy, uz, _, _, _, wx, wy, wz in legs]
+
+    def solve(self, leg_lengths, leg_rates, leg_accs, initial_pose, tol_m: float = 1e-12,
+              max_iter: int = 50, max_condition: float = 1e10):
+        """(pose6, pose6_rates, pose6_accs) as three lists of six floats for leg lengths [m],
+        rates [m/s], accelerations [m/s^2] (six each), Newton from ``initial_pose`` (six
+        floats). Raises ForwardKinematicsError as the array forms do."""
+        target = _floats(leg_lengths)
+        q = _floats(initial_pose)
+        ok = (len(target) == 6 and len(q) == 6 and all(map(math.isfinite, target))
+              and all(map(math.isfinite, q)))
+        ok = ok and min(target) >= self._low and max(target) <= self._high
+        result = self._solve(target, q, tol_m, max_iter, max_condition) if ok else None
+        if result is not None:
+            q, legs, ex, ey, trig = result
+            try:
+                j_inv = np.linalg.inv(self._jacobian_rows(legs, ex, ey)).tolist()
+            except np.linalg.LinAlgError:
+                j_inv = None
+            if j_inv is not None:
+                return (q, *self._derivatives(legs, ex, ey, trig, j_inv, leg_rates, leg_accs))
+        # the array forms decide (and raise their errors)
+        pose, ik = forward_kinematics_with_ik(self.geometry, np.asarray(leg_lengths, dtype=float),
+                                              np.asarray(initial_pose, dtype=float), tol_m=tol_m,
+                                              max_iter=max_iter, max_condition=max_condition)
+        qd, qdd = pose_derivatives_from_legs(self.geometry, pose, leg_rates, leg_accs, _ik=ik)
+        return pose.tolist(), qd.tolist(), qdd.tolist()
+
+    def _solve(self, target: list, q: list, tol_m: float, max_iter: int, max_condition: float):
+        tol = max(float(tol_m), 8.0 * _EPS * max(target))
+        reach = self._reach_m
+        for _ in range(max_iter + 1):
+            legs, ex, ey, trig = self._legs_at(q)
+            residual = [leg[0] - t for leg, t in zip(legs, target)]
+            residual_max = max(map(abs, residual))
+            if not math.isfinite(residual_max):
+                return None
+            if residual_max <= tol:
+                return q, legs, ex, ey, trig
+            if max(map(abs, q[:3])) > reach or max(map(abs, q[3:])) > 2.0 * math.pi:
+                return None
+            j_inv = _inverse6(self._jacobian_rows(legs, ex, ey), max_condition, self._norm_bound)
+            if j_inv is None:
+                return None
+            step = _matvec(j_inv, residual)
+            scale = max(1.0, max(map(abs, step[:3])) / 0.05, max(map(abs, step[3:])) / 0.2)
+            q = [qi - si / scale for qi, si in zip(q, step)]
+        return None
+
+    @staticmethod
+    def _derivatives(legs, ex, ey, trig, j_inv, leg_rates, leg_accs) -> tuple[list, list]:
+        """(pose6_rates, pose6_accs): qd = J^-1 rates, qdd = J^-1 (accs - h(qd))."""
+        qd = _matvec(j_inv, _floats(leg_rates))
+        pxd, pyd, pzd, wx, wy, wz = qd
+        cx, sx, cy, sy, cz, sz = trig
+        ex0, ex1, ex2 = ex
+        ey0, ey1 = ey
+        # angular velocity in {2} and its part from the axes' motion (rates held)
+        ox, oy, oz = wx * ex0 + wy * ey0, wx * ex1 + wy * ey1, wx * ex2 + wz
+        ax_ = wx * (-sz * cy * wz - cz * sy * wy) - wy * cz * wz
+        ay_ = wx * (cz * cy * wz - sz * sy * wy) - wy * sz * wz
+        az_ = wx * (-cy * wy)
+        rhs = []
+        for (length, ux, uy, uz, px, py, pz, _, _, _), acc in zip(legs, _floats(leg_accs)):
+            # r' = w x r, r'' (second-order part) = alpha x r + w x (w x r)
+            rdx, rdy, rdz = oy * pz - oz * py, oz * px - ox * pz, ox * py - oy * px
+            vdx, vdy, vdz = pxd + rdx, pyd + rdy, pzd + rdz
+            rddx = ay_ * pz - az_ * py + oy * rdz - oz * rdy
+            rddy = az_ * px - ax_ * pz + oz * rdx - ox * rdz
+            rddz = ax_ * py - ay_ * px + ox * rdy - oy * rdx
+            along = ux * vdx + uy * vdy + uz * vdz
+            h = ((vdx * vdx + vdy * vdy + vdz * vdz) - along * along) / length \
+                + ux * rddx + uy * rddy + uz * rddz
+            rhs.append(acc - h)
+        return qd, _matvec(j_inv, rhs)
+

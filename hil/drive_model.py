@@ -168,6 +168,18 @@ class DriveModel:
             raise ValueError(f"{name} must be finite, got {a.tolist()}")
         return a
 
+    def _lengths_list(self, name: str, value) -> list:
+        """:meth:`_lengths` as a list of plain floats (the same checks)."""
+        if value.__class__ is np.ndarray and value.shape == (self.n_legs,) and value.dtype == float:
+            out = value.tolist()
+        elif value.__class__ is list and len(value) == self.n_legs:
+            out = [float(v) for v in value]
+        else:
+            out = None
+        if out is not None and all(map(math.isfinite, out)):
+            return out
+        return self._lengths(name, value).tolist()
+
     def reset(self, lengths, t: float = 0.0) -> None:
         """Drives at rest at `lengths` [m] (clamped into the stroke) at time `t` [s]."""
         p = self.params
@@ -176,23 +188,25 @@ class DriveModel:
         self._x = x.copy()
         self._v = np.zeros(self.n_legs)
         self._knot_times: list[float] = [self._t]
-        self._knot_values: list[np.ndarray] = [x.copy()]
+        self._knot_values: list[list] = [x.tolist()]  # per knot, plain floats per leg
         self._t_last_sync = math.nan
         self._initialised = True
-        self._a = self._derivative(self._x, self._v, self._u(self._t))
+        self._a = np.array(self._derivative_lists(self._x.tolist(), self._v.tolist(),
+                                                  self._u_list(self._t)))
 
     def set_target(self, t: float, target_lengths) -> None:
         """Take a CSP target [m] at SYNC time `t` [s] (non-decreasing between calls)."""
         self._require_initialised()
         t = _finite_time("t", t)
         p = self.params
-        target = _clip(self._lengths("target_lengths", target_lengths),
-                         p.length_min_m, p.length_max_m)
+        target = self._lengths_list("target_lengths", target_lengths)
+        lo, hi = p.length_min_m, p.length_max_m
+        target = [hi if x > hi else (lo if x < lo else x) for x in target]  # _clip, per leg
         if not math.isnan(self._t_last_sync) and t < self._t_last_sync:
             raise ValueError(f"set_target time {t!r} is before the previous SYNC "
                              f"{self._t_last_sync!r}: time went backwards")
         period = p.nominal_cycle_s if math.isnan(self._t_last_sync) else t - self._t_last_sync
-        start = self._demand(t)
+        start = self._demand_list(t)
         # drop any interpolation not yet finished (a SYNC earlier than the last period)
         keep = bisect.bisect_right(self._knot_times, t)
         del self._knot_times[keep:], self._knot_values[keep:]
@@ -208,28 +222,19 @@ class DriveModel:
     # ------------------------------------------------------------- the model
     def _demand(self, t: float) -> np.ndarray:
         """CSP demand position at drive time t (before the transport delay) [m]."""
-        times = self._knot_times
-        i = bisect.bisect_right(times, t)
-        if i == 0:
-            return self._knot_values[0].copy()
-        if i == len(times):
-            return self._knot_values[-1].copy()
-        t0, t1 = times[i - 1], times[i]
-        v0, v1 = self._knot_values[i - 1], self._knot_values[i]
-        return v0 + (v1 - v0) * ((t - t0) / (t1 - t0))
+        return np.array(self._demand_list(t))
 
     def _demand_list(self, t: float) -> list:
-        """:meth:`_demand` as a list of plain floats (the same arithmetic per leg)."""
+        """:meth:`_demand` as a list of plain floats: v0 + (v1 - v0) * frac per leg."""
         times = self._knot_times
         i = bisect.bisect_right(times, t)
         if i == 0:
-            return self._knot_values[0].tolist()
+            return self._knot_values[0][:]
         if i == len(times):
-            return self._knot_values[-1].tolist()
+            return self._knot_values[-1][:]
         t0, t1 = times[i - 1], times[i]
         frac = (t - t0) / (t1 - t0)
-        return [a + (b - a) * frac
-                for a, b in zip(self._knot_values[i - 1].tolist(), self._knot_values[i].tolist())]
+        return [a + (b - a) * frac for a, b in zip(self._knot_values[i - 1], self._knot_values[i])]
 
     def _u(self, t: float) -> np.ndarray:
         delays = self._leg_delays
@@ -251,6 +256,21 @@ class DriveModel:
         a = np.where(((x >= p.length_max_m) & (a > 0.0)) | ((x <= p.length_min_m) & (a < 0.0)),
                      0.0, a)
         return a
+
+    def _derivative_lists(self, xs: list, vs: list, us: list) -> list:
+        """:meth:`_derivative` on plain-float lists per leg (the same operations per leg)."""
+        p = self.params
+        a_max, v_max = p.a_max_m_s2, p.v_max_m_s
+        x_max, x_min = p.length_max_m, p.length_min_m
+        out = []
+        for x, v, u, wn2, two_zeta_wn in zip(xs, vs, us, self._wn2_legs, self._two_zeta_wn_legs):
+            a = wn2 * (u - x) - two_zeta_wn * v
+            a = -a_max if a < -a_max else (a_max if a > a_max else a)  # a is finite here
+            if (v >= v_max and a > 0.0) or (v <= -v_max and a < 0.0) \
+                    or (x >= x_max and a > 0.0) or (x <= x_min and a < 0.0):
+                a = 0.0
+            out.append(a)
+        return out
 
     def _saturate(self, x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p = self.params
@@ -280,14 +300,31 @@ class DriveModel:
         xs, vs = self._x.tolist(), self._v.tolist()
         u1 = self._u_list(t0)
         start_free = self._unsaturated_lists(xs, vs, u1)
+        # The knots of the delayed demand inside the span (a wider net than _exact_substep's
+        # margins): a substep none of them cuts is one exact piece (_exact_substep's own test).
+        delay, times = self._delay_s, self._knot_times
+        direct = exact is not None and self._leg_delays is None
+        inner = times[bisect.bisect_right(times, t0 - delay + 0.5e-12):
+                      bisect.bisect_left(times, t0 + (n - 1) * h + h - delay - 0.5e-12)] \
+            if direct else ()
+        demand, free = self._demand_list, self._unsaturated_lists
         for k in range(n):
             t = t0 + k * h
-            u0, u1 = u1, self._u_list(t + h)
-            if exact is not None and start_free:
-                xn, vn = self._exact_substep(xs, vs, t, h, u0, u1, exact)
-                if self._unsaturated_lists(xn, vn, u1):
-                    xs, vs = xn, vn
+            if direct and start_free and not any(
+                    t - delay + 1e-12 < knot < t + h - delay - 1e-12 for knot in inner):
+                # the common case, as below without the detours
+                u0, u1 = u1, demand(t + h - delay)
+                step = self._apply_if_free(exact, xs, vs, u0, u1, h)
+                if step is not None:
+                    xs, vs = step
                     continue
+            else:
+                u0, u1 = u1, self._u_list(t + h)
+                if exact is not None and start_free:
+                    xn, vn = self._exact_substep(xs, vs, t, h, u0, u1, exact)
+                    if free(xn, vn, u1):
+                        xs, vs = xn, vn
+                        continue
             x, v = np.array(xs), np.array(vs)
             um = self._u(t + h / 2)
             a1 = self._derivative(x, v, np.array(u0))
@@ -302,19 +339,18 @@ class DriveModel:
             x, v = self._saturate(x, v)
             xs, vs = x.tolist(), v.tolist()
             start_free = self._unsaturated_lists(xs, vs, u1)
-        x, v = np.array(xs), np.array(vs)
-        self._x, self._v, self._t = x, v, t_to
-        self._a = self._derivative(x, v, self._u(t_to))
+        self._x, self._v, self._t = np.array(xs), np.array(vs), t_to
+        self._a = np.array(self._derivative_lists(xs, vs, self._u_list(t_to)))
         self._prune()
 
     def _unsaturated_lists(self, xs: list, vs: list, us: list) -> bool:
         """No limit acts at this state (plain-float lists, one entry per leg): every leg inside
         the stroke, below v_max and a_max."""
         p = self.params
-        a_max = p.a_max_m_s2
+        a_max, v_max = p.a_max_m_s2, p.v_max_m_s
         for x, v, u, wn2, two_zeta_wn in zip(xs, vs, us, self._wn2_legs, self._two_zeta_wn_legs):
             a = wn2 * (u - x) - two_zeta_wn * v
-            if not (abs(v) < p.v_max_m_s and abs(a) < a_max):
+            if not (-v_max < v < v_max and -a_max < a < a_max):
                 return False
         return max(xs) < p.length_max_m and min(xs) > p.length_min_m
 
@@ -340,17 +376,35 @@ class DriveModel:
             ua = ub
         return xs, vs
 
+    def _apply_if_free(self, c, xs: list, vs: list, u0: list, u1: list, length: float):
+        """:meth:`_apply` then :meth:`_unsaturated_lists` at its end, in one pass per leg: the
+        new (x, v) lists, or None when a limit acts there (the same operations, the same bits)."""
+        f00, f01, f10, f11, g0x, g0v, g1x, g1v = c
+        p = self.params
+        a_max, v_max, x_max, x_min = p.a_max_m_s2, p.v_max_m_s, p.length_max_m, p.length_min_m
+        x_out, v_out = [], []
+        for x, v, ua, ub, wn2, two_zeta_wn in zip(xs, vs, u0, u1, self._wn2_legs,
+                                                 self._two_zeta_wn_legs):
+            slope = (ub - ua) / length
+            xn = f00 * x + f01 * v + g0x * ua + g1x * slope
+            vn = f10 * x + f11 * v + g0v * ua + g1v * slope
+            a = wn2 * (ub - xn) - two_zeta_wn * vn
+            if not (-v_max < vn < v_max and -a_max < a < a_max and x_min < xn < x_max):
+                return None
+            x_out.append(xn)
+            v_out.append(vn)
+        return x_out, v_out
+
     @staticmethod
     def _apply(c, xs: list, vs: list, u0: list, u1: list, length: float) -> tuple[list, list]:
         """(x, v) after the exact step ``c`` of ``length`` [s] with the demand going linearly from
         u0 to u1 (per leg, plain floats)."""
         f00, f01, f10, f11, g0x, g0v, g1x, g1v = c
-        x_out, v_out = [], []
-        for x, v, ua, ub in zip(xs, vs, u0, u1):
-            slope = (ub - ua) / length
-            x_out.append(f00 * x + f01 * v + g0x * ua + g1x * slope)
-            v_out.append(f10 * x + f11 * v + g0v * ua + g1v * slope)
-        return x_out, v_out
+        slopes = [(ub - ua) / length for ua, ub in zip(u0, u1)]
+        return ([f00 * x + f01 * v + g0x * ua + g1x * slope
+                 for x, v, ua, slope in zip(xs, vs, u0, slopes)],
+                [f10 * x + f11 * v + g0v * ua + g1v * slope
+                 for x, v, ua, slope in zip(xs, vs, u0, slopes)])
 
     def _exact_step(self, h: float) -> tuple:
         """Coefficients of the exact step of length h of x'' = wn^2 (u - x) - 2 zeta wn x' with

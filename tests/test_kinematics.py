@@ -460,3 +460,100 @@ def test_leg_margins():
     expected = min(neutral[0] - GEOM.leg_min_m, GEOM.leg_max_m - neutral[0])
     np.testing.assert_allclose(margins, expected)
     assert leg_margins(GEOM, box_grid(n=3)).shape == (3 * 3 * 5, 6)
+
+
+# --- the one-pose scalar form (the HIL plant's) against the array forms --------------------------
+
+@settings(derandomize=True, deadline=None, max_examples=200)
+@given(offset6, st.tuples(*(st.floats(-2e-3, 2e-3) for _ in range(6))),
+       st.tuples(*(st.floats(-0.5, 0.5) for _ in range(6))),
+       st.tuples(*(st.floats(-8.0, 8.0) for _ in range(6))))
+def test_pose_kinematics_equals_fk_and_pose_derivatives(offset, guess_offset, leg_rates, leg_accs):
+    """PoseKinematics.solve gives forward_kinematics_with_ik + pose_derivatives_from_legs to a
+    few ulps (the same Newton steps, the maths in another order)."""
+    from firmware_py.kinematics import PoseKinematics, forward_kinematics_with_ik
+
+    truth = pose_from_offset(offset)
+    legs = inverse_kinematics(GEOM, truth)
+    guess = truth + np.asarray(guess_offset)
+    pose, ik = forward_kinematics_with_ik(GEOM, legs, guess, tol_m=1e-10)
+    qd, qdd = pose_derivatives_from_legs(GEOM, pose, leg_rates, leg_accs, _ik=ik)
+    got = PoseKinematics(GEOM).solve(legs, leg_rates, leg_accs, guess, tol_m=1e-10)
+    np.testing.assert_allclose(got[0], pose, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(got[1], qd, rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(got[2], qdd, rtol=1e-11, atol=1e-11)
+
+
+def test_pose_kinematics_hands_the_hard_cases_to_the_array_forms():
+    """Out-of-limit, non-finite and unreachable lengths raise what forward_kinematics raises;
+    a start far from the pose still converges; a near-singular geometry raises 'singular'."""
+    from firmware_py.kinematics import PoseKinematics
+
+    pk = PoseKinematics(GEOM)
+    z = np.zeros(6)
+    legs = inverse_kinematics(GEOM, neutral_pose(GEOM))
+    with pytest.raises(ForwardKinematicsError, match="outside limits"):
+        pk.solve(np.r_[legs[:5], GEOM.leg_max_m + 0.01], z, z, neutral_pose(GEOM))
+    with pytest.raises(ForwardKinematicsError, match="finite"):
+        pk.solve(np.r_[legs[:5], np.nan], z, z, neutral_pose(GEOM))
+    with pytest.raises(ForwardKinematicsError, match="unreachable|converge|diverged|singular"):
+        pk.solve([GEOM.leg_min_m] * 3 + [GEOM.leg_max_m] * 3, z, z, neutral_pose(GEOM))
+    truth = pose_from_offset((0.03, -0.02, 0.01, 0.1, -0.05, 0.08))
+    pose, qd, qdd = pk.solve(inverse_kinematics(GEOM, truth), z, z, neutral_pose(GEOM))
+    np.testing.assert_allclose(pose, truth, atol=1e-9)
+    assert qd == pytest.approx([0.0] * 6, abs=1e-15)
+    plat = np.zeros((6, 3))
+    g = StewartGeometry(GEOM.base_joints_m, plat, H0, GEOM.leg_min_m, GEOM.leg_max_m)
+    with pytest.raises(ForwardKinematicsError, match="singular"):
+        PoseKinematics(g).solve(inverse_kinematics(g, neutral_pose(g) + [0.01, 0, 0, 0, 0, 0]),
+                                z, z, neutral_pose(g))
+
+
+# --- all rows at once (the HIL plant's record) --------------------------------------------------
+
+@settings(derandomize=True, deadline=None, max_examples=30)
+@given(st.lists(offset6, min_size=1, max_size=12))
+def test_fk_batch_equals_fk_row_by_row(offsets):
+    """forward_kinematics_batch gives every row's pose (exact to rounding: one Newton step more
+    than the tolerance needs) and the _ik_jac tuple at it."""
+    from firmware_py.kinematics import _ik_jac, forward_kinematics_batch
+
+    truth = np.array([pose_from_offset(o) for o in offsets])
+    legs = inverse_kinematics(GEOM, truth)
+    poses, ik = forward_kinematics_batch(GEOM, legs, tol_m=1e-10)
+    np.testing.assert_allclose(poses, truth, rtol=0, atol=1e-13)
+    for row, lengths in zip(poses, legs):
+        np.testing.assert_allclose(row, forward_kinematics(GEOM, lengths, tol_m=1e-14), rtol=0,
+                                   atol=1e-13)
+    for got, fresh in zip(ik, _ik_jac(GEOM, poses)):
+        assert np.array_equal(got, fresh)
+
+
+def test_fk_batch_hands_bad_rows_to_the_single_form():
+    """A row outside the limits within limit_tol_m is solved alone; a non-finite or unreachable
+    row raises the single form's error; a batch that starts at the truth stays there."""
+    from firmware_py.kinematics import forward_kinematics_batch
+
+    good = inverse_kinematics(GEOM, pose_from_offset((0.01, 0.02, -0.01, 0.1, 0.0, -0.05)))
+    poses, _ = forward_kinematics_batch(GEOM, np.array([good, good]))
+    assert np.allclose(inverse_kinematics(GEOM, poses), good, atol=1e-12)
+    with pytest.raises(ForwardKinematicsError, match="finite"):
+        forward_kinematics_batch(GEOM, np.array([good, np.r_[good[:5], np.nan]]))
+    with pytest.raises(ForwardKinematicsError, match="outside limits"):
+        forward_kinematics_batch(GEOM, np.array([good, np.r_[good[:5], GEOM.leg_max_m + 0.01]]))
+    with pytest.raises(ForwardKinematicsError, match="unreachable|converge|diverged|singular"):
+        forward_kinematics_batch(GEOM, np.array([good, [GEOM.leg_min_m] * 3
+                                                 + [GEOM.leg_max_m] * 3]))
+    # a pure lift whose legs end 0.5 mm beyond leg_max_m (within limit_tol_m): solved alone
+    lo, hi = 0.0, 0.3
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        legs = inverse_kinematics(GEOM, neutral_pose(GEOM) + [0, 0, mid, 0, 0, 0])
+        lo, hi = (mid, hi) if legs.max() < GEOM.leg_max_m + 5e-4 else (lo, mid)
+    edge = inverse_kinematics(GEOM, neutral_pose(GEOM) + [0, 0, lo, 0, 0, 0])
+    assert edge.max() > GEOM.leg_max_m
+    poses, _ = forward_kinematics_batch(GEOM, np.array([good, edge]))
+    np.testing.assert_allclose(poses[1], forward_kinematics(GEOM, edge), atol=1e-9)
+    np.testing.assert_allclose(poses[1][2], H0 + lo, atol=1e-9)
+    with pytest.raises(ForwardKinematicsError, match="shape"):
+        forward_kinematics_batch(GEOM, good)
