@@ -42,6 +42,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator, NamedTuple
 
@@ -68,7 +69,8 @@ from .planners import PlannerParams, VehicleInput, make_planner
 from .platform import PlanarLegChecker, PlatformLimits, ScalarPlatformLimiter
 from .filters import lowpass2
 from .identification import DrivePredictor
-from .trajectory import BandLimitedInverse, LagCompensator, LeadAdapter, LegLimits, SetpointGenerator
+from .trajectory import (BandLimitedInverse, DriveEqualizer, LagCompensator, LeadAdapter, LegLimits,
+                         SetpointGenerator)
 
 __all__ = ["FirmwareParams", "FirmwareConfig", "Firmware", "CycleReport", "FaultCode",
            "LoopReport", "run_fixed_rate", "STAGES", "LifecycleError"]
@@ -185,6 +187,14 @@ class FirmwareParams:
     """Per-leg damping ratios (6 values) replacing drive_damping; empty: drive_damping."""
     drive_leg_delay_s: tuple[float, ...] = ()
     """Per-leg transport delays [s] (6 values) replacing drive_delay_s; empty: drive_delay_s."""
+    output_reference_drive: tuple[float, ...] = (3.0, 0.7)
+    """(bandwidth_hz, damping) of the drive the output stage (output_lead_s, lead_acceleration_hz,
+    output_band_hz and the gate) was calibrated for; legs whose model differs get the lag inverse
+    of this reference drive and a drive equaliser G_ref / G_leg on their commands
+    (``firmware_py.trajectory.DriveEqualizer``), so they move as the reference drive would.
+    ``()``: invert each leg's own model (with identified 5 Hz drives the inverse then passed the
+    commands' fast content the 3 Hz reference filters out: horizontal mu_peak 0.058-0.072, wave
+    0.058-0.084, seed 100; docs/IDENTIFY.md). Legs with the reference's model are unchanged."""
     lead_adaptation: bool = True
     """Tracking-error correction: learn an extra output lead online from the measured TPDO1
     positions against the drive model's prediction, so drives faster or slower than the model
@@ -254,6 +264,11 @@ class FirmwareParams:
                 math.isfinite(v) and 0.0 <= v <= 1.5 for v in self.lead_cautious_scale):
             raise ValueError(f"firmware.lead_cautious_scale must be two numbers in [0, 1.5], "
                              f"got {self.lead_cautious_scale!r}")
+        ref = self.output_reference_drive
+        if ref and (len(ref) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                             and math.isfinite(v) and v > 0 for v in ref)):
+            raise ValueError(f"firmware.output_reference_drive must be empty or [bandwidth_hz, "
+                             f"damping], both > 0, got {ref!r}")
         lo, hi = self.lead_adaptation_bounds_s
         if not (math.isfinite(lo) and math.isfinite(hi) and -0.5 <= lo <= 0.0 <= hi <= 0.5):
             raise ValueError(f"firmware.lead_adaptation_bounds_s must be [lo, hi] with "
@@ -439,7 +454,13 @@ class Firmware:
             translates=self.planner.translates)
         self.setpoints = SetpointGenerator(cfg.actuator, self.dt_s, 6)
         self.lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping)
-        self.lags = [LagCompensator(f, z, p.output_lead_s + d) for f, z, d in p.drive_models()]
+        # the lag inverse of the reference drive, and the equaliser making each leg move like it
+        # (None: every leg is the reference, or output_reference_drive = (): each leg's own model)
+        ref = p.output_reference_drive
+        self.lags = [LagCompensator(*(ref or (f, z)), p.output_lead_s + d) for f, z, d in p.drive_models()]
+        eq = DriveEqualizer([(f, z) for f, z, _ in p.drive_models()], tuple(ref), p.rate_hz,
+                            (cfg.actuator.length_min_m, cfg.actuator.length_max_m)) if ref else None
+        self.equalizer = eq if eq is not None and eq.active else None
         self.lead_adapter = (LeadAdapter(self.dt_s, p.lead_adaptation_window_s,
                                          p.lead_adaptation_bounds_s) if p.lead_adaptation else None)
         self.drive_predictor = DrivePredictor(p.drive_models(), self.dt_s) if p.lead_adaptation else None
@@ -964,6 +985,8 @@ class Firmware:
         tk[1] = t4
         # ---- trajectory
         sp = self.setpoints.step(u_l, u_v, leg_a)
+        if self.equalizer is not None:   # the drives behind it move as the reference drive would
+            sp = dataclasses.replace(sp, position=self.equalizer.apply(sp.position.tolist()))
         tk[2] = perf()
         act.write(sp.position)
         if adapter is not None:
@@ -985,6 +1008,8 @@ class Firmware:
         sp = self.setpoints.ramp_to(self.neutral_legs)
         self._predicting = False  # targets outside the predictor's view
         self.band_inverse.reset()
+        if self.equalizer is not None:
+            self.equalizer.reset()
         t = time.perf_counter_ns()
         tk[0] = tk[1] = tk[2] = t
         self.actuators.write(sp.position)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["Biquad", "lowpass2", "highpass2", "lowpass1", "highpass1"]
+__all__ = ["Biquad", "lowpass2", "highpass2", "lowpass1", "highpass1", "bilinear2"]
 
 
 class Biquad:
@@ -63,3 +63,20 @@ def highpass1(f_hz: float, fs_hz: float) -> Biquad:
     """First-order high-pass as a degenerate biquad."""
     k = _check(f_hz, fs_hz)
     return Biquad(1 / (1 + k), -1 / (1 + k), 0.0, (k - 1) / (1 + k), 0.0)
+
+
+def bilinear2(num, den, fs_hz: float) -> Biquad:
+    """The biquad of a continuous second-order section ``(n2 s^2 + n1 s + n0) / (d2 s^2 + d1 s +
+    d0)`` (``num = (n2, n1, n0)``, ``den = (d2, d1, d0)``, s in rad/s) by the bilinear transform
+    at ``fs_hz`` (no pre-warping: for sections whose corners lie well below Nyquist).
+    ``den`` must give a nonzero z^0 coefficient (``d2 c^2 + d1 c + d0 != 0``, c = 2 fs)."""
+    c = 2.0 * float(fs_hz)
+    if not (math.isfinite(c) and c > 0.0):
+        raise ValueError(f"bilinear2: fs_hz must be a finite number > 0, got {fs_hz!r}")
+    (n2, n1, n0), (d2, d1, d0) = num, den
+    cc = c * c
+    b = (n2 * cc + n1 * c + n0, 2.0 * (n0 - n2 * cc), n2 * cc - n1 * c + n0)
+    a = (d2 * cc + d1 * c + d0, 2.0 * (d0 - d2 * cc), d2 * cc - d1 * c + d0)
+    if not (math.isfinite(a[0]) and a[0] != 0.0):
+        raise ValueError(f"bilinear2: denominator {den!r} has no z^0 term at {fs_hz} Hz")
+    return Biquad(b[0] / a[0], b[1] / a[0], b[2] / a[0], a[1] / a[0], a[2] / a[0])

@@ -36,10 +36,10 @@ import numpy as np
 from ruckig import (ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError,
                     Synchronization)
 
-from .filters import highpass2, lowpass2
+from .filters import bilinear2, highpass2, lowpass2
 
-__all__ = ["LegLimits", "LegSetpoint", "SetpointGenerator", "LagCompensator", "BandLimitedInverse",
-           "LeadAdapter"]
+__all__ = ["LegLimits", "LegSetpoint", "SetpointGenerator", "LagCompensator", "DriveEqualizer",
+           "BandLimitedInverse", "LeadAdapter"]
 
 # targets are shrunk by this factor of the limit so rounding never lands on the boundary
 _LIMIT_SAFETY = 0.999
@@ -436,6 +436,91 @@ class LagCompensator:
             v = v + tau * a + tau * tau / 2.0 * jj
             a = a + tau * jj
         return x + self._k_velocity * v + self._k_acceleration * a
+
+
+class DriveEqualizer:
+    """Makes drives of other lags respond like a reference drive: per leg the biproper filter
+    ``E(s) = G_ref(s) / G(s)`` on the targets sent, G(s) = 1 / (s^2 / wn^2 + 2 zeta s / wn + 1) the
+    leg's closed position loop (the model of :class:`LagCompensator`), G_ref the reference's.
+
+    A drive fed ``E u`` moves as the reference drive fed ``u`` (its transport delay aside), so
+    everything upstream that was designed and calibrated with the reference drive (the lag
+    inverse, output lead, band limit, and the setpoint generator's cycle-to-cycle profile) keeps
+    its response on drives of another bandwidth or damping. It belongs after the setpoint
+    generator: before it, a drive faster than the reference passed more of the generator's own
+    fast content (its jerk-limited steps) to the tray (HIL horizontal, identified 5 Hz / 1.0
+    drives, seed 100: mu_peak 0.062 equalised before Ruckig, 0.034 after; 0.036 with the 3 Hz
+    reference drives themselves). Above both corners E -> (w_ref / wn)^2: a faster drive's targets
+    are smoothed, a slower one's amplified (x2.25 for 2 Hz against 3 Hz), so the targets sent
+    leave the generator's velocity / acceleration / jerk envelope by that much (the drives'
+    own limits still hold); they are clipped into ``stroke_m``. Legs whose model is the
+    reference's pass unchanged (exactly). Bilinear transform at ``rate_hz``, scalar per leg; the
+    first :meth:`apply` after :meth:`reset` primes each leg's filter to the steady state of its
+    input (no jump on activation).
+    """
+
+    def __init__(self, models, reference: tuple[float, float], rate_hz: float,
+                 stroke_m: tuple[float, float] = (-math.inf, math.inf)) -> None:
+        _check_positive("DriveEqualizer", "rate_hz", rate_hz)
+        if len(reference) != 2:
+            raise ValueError(f"DriveEqualizer.reference must be (bandwidth_hz, damping), got {reference!r}")
+        f_ref, z_ref = reference
+        _check_positive("DriveEqualizer", "reference bandwidth_hz", f_ref)
+        _check_positive("DriveEqualizer", "reference damping", z_ref)
+        lo, hi = stroke_m
+        if not lo < hi:
+            raise ValueError(f"DriveEqualizer.stroke_m must be (lo, hi) with lo < hi, got {stroke_m!r}")
+        self.rate_hz = float(rate_hz)
+        self.reference = (float(f_ref), float(z_ref))
+        self.stroke_m = (float(lo), float(hi))
+        self.models = []
+        self._filters = []
+        w_ref = 2.0 * math.pi * f_ref
+        den = (1.0 / (w_ref * w_ref), 2.0 * z_ref / w_ref, 1.0)
+        for i, model in enumerate(models):
+            bandwidth, damping = model
+            _check_positive("DriveEqualizer", f"leg {i + 1} bandwidth_hz", bandwidth)
+            _check_positive("DriveEqualizer", f"leg {i + 1} damping", damping)
+            self.models.append((float(bandwidth), float(damping)))
+            if self.models[-1] == self.reference:
+                self._filters.append(None)
+                continue
+            wn = 2.0 * math.pi * bandwidth
+            self._filters.append(bilinear2((1.0 / (wn * wn), 2.0 * damping / wn, 1.0), den, rate_hz))
+        self.n_legs = len(self._filters)
+        self.active = any(f is not None for f in self._filters)
+        self._primed = False
+
+    def reset(self) -> None:
+        """Forget the history: the next :meth:`apply` primes each leg's filter afresh."""
+        self._primed = False
+
+    def apply(self, targets_m) -> np.ndarray:
+        """The equalised targets [m] (n_legs,) for this cycle's targets (a sequence of n_legs)."""
+        if len(targets_m) != self.n_legs:
+            raise ValueError(f"DriveEqualizer.apply: {self.n_legs} targets expected, got {len(targets_m)}")
+        lo, hi = self.stroke_m
+        out = []
+        primed = self._primed
+        for f, x in zip(self._filters, targets_m):
+            x = float(x)
+            if f is not None:
+                if not primed:
+                    f.reset(x)
+                x = f(x)
+                x = lo if x < lo else hi if x > hi else x
+            out.append(x)
+        self._primed = True
+        return np.array(out)
+
+    def frequency_response(self, leg: int, f_hz) -> np.ndarray:
+        """E(e^{j w dt}) of one leg at f_hz (array); ones for a leg that passes unchanged."""
+        f = np.asarray(f_hz, dtype=float)
+        b = self._filters[leg]
+        if b is None:
+            return np.ones(f.shape, dtype=complex)
+        zi = np.exp(-2j * np.pi * f / self.rate_hz)
+        return (b.b0 + b.b1 * zi + b.b2 * zi * zi) / (1.0 + b.a1 * zi + b.a2 * zi * zi)
 
 
 GATE_ATTACK_S = 0.1
