@@ -456,7 +456,7 @@ class Firmware:
         self.lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping)
         # the lag inverse of the reference drive, and the equaliser making each leg move like it
         # (None: every leg is the reference, or output_reference_drive = (): each leg's own model)
-        ref = p.output_reference_drive
+        ref = p.output_reference_drive if p.lag_compensation else ()
         self.lags = [LagCompensator(*(ref or (f, z)), p.output_lead_s + d) for f, z, d in p.drive_models()]
         eq = DriveEqualizer([(f, z) for f, z, _ in p.drive_models()], tuple(ref), p.rate_hz,
                             (cfg.actuator.length_min_m, cfg.actuator.length_max_m)) if ref else None

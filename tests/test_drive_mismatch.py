@@ -83,9 +83,9 @@ def test_identification_at_a_far_corner_is_within_10_percent():
     assert keys["lead_cautious_scale"] == [1.0, 1.0]
 
 
-@pytest.mark.xfail(reason="issue 9 item 4 not met at the far corner 5 Hz / 0.4 / 20 ms with the "
-                          "identified model (0.072 measured on seed 33)", strict=False)
 def test_with_the_identified_model_a_far_corner_stays_within_0_05():
+    """The identified 5 Hz / 0.4 drives are equalised to the 3 Hz / 0.7 reference drive the
+    output stage was calibrated for (0.072 before the equaliser; 0.040 with it, seed 33)."""
     drive = (5.0, 0.4, 0.020)
     fit, keys = identified_keys(drive, 33)
     mu, lead = hil_run(drive_config(*drive, keys), "horizontal", 33)

@@ -1,0 +1,115 @@
+"""The drive equaliser (firmware_py.trajectory.DriveEqualizer): identified drives of another lag
+made to move as the reference drive the output stage was calibrated for (issue 9, item 4)."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from firmware_py.app import FirmwareParams
+from firmware_py.filters import bilinear2
+from firmware_py.trajectory import DriveEqualizer
+from hil.drive_model import DriveModel, DriveModelParams
+
+DT = 0.005
+REFERENCE = (3.0, 0.7)
+
+
+def emulated(targets, bandwidth, damping, delay=0.004):
+    """Positions at each SYNC of hil.drive_model's emulated drive fed ``targets`` (one leg)."""
+    model = DriveModel(DriveModelParams(bandwidth_hz=bandwidth, damping=damping,
+                                        transport_delay_s=delay), n_legs=1)
+    model.reset(np.array([targets[0]]), 0.0)
+    out = []
+    for k, x in enumerate(targets):
+        model.advance(k * DT)
+        out.append(float(model.position[0]))
+        model.set_target(k * DT, np.array([x]))
+    return np.array(out)
+
+
+def test_bilinear2_matches_the_continuous_section_well_below_nyquist():
+    w = 2 * np.pi * 4.0
+    b = bilinear2((0.0, 0.0, w * w), (1.0, 2 * 0.5 * w, w * w), 200.0)
+    for f in (0.5, 2.0, 4.0, 8.0):
+        s = 2j * np.pi * f
+        z = np.exp(-2j * np.pi * f / 200.0)
+        discrete = (b.b0 + b.b1 * z + b.b2 * z * z) / (1 + b.a1 * z + b.a2 * z * z)
+        assert abs(discrete - w * w / (s * s + w * s + w * w)) < 0.02 * abs(discrete)  # warping ~(pi f / fs)^2
+
+
+@pytest.mark.parametrize("bandwidth, damping", [(5.0, 0.4), (2.0, 1.0), (4.0, 0.9)])
+def test_an_equalised_drive_moves_as_the_reference_drive(bandwidth, damping):
+    """Against the HIL's emulated drives (an independent implementation): the drive fed E u
+    follows the reference drive fed u to a small fraction of the motion, unequalised it does not."""
+    rng = np.random.default_rng(7)
+    steps = np.repeat(rng.uniform(-0.004, 0.004, 40), 12)
+    u = 0.39 + np.convolve(steps, np.ones(6) / 6, mode="same")   # steps smoothed over 30 ms
+    eq = DriveEqualizer([(bandwidth, damping)], REFERENCE, 1.0 / DT)
+    e_u = np.array([eq.apply([x])[0] for x in u])
+    reference = emulated(u, *REFERENCE)
+    equalised = emulated(e_u, bandwidth, damping)
+    plain = emulated(u, bandwidth, damping)
+    motion = np.std(reference)
+    assert np.max(np.abs(equalised - reference)) < 0.03 * motion
+    assert np.max(np.abs(plain - reference)) > 0.3 * motion
+
+
+def test_reference_legs_pass_unchanged_priming_does_not_jump_and_the_stroke_holds():
+    eq = DriveEqualizer([REFERENCE, (5.0, 0.4)], REFERENCE, 200.0, stroke_m=(0.27, 0.52))
+    assert eq.active
+    assert np.all(eq.frequency_response(0, [0.5, 5.0, 50.0]) == 1.0)
+    first = eq.apply([0.4, 0.4])
+    assert first[0] == 0.4 and first[1] == pytest.approx(0.4, abs=1e-12)   # primed: no jump
+    for _ in range(600):   # 3 s: the reference's poles settle
+        out = eq.apply([0.3, 0.3])
+    assert out[0] == 0.3 and out[1] == pytest.approx(0.3, abs=1e-9)   # DC gain 1
+    eq.reset()
+    assert eq.apply([0.45, 0.45])[1] == pytest.approx(0.45, abs=1e-12)
+    for _ in range(3):   # a target step near the stroke end: the equalised command stays inside
+        out = eq.apply([0.2, 0.519])
+    assert 0.27 <= out[1] <= 0.52
+    assert not DriveEqualizer([REFERENCE] * 6, REFERENCE, 200.0).active
+    # a faster drive's fast content is smoothed by (w_ref / wn)^2, a slower one's amplified
+    assert abs(eq.frequency_response(1, [90.0])[0]) == pytest.approx((3.0 / 5.0) ** 2, rel=0.05)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(models=[(0.0, 0.7)]), "leg 1 bandwidth_hz"),
+    (dict(models=[(3.0, -1.0)]), "leg 1 damping"),
+    (dict(reference=(3.0,)), "reference"),
+    (dict(rate_hz=0.0), "rate_hz"),
+    (dict(stroke_m=(0.5, 0.3)), "stroke_m"),
+])
+def test_bad_parameters_raise(kwargs, match):
+    args = dict(models=[(3.0, 0.7)], reference=REFERENCE, rate_hz=200.0)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        DriveEqualizer(**args)
+
+
+def test_firmware_wiring_and_the_config_key():
+    import can
+
+    from firmware_py.app import Firmware, FirmwareConfig
+    from hal.clock import SimulatedClock
+
+    def firmware(**keys):
+        bus = can.Bus(interface="virtual", channel="drive-equalizer-test")
+        try:
+            return Firmware(FirmwareConfig(firmware=FirmwareParams(**keys)), bus, SimulatedClock(0.0))
+        finally:
+            bus.shutdown()
+
+    assert firmware().equalizer is None            # the model is the reference: nothing changes
+    fast = firmware(drive_bandwidth_hz=5.0, drive_damping=0.4, drive_delay_s=0.02)
+    assert fast.equalizer is not None
+    ref_gains = firmware(drive_delay_s=0.02)._k_v_legs
+    assert fast._k_v_legs == ref_gains              # the reference's lag inverse, the leg's delay
+    own = firmware(drive_bandwidth_hz=5.0, drive_damping=0.4, output_reference_drive=())
+    assert own.equalizer is None and own._k_v_legs[0] < ref_gains[0]
+    assert firmware(drive_bandwidth_hz=5.0, lag_compensation=False).equalizer is None
+    for bad in ((3.0,), (3.0, 0.0), (float("nan"), 0.7)):
+        with pytest.raises(ValueError, match="output_reference_drive"):
+            FirmwareParams(output_reference_drive=bad)
