@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import statistics
 import time
 import dataclasses
 from dataclasses import dataclass, field
@@ -187,14 +188,17 @@ class FirmwareParams:
     """Per-leg damping ratios (6 values) replacing drive_damping; empty: drive_damping."""
     drive_leg_delay_s: tuple[float, ...] = ()
     """Per-leg transport delays [s] (6 values) replacing drive_delay_s; empty: drive_delay_s."""
-    output_reference_drive: tuple[float, ...] = (3.0, 0.7)
-    """(bandwidth_hz, damping) of the drive the output stage (output_lead_s, lead_acceleration_hz,
-    output_band_hz and the gate) was calibrated for; legs whose model differs get the lag inverse
-    of this reference drive and a drive equaliser G_ref / G_leg on their commands
-    (``firmware_py.trajectory.DriveEqualizer``), so they move as the reference drive would.
-    ``()``: invert each leg's own model (with identified 5 Hz drives the inverse then passed the
-    commands' fast content the 3 Hz reference filters out: horizontal mu_peak 0.058-0.072, wave
-    0.058-0.084, seed 100; docs/IDENTIFY.md). Legs with the reference's model are unchanged."""
+    output_reference_drive: tuple[float, ...] = (3.0, 0.7, 0.004)
+    """(bandwidth_hz, damping, delay_s) of the drive the output stage (output_lead_s,
+    lead_acceleration_hz, output_band_hz and the gate) was calibrated for. Legs whose model has
+    another lag get this drive's lag inverse and a drive equaliser G_ref / G_leg on the targets
+    sent (``firmware_py.trajectory.DriveEqualizer``): they move as the reference drive would.
+    A median delay other than the reference's moves the estimator's look-ahead by the
+    difference (the output lead keeps the reference's; each leg's own difference to the median
+    stays in its lead). ``()``: each leg's own model inverted and its delay led on the output
+    (identified 5 Hz drives then passed the commands' fast content the 3 Hz drive filters out:
+    HIL horizontal / wave mu_peak up to 0.072 / 0.084, seed 100; docs/IDENTIFY.md). Drives
+    with the reference's model are unchanged by this key."""
     lead_adaptation: bool = True
     """Tracking-error correction: learn an extra output lead online from the measured TPDO1
     positions against the drive model's prediction, so drives faster or slower than the model
@@ -265,10 +269,11 @@ class FirmwareParams:
             raise ValueError(f"firmware.lead_cautious_scale must be two numbers in [0, 1.5], "
                              f"got {self.lead_cautious_scale!r}")
         ref = self.output_reference_drive
-        if ref and (len(ref) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                             and math.isfinite(v) and v > 0 for v in ref)):
-            raise ValueError(f"firmware.output_reference_drive must be empty or [bandwidth_hz, "
-                             f"damping], both > 0, got {ref!r}")
+        if ref and (len(ref) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                             and math.isfinite(v) for v in ref)
+                    or not (ref[0] > 0 and ref[1] > 0 and 0 <= ref[2] <= 0.2)):
+            raise ValueError(f"firmware.output_reference_drive must be empty or [bandwidth_hz > 0, "
+                             f"damping > 0, delay_s in [0, 0.2]], got {ref!r}")
         lo, hi = self.lead_adaptation_bounds_s
         if not (math.isfinite(lo) and math.isfinite(hi) and -0.5 <= lo <= 0.0 <= hi <= 0.5):
             raise ValueError(f"firmware.lead_adaptation_bounds_s must be [lo, hi] with "
@@ -454,11 +459,19 @@ class Firmware:
             translates=self.planner.translates)
         self.setpoints = SetpointGenerator(cfg.actuator, self.dt_s, 6)
         self.lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping)
-        # the lag inverse of the reference drive, and the equaliser making each leg move like it
-        # (None: every leg is the reference, or output_reference_drive = (): each leg's own model)
-        ref = p.output_reference_drive if p.lag_compensation else ()
-        self.lags = [LagCompensator(*(ref or (f, z)), p.output_lead_s + d) for f, z, d in p.drive_models()]
-        eq = DriveEqualizer([(f, z) for f, z, _ in p.drive_models()], tuple(ref), p.rate_hz,
+        # the lag inverse of the reference drive and the equaliser making each leg move like it
+        # (None: every leg is the reference, or output_reference_drive = (): each leg's own
+        # model); the median delay beyond the reference's is predicted by the estimator
+        ref = tuple(p.output_reference_drive) if p.lag_compensation else ()
+        models = p.drive_models()
+        delay_shift = 0.0
+        if ref:
+            delay_shift = max(statistics.median(d for _, _, d in models) - ref[2], -self.lookahead_s)
+            self.lookahead_s += delay_shift
+        self.delay_shift_s = delay_shift
+        self.lags = [LagCompensator(*(ref[:2] or (f, z)), max(0.0, p.output_lead_s + d - delay_shift))
+                     for f, z, d in models]
+        eq = DriveEqualizer([(f, z) for f, z, _ in models], ref[:2], p.rate_hz,
                             (cfg.actuator.length_min_m, cfg.actuator.length_max_m)) if ref else None
         self.equalizer = eq if eq is not None and eq.active else None
         self.lead_adapter = (LeadAdapter(self.dt_s, p.lead_adaptation_window_s,

@@ -102,14 +102,20 @@ def test_firmware_wiring_and_the_config_key():
         finally:
             bus.shutdown()
 
-    assert firmware().equalizer is None            # the model is the reference: nothing changes
+    nominal = firmware()
+    assert nominal.equalizer is None and nominal.delay_shift_s == 0.0   # the model is the reference
     fast = firmware(drive_bandwidth_hz=5.0, drive_damping=0.4, drive_delay_s=0.02)
     assert fast.equalizer is not None
-    ref_gains = firmware(drive_delay_s=0.02)._k_v_legs
-    assert fast._k_v_legs == ref_gains              # the reference's lag inverse, the leg's delay
+    # the reference's lag inverse and lead; the 16 ms of delay beyond it moved to the look-ahead
+    assert fast._k_v_legs == nominal._k_v_legs and fast._k_a_legs == nominal._k_a_legs
+    assert fast.lookahead_s == pytest.approx(nominal.lookahead_s + 0.016)
+    spread = firmware(drive_leg_delay_s=(0.002, 0.004, 0.004, 0.004, 0.004, 0.008))
+    assert spread.delay_shift_s == 0.0 and spread.equalizer is None   # median 4 ms
+    assert spread._k_v_legs[0] == pytest.approx(nominal._k_v_legs[0] - 0.002)
+    assert spread._k_v_legs[5] == pytest.approx(nominal._k_v_legs[0] + 0.004)
     own = firmware(drive_bandwidth_hz=5.0, drive_damping=0.4, output_reference_drive=())
-    assert own.equalizer is None and own._k_v_legs[0] < ref_gains[0]
+    assert own.equalizer is None and own._k_v_legs[0] < nominal._k_v_legs[0]
     assert firmware(drive_bandwidth_hz=5.0, lag_compensation=False).equalizer is None
-    for bad in ((3.0,), (3.0, 0.0), (float("nan"), 0.7)):
+    for bad in ((3.0, 0.7), (3.0, 0.0, 0.004), (float("nan"), 0.7, 0.004), (3.0, 0.7, -0.001)):
         with pytest.raises(ValueError, match="output_reference_drive"):
             FirmwareParams(output_reference_drive=bad)
