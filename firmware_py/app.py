@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import statistics
 import time
 import dataclasses
 from dataclasses import dataclass, field
@@ -459,19 +458,23 @@ class Firmware:
             translates=self.planner.translates)
         self.setpoints = SetpointGenerator(cfg.actuator, self.dt_s, 6)
         self.lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping)
-        # the lag inverse of the reference drive and the equaliser making each leg move like it
-        # (None: every leg is the reference, or output_reference_drive = (): each leg's own
-        # model); the median delay beyond the reference's is predicted by the estimator
+        # the lag inverse of the reference drive, and the equaliser making each leg move like it
+        # with the longest of the legs' and the reference's delays (None: every leg is the
+        # reference, or output_reference_drive = (): each leg's own model); the delay beyond the
+        # reference's is predicted by the estimator
         ref = tuple(p.output_reference_drive) if p.lag_compensation else ()
         models = p.drive_models()
         delay_shift = 0.0
         if ref:
-            delay_shift = max(statistics.median(d for _, _, d in models) - ref[2], -self.lookahead_s)
+            delay_common = max(ref[2], max(d for _, _, d in models))
+            delay_shift = delay_common - ref[2]
             self.lookahead_s += delay_shift
+            models_eq = [(f, z, delay_common - d) for f, z, d in models]
+            self.lags = [LagCompensator(ref[0], ref[1], p.output_lead_s + ref[2]) for _ in models]
+        else:
+            self.lags = [LagCompensator(f, z, p.output_lead_s + d) for f, z, d in models]
         self.delay_shift_s = delay_shift
-        self.lags = [LagCompensator(*(ref[:2] or (f, z)), max(0.0, p.output_lead_s + d - delay_shift))
-                     for f, z, d in models]
-        eq = DriveEqualizer([(f, z) for f, z, _ in models], ref[:2], p.rate_hz,
+        eq = DriveEqualizer(models_eq, ref[:2], p.rate_hz,
                             (cfg.actuator.length_min_m, cfg.actuator.length_max_m)) if ref else None
         self.equalizer = eq if eq is not None and eq.active else None
         self.lead_adapter = (LeadAdapter(self.dt_s, p.lead_adaptation_window_s,

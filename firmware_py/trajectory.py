@@ -439,24 +439,26 @@ class LagCompensator:
 
 
 class DriveEqualizer:
-    """Makes drives of other lags respond like a reference drive: per leg the biproper filter
-    ``E(s) = G_ref(s) / G(s)`` on the targets sent, G(s) = 1 / (s^2 / wn^2 + 2 zeta s / wn + 1) the
-    leg's closed position loop (the model of :class:`LagCompensator`), G_ref the reference's.
+    """Makes drives of other lags and shorter delays respond like a reference drive: per leg
+    ``E(s) = G_ref(s) / G(s) e^{-s delay}`` on the targets sent, G(s) = 1 / (s^2 / wn^2 + 2 zeta s /
+    wn + 1) the leg's closed position loop (the model of :class:`LagCompensator`), G_ref the
+    reference's, ``delay`` >= 0 the delay the leg is short of the reference's.
 
-    A drive fed ``E u`` moves as the reference drive fed ``u`` (its transport delay aside), so
-    everything upstream that was designed and calibrated with the reference drive (the lag
-    inverse, output lead, band limit, and the setpoint generator's cycle-to-cycle profile) keeps
-    its response on drives of another bandwidth or damping. It belongs after the setpoint
-    generator: before it, a drive faster than the reference passed more of the generator's own
-    fast content (its jerk-limited steps) to the tray (HIL horizontal, identified 5 Hz / 1.0
-    drives, seed 100: mu_peak 0.062 equalised before Ruckig, 0.034 after; 0.036 with the 3 Hz
-    reference drives themselves). Above both corners E -> (w_ref / wn)^2: a faster drive's targets
-    are smoothed, a slower one's amplified (x2.25 for 2 Hz against 3 Hz), so the targets sent
-    leave the generator's velocity / acceleration / jerk envelope by that much (the drives'
-    own limits still hold); they are clipped into ``stroke_m``. Legs whose model is the
-    reference's pass unchanged (exactly). Bilinear transform at ``rate_hz``, scalar per leg; the
-    first :meth:`apply` after :meth:`reset` primes each leg's filter to the steady state of its
-    input (no jump on activation).
+    A drive fed ``E u`` moves as the reference drive fed ``u``, so everything upstream that was
+    designed and calibrated with the reference drive (the lag inverse, output lead, band limit,
+    and the setpoint generator's cycle-to-cycle profile) keeps its response on drives of another
+    bandwidth, damping or a shorter delay (a longer one cannot be equalised: the caller predicts
+    it). It belongs after the setpoint generator: before it, a drive faster than the reference
+    passed more of the generator's own fast content (its jerk-limited steps) to the tray (HIL
+    horizontal, identified 5 Hz / 1.0 drives, seed 100: mu_peak 0.062 equalised before Ruckig,
+    0.034 after; 0.036 with the 3 Hz reference drives themselves). Above both corners E -> (w_ref
+    / wn)^2: a faster drive's targets are smoothed, a slower one's amplified (x2.25 for 2 Hz
+    against 3 Hz), so the targets sent leave the generator's velocity / acceleration / jerk
+    envelope by that much (the drives' own limits still hold); they are clipped into
+    ``stroke_m``. The delay is whole cycles plus a linear interpolation between two. Legs equal
+    to the reference pass unchanged (exactly). Bilinear transform at ``rate_hz``, scalar per leg;
+    the first :meth:`apply` after :meth:`reset` primes each leg to the steady state of its input
+    (no jump on activation).
     """
 
     def __init__(self, models, reference: tuple[float, float], rate_hz: float,
@@ -475,24 +477,32 @@ class DriveEqualizer:
         self.stroke_m = (float(lo), float(hi))
         self.models = []
         self._filters = []
+        self._delays = []   # (whole cycles m, fraction) per leg, or None
         w_ref = 2.0 * math.pi * f_ref
         den = (1.0 / (w_ref * w_ref), 2.0 * z_ref / w_ref, 1.0)
         for i, model in enumerate(models):
-            bandwidth, damping = model
+            bandwidth, damping, delay = model if len(model) == 3 else (*model, 0.0)
             _check_positive("DriveEqualizer", f"leg {i + 1} bandwidth_hz", bandwidth)
             _check_positive("DriveEqualizer", f"leg {i + 1} damping", damping)
-            self.models.append((float(bandwidth), float(damping)))
-            if self.models[-1] == self.reference:
+            if not (math.isfinite(delay) and delay >= 0.0):
+                raise ValueError(f"DriveEqualizer: leg {i + 1} delay_s must be finite and >= 0, got {delay!r}")
+            self.models.append((float(bandwidth), float(damping), float(delay)))
+            if (float(bandwidth), float(damping)) == self.reference:
                 self._filters.append(None)
-                continue
-            wn = 2.0 * math.pi * bandwidth
-            self._filters.append(bilinear2((1.0 / (wn * wn), 2.0 * damping / wn, 1.0), den, rate_hz))
+            else:
+                wn = 2.0 * math.pi * bandwidth
+                self._filters.append(bilinear2((1.0 / (wn * wn), 2.0 * damping / wn, 1.0), den, rate_hz))
+            cycles = delay * self.rate_hz
+            m = int(math.floor(cycles + 1e-9))
+            frac = max(0.0, cycles - m)
+            self._delays.append((m, frac) if delay > 0.0 else None)
         self.n_legs = len(self._filters)
-        self.active = any(f is not None for f in self._filters)
+        self.active = any(f is not None for f in self._filters) or any(d is not None for d in self._delays)
+        self._history = [[] for _ in range(self.n_legs)]   # newest last: m + 2 values
         self._primed = False
 
     def reset(self) -> None:
-        """Forget the history: the next :meth:`apply` primes each leg's filter afresh."""
+        """Forget the history: the next :meth:`apply` primes each leg afresh."""
         self._primed = False
 
     def apply(self, targets_m) -> np.ndarray:
@@ -502,12 +512,20 @@ class DriveEqualizer:
         lo, hi = self.stroke_m
         out = []
         primed = self._primed
-        for f, x in zip(self._filters, targets_m):
+        for f, d, hist, x in zip(self._filters, self._delays, self._history, targets_m):
             x = float(x)
             if f is not None:
                 if not primed:
                     f.reset(x)
                 x = f(x)
+            if d is not None:
+                m, frac = d
+                if not primed:
+                    hist[:] = [x] * (m + 2)
+                hist.append(x)
+                del hist[0]
+                x = (1.0 - frac) * hist[-1 - m] + frac * hist[-2 - m]
+            if f is not None:
                 x = lo if x < lo else hi if x > hi else x
             out.append(x)
         self._primed = True
@@ -516,11 +534,15 @@ class DriveEqualizer:
     def frequency_response(self, leg: int, f_hz) -> np.ndarray:
         """E(e^{j w dt}) of one leg at f_hz (array); ones for a leg that passes unchanged."""
         f = np.asarray(f_hz, dtype=float)
-        b = self._filters[leg]
-        if b is None:
-            return np.ones(f.shape, dtype=complex)
         zi = np.exp(-2j * np.pi * f / self.rate_hz)
-        return (b.b0 + b.b1 * zi + b.b2 * zi * zi) / (1.0 + b.a1 * zi + b.a2 * zi * zi)
+        b = self._filters[leg]
+        e = np.ones(f.shape, dtype=complex) if b is None else \
+            (b.b0 + b.b1 * zi + b.b2 * zi * zi) / (1.0 + b.a1 * zi + b.a2 * zi * zi)
+        d = self._delays[leg]
+        if d is not None:
+            m, frac = d
+            e = e * zi ** m * ((1.0 - frac) + frac * zi)
+        return e
 
 
 GATE_ATTACK_S = 0.1

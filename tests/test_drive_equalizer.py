@@ -39,21 +39,24 @@ def test_bilinear2_matches_the_continuous_section_well_below_nyquist():
         assert abs(discrete - w * w / (s * s + w * s + w * w)) < 0.02 * abs(discrete)  # warping ~(pi f / fs)^2
 
 
-@pytest.mark.parametrize("bandwidth, damping", [(5.0, 0.4), (2.0, 1.0), (4.0, 0.9)])
-def test_an_equalised_drive_moves_as_the_reference_drive(bandwidth, damping):
+@pytest.mark.parametrize("bandwidth, damping, delay", [(5.0, 0.4, 0.004), (2.0, 1.0, 0.0015),
+                                                       (4.0, 0.9, 0.0), (3.0, 0.7, 0.001)])
+def test_an_equalised_drive_moves_as_the_reference_drive(bandwidth, damping, delay):
     """Against the HIL's emulated drives (an independent implementation): the drive fed E u
-    follows the reference drive fed u to a small fraction of the motion, unequalised it does not."""
+    follows the reference drive (4 ms of delay) fed u to a small fraction of the motion,
+    unequalised it does not."""
     rng = np.random.default_rng(7)
     steps = np.repeat(rng.uniform(-0.004, 0.004, 40), 12)
     u = 0.39 + np.convolve(steps, np.ones(6) / 6, mode="same")   # steps smoothed over 30 ms
-    eq = DriveEqualizer([(bandwidth, damping)], REFERENCE, 1.0 / DT)
+    eq = DriveEqualizer([(bandwidth, damping, 0.004 - delay)], REFERENCE, 1.0 / DT)
+    assert eq.active
     e_u = np.array([eq.apply([x])[0] for x in u])
-    reference = emulated(u, *REFERENCE)
-    equalised = emulated(e_u, bandwidth, damping)
-    plain = emulated(u, bandwidth, damping)
+    reference = emulated(u, *REFERENCE, 0.004)
+    equalised = emulated(e_u, bandwidth, damping, delay)
+    plain = emulated(u, bandwidth, damping, delay)
     motion = np.std(reference)
     assert np.max(np.abs(equalised - reference)) < 0.03 * motion
-    assert np.max(np.abs(plain - reference)) > 0.3 * motion
+    assert np.max(np.abs(plain - reference)) > 3.0 * np.max(np.abs(equalised - reference))
 
 
 def test_reference_legs_pass_unchanged_priming_does_not_jump_and_the_stroke_holds():
@@ -71,6 +74,10 @@ def test_reference_legs_pass_unchanged_priming_does_not_jump_and_the_stroke_hold
         out = eq.apply([0.2, 0.519])
     assert 0.27 <= out[1] <= 0.52
     assert not DriveEqualizer([REFERENCE] * 6, REFERENCE, 200.0).active
+    delayed = DriveEqualizer([(3.0, 0.7, 0.0075)], REFERENCE, 200.0)   # 1.5 cycles
+    out = [delayed.apply([x])[0] for x in (0.3, 0.3, 0.4, 0.4, 0.4)]
+    assert out == pytest.approx([0.3, 0.3, 0.3, 0.35, 0.4])
+    assert np.angle(delayed.frequency_response(0, [1.0])[0]) == pytest.approx(-2 * np.pi * 0.0075, rel=1e-3)
     # a faster drive's fast content is smoothed by (w_ref / wn)^2, a slower one's amplified
     assert abs(eq.frequency_response(1, [90.0])[0]) == pytest.approx((3.0 / 5.0) ** 2, rel=0.05)
 
@@ -81,6 +88,7 @@ def test_reference_legs_pass_unchanged_priming_does_not_jump_and_the_stroke_hold
     (dict(reference=(3.0,)), "reference"),
     (dict(rate_hz=0.0), "rate_hz"),
     (dict(stroke_m=(0.5, 0.3)), "stroke_m"),
+    (dict(models=[(3.0, 0.7, -0.001)]), "leg 1 delay_s"),
 ])
 def test_bad_parameters_raise(kwargs, match):
     args = dict(models=[(3.0, 0.7)], reference=REFERENCE, rate_hz=200.0)
@@ -110,9 +118,11 @@ def test_firmware_wiring_and_the_config_key():
     assert fast._k_v_legs == nominal._k_v_legs and fast._k_a_legs == nominal._k_a_legs
     assert fast.lookahead_s == pytest.approx(nominal.lookahead_s + 0.016)
     spread = firmware(drive_leg_delay_s=(0.002, 0.004, 0.004, 0.004, 0.004, 0.008))
-    assert spread.delay_shift_s == 0.0 and spread.equalizer is None   # median 4 ms
-    assert spread._k_v_legs[0] == pytest.approx(nominal._k_v_legs[0] - 0.002)
-    assert spread._k_v_legs[5] == pytest.approx(nominal._k_v_legs[0] + 0.004)
+    assert spread.delay_shift_s == pytest.approx(0.004)   # all legs made the longest delay
+    assert spread.equalizer is not None and spread._k_v_legs == nominal._k_v_legs
+    assert [m[2] for m in spread.equalizer.models] == pytest.approx([0.006, 0.004, 0.004, 0.004, 0.004, 0.0])
+    short = firmware(drive_delay_s=0.0)   # a shorter delay is made the reference's by delaying
+    assert short.delay_shift_s == 0.0 and short.equalizer is not None
     own = firmware(drive_bandwidth_hz=5.0, drive_damping=0.4, output_reference_drive=())
     assert own.equalizer is None and own._k_v_legs[0] < nominal._k_v_legs[0]
     assert firmware(drive_bandwidth_hz=5.0, lag_compensation=False).equalizer is None

@@ -49,9 +49,9 @@ def expected_shift_s(bandwidth, damping, delay, model=(3.0, 0.7, 0.004)):
     return lag(bandwidth, damping, delay) - lag(*model)
 
 
-GAP = ("issue 9 item 4 not met at this corner on this seed: the onset of horizontal over-drives "
-       "a 4 Hz / 0.5 drive before the tracking correction has seen it move (0.073 measured; "
-       "0.045-0.058 on seeds 100-103)")
+GAP = ("issue 9 item 4 not met at this corner on this seed: a 4 Hz / 0.5 drive passes about twice "
+       "the setpoints' fast content a 3 Hz / 0.7 drive does, and the tracking correction learns "
+       "only a time shift (0.081 measured; 0.056 on seed 100; identified and equalised: 0.035)")
 
 
 @pytest.mark.parametrize("scenario, drive, seed", [
@@ -83,13 +83,22 @@ def test_identification_at_a_far_corner_is_within_10_percent():
     assert keys["lead_cautious_scale"] == [1.0, 1.0]
 
 
-def test_with_the_identified_model_a_far_corner_stays_within_0_05():
-    """The identified 5 Hz / 0.4 drives are equalised to the 3 Hz / 0.7 reference drive the
-    output stage was calibrated for (0.072 before the equaliser; 0.040 with it, seed 33)."""
-    drive = (5.0, 0.4, 0.020)
+DELAY_GAP = ("issue 9 item 4 not met with 20 ms of delay on this seed: the 16 ms beyond the reference "
+             "drive's delay are predicted by the estimator, and the onset of horizontal cannot be "
+             "(0.064 measured; 20 ms corners 0.040-0.067 over seeds 100-105, 2 ms corners <= 0.046)")
+
+
+@pytest.mark.parametrize("drive, seed", [
+    ((5.0, 0.4, 0.002), 33),   # equalised to the 3 Hz reference: as the reference drive itself
+    ((5.0, 0.4, 0.020), 33),
+    pytest.param((5.0, 0.4, 0.020), 102, marks=pytest.mark.xfail(reason=DELAY_GAP, strict=False)),
+])
+def test_with_the_identified_model_a_far_corner_stays_within_0_05(drive, seed):
+    """The identified 5 Hz / 0.4 drives are equalised to the 3 Hz / 0.7 / 4 ms reference drive
+    the output stage was calibrated for (before: 0.072 at 5 Hz / 0.4 / 20 ms, seed 33)."""
     fit, keys = identified_keys(drive, 33)
-    mu, lead = hil_run(drive_config(*drive, keys), "horizontal", 33)
+    mu, lead = hil_run(drive_config(*drive, keys), "horizontal", seed)
     print(f"identified {fit.bandwidth_hz:.3f} Hz / {fit.damping:.3f} / {fit.delay_s * 1e3:.2f} ms: "
-          f"horizontal mu_peak {mu:.4f}, learnt lead {lead * 1e3:.1f} ms")
+          f"horizontal seed {seed} mu_peak {mu:.4f}, learnt lead {lead * 1e3:.1f} ms")
     assert abs(lead) < 0.005  # the model is right: nothing to correct
     assert mu <= 0.05
