@@ -189,15 +189,14 @@ class FirmwareParams:
     """Per-leg transport delays [s] (6 values) replacing drive_delay_s; empty: drive_delay_s."""
     output_reference_drive: tuple[float, ...] = (3.0, 0.7, 0.004)
     """(bandwidth_hz, damping, delay_s) of the drive the output stage (output_lead_s,
-    lead_acceleration_hz, output_band_hz and the gate) was calibrated for. Legs whose model has
-    another lag get this drive's lag inverse and a drive equaliser G_ref / G_leg on the targets
-    sent (``firmware_py.trajectory.DriveEqualizer``): they move as the reference drive would.
-    A median delay other than the reference's moves the estimator's look-ahead by the
-    difference (the output lead keeps the reference's; each leg's own difference to the median
-    stays in its lead). ``()``: each leg's own model inverted and its delay led on the output
-    (identified 5 Hz drives then passed the commands' fast content the 3 Hz drive filters out:
-    HIL horizontal / wave mu_peak up to 0.072 / 0.084, seed 100; docs/IDENTIFY.md). Drives
-    with the reference's model are unchanged by this key."""
+    lead_acceleration_hz, output_band_hz and the gate) was calibrated for. Legs whose model
+    differs get this drive's lag inverse and lead, and a drive equaliser on the targets sent
+    (``firmware_py.trajectory.DriveEqualizer``: G_ref / G_leg, and a delay up to the longest of the
+    legs' and the reference's): they move as the reference drive with that delay would. The
+    delay beyond the reference's is added to the estimator's look-ahead. ``()``: each leg's own
+    model inverted and its delay led on the output (identified 5 Hz drives then passed the
+    commands' fast content the 3 Hz drive filters out: HIL horizontal / wave mu_peak up to
+    0.072 / 0.084, seed 100; docs/IDENTIFY.md). Drives equal to the reference are unchanged."""
     lead_adaptation: bool = True
     """Tracking-error correction: learn an extra output lead online from the measured TPDO1
     positions against the drive model's prediction, so drives faster or slower than the model

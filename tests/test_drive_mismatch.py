@@ -51,7 +51,7 @@ def expected_shift_s(bandwidth, damping, delay, model=(3.0, 0.7, 0.004)):
 
 GAP = ("issue 9 item 4 not met at this corner on this seed: a 4 Hz / 0.5 drive passes about twice "
        "the setpoints' fast content a 3 Hz / 0.7 drive does, and the tracking correction learns "
-       "only a time shift (0.081 measured; 0.056 on seed 100; identified and equalised: 0.035)")
+       "only a time shift (0.081 measured; 0.056 on seed 100; identified and equalised: 0.037)")
 
 
 @pytest.mark.parametrize("scenario, drive, seed", [
@@ -85,7 +85,7 @@ def test_identification_at_a_far_corner_is_within_10_percent():
 
 DELAY_GAP = ("issue 9 item 4 not met with 20 ms of delay on this seed: the 16 ms beyond the reference "
              "drive's delay are predicted by the estimator, and the onset of horizontal cannot be "
-             "(0.064 measured; 20 ms corners 0.040-0.067 over seeds 100-105, 2 ms corners <= 0.046)")
+             "(0.064 measured; 20 ms corners 0.043-0.067 over seeds 100-105, 2 ms corners <= 0.047)")
 
 
 @pytest.mark.parametrize("drive, seed", [
