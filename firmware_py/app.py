@@ -40,9 +40,9 @@ holds for the algorithm modules; this application module also imports ``hal`` an
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import time
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator, NamedTuple
 
