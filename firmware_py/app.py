@@ -40,6 +40,7 @@ holds for the algorithm modules; this application module also imports ``hal`` an
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -71,7 +72,8 @@ from .platform import PlanarLegChecker, PlatformLimits, ScalarPlatformLimiter
 from .platform3d import Platform3DLimits, ScalarLegChecker3D, ScalarPlatform3DLimiter
 from .filters import lowpass2
 from .identification import DrivePredictor
-from .trajectory import BandLimitedInverse, LagCompensator, LeadAdapter, LegLimits, SetpointGenerator
+from .trajectory import (BandLimitedInverse, DriveEqualizer, LagCompensator, LeadAdapter, LegLimits,
+                         SetpointGenerator)
 
 __all__ = ["FirmwareParams", "FirmwareConfig", "Firmware", "CycleReport", "FaultCode",
            "LoopReport", "run_fixed_rate", "STAGES", "LifecycleError"]
@@ -200,6 +202,16 @@ class FirmwareParams:
     """Per-leg damping ratios (6 values) replacing drive_damping; empty: drive_damping."""
     drive_leg_delay_s: tuple[float, ...] = ()
     """Per-leg transport delays [s] (6 values) replacing drive_delay_s; empty: drive_delay_s."""
+    output_reference_drive: tuple[float, ...] = (3.0, 0.7, 0.004)
+    """(bandwidth_hz, damping, delay_s) of the drive the output stage (output_lead_s,
+    lead_acceleration_hz, output_band_hz and the gate) was calibrated for. Legs whose model
+    differs get this drive's lag inverse and lead, and a drive equaliser on the targets sent
+    (``firmware_py.trajectory.DriveEqualizer``: G_ref / G_leg, and a delay up to the longest of the
+    legs' and the reference's): they move as the reference drive with that delay would. The
+    delay beyond the reference's is added to the estimator's look-ahead. ``()``: each leg's own
+    model inverted and its delay led on the output (identified 5 Hz drives then passed the
+    commands' fast content the 3 Hz drive filters out: HIL horizontal / wave mu_peak up to
+    0.072 / 0.084, seed 100; docs/IDENTIFY.md). Drives equal to the reference are unchanged."""
     lead_adaptation: bool = True
     """Tracking-error correction: learn an extra output lead online from the measured TPDO1
     positions against the drive model's prediction, so drives faster or slower than the model
@@ -269,6 +281,12 @@ class FirmwareParams:
                 math.isfinite(v) and 0.0 <= v <= 1.5 for v in self.lead_cautious_scale):
             raise ValueError(f"firmware.lead_cautious_scale must be two numbers in [0, 1.5], "
                              f"got {self.lead_cautious_scale!r}")
+        ref = self.output_reference_drive
+        if ref and (len(ref) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                             and math.isfinite(v) for v in ref)
+                    or not (ref[0] > 0 and ref[1] > 0 and 0 <= ref[2] <= 0.2)):
+            raise ValueError(f"firmware.output_reference_drive must be empty or [bandwidth_hz > 0, "
+                             f"damping > 0, delay_s in [0, 0.2]], got {ref!r}")
         lo, hi = self.lead_adaptation_bounds_s
         if not (math.isfinite(lo) and math.isfinite(hi) and -0.5 <= lo <= 0.0 <= hi <= 0.5):
             raise ValueError(f"firmware.lead_adaptation_bounds_s must be [lo, hi] with "
@@ -507,7 +525,25 @@ class Firmware:
         self.planner.reset(self.dt_s)
         self.setpoints = SetpointGenerator(cfg.actuator, self.dt_s, 6)
         self.lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping)
-        self.lags = [LagCompensator(f, z, p.output_lead_s + d) for f, z, d in p.drive_models()]
+        # the lag inverse of the reference drive, and the equaliser making each leg move like it
+        # with the longest of the legs' and the reference's delays (None: every leg is the
+        # reference, or output_reference_drive = (): each leg's own model); the delay beyond the
+        # reference's is predicted by the estimator
+        ref = tuple(p.output_reference_drive) if p.lag_compensation else ()
+        models = p.drive_models()
+        delay_shift = 0.0
+        if ref:
+            delay_common = max(ref[2], max(d for _, _, d in models))
+            delay_shift = delay_common - ref[2]
+            self.lookahead_s += delay_shift
+            models_eq = [(f, z, delay_common - d) for f, z, d in models]
+            self.lags = [LagCompensator(ref[0], ref[1], p.output_lead_s + ref[2]) for _ in models]
+        else:
+            self.lags = [LagCompensator(f, z, p.output_lead_s + d) for f, z, d in models]
+        self.delay_shift_s = delay_shift
+        eq = DriveEqualizer(models_eq, ref[:2], p.rate_hz,
+                            (cfg.actuator.length_min_m, cfg.actuator.length_max_m)) if ref else None
+        self.equalizer = eq if eq is not None and eq.active else None
         self.lead_adapter = (LeadAdapter(self.dt_s, p.lead_adaptation_window_s,
                                          p.lead_adaptation_bounds_s) if p.lead_adaptation else None)
         self.drive_predictor = DrivePredictor(p.drive_models(), self.dt_s) if p.lead_adaptation else None
@@ -1059,6 +1095,8 @@ class Firmware:
         tk[1] = t4
         # ---- trajectory
         sp = self.setpoints.step(u_l, u_v, leg_a)
+        if self.equalizer is not None:   # the drives behind it move as the reference drive would
+            sp = dataclasses.replace(sp, position=self.equalizer.apply(sp.position.tolist()))
         tk[2] = perf()
         act.write(sp.position)
         if adapter is not None:
@@ -1081,6 +1119,8 @@ class Firmware:
         sp = self.setpoints.ramp_to(self.neutral_legs)
         self._predicting = False  # targets outside the predictor's view
         self.band_inverse.reset()
+        if self.equalizer is not None:
+            self.equalizer.reset()
         t = time.perf_counter_ns()
         tk[0] = tk[1] = tk[2] = t
         self.actuators.write(sp.position)
