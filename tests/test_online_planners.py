@@ -174,6 +174,41 @@ def test_bad_planner_params_named():
         FmpaParams(horizon_points_s=(-0.1,))
     with pytest.raises(ValueError, match="low_hz"):
         Fmpa3Params(low_hz=5.0, mid_hz=3.0)
+    with pytest.raises(ValueError, match="quiet_gate_m_s2"):
+        Fmpa3Params(quiet_gate_m_s2=(0.3, 0.1))
+    with pytest.raises(ValueError, match="quiet_gate_hz"):
+        Fmpa3Params(quiet_gate_hz=-1.0)
+    with pytest.raises(ValueError, match="quiet_band_hz"):
+        Fmpa3Params(quiet_band_hz=0.0)
+
+
+def _fmpa3_without_quiet_gate():
+    from tools.config import config_from_dict
+    return config_from_dict({"planner": {"fmpa3": {"quiet_gate_hz": 0.0}}})
+
+
+def test_fmpa3_quiet_gate_never_closes_on_the_papers_scenarios(runs):
+    """The paper's manoeuvres have no sustained band above 4 Hz: with the gate the runs are bit
+    for bit those without it (so the paper's figures stand)."""
+    without = _fmpa3_without_quiet_gate()
+    for s in ("horizontal", "wave"):
+        gated = runs[(s, "fmpa3")]
+        assert gated.diagnostics["quiet_gate_open_min"] == 1.0
+        plain = simulate(load_scenario(s, CFG.scenario), "fmpa3", without)
+        np.testing.assert_array_equal(gated.platform.q, plain.platform.q)
+
+
+def test_fmpa3_quiet_gate_closes_on_a_vibrating_floor_and_stops_the_chase():
+    """On a floor vibrating at 8 Hz the gate shuts and the planner sees the input's low band: the
+    tray's commanded tilt acceleration falls from the search's limits to a small fraction."""
+    scenario = load_scenario("vibration:31", CFG.scenario)
+    gated = simulate(scenario, "fmpa3", CFG)
+    plain = simulate(scenario, "fmpa3", _fmpa3_without_quiet_gate())
+    assert gated.diagnostics["quiet_gate_open_min"] == 0.0
+    late = gated.t_s > 2.0
+    tilt_acc_gated = np.max(np.abs(gated.platform.qdd[late, 2]))
+    tilt_acc_plain = np.max(np.abs(plain.platform.qdd[late, 2]))
+    assert tilt_acc_gated < 0.2 * tilt_acc_plain, (tilt_acc_gated, tilt_acc_plain)
 
 
 # ---- the pendulum's plain-float translation command against its two-element array form ----
