@@ -184,22 +184,34 @@ def test_warm_start_gives_the_cold_answer():
     assert warm.fallbacks == cold.fallbacks == 0
 
 
-def test_solver_failure_brakes_and_is_counted():
+@pytest.mark.parametrize("layer", ["wrapper", "extension"])
+def test_solver_failure_brakes_and_is_counted(layer):
     """A solver that fails (exception, infeasible) makes the planner brake the tray and count it;
-    the next step sets the solver up afresh and plans again."""
+    the next step sets the solver up afresh and plans again. Both call paths: OSQP's Python
+    wrapper and its extension object (which the planner calls directly when it has the methods)."""
     planner = MpcPlanner()
     planner.reset(DT)
     u = VehicleInput(0.0, np.array([2.0, 9.81]), 0.0, 0.0)
     state = PlanarMotion(np.array([0.01, 0.0, 0.1]), np.array([0.05, -0.02, 0.3]), np.zeros(3))
     planner.step(u, state)
+    assert planner._ext is not None      # OSQP 1.x: the fast path is the one in use
 
     class Broken:
         def update(self, **kw):
             pass
 
+        def update_data_vec(self, **kw):
+            pass
+
+        def update_data_mat(self, **kw):
+            pass
+
         def solve(self, raise_error=False):
             raise RuntimeError("solver crashed")
-    planner._solver = Broken()
+    if layer == "wrapper":
+        planner._solver, planner._ext = Broken(), None
+    else:
+        planner._ext = Broken()
     cmd = planner.step(u, state)
     np.testing.assert_allclose(cmd, -state.qd / planner.params.brake_time_s)
     assert planner.fallbacks == 1

@@ -258,14 +258,16 @@ class BlockedModel:
 # The object's contact, linearised (vehicle form, vectorised over knots)
 # ---------------------------------------------------------------------------------------------
 
-def contact_linear(p: ObjectParams, f_y, f_z, omega1, alpha1, q, qd, qdd):
+def contact_linear(p: ObjectParams, f_y, f_z, omega1, alpha1, q, qd, qdd, jacobian: bool = True):
     """(f_t, f_n, m_r) and their Jacobians with respect to the tray's (q, qd, qdd).
 
     Arguments are arrays over knots: the vehicle's specific force at the base centre and pitch
     rate / acceleration (vehicle frame), the tray's q, qd, qdd (k, 3) in :data:`AXES` order.
     Returns (values (3, k), jac (3, k, 3, 3)) with jac[o, k, v, a] = d out_o / d (v-th
-    derivative of axis a). The same expressions as :func:`firmware_py.model.contact_vehicle`
-    (a test checks both against it and the Jacobian against finite differences).
+    derivative of axis a); jac is None with ``jacobian=False`` (the planner needs the values
+    every step, the Jacobian only when it rebuilds its matrices). The same expressions as
+    :func:`firmware_py.model.contact_vehicle` (a test checks both against it and the Jacobian
+    against finite differences).
     """
     dz, h0, k2 = p.dz, p.h0, p.k2
     y, z, th = q[:, 0], q[:, 1], q[:, 2]
@@ -275,47 +277,52 @@ def contact_linear(p: ObjectParams, f_y, f_z, omega1, alpha1, q, qd, qdd):
     w, a = omega1, alpha1
     ww = w * w
     w2 = thd * thd
-    s_y = y - dz * s
-    s_z = h0 + z + dz * c
-    sd_y = yd - dz * c * thd
-    sd_z = zd - dz * s * thd
-    sdd_y = ydd + dz * (s * w2 - c * thdd)
-    sdd_z = zdd - dz * (c * w2 + s * thdd)
-    fq_y = f_y + sdd_y - 2.0 * w * sd_z - a * s_z - ww * s_y
-    fq_z = f_z + sdd_z + 2.0 * w * sd_y + a * s_y - ww * s_z
+    dzc, dzs = dz * c, dz * s
+    s_y = y - dzs
+    s_z = h0 + z + dzc
+    sd_y = yd - dzc * thd
+    sd_z = zd - dzs * thd
+    sdd_y = ydd + dzs * w2 - dzc * thdd
+    sdd_z = zdd - dzc * w2 - dzs * thdd
+    two_w = 2.0 * w
+    fq_y = f_y + sdd_y - two_w * sd_z - a * s_z - ww * s_y
+    fq_z = f_z + sdd_z + two_w * sd_y + a * s_y - ww * s_z
     f_t = fq_y * c + fq_z * s
-    f_n = -fq_y * s + fq_z * c
+    f_n = fq_z * c - fq_y * s
     m_r = k2 * (a + thdd) - f_t * dz
+    vals = np.stack([f_t, f_n, m_r])
+    if not jacobian:
+        return vals, None
     k = th.size
     # d fq / d variable: (2, k, 3 derivs, 3 axes)
     d = np.zeros((2, k, 3, 3))
     d[0, :, 0, 0] = -ww; d[1, :, 0, 0] = a               # y
     d[0, :, 0, 1] = -a;  d[1, :, 0, 1] = -ww             # z
-    d[1, :, 1, 0] = 2.0 * w                              # yd
-    d[0, :, 1, 1] = -2.0 * w                             # zd
+    d[1, :, 1, 0] = two_w                                # yd
+    d[0, :, 1, 1] = -two_w                               # zd
     d[0, :, 2, 0] = 1.0                                  # ydd
     d[1, :, 2, 1] = 1.0                                  # zdd
-    # theta
-    ds_y, ds_z = -dz * c, -dz * s
-    dsd_y, dsd_z = dz * s * thd, -dz * c * thd
-    dsdd_y, dsdd_z = dz * (c * w2 + s * thdd), dz * (s * w2 - c * thdd)
-    d[0, :, 0, 2] = dsdd_y - 2.0 * w * dsd_z - a * ds_z - ww * ds_y
-    d[1, :, 0, 2] = dsdd_z + 2.0 * w * dsd_y + a * ds_y - ww * ds_z
+    # theta: d s / d theta = (-dz c, -dz s), d sd / d theta = (dz s thd, -dz c thd),
+    # d sdd / d theta = (dz (c w2 + s thdd), dz (s w2 - c thdd))
+    dsdd_y = dzc * w2 + dzs * thdd
+    dsdd_z = dzs * w2 - dzc * thdd
+    d[0, :, 0, 2] = dsdd_y + two_w * dzc * thd + a * dzs + ww * dzc
+    d[1, :, 0, 2] = dsdd_z + two_w * dzs * thd - a * dzc + ww * dzs
     # theta'
-    d[0, :, 1, 2] = 2.0 * dz * s * thd + 2.0 * w * dz * s
-    d[1, :, 1, 2] = -2.0 * dz * c * thd - 2.0 * w * dz * c
+    d[0, :, 1, 2] = 2.0 * dzs * (thd + w)
+    d[1, :, 1, 2] = -2.0 * dzc * (thd + w)
     # theta''
-    d[0, :, 2, 2] = -dz * c
-    d[1, :, 2, 2] = -dz * s
+    d[0, :, 2, 2] = -dzc
+    d[1, :, 2, 2] = -dzs
     cc, ss = c[:, None, None], s[:, None, None]
     jac = np.empty((3, k, 3, 3))
     jac[0] = cc * d[0] + ss * d[1]
-    jac[1] = -ss * d[0] + cc * d[1]
+    jac[1] = cc * d[1] - ss * d[0]
     jac[0, :, 0, 2] += f_n      # the rotation of the tray axes themselves
     jac[1, :, 0, 2] -= f_t
     jac[2] = -dz * jac[0]
     jac[2, :, 2, 2] += k2
-    return np.stack([f_t, f_n, m_r]), jac
+    return vals, jac
 
 
 def contact_jacobian(p: ObjectParams, *args):
@@ -343,6 +350,8 @@ class MpcPlanner(Planner):
     #: every cost term but the slacks' is multiplied by this, so that a typical cost is O(1) next
     #: to the slacks' penalty (OSQP converges in tens of iterations instead of hundreds)
     COST_SCALE = 1e4
+    #: OSQP's settings besides the iteration cap and tolerances (``max_iter``, ``eps``)
+    OSQP_SETTINGS = {"polishing": False, "check_termination": 5, "adaptive_rho": True}
 
     def __init__(self, params: MpcParams = MpcParams(), model: ObjectParams = ObjectParams(),
                  cost: CostParams = CostParams(), limits: PlatformLimits = PlatformLimits(),
@@ -402,9 +411,13 @@ class MpcPlanner(Planner):
         self.iterations_max = self.iterations_total = 0
         self.solve_us = deque(maxlen=1 << 16)
         self._solver = None
+        self._ext = None        # OSQP's extension object (see _solve)
         self._lin = None        # (theta2 knots, f_y, f_z, omega1, alpha1) of the last matrix refresh
         self._leg_lin = None    # pose of the last leg Jacobian
         self._steps_since_refresh = 0
+        #: linearisation-point tolerances of (f_y, f_z, omega1, alpha1), see _needs_refresh
+        self._refresh_tol = np.array([0.2, 0.2, 0.05, 0.5])
+        self._leg_tol = np.array([0.002, 0.002, 0.01])
 
     def _build_cost_maps(self) -> None:
         p, bm, S = self.params, self.bm, self.COST_SCALE
@@ -448,15 +461,16 @@ class MpcPlanner(Planner):
         self.n_con = r
         mask = np.zeros((r, self.n_var), dtype=bool)
         A = np.zeros((r, self.n_var))
-        l = np.full(r, -np.inf)
-        u = np.full(r, np.inf)
+        inf = osqp.constant("OSQP_INFTY")      # OSQP's infinity; the per-step update does not clamp
+        l = np.full(r, -inf)
+        u = np.full(r, inf)
         mask[rows["box"], :] = np.eye(self.n_var, dtype=bool)
         A[rows["box"], :] = np.eye(self.n_var)
         # the limiter downstream brakes with BRAKE_SHARE of the acceleration limit: plans that
         # brake harder would be clamped there, so the plan keeps to the same share
         qdd_max = PlatformLimiter.BRAKE_SHARE * self.limits.qdd_max
         l[rows["box"]] = np.concatenate((np.repeat(-qdd_max, nb), [0.0]))
-        u[rows["box"]] = np.concatenate((np.repeat(qdd_max, nb), [np.inf]))
+        u[rows["box"]] = np.concatenate((np.repeat(qdd_max, nb), [inf]))
         q_max, qd_max = self.limits.q_max, self.limits.qd_max
         for name, m_u, lim in (("q", self.Sq_u, q_max), ("qd", self.Sqd_u, qd_max)):
             start = rows[name].start
@@ -538,8 +552,9 @@ class MpcPlanner(Planner):
         nom_q = free_q + self.Fq_u @ U_nom.T
         nom_qd = self.Fqd_x @ X.T + self.Fqd_u @ U_nom.T
         nom_qdd = self.Fqdd_x @ X.T + self.Fqdd_u @ U_nom.T
-        vals, jac = contact_linear(self.model, veh[0], veh[1], veh[2], veh[3], nom_q, nom_qd, nom_qdd)
         refresh = self._needs_refresh(nom_q[:, 2], veh)
+        vals, jac = contact_linear(self.model, veh[0], veh[1], veh[2], veh[3], nom_q, nom_qd, nom_qdd,
+                                   jacobian=refresh)
         if refresh:
             # out(U) = vals + sum_v jac_v G_v (U - U_nom): the rows A_out (3, kf, nu)
             for i in range(na):
@@ -577,7 +592,7 @@ class MpcPlanner(Planner):
         l[sqd] = (-qd_max[:, None] - S_free_qd.T).reshape(-1)
         # legs, linearised about the current pose: l = l0 + J (q - q0), l' = J qd
         q0 = np.asarray(state.q, dtype=float)
-        leg_refresh = self._leg_lin is None or np.any(np.abs(q0 - self._leg_lin) > (0.002, 0.002, 0.01))
+        leg_refresh = self._leg_lin is None or bool((np.abs(q0 - self._leg_lin) > self._leg_tol).any())
         if leg_refresh:
             self._legs_linearise(q0)
         li = self.leg_idx
@@ -603,7 +618,7 @@ class MpcPlanner(Planner):
             A[rows["f_n"], :nu] = A_fn
             A[rows["tip_pos"], :nu] = 0.5 * A_fn - A_mr / b
             A[rows["tip_neg"], :nu] = 0.5 * A_fn + A_mr / b
-        command = self._solve(refresh or leg_refresh, state)
+        command = self._solve(refresh or leg_refresh, state, p_changed=refresh)
         self.solve_us.append((time.perf_counter() - t0) * 1e6)
         return command
 
@@ -612,13 +627,10 @@ class MpcPlanner(Planner):
         0.2 m/s^2, pitch rate 0.05 rad/s, pitch acceleration 0.5 rad/s^2 at any knot) or after
         ``refresh_steps`` steps."""
         self._steps_since_refresh += 1
-        point = (theta_knots, veh)
         last = self._lin
         if (last is None or self._steps_since_refresh >= self.params.refresh_steps
-                or np.max(np.abs(theta_knots - last[0])) > 0.01
-                or np.max(np.abs(veh[:2] - last[1][:2])) > 0.2
-                or np.max(np.abs(veh[2] - last[1][2])) > 0.05
-                or np.max(np.abs(veh[3] - last[1][3])) > 0.5):
+                or np.abs(theta_knots - last[0]).max() > 0.01
+                or (np.abs(veh - last[1]).max(axis=1) > self._refresh_tol).any()):
             self._lin = (theta_knots.copy(), veh.copy())
             self._steps_since_refresh = 0
             self.refreshes += 1
@@ -638,7 +650,15 @@ class MpcPlanner(Planner):
         self.A[self.rows["leg"], :self.n_u] = rows_q
         self.A[self.rows["legd"], :self.n_u] = rows_qd
 
-    def _solve(self, matrices_changed: bool, state: PlanarMotion) -> np.ndarray:
+    def _solve(self, matrices_changed: bool, state: PlanarMotion, p_changed: bool = True) -> np.ndarray:
+        """Update OSQP's data (vectors every step; the matrices' values when they changed,
+        refactorising) and solve, warm-started from the last solution.
+
+        The per-step calls go to OSQP's extension object (``OSQP._solver``) when it has the
+        methods used: the Python wrapper's ``update`` / ``solve`` clamp the bounds, keep a
+        derivative cache and copy every info field into a namespace, ~60 us a step at 200 Hz.
+        The bounds are kept within +-OSQP_INFTY here instead (set once in ``_build_structure``).
+        """
         p, nb, na = self.params, self.nb, self.na
         try:
             if self._solver is None:
@@ -648,16 +668,29 @@ class MpcPlanner(Planner):
                 A_sp.data[:] = self.A.T[self._A_mask_T]
                 self._solver = osqp.OSQP()
                 self._solver.setup(P_sp, self.q_lin, A_sp, self.l, self.u, verbose=False, warm_starting=True,
-                                   polishing=False, max_iter=p.max_iter, eps_abs=p.eps, eps_rel=p.eps,
-                                   check_termination=5, adaptive_rho=True)
+                                   max_iter=p.max_iter, eps_abs=p.eps, eps_rel=p.eps, **self.OSQP_SETTINGS)
+                ext = getattr(self._solver, "_solver", None)
+                self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "update_data_mat", "solve",
+                                                                  "info", "solution")) else None
+            elif self._ext is not None:
+                self._ext.update_data_vec(q=self.q_lin, l=self.l, u=self.u)
+                if matrices_changed:
+                    self._ext.update_data_mat(P_x=self.P.T[self._P_mask_T] if p_changed else None, P_i=None,
+                                              A_x=self.A.T[self._A_mask_T], A_i=None)
             elif matrices_changed:
                 self._solver.update(q=self.q_lin, l=self.l, u=self.u, Px=self.P.T[self._P_mask_T],
                                     Ax=self.A.T[self._A_mask_T])
             else:
                 self._solver.update(q=self.q_lin, l=self.l, u=self.u)
-            res = self._solver.solve(raise_error=False)
-            status = res.info.status_val
-            x = res.x
+            if self._ext is not None:
+                self._ext.solve()
+                info = self._ext.info
+                x = np.array(self._ext.solution.x)
+            else:
+                res = self._solver.solve(raise_error=False)
+                info, x = res.info, res.x
+            self.last_info = info
+            status = info.status_val
         except Exception:   # noqa: BLE001 - any solver failure falls back to braking
             status, x = -1, None
         self.solves += 1
@@ -667,7 +700,7 @@ class MpcPlanner(Planner):
             return self._fallback(state)
         if status != 1:
             self.inaccurate += 1
-        it = int(res.info.iter)
+        it = int(info.iter)
         self.iterations_max = max(self.iterations_max, it)
         self.iterations_total += it
         self.U = x[:self.n_u].reshape(na, nb)
