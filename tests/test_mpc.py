@@ -143,9 +143,10 @@ def test_plans_respect_the_limits_on_horizontal(horizontal_run):
 
 
 def test_mpc_horizontal_figure_and_settles(horizontal_run):
-    """Ideal horizontal: well below the 1-DOF bound (0.035), and back at rest at the end."""
+    """Ideal horizontal: at most the 1-DOF bound (0.035; the default's rate weights trade the ideal
+    0.017 of lighter damping for 4x less in the HIL, docs/PLANNERS.md), and back at rest at the end."""
     r = horizontal_run
-    assert r.metrics["mu_peak"] <= 0.03, r.metrics["mu_peak"]
+    assert r.metrics["mu_peak"] <= 0.036, r.metrics["mu_peak"]
     tail = r.t_s > r.t_s[-1] - 1.0
     assert np.max(np.abs(r.platform.q[tail, 2])) < math.radians(1.0)
     assert np.max(np.abs(r.platform.q[tail, :2])) < 0.005
@@ -240,10 +241,11 @@ def test_pitch_band_sets_how_much_vibration_is_chased():
         tray, vehicle = _tilt_at(r, 9.0, 1.5)
         assert vehicle > 1e-3
         tilts.append(tray / vehicle)
-    # measured: 1.69 of the vehicle's pitch at the default 3 Hz band, 0.29 at 1 Hz (the default
-    # stays at 3 Hz: at 1 Hz the wave's pitch is followed too late, see docs/PLANNERS.md)
+    # measured: 1.72 of the vehicle's pitch at the default 3 Hz band, 0.55 at 1 Hz (0.29 with the
+    # earlier, lighter rate weights 0.3; the default stays at 3 Hz: at 1 Hz the wave's pitch is
+    # followed too late, see docs/PLANNERS.md)
     assert tilts[1] < 0.5 * tilts[0], tilts
-    assert tilts[1] <= 0.35, tilts
+    assert tilts[1] <= 0.6, tilts
 
 
 _HARMS = pytest.mark.xfail(strict=True, reason="issue 9 open: measured (ideal) mpc 0.080 vs flat 0.063 on "

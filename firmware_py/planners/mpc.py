@@ -119,7 +119,7 @@ class MpcParams:
     weight_jerk: tuple[float, float, float] = (1e-7, 1e-7, 1e-8)
     weight_acceleration: tuple[float, float, float] = (0.0, 0.0, 0.0)
     weight_position: tuple[float, float, float] = (0.05, 0.05, 0.5)
-    weight_rate: tuple[float, float, float] = (0.3, 0.3, 0.3)
+    weight_rate: tuple[float, float, float] = (3.0, 3.0, 3.0)
     weight_terminal_rate: tuple[float, float, float] = (0.1, 0.1, 0.1)
     weight_slack: float = 1e5
     friction_share: float = 0.8
@@ -349,7 +349,7 @@ class MpcPlanner(Planner):
     translates = True
     #: every cost term but the slacks' is multiplied by this, so that a typical cost is O(1) next
     #: to the slacks' penalty (OSQP converges in tens of iterations instead of hundreds)
-    COST_SCALE = 1e4
+    COST_SCALE = 3e3
     #: OSQP's settings besides the iteration cap and tolerances (``max_iter``, ``eps``)
     OSQP_SETTINGS = {"polishing": False, "check_termination": 5, "adaptive_rho": True}
 
