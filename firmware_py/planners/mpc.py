@@ -104,7 +104,8 @@ class MpcParams:
         refresh_steps: the QP's matrices (the object's linearisation, the legs' Jacobian) are
             rebuilt when the linearisation point moved (see ``MpcPlanner._needs_refresh``) and at
             least every this many steps; in between only q, l, u change (no refactorisation).
-        max_iter, eps: OSQP's iteration cap and (absolute = relative) tolerance.
+        max_iter, eps: OSQP's iteration cap and (absolute = relative) tolerance (max_iter at
+            least ``MpcPlanner.OSQP_SETTINGS["adaptive_rho_interval"]``, 50).
         brake_time_s: the fallback brakes every axis's rate with this time constant.
     """
 
@@ -130,7 +131,7 @@ class MpcParams:
     drive_bandwidth_hz: float | None = None
     drive_damping: float = 0.7
     drive_delay_s: float = 0.0
-    max_iter: int = 100
+    max_iter: int = 50
     eps: float = 1e-4
     brake_time_s: float = 0.1
 
@@ -350,8 +351,11 @@ class MpcPlanner(Planner):
     #: every cost term but the slacks' is multiplied by this, so that a typical cost is O(1) next
     #: to the slacks' penalty (OSQP converges in tens of iterations instead of hundreds)
     COST_SCALE = 3e3
-    #: OSQP's settings besides the iteration cap and tolerances (``max_iter``, ``eps``)
-    OSQP_SETTINGS = {"polishing": False, "check_termination": 5, "adaptive_rho": True}
+    #: OSQP's settings besides the iteration cap and tolerances (``max_iter``, ``eps``). The rho
+    #: adaptation interval is what OSQP picks itself with check_termination 5; it is stated because
+    #: max_iter must not fall below it: rho then never adapts and the solves stop converging
+    #: (max_iter 30: every solve capped, ideal horizontal 2.4; 50: as good as 100)
+    OSQP_SETTINGS = {"polishing": False, "check_termination": 5, "adaptive_rho": True, "adaptive_rho_interval": 50}
 
     def __init__(self, params: MpcParams = MpcParams(), model: ObjectParams = ObjectParams(),
                  cost: CostParams = CostParams(), limits: PlatformLimits = PlatformLimits(),
