@@ -248,8 +248,8 @@ def test_pitch_band_sets_how_much_vibration_is_chased():
     assert tilts[1] <= 0.6, tilts
 
 
-_HARMS = pytest.mark.xfail(strict=True, reason="issue 9 open: measured (ideal) mpc 0.080 vs flat 0.063 on "
-                           "rough:3, 0.362 vs 0.253 on sill:5; see docs/PLANNERS.md")
+_HARMS = pytest.mark.xfail(strict=True, reason="issue 9 open: measured (ideal) mpc 0.084 vs flat 0.063 on "
+                           "rough:3, 0.334 vs 0.253 on sill:5; see docs/PLANNERS.md")
 
 
 @pytest.mark.parametrize("spec", ["accel:6", pytest.param("rough:3", marks=_HARMS)])

@@ -91,7 +91,10 @@ class MpcParams:
             centre (target 0), theta2 to the tilt coordination of the predicted low-band force,
             -atan2(f_y, f_z). Without it the plan is blind to a pendulum-like motion of tray and
             tilt that leaves f_t = 0 (y2'' = -g theta2), and it swings.
-        weight_rate: per axis, on (qd / qd_max)^2 integrated (damps that motion further).
+        weight_rate: per axis, on (qd / qd_max)^2 integrated (damps that motion further, and
+            makes the plan take the slow one of the many (y2, theta2) histories that leave f_t = 0:
+            HIL horizontal / wave, seed 100, 0.21 / 0.11 at 0.3, 0.052 / 0.060 at 3, ideal 0.017 ->
+            0.035; the fast histories are exact on an ideal platform only).
         weight_terminal_rate: per axis, on (qd / qd_max)^2 at the horizon's end.
         weight_slack: quadratic and linear penalty on each slack.
         friction_share: the soft friction cone |f_t| <= friction_share mu_s f_n.
