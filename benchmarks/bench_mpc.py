@@ -7,7 +7,7 @@ Wall-clock on a shared machine: the tail includes scheduling noise, so run it on
 the thread CPU time (``time.thread_time``) excludes the time the thread was not running.
 The budget (issue 9): p99 <= 1 ms at 200 Hz. For the firmware's whole cycle in the timing
 check's compute-alone mode: ``aac timing --rate 200 --duration 20 --simulated-clock --config F``
-with ``[firmware] planner = "mpc"`` in F.
+(or ``--planner mpc``).
 """
 from __future__ import annotations
 
