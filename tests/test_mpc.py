@@ -143,9 +143,10 @@ def test_plans_respect_the_limits_on_horizontal(horizontal_run):
 
 
 def test_mpc_horizontal_figure_and_settles(horizontal_run):
-    """Ideal horizontal: well below the 1-DOF bound (0.035), and back at rest at the end."""
+    """Ideal horizontal: at most the 1-DOF bound (0.035; the default's rate weights trade the ideal
+    0.017 of lighter damping for 4x less in the HIL, docs/PLANNERS.md), and back at rest at the end."""
     r = horizontal_run
-    assert r.metrics["mu_peak"] <= 0.03, r.metrics["mu_peak"]
+    assert r.metrics["mu_peak"] <= 0.036, r.metrics["mu_peak"]
     tail = r.t_s > r.t_s[-1] - 1.0
     assert np.max(np.abs(r.platform.q[tail, 2])) < math.radians(1.0)
     assert np.max(np.abs(r.platform.q[tail, :2])) < 0.005
@@ -184,22 +185,34 @@ def test_warm_start_gives_the_cold_answer():
     assert warm.fallbacks == cold.fallbacks == 0
 
 
-def test_solver_failure_brakes_and_is_counted():
+@pytest.mark.parametrize("layer", ["wrapper", "extension"])
+def test_solver_failure_brakes_and_is_counted(layer):
     """A solver that fails (exception, infeasible) makes the planner brake the tray and count it;
-    the next step sets the solver up afresh and plans again."""
+    the next step sets the solver up afresh and plans again. Both call paths: OSQP's Python
+    wrapper and its extension object (which the planner calls directly when it has the methods)."""
     planner = MpcPlanner()
     planner.reset(DT)
     u = VehicleInput(0.0, np.array([2.0, 9.81]), 0.0, 0.0)
     state = PlanarMotion(np.array([0.01, 0.0, 0.1]), np.array([0.05, -0.02, 0.3]), np.zeros(3))
     planner.step(u, state)
+    assert planner._ext is not None      # OSQP 1.x: the fast path is the one in use
 
     class Broken:
         def update(self, **kw):
             pass
 
+        def update_data_vec(self, **kw):
+            pass
+
+        def update_data_mat(self, **kw):
+            pass
+
         def solve(self, raise_error=False):
             raise RuntimeError("solver crashed")
-    planner._solver = Broken()
+    if layer == "wrapper":
+        planner._solver, planner._ext = Broken(), None
+    else:
+        planner._ext = Broken()
     cmd = planner.step(u, state)
     np.testing.assert_allclose(cmd, -state.qd / planner.params.brake_time_s)
     assert planner.fallbacks == 1
@@ -228,14 +241,15 @@ def test_pitch_band_sets_how_much_vibration_is_chased():
         tray, vehicle = _tilt_at(r, 9.0, 1.5)
         assert vehicle > 1e-3
         tilts.append(tray / vehicle)
-    # measured: 1.69 of the vehicle's pitch at the default 3 Hz band, 0.29 at 1 Hz (the default
-    # stays at 3 Hz: at 1 Hz the wave's pitch is followed too late, see docs/PLANNERS.md)
+    # measured: 1.72 of the vehicle's pitch at the default 3 Hz band, 0.55 at 1 Hz (0.29 with the
+    # earlier, lighter rate weights 0.3; the default stays at 3 Hz: at 1 Hz the wave's pitch is
+    # followed too late, see docs/PLANNERS.md)
     assert tilts[1] < 0.5 * tilts[0], tilts
-    assert tilts[1] <= 0.35, tilts
+    assert tilts[1] <= 0.6, tilts
 
 
-_HARMS = pytest.mark.xfail(strict=True, reason="issue 9 open: measured (ideal) mpc 0.080 vs flat 0.063 on "
-                           "rough:3, 0.362 vs 0.253 on sill:5; see docs/PLANNERS.md")
+_HARMS = pytest.mark.xfail(strict=True, reason="issue 9 open: measured (ideal) mpc 0.084 vs flat 0.063 on "
+                           "rough:3, 0.334 vs 0.253 on sill:5; see docs/PLANNERS.md")
 
 
 @pytest.mark.parametrize("spec", ["accel:6", pytest.param("rough:3", marks=_HARMS)])
