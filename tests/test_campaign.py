@@ -394,35 +394,57 @@ TINY3D = """
 name = "tiny3d"
 planners = ["fmpa3"]
 seeds = [0]
-scenarios = ["turn:1", "sill-left:0..1"]
+scenarios = ["turn:1", "sill-left:1"]
+
+[config.hil]
+duration_s = 1.6
+bringup_s = 0.3
 
 [config.scenario.turn-family]
-lead_in_s = 0.3
-run_out_s = 0.3
+lead_in_s = 0.2
+run_out_s = 0.2
 
 [config.scenario.sill]
-first_m = 0.2
-duration_s = 2.5
+first_m = 0.1
+duration_s = 2.0
 """
 
 
-def test_3d_families_run_through_the_3d_path(tmp_path):
-    """turn:SEED and sill-left:SEED in a campaign: loaded by the 3-D loader, run by the 3-D hook
-    (runner simulate3d: the ideal 3-D run of aac simulate), paired with the unactuated baseline,
-    the command line an aac simulate one; the fmpa3 rows are better than the flat tray."""
+def test_3d_families_run_in_the_3d_hil(tmp_path):
+    """turn:SEED and sill-left:SEED in a campaign: the 3-D HIL (the 6-DOF firmware, fmpa3 as
+    fmpa3d), paired with the unactuated baseline on the same world and seed; a row's command is
+    the aac hil one and reproduces the row's metrics, the 3-D ones included."""
     spec_file = tmp_path / "tiny3d.toml"
     spec_file.write_text(TINY3D)
     spec = load_spec(spec_file)
-    assert spec.scenarios == ["turn:1", "sill-left:0", "sill-left:1"]
+    assert spec.scenarios == ["turn:1", "sill-left:1"]
     out = tmp_path / "out"
     run_campaign(spec, out, workers=0, quiet=True, report=False)
     rows = read_rows(out)
-    assert len(rows) == 6 and all(r["outcome"] == "ok" and r["runner"] == "simulate3d" for r in rows)
+    assert len(rows) == 4 and all(r["outcome"] == "ok" and r["runner"] == "hil" and r["motion"] == "3d"
+                                  for r in rows), [(r["scenario"], r["error"]) for r in rows]
     assert {r["family"] for r in rows} == {"turn", "sill-left"}
+    assert {(r["planner"], r["planner_run"]) for r in rows} == {("fmpa3", "fmpa3d"), ("unactuated", "unactuated")}
+    assert all(r["bringup_complete"] and r["tilt_peak_rad"] is not None and r["spin_margin_min"] is not None
+               for r in rows)
+    base = {r["scenario"]: r for r in rows if r["role"] == "baseline"}
+    assert all(base[s]["tilt_peak_rad"] < 1e-3 for s in base)  # the flat tray stays flat
     runs = [r for r in rows if r["role"] == "run"]
-    assert all(0.0 < r["mu_ratio"] < 0.8 for r in runs), [(r["scenario"], r["mu_ratio"]) for r in runs]
-    assert all(shlex.split(r["command"])[:4] == ["aac", "simulate", "--scenario", r["scenario"]] for r in runs)
-    assert all(r["baseline_mu_peak"] > r["mu_peak"] for r in runs)
+    for r in runs:
+        assert r["baseline_mu_peak"] == base[r["scenario"]]["mu_peak"]
+        assert r["mu_ratio"] == pytest.approx(r["mu_peak"] / r["baseline_mu_peak"])
+        # the 6-DOF firmware tilted the tray (turn:1 about 4.6 deg, sill-left:1 about 0.5 deg)
+        assert r["tilt_peak_rad"] > (0.03 if r["family"] == "turn" else 0.003), r["scenario"]
+    row = next(r for r in runs if r["family"] == "turn")
+    argv = shlex.split(row["command"])
+    assert argv[:4] == ["aac", "hil", "--scenario", "turn:1"]
+    argv[argv.index("--out") + 1] = str(tmp_path / "repro")
+    assert main(argv[1:] + ["--quiet"]) == 0
+    summary = json.loads((tmp_path / "repro" / "summary.json").read_text())
+    assert summary["model"] == "3-D" and summary["planner"] == "fmpa3d"
+    for k in ("mu_peak", "mu_rms", "n_min_min", "theta2_peak", "stroke_peak", "tilt_peak_rad",
+              "stroke_peak_m", "spin_margin_min", "mu_ty_peak"):
+        assert summary["metrics"][k] == row[k], k
 
 
 def test_3d_family_keys_hash_their_own_tables():

@@ -355,3 +355,46 @@ def test_compute_alone_gates_on_cpu_time_real_time_on_the_wall_clock():
     assert not sim["cycle.p99_us"]["ok"]  # CPU time over the budget fails, whatever the wall
     rt = {x["line"]: x for x in check_budget(_measurement("realtime", 4300.0, 390.0), budget)}
     assert not rt["cycle.p99_us"]["ok"] and rt["cycle.p99_us"]["value"] == 4300.0
+
+
+def test_3d_scenario_times_the_6dof_firmware(tmp_path, monkeypatch):
+    """``aac timing --simulated-clock --scenario turn``: the 6-DOF firmware as ``aac hil`` runs it
+    (fmpa3 as fmpa3d, firmware.motion "3d"), recorded in the 3-D HIL and replayed bit for bit
+    into the turn's entry; figures present (none asserted: speed is for benchmarks)."""
+    import tools.timing
+
+    recordings = []
+
+    def keep(*args, **kwargs):
+        recordings.append(record_hil(*args, **kwargs))
+        return recordings[-1]
+
+    record_hil = tools.timing.record_hil
+    monkeypatch.setattr(tools.timing, "record_hil", keep)
+    budget = tmp_path / "lenient.toml"
+    budget.write_text(LENIENT)
+    config = tmp_path / "short.toml"
+    config.write_text("[scenario.turn]\nlead_in_s = 0.2\n")
+    out = tmp_path / "report"
+    rc = main(["timing", "--rate", "200", "--duration", "0.6", "--simulated-clock", "--quiet",
+               "--scenario", "turn", "--replay-runs", "1", "--config", str(config),
+               "--budget", str(budget), "--report", str(out)])
+    assert rc == 0
+    data = json.loads((out / "timing.json").read_text())
+    assert (data["scenario"], data["planner"], data["planner_requested"], data["motion"]) == (
+        "turn", "fmpa3d", "fmpa3", "3d")
+    rp = data["replay"]
+    assert rp["verified"] is True and rp["setpoint_mismatches"] == 0 and rp["cycles_compared"] > 100
+    assert STAT_KEYS <= set(data["cycle_cpu"]) and set(STAGES) <= set(data["stages"])
+    # the replayed firmware is the one the harness built (6-DOF), not the one requested
+    (rec,) = recordings
+    assert rec.planner == "fmpa3d" and rec.config.firmware.is_3d and rec.timed._fw.is_3d
+    setpoints = np.array([np.frombuffer(b) for b in rec.setpoints if b is not None])
+    assert len(setpoints) > 40 and np.ptp(setpoints, axis=0).max() > 1e-4  # the legs moved into the turn
+
+
+def test_3d_scenario_with_a_planar_only_planner_exits_2(capsys):
+    rc = main(["timing", "--rate", "200", "--duration", "0.2", "--simulated-clock", "--quiet",
+               "--scenario", "turn", "--planner", "oca"])
+    assert rc == 2
+    assert "fmpa3d" in capsys.readouterr().err

@@ -1,10 +1,10 @@
 """``aac campaign SPEC.toml --out DIR``: many lockstep HIL runs on all cores or on a Dask cluster.
 
 Each run is :func:`tools.hil.run_hil_spec`, the run behind ``aac hil`` (simulated clock, the
-seed's noise: deterministic); a 3-D scenario (a built-in 3-D one, ``turn:SEED``, ``sill-left:SEED``,
-``sill-right:SEED``, a 6-DOF file) goes through :func:`run_scenario3d` instead, the hook for the
-3-D HIL (until the harness plays 3-D scenarios: the ideal 3-D simulation of ``aac simulate``; the
-row's ``runner`` column says which ran). Runs go in a worker process: a local process pool by default (``--workers``,
+seed's noise: deterministic), planar and 3-D alike: a 3-D scenario (a built-in 3-D one,
+``turn:SEED``, ``sill-left:SEED``, ``sill-right:SEED``, a 6-DOF file) runs the 6-DOF firmware
+against the 3-D HIL world, as ``aac hil`` does (docs/HIL3D.md; the row's ``motion`` says which).
+Runs go in a worker process: a local process pool by default (``--workers``,
 default all cores; ``--workers 0`` runs in this process), or the workers of a Dask distributed
 cluster with ``--scheduler tcp://HOST:PORT``. What is written in DIR:
 
@@ -31,6 +31,8 @@ import sys
 import time
 import traceback
 from pathlib import Path
+
+import numpy as np
 from typing import Iterator
 
 from .campaign_spec import CampaignSpec, RunTask, load_spec, toml_dumps
@@ -43,12 +45,15 @@ METRIC_KEYS = ("mu_peak", "mu_rms", "mu_peak_finite", "f_n_min", "n_min_min", "t
                "tipped", "lifted", "leg_min", "leg_max", "theta2_rate_peak", "stroke_peak",
                "off_plane_peak", "tracking_error_peak_m")
 BASELINE_KEYS = ("mu_peak", "mu_rms", "n_min_min", "slid", "tipped", "lifted", "outcome")
+METRIC3D_KEYS = ("tilt_peak_rad", "tilt_rate_peak_rad_s", "stroke_peak_m", "yaw_peak_rad", "limits_exceeded",
+                 "spin_margin_min", "spun", "mu_tx_peak", "mu_ty_peak")
+"""summary.json's 3-D metrics (docs/HIL3D.md): empty on a planar run's row."""
 TIMING_COLUMNS = ("wall_s", "speed_x_realtime")
 """Columns measured on the wall clock: the only ones that differ between engines."""
 
 WORKER_COLUMNS = ("index", "key", "role", "planner", "scenario", "family", "scenario_seed", "seed",
-                  "point", "mu_s", "runner") + METRIC_KEYS + ("bringup_complete", "firmware_state_final",
-                                                    "outcome", "error") + TIMING_COLUMNS
+                  "point", "mu_s", "runner", "motion", "planner_run") + METRIC_KEYS + METRIC3D_KEYS + (
+                      "bringup_complete", "firmware_state_final", "outcome", "error") + TIMING_COLUMNS
 
 
 DASK_CONNECT_TIMEOUT = "15s"
@@ -73,46 +78,8 @@ def _family_of(scenario: str) -> tuple[str, int | None]:
     return scenario, None
 
 
-class _Result3D:
-    """What :func:`run_task` reads of a run (metrics, diagnostics, timing), from a 3-D run."""
-
-    def __init__(self, metrics: dict, diagnostics: dict, timing: dict):
-        self.metrics, self.diagnostics, self.timing = metrics, diagnostics, timing
-
-
-def run_scenario3d(scenario: str, planner: str, config, seed: int):
-    """A campaign run on a 3-D scenario: ``(runner, result)`` with ``result.metrics``,
-    ``result.diagnostics``, ``result.timing`` as :func:`tools.hil.run_hil_spec` gives them.
-
-    The hook for the 3-D HIL (built in the hil3d branch): when the harness plays 3-D scenarios,
-    this calls it (runner "hil"). Until then it runs the ideal 3-D simulation
-    (:func:`tools.simulate3d.run_simulation3d`, what ``aac simulate`` runs; the seed is unused:
-    ideal sensing has no noise) with the configuration's 3-D object, limits and planner, and the
-    planar metric names the table has: theta2_peak is the tilt cone angle, stroke_peak the
-    largest translation, leg_min / leg_max the legs' range; runner "simulate3d"."""
-    from firmware_py.planners3d import make_planner3d
-    from hil.scenarios3d import load_scenario3d
-
-    from .simulate3d import planner3d_name, run_simulation3d, settings_from_config
-
-    sc = load_scenario3d(scenario, config.scenario.scenarios3d(), config.scenario)
-    settings = settings_from_config(config)
-    planner3d = make_planner3d(planner3d_name(planner), settings.model, settings.limits, config.planner.washout,
-                               config.planner.fmpa3d)
-    started = time.perf_counter()
-    result = run_simulation3d(sc, planner3d, settings)
-    wall = time.perf_counter() - started
-    m = dict(result.metrics)
-    m.update(theta2_peak=m["tilt_peak_rad"], theta2_rate_peak=m["tilt_rate_peak_rad_s"],
-             stroke_peak=m["stroke_peak_m"], leg_min=m.get("leg_min_m"), leg_max=m.get("leg_max_m"))
-    diagnostics = {"bringup_complete": True, "firmware_state_final": "ideal", **result.diagnostics}
-    return "simulate3d", _Result3D(m, diagnostics, {"speed_x_realtime": sc.duration_s / wall if wall > 0 else None})
-
-
 def run_task(task: RunTask) -> dict:
     """One run in a worker: the row of :data:`WORKER_COLUMNS` (never raises for a failed run)."""
-    from hil.scenarios3d import is_scenario3d
-
     from .config import config_from_dict
     from .hil import run_hil_spec
 
@@ -125,14 +92,14 @@ def run_task(task: RunTask) -> dict:
     try:
         config = config_from_dict(task.table)
         row["mu_s"] = config.object.mu_s
-        if is_scenario3d(task.scenario):
-            row["runner"], result = run_scenario3d(task.scenario, task.planner, config, task.seed)
-        else:
-            row["runner"] = "hil"
-            result = run_hil_spec(task.scenario, task.planner, config, seed=task.seed)
-        for k in METRIC_KEYS:
+        row["runner"] = "hil"
+        result = run_hil_spec(task.scenario, task.planner, config, seed=task.seed)
+        is_3d = result.record.contact3d is not None
+        row["motion"] = "3d" if is_3d else "planar"
+        row["planner_run"] = result.planner_name
+        for k in METRIC_KEYS + (METRIC3D_KEYS if is_3d else ()):
             v = result.metrics.get(k)
-            row[k] = None if v is None else (bool(v) if isinstance(v, bool) else float(v))
+            row[k] = None if v is None else (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
         row["bringup_complete"] = bool(result.diagnostics.get("bringup_complete"))
         row["firmware_state_final"] = str(result.diagnostics.get("firmware_state_final"))
         row["speed_x_realtime"] = result.timing.get("speed_x_realtime")
@@ -158,14 +125,9 @@ def _ratio(a, b, floor: float) -> float | None:
     return a / d if d > 0 else None
 
 
-def hil_command_line(task: RunTask, out_dir: Path, runner: str | None = "hil") -> str:
-    """The one ``aac hil`` command line that reproduces ``task`` alone (runner "simulate3d": the
-    ``aac simulate`` one)."""
+def hil_command_line(task: RunTask, out_dir: Path) -> str:
+    """The one ``aac hil`` command line that reproduces ``task`` alone (planar or 3-D)."""
     cfg = out_dir / "configs" / f"{task.key}.toml"
-    if runner == "simulate3d":
-        return " ".join(shlex.quote(x) for x in (
-            "aac", "simulate", "--scenario", task.scenario, "--planner", task.planner,
-            "--config", str(cfg), "--out", f"out/run-{task.key}"))
     return " ".join(shlex.quote(x) for x in (
         "aac", "hil", "--scenario", task.scenario, "--planner", task.planner, "--seed", str(task.seed),
         "--config", str(cfg), "--out", f"out/run-{task.key}"))
@@ -203,7 +165,7 @@ def assemble_rows(spec: CampaignSpec, results: dict[str, dict], out_dir: Path) -
             row[f"fail_{name}"] = bool(v)
         row["failed"] = (not ok) or any(fails.values())
         row["config_file"] = f"configs/{task.key}.toml"
-        row["command"] = hil_command_line(task, out_dir, row.get("runner"))
+        row["command"] = hil_command_line(task, out_dir)
         rows.append(row)
     return rows
 

@@ -61,7 +61,8 @@ def add_emulate_arguments(p: argparse.ArgumentParser) -> None:
     from hal.canbus import add_bus_arguments
 
     p.add_argument("--scenario", required=True, metavar="S",
-                   help="horizontal, wave, or a trajectory CSV file")
+                   help="horizontal, wave, a family FAMILY:SEED, a 3-D scenario (turn, turn:SEED, "
+                        "sill-left:SEED, ...: the 3-D world, docs/HIL3D.md) or a trajectory CSV file")
     p.add_argument("--duration", type=float, default=None, metavar="SEC",
                    help="scenario time to run and record (default: the scenario's duration)")
     add_bus_arguments(p)
@@ -250,6 +251,7 @@ def emulate_command(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from hal.canbus import BusOpenError, open_bus_from_args
     from hil.harness import HilResult, HilWorld, hil_metrics, percentiles_us
+    from hil.scenarios3d import is_scenario3d, load_scenario3d
     from hil.vehicle import ScenarioError, load_scenario
 
     from .args import bad_seconds_option
@@ -261,7 +263,11 @@ def _run(args: argparse.Namespace) -> int:
         return EXIT_BAD_CONFIG
     try:
         config = load_config(args.config)
-        scenario = load_scenario(args.scenario, config.scenario)
+        world3d = is_scenario3d(args.scenario) or config.firmware.is_3d
+        if world3d:  # the 3-D world (docs/HIL3D.md); a planar scenario lifted to 6-DOF
+            scenario = load_scenario3d(args.scenario, config.scenario.scenarios3d(), config.scenario)
+        else:
+            scenario = load_scenario(args.scenario, config.scenario)
         params = config.hil
         seed = params.seed if args.seed is None else int(args.seed)
         if seed < 0:
@@ -273,6 +279,10 @@ def _run(args: argparse.Namespace) -> int:
     duration = args.duration if args.duration is not None else (
         params.duration_s if params.duration_s > 0 else scenario.duration_s)
     planner = config.firmware.planner
+    if world3d and not config.firmware.is_3d:
+        log.warning("%s is a 3-D scenario but this configuration's firmware is planar: run the "
+                    "firmware with [firmware] motion = \"3d\" (a 6-DOF planner) to compensate it",
+                    scenario.name)
     try:
         bus = open_bus_from_args(args, config=config.bus)
     except BusOpenError as exc:
@@ -327,7 +337,8 @@ def _run(args: argparse.Namespace) -> int:
             return status
         record = world.plant.record()
         cmd = np.array(emu.cmd)
-        metrics = hil_metrics(record, cmd, world.model_params)
+        metrics = hil_metrics(record, cmd, world.model_params, world.model3d,
+                              config.limits3d() if world.is_3d else None)
         t_scn = emu.t_scenario_done if emu.t_scenario_done is not None else clock.now()
         active_s = max(1e-9, t_scn - (emu.t_motion if emu.t_motion is not None else 0.0))
         diagnostics = {
@@ -373,15 +384,19 @@ def _run(args: argparse.Namespace) -> int:
                  m["leg_min"], m["leg_max"], emu.leg_min, emu.leg_max,
                  1e3 * float(np.percentile(lateness, 99)) if lateness.size else math.nan)
         if staging is not None:
-            from .hil import write_hil_run
+            from .hil import ideal_reference3d, write_hil3d_run, write_hil_run
             from .simulate import simulate
 
             try:
-                ideal = simulate(scenario, planner, config)
+                ideal = ideal_reference3d(planner, config, scenario) if world.is_3d else simulate(
+                    scenario, planner, config)
             except Exception:  # noqa: BLE001 - the reference is a comparison only
                 log.exception("ideal reference run failed; plots without it")
                 ideal = None
-            write_hil_run(args.out, result, ideal, staging / "bus.log", staging)
+            if world.is_3d:
+                write_hil3d_run(result, ideal, staging)
+            else:
+                write_hil_run(args.out, result, ideal, staging / "bus.log", staging)
             staging_ctx.__exit__(None, None, None)
             staging_ctx = None
             log.info("wrote %s", args.out)

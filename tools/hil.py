@@ -33,7 +33,7 @@ from .report import plot_run, staged_output, unactuated_reference, write_csv, wr
 from .simulate import SimulationResult, SolveProgressBar, simulate
 
 __all__ = ["hil_command", "run_hil_spec", "load_hil_scenario", "hil_summary", "gap_to_ideal", "plot_legs", "legs_figure",
-           "write_hil_run"]
+           "write_hil_run", "hil3d_summary", "write_hil3d_run", "ideal_reference3d"]
 
 
 def gap_to_ideal(hil: HilResult, ideal: SimulationResult | None) -> dict | None:
@@ -170,49 +170,75 @@ def run_hil_spec(scenario_spec: str, planner_name: str, config: Config, seed: in
                    bus_log=bus_log)
 
 
-def _hil3d_command(scenario, scenario_spec: str, planner_name: str, out_dir: Path, config: Config,
-                   seed: int | None, realtime: bool, quiet: bool, ideal: bool) -> int:
-    """``aac hil`` on a 3-D scenario: the 6-DOF firmware, the 3-D ideal run as the reference."""
+def hil3d_summary(result: HilResult, reference, planner_requested: str | None = None) -> dict:
+    """summary.json of a 3-D HIL run (:func:`hil_summary` plus ``"model": "3-D"``, the planner
+    run and the one requested) and ``hil.gap_to_ideal`` against ``reference``, the 3-D ideal run
+    (:func:`tools.simulate3d.run_simulation3d`; None: no gap)."""
+    summary = hil_summary(result, None)
+    summary["model"] = "3-D"
+    summary["planner_requested"] = planner_requested or result.planner_name
+    summary["planner"] = result.planner_name
+    if reference is not None:
+        m_i, m_h = reference.metrics, result.metrics
+        summary["hil"]["gap_to_ideal"] = {
+            "mu_peak_ideal": m_i.get("mu_peak"), "mu_peak_hil": m_h.get("mu_peak"),
+            "mu_peak_gap": (None if m_i.get("mu_peak") is None or m_h.get("mu_peak") is None
+                            else float(m_h["mu_peak"] - m_i["mu_peak"]))}
+    return summary
+
+
+def write_hil3d_run(result: HilResult, reference, staging: Path, planner_requested: str | None = None) -> None:
+    """The files of a 3-D HIL run into ``staging`` (bus.log is already there): trajectory.csv,
+    summary.json (:func:`hil3d_summary`), plot.png (the 3-D plot, the flat tray's mu on the same
+    vehicle motion beside it), legs.png. Used by ``aac hil`` and ``aac emulate``."""
     from firmware_py.model3d import Motion6, contact_world3
+
+    from .simulate3d import plot_run3d, settings_from_config
+
+    settings = settings_from_config(result.config)
+    cols = result.columns()
+    write_csv(staging / "trajectory.csv", cols)
+    write_json(staging / "summary.json", hil3d_summary(result, reference, planner_requested))
+    still = contact_world3(result.record.vehicle6, Motion6.zeros(result.t_s.shape), settings.model)
+    title = f"{result.planner_name} on {result.scenario.name} (HIL, 3-D)"
+    plot_run3d(staging / "plot.png", cols, title, settings.model.mu_s,
+               {"t": result.t_s, "mu": np.asarray(still.mu, dtype=float)}, settings.limits.tilt_max_rad)
+    plot_legs(staging / "legs.png", cols, title + ": legs")
+
+
+def ideal_reference3d(planner_name: str, config: Config, scenario):
+    """The 3-D ideal run (:func:`tools.simulate3d.run_simulation3d`) of ``planner_name``'s 6-DOF
+    twin on ``scenario``: the reference of a 3-D HIL run. ValueError for a planner with no twin."""
     from firmware_py.planners3d import make_planner3d
     from hil.harness import firmware_config3d
 
+    from .simulate3d import run_simulation3d, settings_from_config
+
+    name3d, _ = firmware_config3d(planner_name, config)
+    settings = settings_from_config(config)
+    planner = make_planner3d(name3d, settings.model, settings.limits, config.planner.washout,
+                             config.planner.fmpa3d)
+    return run_simulation3d(scenario, planner, settings)
+
+
+def _hil3d_command(scenario, scenario_spec: str, planner_name: str, out_dir: Path, config: Config,
+                   seed: int | None, realtime: bool, quiet: bool, ideal: bool) -> int:
+    """``aac hil`` on a 3-D scenario: the 6-DOF firmware, the 3-D ideal run as the reference."""
+    from hil.harness import firmware_config3d
+
     from .exit_codes import EXIT_BAD_INPUT
-    from .simulate3d import plot_run3d, run_simulation3d, settings_from_config
 
     try:
         name3d, _ = firmware_config3d(planner_name, config)
     except ValueError as exc:
         print(f"aac hil: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    settings = settings_from_config(config)
-    reference = None
-    if ideal:
-        planner = make_planner3d(name3d, settings.model, settings.limits, config.planner.washout,
-                                 config.planner.fmpa3d)
-        reference = run_simulation3d(scenario, planner, settings)
+    reference = ideal_reference3d(planner_name, config, scenario) if ideal else None
     with staged_output(out_dir) as staging:
         bus_log = staging / "bus.log"
         result = run_hil(scenario, planner_name, config, seed=seed, realtime=realtime,
                          progress=Progress("hil", enabled=not quiet), bus_log=bus_log)
-        cols = result.columns()
-        summary = hil_summary(result, None)
-        summary["model"] = "3-D"
-        summary["planner_requested"] = planner_name
-        summary["planner"] = name3d
-        if reference is not None:
-            m_i = reference.metrics
-            summary["hil"]["gap_to_ideal"] = {
-                "mu_peak_ideal": m_i.get("mu_peak"), "mu_peak_hil": result.metrics.get("mu_peak"),
-                "mu_peak_gap": (None if m_i.get("mu_peak") is None or result.metrics.get("mu_peak") is None
-                                else float(result.metrics["mu_peak"] - m_i["mu_peak"]))}
-        write_csv(staging / "trajectory.csv", cols)
-        write_json(staging / "summary.json", summary)
-        still = contact_world3(result.record.vehicle6, Motion6.zeros(result.t_s.shape), settings.model)
-        title = f"{name3d} on {scenario.name} (HIL, 3-D)"
-        plot_run3d(staging / "plot.png", cols, title, settings.model.mu_s,
-                   {"t": result.t_s, "mu": np.asarray(still.mu, dtype=float)}, settings.limits.tilt_max_rad)
-        plot_legs(staging / "legs.png", cols, title + ": legs")
+        write_hil3d_run(result, reference, staging, planner_requested=planner_name)
     if not quiet:
         m = result.metrics
         mu = "inf (lift-off)" if m["mu_peak"] is None else f"{m['mu_peak']:.4f}"

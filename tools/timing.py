@@ -435,14 +435,17 @@ def record_hil(scenario, planner: str, cfg: Config, *, seed: int | None = None,
     def factory(c, planner_name, bus, clock):
         rec_bus = RecordingBus(bus)
         timed = _TimedFirmware(default_firmware_factory(c, planner_name, rec_bus, clock))
-        holder["rec"] = _Recorder(timed, rec_bus, clock)
+        holder.update(rec=_Recorder(timed, rec_bus, clock), config=c, planner=planner_name)
         return holder["rec"]
 
     result = run_hil(scenario, planner, cfg, seed=seed, realtime=False, progress=progress,
                      firmware_factory=factory)
     rec: _Recorder = holder["rec"]
     rec.bus.shutdown()
-    return Recording(cfg, planner, rec.events, rec.bus.steps, rec.setpoints, rec._fw, result)
+    # the firmware's own configuration and planner, as the harness built it: on a 3-D scenario
+    # the 6-DOF firmware (firmware.motion = "3d", fmpa3 as fmpa3d: hil.harness.firmware_config3d)
+    return Recording(holder["config"], holder["planner"], rec.events, rec.bus.steps, rec.setpoints,
+                     rec._fw, result)
 
 
 def replay(recording: Recording, *, keep_sent: bool = False) -> dict:
@@ -982,14 +985,31 @@ def add_timing_arguments(p) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
+def _firmware_planner(scenario, planner: str, config: Config) -> tuple[str, str]:
+    """(the planner the firmware runs, "3d" or "planar") for ``planner`` on ``scenario``; a
+    planner with no 3-D twin on a 3-D scenario is a ConfigError naming the 3-D planners."""
+    from hil.harness import firmware_config3d
+    from hil.scenarios3d import VehicleTrajectory3D
+
+    if not isinstance(scenario, VehicleTrajectory3D):
+        return planner, "planar"
+    try:
+        name3d, _ = firmware_config3d(planner, config)
+    except ValueError as exc:
+        raise ConfigError(f"--planner {planner!r} on the 3-D scenario {scenario.name!r}: {exc}") from exc
+    return name3d, "3d"
+
+
 def run_timing(*, rate_hz: float, duration_s: float, config: Config, budget: TimingBudget,
                scenario_spec: str = "horizontal", planner: str = "fmpa3", realtime: bool = True,
                bitrate: int | None = None, find_rate: bool = False, trial_duration_s: float = 2.0,
                seed: int | None = None, quiet: bool = True, in_hil: bool = False,
                replay_runs: int = DEFAULT_REPLAY_RUNS) -> tuple[dict, dict]:
-    """The whole check; returns (report dict for timing.json, stage samples for the plot)."""
-    from hil.vehicle import load_scenario
-
+    """The whole check; returns (report dict for timing.json, stage samples for the plot). A 3-D
+    scenario (``hil.scenarios3d.is_scenario3d``: ``turn``, ``turn:SEED``, ...) times the 6-DOF
+    firmware as ``aac hil`` runs it (``planner`` mapped to its 3-D twin, fmpa3 -> fmpa3d); the
+    report's ``planner`` is the one that ran, ``planner_requested`` the one asked for."""
+    from .hil import load_hil_scenario
     from .progress import Progress
 
     if not (math.isfinite(rate_hz) and rate_hz > 0):
@@ -998,7 +1018,8 @@ def run_timing(*, rate_hz: float, duration_s: float, config: Config, budget: Tim
         raise ConfigError(f"--bitrate must be > 0 bit/s, got {bitrate!r}")
     if in_hil and realtime:
         raise ConfigError("--in-hil goes with --simulated-clock (real time is always in the HIL)")
-    scenario = load_scenario(scenario_spec, config.scenario)
+    scenario = load_hil_scenario(scenario_spec, config, planner)
+    planner_run, motion = _firmware_planner(scenario, planner, config)
     ctx = _Context(config, bitrate)
     m = measure(scenario, planner, config, rate_hz, duration_s, realtime=realtime, seed=seed,
                 progress=Progress("timing", enabled=not quiet), in_hil=in_hil,
@@ -1039,7 +1060,8 @@ def run_timing(*, rate_hz: float, duration_s: float, config: Config, budget: Tim
                             "(--find-max-rate tries the candidate rates instead).")
         m["max_rate_hz"] = float(math.floor(bound))
     m["max_rate"] = max_rate
-    m.update({"scenario": scenario.name, "planner": planner})
+    m.update({"scenario": scenario.name, "planner": planner_run, "planner_requested": planner,
+              "motion": motion})
     lines = check_budget(m, budget)
     m["budget"] = {"source": budget.source, "ok": all(x["ok"] for x in lines), "lines": lines,
                    **{k: v for k, v in dataclasses.asdict(budget).items() if k != "source"}}
