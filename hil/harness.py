@@ -312,14 +312,23 @@ class HilWorld:
                 self._grid[t] = motion(m.q[j], m.qd[j], m.qdd[j])
                 j += 1
         if self.is_3d:   # the IMU's ideal readings on its own grid, in one vectorised call
-            t_imu = [float(t) for t in self.imu.model.sample_times(0.0, t_hil_end + 1e-9)]
-            rows = [self.vehicle_at(t) for t in t_imu]
-            if rows:
-                v = Motion6(np.array([r.q for r in rows]), np.array([r.qd for r in rows]),
-                            np.array([r.qdd for r in rows]))
-                f = specific_force_vehicle3(v, self._r_imu3, self.model3d)
-                w = vehicle_body_rates(v)[0]
-                self._imu_grid = {t: (f[i], w[i]) for i, t in enumerate(t_imu)}
+            self._imu_grid.clear()
+            self.precompute_imu3d(0.0, t_hil_end + 1e-9)
+
+    def precompute_imu3d(self, t_hil_start: float, t_hil_end: float) -> None:
+        """3-D: the IMU's ideal readings at its sample instants in [t_hil_start, t_hil_end), in one
+        vectorised call, added to those already computed (``aac emulate`` computes them a chunk
+        ahead of real time: one at a time costs about 1 ms each). No-op for a planar world."""
+        if not self.is_3d:
+            return
+        t_imu = [float(t) for t in self.imu.model.sample_times(t_hil_start, t_hil_end)]
+        rows = [self.vehicle_at(t) for t in t_imu]
+        if rows:
+            v = Motion6(np.array([r.q for r in rows]), np.array([r.qd for r in rows]),
+                        np.array([r.qdd for r in rows]))
+            f = specific_force_vehicle3(v, self._r_imu3, self.model3d)
+            w = vehicle_body_rates(v)[0]
+            self._imu_grid.update({t: (f[i], w[i]) for i, t in enumerate(t_imu)})
 
     def vehicle_at(self, t_hil: float) -> PlanarMotion:
         """The vehicle's true motion at HIL time t (held at its initial state before the start)."""

@@ -170,22 +170,25 @@ sdo_timeout_s = 2.0
 """
 
 
-def run_cross_process(processes: Processes, folder: Path, bus_args: list[str]) -> dict:
+def run_cross_process(processes: Processes, folder: Path, bus_args: list[str], scenario: str = "horizontal",
+                      firmware_keys: str = "", drives_keys: str = "", scenario_s: float = SCENARIO_S) -> dict:
     """Capture, firmware and emulator as separate processes (the firmware first: it waits for
     its drives, as onboard); SIGTERM to the firmware after the scenario. Returns what the
-    checks need."""
+    checks need. ``firmware_keys``, ``drives_keys``: TOML lines added to the tolerant ``[firmware]``
+    and ``[firmware.drives]`` (both processes read the file)."""
     capture = folder / "capture.log"
     out = folder / "emulate"
     config = folder / "aac.toml"
-    config.write_text(TOLERANT_CONFIG)
+    config.write_text(TOLERANT_CONFIG.replace("[firmware]\n", "[firmware]\n" + firmware_keys, 1)
+                      .replace("[firmware.drives]\n", "[firmware.drives]\n" + drives_keys, 1))
     processes.start("logger", [PY, "-m", "can.logger", *bus_args, "-f", str(capture)])
     processes.wait_for_text("logger", "Connected to", 20)
     t0 = time.monotonic()
     firmware = processes.start("firmware", [*AAC, "firmware", *bus_args, "--config", str(config),
                                             "--duration", "50", "--bringup-timeout", "30"])
     processes.wait_for_text("firmware", "waiting up to", 30)
-    processes.start("emulate", [*AAC, "emulate", "--scenario", "horizontal", "--duration",
-                                str(SCENARIO_S), *bus_args, "--config", str(config),
+    processes.start("emulate", [*AAC, "emulate", "--scenario", scenario, "--duration",
+                                str(scenario_s), *bus_args, "--config", str(config),
                                 "--out", str(out), "--tail", "20"])
     processes.wait_for_text("emulate", "scenario complete", 45)
     cpu = {name: processes.cpu_s(name) for name in ("server", "logger", "firmware", "emulate")}
@@ -311,6 +314,33 @@ def test_firmware_and_emulator_as_separate_processes(processes, tmp_path):
 
 
 _VCAN, _VCAN_REASON = _has_socketcan_vcan()
+
+
+def test_6dof_firmware_and_3d_emulator_as_separate_processes(processes, tmp_path):
+    """``aac emulate --scenario turn`` (the 3-D world) with ``aac firmware`` in its 6-DOF form
+    (firmware.motion = "3d", fmpa3d) in another process: a clean bring-up, run and safe stop,
+    the tray rolled into the turn, summary.json the 3-D one."""
+    bus_args = _start_server(processes)
+    run = run_cross_process(processes, tmp_path, bus_args, scenario="turn", scenario_s=4.0,
+                            firmware_keys='motion = "3d"\nplanner = "fmpa3d"\n',
+                            # the drives' watch of the firmware's heartbeat (300 ms): the 6-DOF
+                            # firmware's heavier cycle on a loaded 2-core machine stalls longer
+                            drives_keys="heartbeat_consumer_ms = 3000\n")
+    assert run["firmware_status"] == 0, run["firmware_log"][-4000:]
+    assert "FAULT" not in run["firmware_log"], run["firmware_log"][-3000:]
+    assert run["emulate_status"] == 0, run["emulate_log"][-4000:]
+    summary = json.loads((run["out"] / "summary.json").read_text())
+    for name in ("trajectory.csv", "summary.json", "plot.png", "legs.png", "bus.log"):
+        assert (run["out"] / name).is_file(), name
+    m = summary["metrics"]
+    print(f"3-D emulator: mu_peak {m['mu_peak']:.4f}, tilt_peak {math.degrees(m['tilt_peak_rad']):.1f} deg, "
+          f"gap to ideal {summary['hil']['gap_to_ideal']}")
+    assert summary["model"] == "3-D" and summary["planner"] == "fmpa3d" and summary["scenario"] == "turn"
+    assert summary["diagnostics"]["bringup_complete"]
+    assert math.degrees(m["tilt_peak_rad"]) > 5.0 and m["stroke_peak_m"] < 0.1
+    # better than the flat tray on the turn (0.306); measured 0.185 here (jitter, skipped ticks),
+    # 0.071 in the lockstep HIL
+    assert m["mu_peak"] is not None and m["mu_peak"] < 0.306
 
 
 @pytest.mark.skipif(not _VCAN, reason=_VCAN_REASON or "no vcan")

@@ -8,9 +8,16 @@ checked before any work starts (:func:`tools.report.check_output_dir`).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import traceback
 from pathlib import Path
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    # before numpy is imported: one BLAS thread (unless set). The loops multiply 4x4..6x6
+    # matrices; a threaded BLAS on a loaded 2-core machine took 16 ms per 4x4 expm (the drive
+    # model's, 38 us on one thread) and starved aac emulate's real-time loop.
+    os.environ.setdefault(_var, "1")
 
 from .exit_codes import (EXIT_BAD_INPUT, EXIT_CHECK_FAILED, EXIT_DRIVES_DOWN, EXIT_FAULT,
                          EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED_ENABLE,

@@ -112,6 +112,7 @@ class Emulator:
         self.theta2_peak_whole = 0.0
         self.fw_states: Counter = Counter()
         self.fw_faults: Counter = Counter()
+        self.imu_ahead_s = 0.0  # 3-D: the IMU readings are computed up to here (HIL time)
         # the vehicle waits: motion scheduled at the enable deadline until the drives are enabled
         world.schedule_motion(self._grid_at_or_after(wait_enable_s))
 
@@ -190,8 +191,19 @@ class Emulator:
                 msg = self.bus.recv(timeout=0.0)
         return outcome
 
+    IMU_CHUNK_S = 0.25
+    """3-D world: the IMU's readings are computed this far ahead, a chunk at a time
+    (:meth:`hil.harness.HilWorld.precompute_imu3d`; about 1 ms each one by one)."""
+
+    def _imu_ahead(self, now: float) -> None:
+        if self.world.is_3d and now + self.IMU_CHUNK_S > self.imu_ahead_s:
+            start = max(self.imu_ahead_s, now)
+            self.imu_ahead_s = start + 2 * self.IMU_CHUNK_S
+            self.world.precompute_imu3d(start, self.imu_ahead_s)
+
     def _tick(self, now: float) -> None:
         world = self.world
+        self._imu_ahead(now)
         k_row = None
         if self.t_motion is not None and now >= self.t_motion - 1e-9 and not self.scenario_done:
             t_end = self.t_motion + self.duration_s
@@ -217,6 +229,7 @@ class Emulator:
             if self.t_motion is None:
                 self.t_motion = self._grid_at_or_after(now + self.settle_s)
                 world.schedule_motion(self.t_motion)
+                self.imu_ahead_s = 0.0  # the readings move with the motion's start
                 log.info("all drives operation enabled at t=%.2f s; scenario %s starts at t=%.2f s",
                          now, world.scenario.name, self.t_motion)
         if self.t_motion is None and now >= t_motion_deadline - 1e-9:
