@@ -50,7 +50,7 @@ class CampaignSection:
     scenarios: built-in names, trajectory files (relative to the spec) and families
         ``FAMILY:SEED`` or ``FAMILY:A..B`` (seeds A to B inclusive); the 3-D ones (``turn:SEED``,
         ``sill-left:SEED``, ``sill-right:SEED``, the built-in 3-D scenarios, 6-DOF files) run
-        through the 3-D path (:func:`tools.campaign.run_scenario3d`).
+        the 6-DOF firmware in the 3-D HIL, as ``aac hil`` does (:func:`tools.hil.run_hil_spec`).
     config: a configuration file (relative to the spec) under the inline ``[config]``.
     """
 
