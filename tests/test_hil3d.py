@@ -185,6 +185,18 @@ def test_hil_world_imu_reading_is_the_3d_model_at_the_lever_arm():
     assert abs(world.imu_reading3d(2.5)[0][0]) > 1.0     # the turn's lateral force reaches the IMU
     world.schedule_motion(5.0)                          # the motion now starts later: no stale grid
     assert abs(world.imu_reading3d(2.5)[0][0]) < 1e-9
+    # aac emulate's chunks ahead of real time: every IMU instant of the chunk is precomputed
+    # and is what the one-at-a-time path reads; earlier chunks are kept
+    world.precompute_imu3d(6.0, 6.5)
+    world.precompute_imu3d(6.5, 7.0)
+    chunk = [float(t) for t in world.imu.model.sample_times(6.0, 7.0)]
+    assert len(chunk) > 150 and all(t in world._imu_grid for t in chunk)
+    ahead = {t: world.imu_reading3d(t) for t in chunk[::25]}
+    world._imu_grid.clear()
+    for t, (f, w) in ahead.items():
+        np.testing.assert_allclose(world.imu_reading3d(t)[0], f, atol=1e-12)
+        np.testing.assert_allclose(world.imu_reading3d(t)[1], w, atol=1e-12)
+    assert max(abs(f[0]) for f, _ in ahead.values()) > 0.1  # in the turn (starting at 5 s)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -27,6 +27,12 @@ summary.json (metrics; ``hil.firmware_counters`` from the FW_STATUS frames seen)
 (against the ideal simulation of ``firmware.planner``), legs.png and bus.log: every frame the
 emulator sent or received, candump format, stamped with HIL time at send / arrival.
 
+A 3-D scenario (``turn``, ``turn:SEED``, ``sill-left:SEED``, ..., a 6-DOF file), or any scenario
+when this configuration's firmware is the 6-DOF one (``firmware.motion = "3d"``, or ``fmpa3d``),
+makes the 3-D world (docs/HIL3D.md): the firmware process needs ``[firmware] motion = "3d"`` (a
+warning says so when this configuration's firmware is planar); the outputs are ``aac hil``'s 3-D
+ones. Its IMU readings are computed a chunk ahead of real time (:meth:`Emulator._imu_ahead`).
+
 Drives: node ids ``firmware.node_ids`` (the firmware's configuration), CANopen slaves with the
 shipped EDS's dictionary (``hil.drive_node``); what they hold at power-on is ``hil.drives.profile``
 (``configured``, ``factory``, ``refuses_csp``, ``tpdo_swapped``, ``wrong_units``; or
