@@ -31,9 +31,9 @@ import sys
 import time
 import traceback
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
-from typing import Iterator
 
 from .campaign_spec import CampaignSpec, RunTask, load_spec, toml_dumps
 from .config import ConfigError
