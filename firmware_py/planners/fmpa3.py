@@ -18,8 +18,10 @@ Rough floors, sills and vibration put a sustained band there that the 3 Hz drive
 the FMPA's tilt search chased it at its full tilt acceleration, and what the drives made of that
 was a low-frequency tilt wander of 10-40 mrad against a 5 mrad floor pitch (HIL vibration:100,
 seed 100: mu_peak 0.150, unactuated 0.086; with the gate and the estimator's adaptive gate 0.086).
-The paper's scenarios and smooth driving never open it (their band stays below 0.1 m/s^2 rms;
-horizontal and wave results are bit-identical). In ideal simulation, where the platform follows
+The paper's scenarios and smooth driving leave it open (their band, mostly the estimate's noise,
+stays at or below 0.10 m/s^2 rms in the HIL, 0.09 on braking and ramps; the flat-tray runs of the
+robustness campaign that it did not close, class-A floors below 1 m/s and 3-6 Hz vibrations, sit
+at 0.12-0.25; in ideal simulation horizontal and wave are bit-identical with and without it). In ideal simulation, where the platform follows
 everything, the gate gives up what a perfect platform could do (vibration:5 0.013 without the
 gate, 0.038 with it, 0.037 unactuated): the gate describes the drives, not the physics.
 
@@ -73,7 +75,7 @@ class Fmpa3Params:
     heave_return_hz: float = 0.5
     rotate_about_m: float | None = None
     quiet_gate_hz: float = 4.0
-    quiet_gate_m_s2: tuple[float, float] = (0.15, 0.3)
+    quiet_gate_m_s2: tuple[float, float] = (0.10, 0.16)
     quiet_band_hz: float = 1.0
     quiet_attack_s: float = 0.05
     quiet_release_s: float = 1.0
