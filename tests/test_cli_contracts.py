@@ -7,7 +7,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import pytest
@@ -28,10 +27,25 @@ OUTPUT_COMMANDS = {
 }
 
 
+# What any run of these commands goes through: none of it may be called before the output is checked.
+_RUN_ENTRY_POINTS = frozenset({"run_hil", "simulate", "run_simulation3d", "Firmware.__init__",
+                               "HilWorld.__init__"})
+
+
 def _run_main(argv, capsys):
-    started = time.perf_counter()
-    rc = main(argv)
-    return rc, capsys.readouterr().err, time.perf_counter() - started
+    """(exit status, stderr, the run entry points that were called) of ``aac ARGV``."""
+    called = set()
+
+    def profile(frame, event, _arg):
+        if event == "call" and frame.f_code.co_qualname in _RUN_ENTRY_POINTS:
+            called.add(frame.f_code.co_qualname)
+
+    sys.setprofile(profile)
+    try:
+        rc = main(argv)
+    finally:
+        sys.setprofile(None)
+    return rc, capsys.readouterr().err, called
 
 
 def _unwritable_folder() -> Path | None:
@@ -53,11 +67,11 @@ def _unwritable_folder() -> Path | None:
 def test_output_that_is_an_existing_file_is_refused_before_the_run(command, tmp_path, capsys):
     target = tmp_path / "a-file"
     target.write_text("keep me\n")
-    rc, err, elapsed = _run_main(OUTPUT_COMMANDS[command] + [str(target)], capsys)
+    rc, err, called = _run_main(OUTPUT_COMMANDS[command] + [str(target)], capsys)
     assert rc == EXIT_BAD_INPUT
     assert str(target) in err and "not a folder" in err and "Traceback" not in err
     assert target.read_text() == "keep me\n"
-    assert elapsed < 5.0  # refused up front: no run happened (a run takes far longer)
+    assert not called  # refused up front: no run started
     assert [p.name for p in tmp_path.iterdir()] == ["a-file"]  # no staging left behind
 
 

@@ -240,14 +240,20 @@ def _hil3d_command(scenario, scenario_spec: str, planner_name: str, out_dir: Pat
                          progress=Progress("hil", enabled=not quiet), bus_log=bus_log)
         write_hil3d_run(result, reference, staging, planner_requested=planner_name)
     if not quiet:
-        m = result.metrics
-        mu = "inf (lift-off)" if m["mu_peak"] is None else f"{m['mu_peak']:.4f}"
-        ideal_mu = reference.metrics["mu_peak"] if reference is not None else None
-        ideal_txt = "" if ideal_mu is None else f" (ideal {ideal_mu:.4f})"
-        speed = result.timing.get("speed_x_realtime")
-        print(f"{scenario.name} / {name3d} HIL (3-D): mu_peak {mu}{ideal_txt}, tilt_peak "
-              f"{np.degrees(m['tilt_peak_rad']):.1f} deg, {speed:.2f}x real time; wrote {out_dir}", file=sys.stderr)
+        _print_summary(result, reference, f"{scenario.name} / {name3d} HIL (3-D)",
+                       f"tilt_peak {np.degrees(result.metrics['tilt_peak_rad']):.1f} deg", out_dir)
     return 0
+
+
+def _print_summary(result, reference, what: str, tilt_text: str, out_dir: Path) -> None:
+    """The one line ``aac hil`` ends with (stderr): mu_peak, the ideal reference's, the tilt, speed."""
+    m = result.metrics
+    mu = "inf (lift-off)" if m["mu_peak"] is None else f"{m['mu_peak']:.4f}"
+    ideal_mu = reference.metrics["mu_peak"] if reference is not None else None
+    ideal_txt = "" if ideal_mu is None else f" (ideal {ideal_mu:.4f})"
+    speed = result.timing.get("speed_x_realtime")
+    print(f"{what}: mu_peak {mu}{ideal_txt}, {tilt_text}, {speed:.2f}x real time; wrote {out_dir}",
+          file=sys.stderr)
 
 
 def hil_command(scenario_spec: str, planner_name: str, out_dir: Path, config: Config,
@@ -266,11 +272,6 @@ def hil_command(scenario_spec: str, planner_name: str, out_dir: Path, config: Co
         scenario = result.scenario
         write_hil_run(out_dir, result, reference, bus_log, staging)
     if not quiet:
-        m = result.metrics
-        mu = "inf (lift-off)" if m["mu_peak"] is None else f"{m['mu_peak']:.4f}"
-        ideal_mu = reference.metrics["mu_peak"] if reference is not None else None
-        ideal_txt = "" if ideal_mu is None else f" (ideal {ideal_mu:.4f})"
-        speed = result.timing.get("speed_x_realtime")
-        print(f"{scenario.name} / {planner_name} HIL: mu_peak {mu}{ideal_txt}, theta2_peak "
-              f"{m['theta2_peak']:.4f} rad, {speed:.2f}x real time; wrote {out_dir}", file=sys.stderr)
+        _print_summary(result, reference, f"{scenario.name} / {planner_name} HIL",
+                       f"theta2_peak {result.metrics['theta2_peak']:.4f} rad", out_dir)
     return 0
