@@ -64,7 +64,8 @@ from .kinematics import (ForwardKinematicsError, GeometryParams, LegKinematics6,
                          StewartGeometry, forward_kinematics, inverse_kinematics, neutral_pose, pose6_to_planar)
 from .lifecycle import LegSafeStop, Lifecycle, LifecycleError
 from .model import ObjectParams, PlanarMotion, contact_vehicle_scalar
-from .model3d import Motion6, Object3DParams, base_specific_force3_scalar, contact_vehicle3_scalar_fn
+from .model3d import (Motion6, Object3DParams, base_specific_force3_rate_scalar, base_specific_force3_scalar,
+                      contact_vehicle3_scalar_fn)
 from .planners import PlannerParams, VehicleInput, make_planner
 from .planners3d import Fmpa3DParams, VehicleInput3D, make_planner3d
 from .platform import PlanarLegChecker, PlatformLimits, ScalarPlatformLimiter
@@ -865,8 +866,12 @@ class Firmware:
             e = est.estimate_at(t_pred)
             self._last_estimate = e
             # carried from the IMU to the base centre (rigid body: alpha x r + omega x (omega x r))
-            self._last_f_base = base_specific_force3_scalar(e.f_imu_vehicle.tolist(), e.omega1_rad_s.tolist(),
-                                                            e.alpha1_rad_s2.tolist(), self._r_imu3)
+            w3, a3 = e.omega1_rad_s.tolist(), e.alpha1_rad_s2.tolist()
+            self._last_f_base = base_specific_force3_scalar(e.f_imu_vehicle.tolist(), w3, a3, self._r_imu3)
+            # its rate (alpha1' only with lever_arm_alpha_rate, as for the planar firmware)
+            self._last_f_base_rate = base_specific_force3_rate_scalar(
+                e.f_imu_rate_vehicle.tolist(), w3, a3,
+                e.alpha1_rate_rad_s3.tolist() if self._lever_alpha_rate else (0.0, 0.0, 0.0), self._r_imu3)
         elif fresh:
             t_pred = now + self.lookahead_s
             if t_pred < est.t_filter_s:
@@ -995,7 +1000,8 @@ class Firmware:
             self._mode = "track"
             e = self._last_estimate
             if self.is_3d:
-                u3 = VehicleInput3D(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2)
+                u3 = VehicleInput3D(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2,
+                                    np.array(self._last_f_base_rate), e.alpha1_rate_rad_s3)
                 command = self.planner.step(u3, state)
                 finite = np.shape(command) == (6,) and bool(np.all(np.isfinite(command)))
             else:

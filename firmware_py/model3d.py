@@ -48,6 +48,7 @@ __all__ = [
     "object_position_world3",
     "specific_force_vehicle3",
     "base_specific_force3_scalar",
+    "base_specific_force3_rate_scalar",
     "base_specific_force3",
     "specific_force_at_point3",
     "contact_from_tray3",
@@ -481,3 +482,19 @@ def base_specific_force3_scalar(f_imu, omega1, alpha1, r_imu):
     return (fx - (ay * rz - az * ry) - (wy * cz - wz * cy),
             fy - (az * rx - ax * rz) - (wz * cx - wx * cz),
             fz - (ax * ry - ay * rx) - (wx * cy - wy * cx))
+
+
+def base_specific_force3_rate_scalar(f_imu_rate, omega1, alpha1, alpha1_rate, r_imu):
+    """The time derivative of :func:`base_specific_force3_scalar` (3-sequences of floats -> a
+    3-tuple, vehicle axes): f_O' = f_P' - (alpha' x r + alpha x (omega x r) + omega x (alpha x r))
+    [m/s^3]. ``alpha1_rate`` may be zeros where alpha1' is too noisy to use."""
+    fx, fy, fz = f_imu_rate
+    wx, wy, wz = omega1
+    ax, ay, az = alpha1
+    jx, jy, jz = alpha1_rate
+    rx, ry, rz = r_imu
+    cx, cy, cz = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx     # omega x r
+    bx, by, bz = ay * rz - az * ry, az * rx - ax * rz, ax * ry - ay * rx     # alpha x r
+    return (fx - (jy * rz - jz * ry) - (ay * cz - az * cy) - (wy * bz - wz * by),
+            fy - (jz * rx - jx * rz) - (az * cx - ax * cz) - (wz * bx - wx * bz),
+            fz - (jx * ry - jy * rx) - (ax * cy - ay * cx) - (wx * by - wy * bx))

@@ -5,12 +5,12 @@ from __future__ import annotations
 from ..model3d import Object3DParams
 from ..planners.washout import WashoutParams
 from ..platform3d import Platform3DLimits
-from .base import Planner3D, VehicleInput3D, tilt_towards
+from .base import Planner3D, VehicleInput3D, tilt_towards, tilt_towards_rate
 from .fmpa3d import Fmpa3DParams, Fmpa3DPlanner, SphericalPendulum
 from .unactuated3d import Unactuated3DPlanner
 from .washout3d import Washout3DPlanner
 
-__all__ = ["Planner3D", "VehicleInput3D", "tilt_towards", "Fmpa3DParams", "Fmpa3DPlanner", "SphericalPendulum",
+__all__ = ["Planner3D", "VehicleInput3D", "tilt_towards", "tilt_towards_rate", "Fmpa3DParams", "Fmpa3DPlanner", "SphericalPendulum",
            "Unactuated3DPlanner", "Washout3DPlanner", "PLANNER3D_NAMES", "make_planner3d"]
 
 PLANNER3D_NAMES = ("unactuated", "washout", "fmpa3d")

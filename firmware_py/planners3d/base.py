@@ -16,7 +16,7 @@ import numpy as np
 
 from ..model3d import Motion6
 
-__all__ = ["VehicleInput3D", "Planner3D", "tilt_towards"]
+__all__ = ["VehicleInput3D", "Planner3D", "tilt_towards", "tilt_towards_rate"]
 
 
 @dataclass(frozen=True)
@@ -28,12 +28,18 @@ class VehicleInput3D:
         f_vehicle: specific force at the base centre (f_x, f_y, f_z) [m/s^2]; (0, 0, g) at rest.
         omega1_rad_s: the vehicle's angular velocity (body axes: x pitch, y roll, z yaw) [rad/s].
         alpha1_rad_s2: its angular acceleration (body axes) [rad/s^2].
+        f_vehicle_rate: d/dt f_vehicle (vehicle axes) [m/s^3] if the source estimates it (the
+            firmware's Kalman filter does), else None and a planner that needs it differentiates
+            its own history.
+        alpha1_rate_rad_s3: d/dt alpha1 (body axes) [rad/s^3] if known, else None.
     """
 
     t_s: float
     f_vehicle: np.ndarray
     omega1_rad_s: np.ndarray
     alpha1_rad_s2: np.ndarray
+    f_vehicle_rate: np.ndarray | None = None
+    alpha1_rate_rad_s3: np.ndarray | None = None
 
 
 class Planner3D(ABC):
@@ -66,3 +72,23 @@ def tilt_towards(f_x: float, f_y: float, f_z: float, tilt_max_rad: float) -> tup
     if norm > tilt_max_rad:
         rx, ry = rx * tilt_max_rad / norm, ry * tilt_max_rad / norm
     return rx, ry
+
+
+def tilt_towards_rate(f_x: float, f_y: float, f_z: float, fd_x: float, fd_y: float, fd_z: float,
+                      tilt_max_rad: float) -> tuple[float, float, float, float]:
+    """:func:`tilt_towards` of f and its time derivative for the force rate f' [m/s^3] (vehicle
+    axes): (rx2, ry2, rx2', ry2') [rad, rad/s]. On the cone (capped) the rate is the unclipped
+    rate's tangential part, scaled as the tilt is. f must not be 0 (|f| ~ g in practice)."""
+    h_sq = f_x * f_x + f_z * f_z
+    h = math.sqrt(h_sq)
+    rx = -math.atan2(f_y, h)
+    ry = math.atan2(f_x, f_z)
+    h_d = (f_x * fd_x + f_z * fd_z) / h
+    rxd = -(h * fd_y - f_y * h_d) / (f_y * f_y + h_sq)
+    ryd = (f_z * fd_x - f_x * fd_z) / h_sq
+    norm = math.hypot(rx, ry)
+    if norm > tilt_max_rad:
+        scale = tilt_max_rad / norm
+        radial = (rx * rxd + ry * ryd) / (norm * norm)
+        rx, ry, rxd, ryd = rx * scale, ry * scale, (rxd - rx * radial) * scale, (ryd - ry * radial) * scale
+    return rx, ry, rxd, ryd

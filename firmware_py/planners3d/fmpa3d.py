@@ -55,7 +55,7 @@ from ..filters import lowpass2
 from ..model3d import Motion6, Object3DParams
 from ..planners.pendulum import PendulumParams
 from ..platform3d import Platform3DLimits
-from .base import Planner3D, VehicleInput3D, tilt_towards
+from .base import Planner3D, VehicleInput3D, tilt_towards, tilt_towards_rate
 
 __all__ = ["Fmpa3DParams", "SphericalPendulum", "Fmpa3DPlanner", "normal_terms"]
 
@@ -121,10 +121,14 @@ class SphericalPendulum:
             self.d = (-fx / norm, -fy / norm, -fz / norm)
         self.d_d = (0.0, 0.0, 0.0)
         self.d_dd = (0.0, 0.0, 0.0)
+        self.d_ddd = (0.0, 0.0, 0.0)
 
-    def step(self, f_pivot, omega, alpha, dt: float) -> None:
+    def step(self, f_pivot, omega, alpha, dt: float, f_pivot_rate=None, alpha_rate=(0.0, 0.0, 0.0)) -> None:
         """Advance by dt [s] under the pivot's specific force and the vehicle's body rates
-        (vehicle axes, 3 numbers each)."""
+        (vehicle axes, 3 numbers each). With ``f_pivot_rate`` (d/dt f_pivot [m/s^3]) also the
+        rod's jerk d''' at the step's start (``d_ddd``, with alpha' = ``alpha_rate``; the rates
+        of the Coriolis and centripetal terms and of |d'|^2 d are left out: second order in the
+        vehicle's rates and the rod's speed); without it ``d_ddd`` is 0."""
         l = self.p.length_m
         fx, fy, fz = f_pivot
         wx, wy, wz = omega
@@ -145,6 +149,21 @@ class SphericalPendulum:
         ddy = (gy - along * dy) / l - speed_sq * dy - damp * ey
         ddz = (gz - along * dz) / l - speed_sq * dz - damp * ez
         self.d_dd = (ddx, ddy, ddz)
+        if f_pivot_rate is not None:
+            # G' = -f_pivot' - alpha' x b - alpha x b';
+            # l d''' = G' - (G'.d) d - (G.d') d - (G.d) d' - 2 zeta w_p l d''
+            rx, ry, rz = f_pivot_rate
+            jx, jy, jz = alpha_rate
+            hx = -rx - (jy * bz - jz * by) - (ay * vz - az * vy)
+            hy = -ry - (jz * bx - jx * bz) - (az * vx - ax * vz)
+            hz = -rz - (jx * by - jy * bx) - (ax * vy - ay * vx)
+            h_along = hx * dx + hy * dy + hz * dz
+            g_dd = gx * ex + gy * ey + gz * ez
+            self.d_ddd = ((hx - (h_along + g_dd) * dx - along * ex) / l - damp * ddx,
+                          (hy - (h_along + g_dd) * dy - along * ey) / l - damp * ddy,
+                          (hz - (h_along + g_dd) * dz - along * ez) / l - damp * ddz)
+        else:
+            self.d_ddd = (0.0, 0.0, 0.0)
         # semi-implicit Euler, then back onto the sphere
         ex, ey, ez = ex + ddx * dt, ey + ddy * dt, ez + ddz * dt
         dx, dy, dz = dx + ex * dt, dy + ey * dt, dz + ez * dt
@@ -161,6 +180,12 @@ class SphericalPendulum:
         d, e, a = self.d, self.d_d, self.d_dd
         return ((l * d[0], l * d[1], l * (d[2] + 1.0)), (l * e[0], l * e[1], l * e[2]),
                 (l * a[0], l * a[1], l * a[2]))
+
+    def bob_jerk_floats(self):
+        """The bob's jerk l d''' [m/s^3], vehicle axes, a 3-tuple (see :meth:`step`)."""
+        l = self.p.length_m
+        j = self.d_ddd
+        return (l * j[0], l * j[1], l * j[2])
 
     def bob(self):
         """:meth:`bob_floats` as three arrays (3,)."""
@@ -210,6 +235,7 @@ class Fmpa3DPlanner(Planner3D):
         fs = 1.0 / dt_s
         p = self.params
         self.drive = [lowpass2(min(p.pendulum.drive_hz, 0.45 * fs), fs) for _ in range(3)]
+        self.drive_rate = [lowpass2(min(p.pendulum.drive_hz, 0.45 * fs), fs) for _ in range(3)]
         self.rate_filter = [lowpass2(min(p.target_rate_hz, 0.45 * fs), fs) for _ in range(2)]
         self.target_filter = (None if p.target_lp_hz is None
                               else [lowpass2(min(p.target_lp_hz, 0.45 * fs), fs) for _ in range(3)])
@@ -226,6 +252,11 @@ class Fmpa3DPlanner(Planner3D):
         fx, fy, fz = (float(v) for v in u.f_vehicle)
         wx, wy, wz = (float(v) for v in u.omega1_rad_s)
         ax, ay, az = (float(v) for v in u.alpha1_rad_s2)
+        rates = u.f_vehicle_rate is not None  # the target's rate from the input's rates, else by differences
+        if rates:
+            fdx, fdy, fdz = (float(v) for v in u.f_vehicle_rate)
+            jx, jy, jz = (0.0, 0.0, 0.0) if u.alpha1_rate_rad_s3 is None else (
+                float(v) for v in u.alpha1_rate_rad_s3)
         q, qd = state.q.tolist(), state.qd.tolist()
         cx_, cy_, cxd, cyd = self.cancel
         cxdd = cydd = 0.0
@@ -241,6 +272,13 @@ class Fmpa3DPlanner(Planner3D):
             cxdd, cydd = lxdd - ax, lydd - ay
             self._phi = [phx + wx * dt + 0.5 * ax * dt * dt, phy + wy * dt + 0.5 * ay * dt * dt,
                          lxd + lxdd * dt, lyd + lydd * dt]
+            if rates:
+                # f_c = f - c x f: f_c' = f' - c' x f - c x f'; alpha_c' = l''' (x, y: the
+                # low-pass's jerk, alpha1' cancels), alpha1' (z)
+                fdx, fdy, fdz = (fdx - cyd * fz - cy_ * fdz, fdy + cxd * fz + cx_ * fdz,
+                                 fdz + cyd * fx - cxd * fy + cy_ * fdx - cx_ * fdy)
+                jx = -w_c * w_c * cxd - 2.0 * w_c * lxdd
+                jy = -w_c * w_c * cyd - 2.0 * w_c * lydd
             fx, fy, fz = fx - cy_ * fz, fy + cx_ * fz, fz + cy_ * fx - cx_ * fy
             wx, wy, ax, ay = wx + cxd, wy + cyd, ax + cxdd, ay + cydd
         # the pendulum: driven by the pivot's specific force (low-passed), the vehicle's rotation;
@@ -252,7 +290,18 @@ class Fmpa3DPlanner(Planner3D):
                 filt.reset(x0)
             self.pendulum.reset(f_pivot)
         d0, d1, d2 = self.drive
-        self.pendulum.step((d0(f_pivot[0]), d1(f_pivot[1]), d2(f_pivot[2])), (wx, wy, wz), (ax, ay, az), dt)
+        if rates:
+            # f_pivot' (alpha' x P + alpha x (omega x P) + omega x (alpha x P)), low-passed as f_pivot
+            fpd = (fdx + (jy + ax * wz + wx * az) * pz, fdy + (-jx + ay * wz + wy * az) * pz,
+                   fdz - 2.0 * (wx * ax + wy * ay) * pz)
+            if self._first:
+                for filt, x0 in zip(self.drive_rate, fpd):
+                    filt.reset(x0)
+            e0, e1, e2 = self.drive_rate
+            self.pendulum.step((d0(f_pivot[0]), d1(f_pivot[1]), d2(f_pivot[2])), (wx, wy, wz), (ax, ay, az), dt,
+                               (e0(fpd[0]), e1(fpd[1]), e2(fpd[2])), (jx, jy, jz))
+        else:
+            self.pendulum.step((d0(f_pivot[0]), d1(f_pivot[1]), d2(f_pivot[2])), (wx, wy, wz), (ax, ay, az), dt)
         bob, bob_d, bob_dd = self.pendulum.bob_floats()
         # the target: the tray normal along the specific force at Q (Q moves with the bob)
         sx, sy, sz = bob[0], bob[1], self._q_rest_z + bob[2]
@@ -265,14 +314,35 @@ class Fmpa3DPlanner(Planner3D):
                 for filt, x0 in zip(self.target_filter, f_q):
                     filt.reset(x0)
             f_q = tuple(filt(v) for filt, v in zip(self.target_filter, f_q))
-        tx, ty = tilt_towards(f_q[0], f_q[1], f_q[2], self.limits.tilt_max_rad)
-        if self._first:
-            self.target_prev = (tx, ty)
-            for filt in self.rate_filter:
-                filt.reset(0.0)
-            self._first = False
         r0, r1 = self.rate_filter
-        txd, tyd = r0((tx - self.target_prev[0]) / dt), r1((ty - self.target_prev[1]) / dt)
+        if rates and self.target_filter is None:
+            # f_Q' = f' + alpha' x s + 3 alpha x s' + alpha x (omega x s) + omega x (alpha x s)
+            #        + omega x (omega x s') + 2 omega x s'' + s'''
+            jb = self.pendulum.bob_jerk_floats()
+            vx, vy, vz = bob_d
+            kx, ky, kz = wy * vz - wz * vy, wz * vx - wx * vz, wx * vy - wy * vx     # omega x s'
+            ex, ey, ez = ay * sz - az * sy, az * sx - ax * sz, ax * sy - ay * sx     # alpha x s
+            fqd = (fdx + (jy * sz - jz * sy) + 3.0 * (ay * vz - az * vy) + (ay * cz - az * cy)
+                   + (wy * ez - wz * ey) + (wy * kz - wz * ky) + 2.0 * (wy * bob_dd[2] - wz * bob_dd[1]) + jb[0],
+                   fdy + (jz * sx - jx * sz) + 3.0 * (az * vx - ax * vz) + (az * cx - ax * cz)
+                   + (wz * ex - wx * ez) + (wz * kx - wx * kz) + 2.0 * (wz * bob_dd[0] - wx * bob_dd[2]) + jb[1],
+                   fdz + (jx * sy - jy * sx) + 3.0 * (ax * vy - ay * vx) + (ax * cy - ay * cx)
+                   + (wx * ey - wy * ex) + (wx * ky - wy * kx) + 2.0 * (wx * bob_dd[1] - wy * bob_dd[0]) + jb[2])
+            tx, ty, txd, tyd = tilt_towards_rate(f_q[0], f_q[1], f_q[2], fqd[0], fqd[1], fqd[2],
+                                                 self.limits.tilt_max_rad)
+            if self._first:
+                r0.reset(txd)
+                r1.reset(tyd)
+                self._first = False
+            txd, tyd = r0(txd), r1(tyd)
+        else:
+            tx, ty = tilt_towards(f_q[0], f_q[1], f_q[2], self.limits.tilt_max_rad)
+            if self._first:
+                self.target_prev = (tx, ty)
+                r0.reset(0.0)
+                r1.reset(0.0)
+                self._first = False
+            txd, tyd = r0((tx - self.target_prev[0]) / dt), r1((ty - self.target_prev[1]) / dt)
         self.target_prev = (tx, ty)
         # the FMPA's look-ahead choice, in closed form (module docstring), on the tilt less the
         # counter-rotation; the counter-rotation's acceleration added
