@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..filters import lowpass2
+from ..filters import SpectralGate, lowpass2
 from ..model3d import Motion6, Object3DParams
 from ..planners.pendulum import PendulumParams
 from ..platform3d import Platform3DLimits
@@ -77,6 +77,11 @@ class Fmpa3DParams:
     yaw_hold_hz: float = 2.0
     residual_return_hz: float | None = 0.5
     rotation_cancel_hz: float | None = 2.5
+    quiet_gate_hz: float = 4.0
+    quiet_gate_m_s2: tuple[float, float] = (0.15, 0.3)
+    quiet_band_hz: float = 1.0
+    quiet_attack_s: float = 0.05
+    quiet_release_s: float = 1.0
     pendulum: PendulumParams = field(default_factory=PendulumParams)
 
     def __post_init__(self) -> None:
@@ -95,6 +100,16 @@ class Fmpa3DParams:
             raise ValueError(f"planner.fmpa3d.target_lp_hz must be a positive number, got {self.target_lp_hz!r}")
         if self.rotate_about_m is not None and not (math.isfinite(self.rotate_about_m) and self.rotate_about_m >= 0):
             raise ValueError(f"planner.fmpa3d.rotate_about_m must be >= 0, got {self.rotate_about_m!r}")
+        if not (math.isfinite(self.quiet_gate_hz) and self.quiet_gate_hz >= 0.0):
+            raise ValueError(f"planner.fmpa3d.quiet_gate_hz must be >= 0 (0: no gate), got {self.quiet_gate_hz!r}")
+        lo, hi = self.quiet_gate_m_s2
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo < hi):
+            raise ValueError(f"planner.fmpa3d.quiet_gate_m_s2 must be [lo, hi] with 0 <= lo < hi, "
+                             f"got {self.quiet_gate_m_s2!r}")
+        for name in ("quiet_band_hz", "quiet_attack_s", "quiet_release_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"planner.fmpa3d.{name} must be a positive number, got {value!r}")
 
 
 class SphericalPendulum:
@@ -244,6 +259,10 @@ class Fmpa3DPlanner(Planner3D):
         self.residual = ([0.0] * 3, [0.0] * 3)  # the residual channel's reference position and rate
         self.cancel = [0.0] * 4  # the counter-rotation c (about x, y) and its rate c'
         self._phi = [0.0] * 4  # the vehicle's pitch and roll from its rates, and l' (the low-pass's rate)
+        self.quiet = [lowpass2(min(p.quiet_band_hz, 0.45 * fs), fs) for _ in range(9)]
+        self.gate = (SpectralGate(min(p.quiet_gate_hz, 0.45 * fs), fs, *p.quiet_gate_m_s2, attack_s=p.quiet_attack_s,
+                                  release_s=p.quiet_release_s, n_channels=3) if p.quiet_gate_hz > 0.0 else None)
+        self.open = self.open_min = 1.0
         self._first = True
 
     def step(self, u: VehicleInput3D, state: Motion6) -> np.ndarray:
@@ -257,6 +276,23 @@ class Fmpa3DPlanner(Planner3D):
             fdx, fdy, fdz = (float(v) for v in u.f_vehicle_rate)
             jx, jy, jz = (0.0, 0.0, 0.0) if u.alpha1_rate_rad_s3 is None else (
                 float(v) for v in u.alpha1_rate_rad_s3)
+        if self.gate is not None:
+            # do no harm (the planar 3DOF-FMPA's quiet gate, module docstring): a sustained band
+            # above quiet_gate_hz in f_z and in the rotation's push at Q blends the input to its
+            # low band and scales its rates
+            x9 = (fx, fy, fz, wx, wy, wz, ax, ay, az)
+            if self._first:
+                for filt, x0 in zip(self.quiet, x9):
+                    filt.reset(x0)
+            low9 = [filt(v) for filt, v in zip(self.quiet, x9)]
+            lever = self._q_rest_z
+            w = self.open = self.gate.step(fz, lever * ax, lever * ay)
+            if w < self.open_min:
+                self.open_min = w
+            if w < 1.0:
+                fx, fy, fz, wx, wy, wz, ax, ay, az = (lo + w * (v - lo) for lo, v in zip(low9, x9))
+                if rates:
+                    fdx, fdy, fdz, jx, jy, jz = w * fdx, w * fdy, w * fdz, w * jx, w * jy, w * jz
         q, qd = state.q.tolist(), state.qd.tolist()
         cx_, cy_, cxd, cyd = self.cancel
         cxdd = cydd = 0.0
@@ -403,3 +439,6 @@ class Fmpa3DPlanner(Planner3D):
                          ref_dd[1] + k_p * (ref[1] - q[1]) + k_d * (ref_d[1] - qd[1]),
                          ref_dd[2] + k_p * (ref[2] - q[2]) + k_d * (ref_d[2] - qd[2]),
                          a_x, a_y, -w_y * w_y * q[5] - 2.0 * w_y * qd[5]])
+
+    def diagnostics(self) -> dict:
+        return {"quiet_gate_open_min": self.open_min}
