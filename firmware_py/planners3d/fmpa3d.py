@@ -79,7 +79,7 @@ class Fmpa3DParams:
     rotation_cancel_hz: float | None = 2.5
     quiet_gate_hz: float = 4.0
     quiet_gate_m_s2: tuple[float, float] = (0.15, 0.3)
-    quiet_band_hz: float = 1.0
+    quiet_band_hz: float = 0.1
     quiet_attack_s: float = 0.05
     quiet_release_s: float = 1.0
     pendulum: PendulumParams = field(default_factory=PendulumParams)
