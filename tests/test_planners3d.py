@@ -16,7 +16,7 @@ from firmware_py.planners.pendulum import PendulumParams, VirtualPendulum
 from firmware_py.planners.washout import WashoutPlanner
 from firmware_py.planners3d.fmpa3d import normal_terms
 from firmware_py.planners3d import (Fmpa3DParams, Fmpa3DPlanner, SphericalPendulum, VehicleInput3D,
-                                    Washout3DPlanner, make_planner3d, tilt_towards)
+                                    Washout3DPlanner, make_planner3d, tilt_towards, tilt_towards_rate)
 from hil.scenarios3d import load_scenario3d
 from hil.vehicle import HorizontalScenario
 from tools.simulate3d import Simulation3DSettings, run_simulation3d, simulate3d_command
@@ -209,14 +209,101 @@ def test_the_3d_parameters_load_through_the_configurations_generic_loader():
 
 def test_fmpa3d_meets_the_03x_goal_on_the_side_sill_in_ideal_simulation():
     """The counter-rotation channel (docs/PHYSICS3D.md): in ideal simulation fmpa3d stays below
-    0.3x the flat tray on the side sill (without it: 0.143 against 0.165), within every limit."""
+    0.3x the flat tray on the side sill (without it: 0.143 against 0.165), within every limit.
+    The quiet gate is off here (it gives the sill up for the drives' sake, the next test)."""
     scenario = load_scenario3d("side-sill")
     m0 = run_simulation3d(scenario, make_planner3d("unactuated"), SETTINGS).metrics
-    m3 = run_simulation3d(scenario, make_planner3d("fmpa3d", SETTINGS.model, SETTINGS.limits), SETTINGS).metrics
+    m3 = run_simulation3d(scenario, make_planner3d("fmpa3d", SETTINGS.model, SETTINGS.limits,
+                                                   fmpa3d=Fmpa3DParams(quiet_gate_hz=0.0)), SETTINGS).metrics
     off = run_simulation3d(scenario, make_planner3d("fmpa3d", SETTINGS.model, SETTINGS.limits,
-                                                    fmpa3d=Fmpa3DParams(rotation_cancel_hz=None)), SETTINGS).metrics
+                                                    fmpa3d=Fmpa3DParams(rotation_cancel_hz=None, quiet_gate_hz=0.0)),
+                           SETTINGS).metrics
     assert m3["mu_peak"] <= 0.3 * m0["mu_peak"] and off["mu_peak"] > 0.5 * m0["mu_peak"]
     assert not m3["limits_exceeded"] and m3["stroke_peak_m"] < 0.8 * SETTINGS.limits.stroke_max_m
+
+
+def test_the_quiet_gate_holds_the_tray_on_a_sill_and_stays_open_on_a_turn():
+    """Do no harm: the sill's roll and pitch accelerations close the gate within a few steps and
+    the tray stays nearly flat (mu within 2 % of the flat tray's); the turn never closes it."""
+    scenario = load_scenario3d("side-sill")
+    m0 = run_simulation3d(scenario, make_planner3d("unactuated"), SETTINGS).metrics
+    sill = make_planner3d("fmpa3d", SETTINGS.model, SETTINGS.limits)
+    m3 = run_simulation3d(scenario, sill, SETTINGS).metrics
+    assert sill.diagnostics()["quiet_gate_open_min"] < 0.05
+    assert m3["mu_peak"] <= 1.02 * m0["mu_peak"] and m3["tilt_peak_rad"] < math.radians(1.0)
+    turn = make_planner3d("fmpa3d", SETTINGS.model, SETTINGS.limits)
+    run_simulation3d(load_scenario3d("turn"), turn, SETTINGS)
+    assert turn.diagnostics()["quiet_gate_open_min"] == 1.0
+    with pytest.raises(ValueError, match="planner.fmpa3d.quiet_gate_m_s2"):
+        Fmpa3DParams(quiet_gate_m_s2=(0.3, 0.1))
+    with pytest.raises(ValueError, match="planner.fmpa3d.quiet_band_hz"):
+        Fmpa3DParams(quiet_band_hz=0.0)
+
+
+@pytest.mark.parametrize("f, fd", [((0.5, -1.0, 9.8), (2.0, 3.0, -1.0)), ((-3.0, 2.0, 9.0), (-1.0, 0.5, 2.0)),
+                                   ((9.81, -9.81, 9.81), (1.0, 2.0, 0.5))])   # the last one on the cone
+def test_tilt_towards_rate_is_the_derivative_of_tilt_towards(f, fd):
+    cap = math.radians(25.0)
+    rx, ry, rxd, ryd = tilt_towards_rate(*f, *fd, tilt_max_rad=cap)
+    assert (rx, ry) == pytest.approx(tilt_towards(*f, tilt_max_rad=cap), abs=1e-15)
+    h = 1e-6
+    plus = tilt_towards(*(a + h * b for a, b in zip(f, fd)), tilt_max_rad=cap)
+    minus = tilt_towards(*(a - h * b for a, b in zip(f, fd)), tilt_max_rad=cap)
+    assert (rxd, ryd) == pytest.approx(((plus[0] - minus[0]) / (2 * h), (plus[1] - minus[1]) / (2 * h)), abs=1e-7)
+
+
+def _noisy_rest_inputs(rates: bool, n=400, seed=3):
+    """Standstill with estimator-like noise on f (0.013 m/s^2) and alpha1 (0.03 rad/s^2); the
+    rates (when given) are those of a smooth estimate: small, as the Kalman filter's are."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        f = np.array([0.0, 0.0, 9.81]) + 0.013 * rng.standard_normal(3)
+        a = 0.03 * rng.standard_normal(3)
+        out.append(VehicleInput3D(k * DT, f, np.zeros(3), a, 0.05 * rng.standard_normal(3) if rates else None,
+                                  0.3 * rng.standard_normal(3) if rates else None))
+    return out
+
+
+def test_fmpa3d_with_the_force_rate_does_not_differentiate_the_noise():
+    """With the estimator's force rate the target's rate is computed, not differenced: the tilt
+    acceleration the planner asks for at standstill under estimate-like noise is several times
+    smaller (differencing turned 1 mrad of target noise into ~0.2 rad/s of rate, ~7 rad/s^2)."""
+    jitter = {}
+    for rates in (False, True):
+        planner = make_planner3d("fmpa3d", SETTINGS.model, SETTINGS.limits,
+                                 fmpa3d=Fmpa3DParams(rotation_cancel_hz=None))
+        planner.reset(DT)
+        state = Motion6.zeros()
+        cmds = np.array([planner.step(u, state) for u in _noisy_rest_inputs(rates)])
+        jitter[rates] = float(np.std(cmds[50:, 3:5]))
+    assert jitter[True] < 0.5 * jitter[False]   # 1.4 against 4.1 rad/s^2 (the rest: the target's own noise)
+
+
+def test_fmpa3d_follows_a_smooth_input_the_same_with_or_without_its_rate():
+    """On a smooth roll-and-turn input with its exact rates the computed target rate agrees with
+    the differenced one (the 20 Hz rate filter's half-step lag aside): the commands differ little."""
+    t = np.arange(600) * DT
+    f = np.stack([2.0 * np.sin(2 * np.pi * 0.5 * t), 1.0 * np.sin(2 * np.pi * 0.3 * t), 9.81 + 0.3 * np.cos(t)], 1)
+    fd = np.gradient(f, DT, axis=0)
+    w = np.stack([0.05 * np.sin(2 * np.pi * 0.4 * t), 0.04 * np.cos(2 * np.pi * 0.6 * t), 0.3 * np.sin(0.5 * t)], 1)
+    a = np.gradient(w, DT, axis=0)
+    ad = np.gradient(a, DT, axis=0)
+    cmds = {}
+    for rates in (False, True):
+        planner = make_planner3d("fmpa3d", SETTINGS.model, SETTINGS.limits)
+        planner.reset(DT)
+        q, qd, out = np.zeros(6), np.zeros(6), []
+        for k in range(t.size):   # the platform follows the command (a double integrator)
+            qdd = planner.step(VehicleInput3D(t[k], f[k], w[k], a[k], fd[k] if rates else None,
+                                              ad[k] if rates else None), Motion6(q.copy(), qd.copy(), np.zeros(6)))
+            q, qd = q + qd * DT + 0.5 * qdd * DT * DT, qd + qdd * DT
+            out.append(np.concatenate((q, qdd)))
+        cmds[rates] = np.array(out)
+    tilt, tilt_acc = cmds[False][100:, 3:5], cmds[False][100:, 9:11]
+    assert np.abs(tilt).max() > 0.1
+    assert np.abs(cmds[True][100:, 3:5] - tilt).max() < 0.01 * np.abs(tilt).max()
+    assert np.abs(cmds[True][100:, 9:11] - tilt_acc).max() < 0.05 * np.abs(tilt_acc).max()
 
 
 def test_the_counter_rotation_leaves_level_driving_bit_for_bit():
@@ -229,3 +316,26 @@ def test_the_counter_rotation_leaves_level_driving_bit_for_bit():
     assert np.array_equal(runs[0].platform.qdd, runs[1].platform.qdd)
     with pytest.raises(ValueError, match="planner.fmpa3d.rotation_cancel_hz"):
         Fmpa3DParams(rotation_cancel_hz=0.0)
+
+def test_spherical_pendulum_jerk_is_the_derivative_of_its_acceleration():
+    """d''' from the pivot force's rate (and alpha') against finite differences of d'' along a
+    smooth 3-D drive with slow rotation (the left-out terms are second order in the rates)."""
+    pend = SphericalPendulum(PendulumParams(), 9.81)
+    dt = 1e-4
+    t = np.arange(20000) * dt
+    f = np.stack([1.5 * np.sin(2 * np.pi * 0.7 * t), -1.0 * np.sin(2 * np.pi * 1.1 * t + 0.3), 9.81 + 0.5 * np.cos(3 * t)], 1)
+    fd = np.stack([1.5 * 2 * np.pi * 0.7 * np.cos(2 * np.pi * 0.7 * t), -1.0 * 2 * np.pi * 1.1 * np.cos(2 * np.pi * 1.1 * t + 0.3),
+                   -1.5 * np.sin(3 * t)], 1)
+    alpha = np.stack([0.2 * np.sin(2 * t), 0.1 * np.cos(3 * t), np.zeros_like(t)], 1)
+    alpha_d = np.stack([0.4 * np.cos(2 * t), -0.3 * np.sin(3 * t), np.zeros_like(t)], 1)
+    pend.reset(f[0])
+    dd, ddd = [], []
+    for k in range(t.size):
+        pend.step(f[k], np.zeros(3), alpha[k], dt, fd[k], alpha_d[k])
+        dd.append(pend.d_dd)
+        ddd.append(pend.d_ddd)
+    dd, ddd = np.array(dd), np.array(ddd)
+    numeric = np.gradient(dd, dt, axis=0)
+    sl = slice(2000, -2)
+    assert np.abs(ddd[sl]).max() > 5.0
+    np.testing.assert_allclose(ddd[sl], numeric[sl], atol=0.02 * np.abs(ddd[sl]).max())

@@ -142,8 +142,8 @@ class SphericalPendulum:
         """Advance by dt [s] under the pivot's specific force and the vehicle's body rates
         (vehicle axes, 3 numbers each). With ``f_pivot_rate`` (d/dt f_pivot [m/s^3]) also the
         rod's jerk d''' at the step's start (``d_ddd``, with alpha' = ``alpha_rate``; the rates
-        of the Coriolis and centripetal terms and of |d'|^2 d are left out: second order in the
-        vehicle's rates and the rod's speed); without it ``d_ddd`` is 0."""
+        of the Coriolis and centripetal terms are left out: second order in the vehicle's
+        rates); without it ``d_ddd`` is 0."""
         l = self.p.length_m
         fx, fy, fz = f_pivot
         wx, wy, wz = omega
@@ -172,11 +172,13 @@ class SphericalPendulum:
             hx = -rx - (jy * bz - jz * by) - (ay * vz - az * vy)
             hy = -ry - (jz * bx - jx * bz) - (az * vx - ax * vz)
             hz = -rz - (jx * by - jy * bx) - (ax * vy - ay * vx)
+            # ... - 2 (d'.d'') d - |d'|^2 d'
             h_along = hx * dx + hy * dy + hz * dz
             g_dd = gx * ex + gy * ey + gz * ez
-            self.d_ddd = ((hx - (h_along + g_dd) * dx - along * ex) / l - damp * ddx,
-                          (hy - (h_along + g_dd) * dy - along * ey) / l - damp * ddy,
-                          (hz - (h_along + g_dd) * dz - along * ez) / l - damp * ddz)
+            c = (h_along + g_dd) / l + 2.0 * (ex * ddx + ey * ddy + ez * ddz)
+            k = along / l + speed_sq
+            self.d_ddd = (hx / l - c * dx - k * ex - damp * ddx, hy / l - c * dy - k * ey - damp * ddy,
+                          hz / l - c * dz - k * ez - damp * ddz)
         else:
             self.d_ddd = (0.0, 0.0, 0.0)
         # semi-implicit Euler, then back onto the sphere
@@ -380,6 +382,7 @@ class Fmpa3DPlanner(Planner3D):
                 self._first = False
             txd, tyd = r0((tx - self.target_prev[0]) / dt), r1((ty - self.target_prev[1]) / dt)
         self.target_prev = (tx, ty)
+        self.target_rate = (txd, tyd)
         # the FMPA's look-ahead choice, in closed form (module docstring), on the tilt less the
         # counter-rotation; the counter-rotation's acceleration added
         w0, w1, den = self._w0, self._w1, self._den
