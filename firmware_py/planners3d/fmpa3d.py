@@ -40,6 +40,29 @@ the object's centre of mass, and translation from a spherical pendulum (DESIGN.m
   -> 0.0178 (unactuated 0.165), wave 0.0091 -> 0.0083; level driving gives the same bits (c = 0).
   Below 2 Hz the channel takes the wave's 0.5 Hz pitch too and its lever arm runs the
   translation into the stroke (1.5 Hz: 0.59).
+- The target's rate. With the input's force rate (``VehicleInput3D.f_vehicle_rate``, the
+  firmware's Kalman filter has it; alpha1' optional) the target's rate is computed: f_Q' from
+  f', alpha', the pendulum's jerk (its drive's rate through the same low-pass) and the
+  counter-rotation's own rates, through :func:`.base.tilt_towards_rate`, then the
+  ``target_rate_hz`` low-pass. Without it (the ideal runner) the target is differenced step to
+  step. Differencing turned the estimate's noise (f_Q = f + the bob's acceleration keeps f's
+  part above the 20 Hz drive low-pass) into ~0.2 rad/s of target rate at standstill and ~3 rad/s^2
+  of tilt-acceleration jitter (x35 through the look-ahead's rate gain); computed, ~1 rad/s^2
+  (HIL turn, seed 100). HIL mu_peak, seed 100, differenced -> computed: lane-change 0.160 ->
+  0.085, slalom 0.093 -> 0.033, turn:101 0.054 -> 0.024, turn 0.055 -> 0.056, brake-in-turn
+  0.103 -> 0.147 (the tray overshoots the reference downstream, docs/HIL3D.md).
+- Do no harm (the quiet gate, ``quiet_gate_hz`` > 0; the planar 3DOF-FMPA's, see
+  :mod:`firmware_py.planners.fmpa3`): a :class:`~firmware_py.filters.SpectralGate` on f_z and on
+  the rotation's push at Q, (h0 + dz) alpha1 about x and y, above 4 Hz blends the whole input
+  (f, omega1, alpha1) to its ``quiet_band_hz`` low band and scales its rates by the same weight.
+  A sill's roll and pitch accelerations close it within a few steps; smooth driving never opens
+  it (turn, lane change, slalom, brake-in-turn: the same bits). With loop latency no causal
+  planner gets the sill's counter-rotation right (it chased the sill at 2x the flat tray in the
+  HIL: side-sill 0.328, unactuated 0.165); with the gate the tray stays flat: side-sill 0.166,
+  sill-left:101 0.152 (0.150), sill-right:101 0.151 (0.150), HIL seed 100. A 1 Hz band (the
+  planar value) still tilted the tray late, after the bump (1.2x); 0.1 Hz: 1.0x. In ideal
+  simulation the gate gives up what a perfect platform could do (side-sill 0.0178 -> 0.166;
+  ``quiet_gate_hz = 0`` for the physics).
 - The tray's yaw is held at 0.
 
 The cone, the box and the legs are the limiter's (:mod:`firmware_py.platform3d`).
@@ -67,7 +90,10 @@ class Fmpa3DParams:
     surface [m]; None: the object's centre of mass, dz), yaw_hold_hz (PD that holds rz2 = 0),
     residual_return_hz (the residual translation's return to centre [Hz]; None: no residual
     channel), rotation_cancel_hz (the counter-rotation's crossover [Hz]; None: off), target_lp_hz
-    (a low-pass on the target's input [Hz]; None: the input itself),
+    (a low-pass on the target's input [Hz]; None: the input itself; set, the target is
+    differenced), the quiet gate (module docstring): quiet_gate_hz its corner [Hz] (0: off),
+    quiet_gate_m_s2 the rms [m/s^2] where it starts to close and where it is shut, quiet_band_hz
+    the low band kept when shut [Hz], quiet_attack_s / quiet_release_s [s],
     pendulum (length, damping, drive low-pass, tracking: ``[planner.fmpa3d.pendulum]``)."""
 
     horizon_points_s: tuple[float, ...] = (0.03, 0.06)
