@@ -14,8 +14,8 @@ from firmware_py.app import FirmwareParams
 from firmware_py.estimator import EstimatorParams, VehicleMotionEstimator, VehicleMotionEstimator3D
 from firmware_py.kinematics import (LegKinematics6, StewartGeometry, inverse_kinematics, jacobian,
                                     leg_second_order_term, neutral_pose)
-from firmware_py.model3d import (Motion6, Object3DParams, base_specific_force3, base_specific_force3_scalar,
-                                 contact_world3, specific_force_vehicle3, vehicle_body_rates)
+from firmware_py.model3d import (Motion6, Object3DParams, base_specific_force3, base_specific_force3_rate_scalar,
+                                 base_specific_force3_scalar, contact_world3, specific_force_vehicle3, vehicle_body_rates)
 from hil.drive_node import Outbox
 from hil.harness import HilParams, HilWorld, ImuVariationParams, firmware_config3d, run_hil
 from hil.imu_model import ImuModelParams
@@ -247,6 +247,30 @@ def test_firmware_motion_key():
         firmware_config3d("oca", Config())
 
 
+def test_the_base_force_rate_is_the_derivative_of_the_carried_force():
+    """f_O' (what the 3-D firmware hands fmpa3d as f_vehicle_rate) against central differences of
+    f_O along a smooth motion; with alpha1' zeroed the alpha' x r term is the only difference."""
+    r = (0.05, 0.2, -0.1)
+
+    def path(t):
+        f = (0.3 * math.sin(1.3 * t), -2.0 * math.cos(0.7 * t), 9.81 + 0.4 * math.sin(2.1 * t))
+        fd = (0.39 * math.cos(1.3 * t), 1.4 * math.sin(0.7 * t), 0.84 * math.cos(2.1 * t))
+        w = (0.2 * math.sin(3.0 * t), 0.1 * math.cos(2.0 * t), 0.5 * math.sin(0.9 * t))
+        a = (0.6 * math.cos(3.0 * t), -0.2 * math.sin(2.0 * t), 0.45 * math.cos(0.9 * t))
+        j = (-1.8 * math.sin(3.0 * t), -0.4 * math.cos(2.0 * t), -0.405 * math.sin(0.9 * t))
+        return f, fd, w, a, j
+
+    h = 1e-5
+    for t in (0.1, 0.8, 1.7, 2.9):
+        f, fd, w, a, j = path(t)
+        plus = base_specific_force3_scalar(*path(t + h)[0:1], path(t + h)[2], path(t + h)[3], r)
+        minus = base_specific_force3_scalar(*path(t - h)[0:1], path(t - h)[2], path(t - h)[3], r)
+        numeric = [(p_ - m_) / (2 * h) for p_, m_ in zip(plus, minus)]
+        np.testing.assert_allclose(base_specific_force3_rate_scalar(fd, w, a, j, r), numeric, atol=1e-6)
+        without = base_specific_force3_rate_scalar(fd, w, a, (0.0, 0.0, 0.0), r)
+        np.testing.assert_allclose(np.subtract(without, numeric), np.cross(j, r), atol=1e-6)
+
+
 # ---------------------------------------------------------------------------------------------
 # end to end
 # ---------------------------------------------------------------------------------------------
@@ -265,7 +289,7 @@ def test_hil_turn_end_to_end(turn_runs):
     mu0, mu1 = still.metrics["mu_peak"], active.metrics["mu_peak"]
     print(f"HIL turn entry, seed 0: unactuated {mu0:.4f}, fmpa3d {mu1:.4f}")
     assert mu0 > 0.25                       # the entry is in the window
-    assert mu1 < 0.6 * mu0                  # the 6-DOF firmware compensates in the loop
+    assert mu1 < 0.3 * mu0                  # the 6-DOF firmware compensates in the loop (0.14x with the force rate)
     assert active.diagnostics["bringup_complete"]
     assert active.firmware_counters["faults"] == 0 and active.firmware_counters["planner_errors"] == 0
     m = active.metrics
