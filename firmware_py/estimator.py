@@ -551,22 +551,24 @@ class VehicleMotionEstimator3D:
     white d2f/dt2, per gyro axis (omega, alpha, alpha') driven by white alpha''; 15 states.
 
     The blocks are independent and each is measured in its first state, so the joint Kalman
-    filter is exactly six small filters; they run stacked (numpy over the three axes of each
-    kind). The blocks' F(dt) and Q(dt) are the planar :class:`VehicleMotionEstimator`'s own
-    (its force block and its rate block: one model, one implementation), the measurement noise,
-    NIS gate, re-initialisation after ``max_consecutive_rejections``, ``shift`` and
-    ``estimate_at`` behave as there, per channel (the rate blocks' process noise is
-    ``gyro_process_noise_psd_3d``). For motion in the vehicle's y-z plane and the same process
-    noise the (f_y, f_z, omega_x) channels follow the planar filter's equations (tested)."""
+    filter is exactly six small filters; they run in plain floats (the control loop's budget:
+    ~4x faster than the stacked numpy form it replaced, benchmarks/bench_firmware3d.py). The
+    blocks' F(dt) and Q(dt) are the planar :class:`VehicleMotionEstimator`'s (its force block and
+    its rate block, the same products; one model), the measurement noise, NIS gate,
+    re-initialisation after ``max_consecutive_rejections``, ``shift`` and ``estimate_at`` behave
+    as there, per channel (the rate blocks' process noise is ``gyro_process_noise_psd_3d``; the
+    gate is the fixed one). For motion in the vehicle's y-z plane and the same process noise the
+    (f_y, f_z, omega_x) channels follow the planar filter's equations (tested)."""
 
     def __init__(self, params: EstimatorParams | None = None) -> None:
         params = (params or EstimatorParams()).validate()
         if params.gyro_process_noise_psd_3d is not None:
             params = dataclasses.replace(params, gyro_process_noise_psd=params.gyro_process_noise_psd_3d)
-        self._model = VehicleMotionEstimator(params)   # F(dt), Q(dt) and the noise model
+        self._model = VehicleMotionEstimator(params)   # the noise model
         self.params = self._model.params
-        self._r = np.array([self._model._r_f] * 3 + [self._model._r_w] * 3)
+        self._r = [self._model._r_f] * 3 + [self._model._r_w] * 3
         self._gate = float(self.params.gate_nis_threshold)
+        self._cache: dict[int, tuple] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -574,11 +576,11 @@ class VehicleMotionEstimator3D:
         self._initialised = False
         self._t_filter = math.nan
         self._t_last_accepted = math.nan
-        self._xf = np.zeros((3, 2))          # per force axis: (f, f')
-        self._pf = np.zeros((3, 2, 2))
-        self._xw = np.zeros((3, 3))          # per gyro axis: (omega, alpha, alpha')
-        self._pw = np.zeros((3, 3, 3))
-        self._rejections = np.zeros(6, dtype=int)
+        self._xf = [[0.0, 0.0] for _ in range(3)]        # per force axis: (f, f')
+        self._pf = [[0.0] * 3 for _ in range(3)]         # its covariance (p00, p01, p11)
+        self._xw = [[0.0, 0.0, 0.0] for _ in range(3)]   # per gyro axis: (omega, alpha, alpha')
+        self._pw = [[0.0] * 6 for _ in range(3)]         # (p00, p01, p02, p11, p12, p22)
+        self._rejections = [0] * 6
         self.rejected_count = 0
         self.reinitialised_count = 0
         self.update_count = 0
@@ -596,29 +598,70 @@ class VehicleMotionEstimator3D:
         return self._t_last_accepted
 
     def _blocks(self, dt: float):
-        """(F_f, Q_f, F_w, Q_w) for dt: the planar filter's force and rate blocks."""
-        f, q = self._model._transition(dt)
-        return f[0:2, 0:2], q[0:2, 0:2], f[4:7, 4:7], q[4:7, 4:7]
+        """(h, Q_f, Q_w) for dt quantised to ``dt_resolution_s``: the step and the process noise
+        of a force block (q00, q01, q11) and of a rate block (q00, q01, q02, q11, q12, q22), the
+        planar filter's products (:meth:`VehicleMotionEstimator._transition`)."""
+        key = round(dt / self.params.dt_resolution_s)
+        cached = self._cache.get(key)
+        if cached is not None:
+            return cached
+        h = key * self.params.dt_resolution_s
+        qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
+        h2, h3 = h * h, h * h * h
+        h4, h5 = h3 * h, h3 * h * h
+        cached = (h, (qa * (h3 / 3.0), qa * (h2 / 2.0), qa * h),
+                  (qg * (h5 / 20.0), qg * (h4 / 8.0), qg * (h3 / 6.0), qg * (h3 / 3.0), qg * (h2 / 2.0), qg * h))
+        if len(self._cache) >= 64:
+            self._cache.clear()
+        self._cache[key] = cached
+        return cached
+
+    @staticmethod
+    def _predict_f(x, p, h, q):
+        """A force block's (x, P) after h: F = [[1, h], [0, 1]], P <- F P F^T + Q."""
+        f, v = x
+        p00, p01, p11 = p
+        a01 = p01 + h * p11
+        return [f + h * v, v], [p00 + h * p01 + h * a01 + q[0], a01 + q[1], p11 + q[2]]
+
+    @staticmethod
+    def _predict_w(x, p, h, q):
+        """A rate block's (x, P) after h: F = [[1, h, h^2/2], [0, 1, h], [0, 0, 1]]."""
+        w, a, j = x
+        p00, p01, p02, p11, p12, p22 = p
+        c = h * h / 2.0
+        a00 = p00 + h * p01 + c * p02
+        a01 = p01 + h * p11 + c * p12
+        a02 = p02 + h * p12 + c * p22
+        a11 = p11 + h * p12
+        a12 = p12 + h * p22
+        return ([w + h * a + c * j, a + h * j, j],
+                [a00 + h * a01 + c * a02 + q[0], a01 + h * a02 + q[1], a02 + q[2],
+                 a11 + h * a12 + q[3], a12 + q[4], p22 + q[5]])
 
     def _initial_channel(self, i: int, z: float) -> None:
         p = self.params
         if i < 3:
-            self._xf[i] = (z, 0.0)
-            self._pf[i] = np.diag([self._r[i], p.initial_f_rate_std_m_s3 ** 2])
+            self._xf[i] = [z, 0.0]
+            self._pf[i] = [self._r[i], 0.0, p.initial_f_rate_std_m_s3 ** 2]
         else:
             j = i - 3
-            self._xw[j] = (z, 0.0, 0.0)
-            self._pw[j] = np.diag([self._r[i], p.initial_alpha_std_rad_s2 ** 2,
-                                   p.initial_alpha_rate_std_rad_s3 ** 2])
+            self._xw[j] = [z, 0.0, 0.0]
+            self._pw[j] = [self._r[i], 0.0, 0.0, p.initial_alpha_std_rad_s2 ** 2, 0.0,
+                           p.initial_alpha_rate_std_rad_s3 ** 2]
 
     @staticmethod
-    def _vector(name: str, v) -> np.ndarray:
-        a = np.asarray(v, dtype=float)
-        if a.shape != (3,):
-            raise ValueError(f"{name} must have shape (3,) (x, y, z), got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
+    def _vector(name: str, v) -> tuple[float, float, float]:
+        if v.__class__ in (tuple, list) and len(v) == 3:
+            x, y, z = float(v[0]), float(v[1]), float(v[2])
+        else:
+            a = np.asarray(v, dtype=float)
+            if a.shape != (3,):
+                raise ValueError(f"{name} must have shape (3,) (x, y, z), got shape {a.shape}")
+            x, y, z = (float(c) for c in a)
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             raise ValueError(f"{name} must be finite, got {v!r}")
-        return a
+        return x, y, z
 
     def update(self, t_sample: float, f_imu, omega1) -> bool:
         """Predict to `t_sample` [s] and fuse one sample: f_imu (3,) [m/s^2] and omega1 (3,)
@@ -627,10 +670,10 @@ class VehicleMotionEstimator3D:
         t = float(t_sample)
         if not math.isfinite(t):
             raise ValueError(f"t_sample must be finite, got {t!r}")
-        z = np.concatenate((self._vector("f_imu", f_imu), self._vector("omega1", omega1)))
+        z = self._vector("f_imu", f_imu) + self._vector("omega1", omega1)
         if not self._initialised:
             for i in range(6):
-                self._initial_channel(i, float(z[i]))
+                self._initial_channel(i, z[i])
             self._initialised = True
             self._t_filter = self._t_last_accepted = t
             self.update_count += 1
@@ -639,36 +682,54 @@ class VehicleMotionEstimator3D:
         if dt < 0.0:
             raise ValueError(
                 f"t_sample {t!r} is before the filter time {self._t_filter!r}: time went backwards")
+        xf, pf, xw, pw = self._xf, self._pf, self._xw, self._pw
         if dt > 0.0:
-            ff, qf, fw, qw = self._blocks(dt)
-            self._xf = self._xf @ ff.T
-            self._pf = ff @ self._pf @ ff.T + qf
-            self._xw = self._xw @ fw.T
-            self._pw = fw @ self._pw @ fw.T + qw
+            h, qf, qw = self._blocks(dt)
+            for i in range(3):
+                xf[i], pf[i] = self._predict_f(xf[i], pf[i], h, qf)
+                xw[i], pw[i] = self._predict_w(xw[i], pw[i], h, qw)
             self._t_filter = t
-        predicted = np.concatenate((self._xf[:, 0], self._xw[:, 0]))
-        s = np.concatenate((self._pf[:, 0, 0], self._pw[:, 0, 0])) + self._r
-        y = z - predicted
-        accepted = y * y <= self._gate * s
-        rejected = ~accepted
-        self._rejections[accepted] = 0
-        n_rejected = int(np.count_nonzero(rejected))
+        gate, r, rejections = self._gate, self._r, self._rejections
+        n_rejected = 0
+        any_accepted = False
+        for i in range(6):
+            if i < 3:
+                x, p = xf[i], pf[i]
+            else:
+                x, p = xw[i - 3], pw[i - 3]
+            s = p[0] + r[i]
+            y = z[i] - x[0]
+            if y * y > gate * s:
+                n_rejected += 1
+                rejections[i] += 1
+                continue
+            rejections[i] = 0
+            any_accepted = True
+            # the scalar-measurement update: K = P[:, 0] / s, x += K y, P -= K K^T s
+            if i < 3:
+                p00, p01, p11 = p
+                k0, k1 = p00 / s, p01 / s
+                x[0] += k0 * y
+                x[1] += k1 * y
+                p[0], p[1], p[2] = p00 - k0 * p00, p01 - k0 * p01, p11 - k1 * p01
+            else:
+                p00, p01, p02, p11, p12, p22 = p
+                k0, k1, k2 = p00 / s, p01 / s, p02 / s
+                x[0] += k0 * y
+                x[1] += k1 * y
+                x[2] += k2 * y
+                p[:] = (p00 - k0 * p00, p01 - k0 * p01, p02 - k0 * p02, p11 - k1 * p01, p12 - k1 * p02,
+                        p22 - k2 * p02)
         if n_rejected:
             self.rejected_count += n_rejected
-            self._rejections[rejected] += 1
-        gain = np.where(accepted, 1.0 / s, 0.0)
-        for x, cov, sl in ((self._xf, self._pf, slice(0, 3)), (self._xw, self._pw, slice(3, 6))):
-            k = cov[:, :, 0] * gain[sl, None]                    # (3, n): Kalman gains
-            x += k * y[sl, None]
-            # P - K S K^T (the scalar-measurement update; equal to the Joseph form)
-            cov -= (k[:, :, None] * k[:, None, :]) * s[sl, None, None]
-        if accepted.any():
+        if any_accepted:
             self._t_last_accepted = t
-        for i in np.flatnonzero(self._rejections >= self.params.max_consecutive_rejections):
-            self._initial_channel(int(i), float(z[i]))
-            self._rejections[i] = 0
-            self.reinitialised_count += 1
-            self._t_last_accepted = t
+        for i in range(6):
+            if rejections[i] >= self.params.max_consecutive_rejections:
+                self._initial_channel(i, z[i])
+                rejections[i] = 0
+                self.reinitialised_count += 1
+                self._t_last_accepted = t
         self.update_count += 1
         return n_rejected == 0
 
@@ -677,8 +738,9 @@ class VehicleMotionEstimator3D:
         :meth:`VehicleMotionEstimator.shift`). No-op before the first sample."""
         d_f, d_omega = self._vector("d_f", d_f), self._vector("d_omega", d_omega)
         if self._initialised:
-            self._xf[:, 0] += d_f
-            self._xw[:, 0] += d_omega
+            for i in range(3):
+                self._xf[i][0] += d_f[i]
+                self._xw[i][0] += d_omega[i]
 
     def estimate_at(self, t: float) -> VehicleMotionEstimate3D:
         """The state extrapolated to `t` [s] (>= filter time), the filter untouched."""
@@ -690,15 +752,21 @@ class VehicleMotionEstimator3D:
         dt = t - self._t_filter
         if dt < 0.0:
             raise ValueError(f"estimate_at({t!r}) is before the filter time {self._t_filter!r}")
+        xf, pf, xw, pw = self._xf, self._pf, self._xw, self._pw
         if dt > 0.0:
-            ff, qf, fw, qw = self._blocks(dt)
-            xf, xw = self._xf @ ff.T, self._xw @ fw.T
-            var_f = np.einsum("ij,ajk,ik->a", ff[:1], self._pf, ff[:1]) + qf[0, 0]
-            var_w = np.einsum("ij,ajk,ik->a", fw[:1], self._pw, fw[:1]) + qw[0, 0]
+            h, qf, qw = self._blocks(dt)
+            blocks_f = [self._predict_f(xf[i], pf[i], h, qf) for i in range(3)]
+            blocks_w = [self._predict_w(xw[i], pw[i], h, qw) for i in range(3)]
         else:
-            xf, xw = self._xf, self._xw
-            var_f, var_w = self._pf[:, 0, 0], self._pw[:, 0, 0]
-        values = _readonly(np.concatenate((xf.T.ravel(), xw.T.ravel(), np.sqrt(var_f), np.sqrt(var_w))))
+            blocks_f = list(zip(xf, pf))
+            blocks_w = list(zip(xw, pw))
+        (f0, p0), (f1, p1), (f2, p2) = blocks_f
+        (w0, q0), (w1, q1), (w2, q2) = blocks_w
+        values = _readonly(np.array((
+            f0[0], f1[0], f2[0], f0[1], f1[1], f2[1],
+            w0[0], w1[0], w2[0], w0[1], w1[1], w2[1], w0[2], w1[2], w2[2],
+            math.sqrt(p0[0]), math.sqrt(p1[0]), math.sqrt(p2[0]),
+            math.sqrt(q0[0]), math.sqrt(q1[0]), math.sqrt(q2[0]))))
         return VehicleMotionEstimate3D(
             t_s=t, f_imu_vehicle=values[0:3], f_imu_rate_vehicle=values[3:6],
             omega1_rad_s=values[6:9], alpha1_rad_s2=values[9:12], alpha1_rate_rad_s3=values[12:15],
