@@ -40,6 +40,29 @@ the object's centre of mass, and translation from a spherical pendulum (DESIGN.m
   -> 0.0178 (unactuated 0.165), wave 0.0091 -> 0.0083; level driving gives the same bits (c = 0).
   Below 2 Hz the channel takes the wave's 0.5 Hz pitch too and its lever arm runs the
   translation into the stroke (1.5 Hz: 0.59).
+- The target's rate. With the input's force rate (``VehicleInput3D.f_vehicle_rate``, the
+  firmware's Kalman filter has it; alpha1' optional) the target's rate is computed: f_Q' from
+  f', alpha', the pendulum's jerk (its drive's rate through the same low-pass) and the
+  counter-rotation's own rates, through :func:`.base.tilt_towards_rate`, then the
+  ``target_rate_hz`` low-pass. Without it (the ideal runner) the target is differenced step to
+  step. Differencing turned the estimate's noise (f_Q = f + the bob's acceleration keeps f's
+  part above the 20 Hz drive low-pass) into ~0.2 rad/s of target rate at standstill and ~3 rad/s^2
+  of tilt-acceleration jitter (x35 through the look-ahead's rate gain); computed, ~1 rad/s^2
+  (HIL turn, seed 100). HIL mu_peak, seed 100, differenced -> computed: lane-change 0.160 ->
+  0.085, slalom 0.093 -> 0.033, turn:101 0.054 -> 0.024, turn 0.055 -> 0.056, brake-in-turn
+  0.103 -> 0.147 (the tray overshoots the reference downstream, docs/HIL3D.md).
+- Do no harm (the quiet gate, ``quiet_gate_hz`` > 0; the planar 3DOF-FMPA's, see
+  :mod:`firmware_py.planners.fmpa3`): a :class:`~firmware_py.filters.SpectralGate` on f_z and on
+  the rotation's push at Q, (h0 + dz) alpha1 about x and y, above 4 Hz blends the whole input
+  (f, omega1, alpha1) to its ``quiet_band_hz`` low band and scales its rates by the same weight.
+  A sill's roll and pitch accelerations close it within a few steps; smooth driving never opens
+  it (turn, lane change, slalom, brake-in-turn: the same bits). With loop latency no causal
+  planner gets the sill's counter-rotation right (it chased the sill at 2x the flat tray in the
+  HIL: side-sill 0.328, unactuated 0.165); with the gate the tray stays flat: side-sill 0.166,
+  sill-left:101 0.152 (0.150), sill-right:101 0.151 (0.150), HIL seed 100. A 1 Hz band (the
+  planar value) still tilted the tray late, after the bump (1.2x); 0.1 Hz: 1.0x. In ideal
+  simulation the gate gives up what a perfect platform could do (side-sill 0.0178 -> 0.166;
+  ``quiet_gate_hz = 0`` for the physics).
 - The tray's yaw is held at 0.
 
 The cone, the box and the legs are the limiter's (:mod:`firmware_py.platform3d`).
@@ -51,11 +74,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..filters import lowpass2
+from ..filters import SpectralGate, lowpass2
 from ..model3d import Motion6, Object3DParams
 from ..planners.pendulum import PendulumParams
 from ..platform3d import Platform3DLimits
-from .base import Planner3D, VehicleInput3D, tilt_towards
+from .base import Planner3D, VehicleInput3D, tilt_towards, tilt_towards_rate
 
 __all__ = ["Fmpa3DParams", "SphericalPendulum", "Fmpa3DPlanner", "normal_terms"]
 
@@ -67,7 +90,10 @@ class Fmpa3DParams:
     surface [m]; None: the object's centre of mass, dz), yaw_hold_hz (PD that holds rz2 = 0),
     residual_return_hz (the residual translation's return to centre [Hz]; None: no residual
     channel), rotation_cancel_hz (the counter-rotation's crossover [Hz]; None: off), target_lp_hz
-    (a low-pass on the target's input [Hz]; None: the input itself),
+    (a low-pass on the target's input [Hz]; None: the input itself; set, the target is
+    differenced), the quiet gate (module docstring): quiet_gate_hz its corner [Hz] (0: off),
+    quiet_gate_m_s2 the rms [m/s^2] where it starts to close and where it is shut, quiet_band_hz
+    the low band kept when shut [Hz], quiet_attack_s / quiet_release_s [s],
     pendulum (length, damping, drive low-pass, tracking: ``[planner.fmpa3d.pendulum]``)."""
 
     horizon_points_s: tuple[float, ...] = (0.03, 0.06)
@@ -77,6 +103,11 @@ class Fmpa3DParams:
     yaw_hold_hz: float = 2.0
     residual_return_hz: float | None = 0.5
     rotation_cancel_hz: float | None = 2.5
+    quiet_gate_hz: float = 4.0
+    quiet_gate_m_s2: tuple[float, float] = (0.15, 0.3)
+    quiet_band_hz: float = 0.1
+    quiet_attack_s: float = 0.05
+    quiet_release_s: float = 1.0
     pendulum: PendulumParams = field(default_factory=PendulumParams)
 
     def __post_init__(self) -> None:
@@ -95,6 +126,16 @@ class Fmpa3DParams:
             raise ValueError(f"planner.fmpa3d.target_lp_hz must be a positive number, got {self.target_lp_hz!r}")
         if self.rotate_about_m is not None and not (math.isfinite(self.rotate_about_m) and self.rotate_about_m >= 0):
             raise ValueError(f"planner.fmpa3d.rotate_about_m must be >= 0, got {self.rotate_about_m!r}")
+        if not (math.isfinite(self.quiet_gate_hz) and self.quiet_gate_hz >= 0.0):
+            raise ValueError(f"planner.fmpa3d.quiet_gate_hz must be >= 0 (0: no gate), got {self.quiet_gate_hz!r}")
+        lo, hi = self.quiet_gate_m_s2
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo < hi):
+            raise ValueError(f"planner.fmpa3d.quiet_gate_m_s2 must be [lo, hi] with 0 <= lo < hi, "
+                             f"got {self.quiet_gate_m_s2!r}")
+        for name in ("quiet_band_hz", "quiet_attack_s", "quiet_release_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"planner.fmpa3d.{name} must be a positive number, got {value!r}")
 
 
 class SphericalPendulum:
@@ -121,10 +162,14 @@ class SphericalPendulum:
             self.d = (-fx / norm, -fy / norm, -fz / norm)
         self.d_d = (0.0, 0.0, 0.0)
         self.d_dd = (0.0, 0.0, 0.0)
+        self.d_ddd = (0.0, 0.0, 0.0)
 
-    def step(self, f_pivot, omega, alpha, dt: float) -> None:
+    def step(self, f_pivot, omega, alpha, dt: float, f_pivot_rate=None, alpha_rate=(0.0, 0.0, 0.0)) -> None:
         """Advance by dt [s] under the pivot's specific force and the vehicle's body rates
-        (vehicle axes, 3 numbers each)."""
+        (vehicle axes, 3 numbers each). With ``f_pivot_rate`` (d/dt f_pivot [m/s^3]) also the
+        rod's jerk d''' at the step's start (``d_ddd``, with alpha' = ``alpha_rate``; the rates
+        of the Coriolis and centripetal terms are left out: second order in the vehicle's
+        rates); without it ``d_ddd`` is 0."""
         l = self.p.length_m
         fx, fy, fz = f_pivot
         wx, wy, wz = omega
@@ -145,6 +190,23 @@ class SphericalPendulum:
         ddy = (gy - along * dy) / l - speed_sq * dy - damp * ey
         ddz = (gz - along * dz) / l - speed_sq * dz - damp * ez
         self.d_dd = (ddx, ddy, ddz)
+        if f_pivot_rate is not None:
+            # G' = -f_pivot' - alpha' x b - alpha x b';
+            # l d''' = G' - (G'.d) d - (G.d') d - (G.d) d' - 2 zeta w_p l d''
+            rx, ry, rz = f_pivot_rate
+            jx, jy, jz = alpha_rate
+            hx = -rx - (jy * bz - jz * by) - (ay * vz - az * vy)
+            hy = -ry - (jz * bx - jx * bz) - (az * vx - ax * vz)
+            hz = -rz - (jx * by - jy * bx) - (ax * vy - ay * vx)
+            # ... - 2 (d'.d'') d - |d'|^2 d'
+            h_along = hx * dx + hy * dy + hz * dz
+            g_dd = gx * ex + gy * ey + gz * ez
+            c = (h_along + g_dd) / l + 2.0 * (ex * ddx + ey * ddy + ez * ddz)
+            k = along / l + speed_sq
+            self.d_ddd = (hx / l - c * dx - k * ex - damp * ddx, hy / l - c * dy - k * ey - damp * ddy,
+                          hz / l - c * dz - k * ez - damp * ddz)
+        else:
+            self.d_ddd = (0.0, 0.0, 0.0)
         # semi-implicit Euler, then back onto the sphere
         ex, ey, ez = ex + ddx * dt, ey + ddy * dt, ez + ddz * dt
         dx, dy, dz = dx + ex * dt, dy + ey * dt, dz + ez * dt
@@ -161,6 +223,12 @@ class SphericalPendulum:
         d, e, a = self.d, self.d_d, self.d_dd
         return ((l * d[0], l * d[1], l * (d[2] + 1.0)), (l * e[0], l * e[1], l * e[2]),
                 (l * a[0], l * a[1], l * a[2]))
+
+    def bob_jerk_floats(self):
+        """The bob's jerk l d''' [m/s^3], vehicle axes, a 3-tuple (see :meth:`step`)."""
+        l = self.p.length_m
+        j = self.d_ddd
+        return (l * j[0], l * j[1], l * j[2])
 
     def bob(self):
         """:meth:`bob_floats` as three arrays (3,)."""
@@ -210,6 +278,7 @@ class Fmpa3DPlanner(Planner3D):
         fs = 1.0 / dt_s
         p = self.params
         self.drive = [lowpass2(min(p.pendulum.drive_hz, 0.45 * fs), fs) for _ in range(3)]
+        self.drive_rate = [lowpass2(min(p.pendulum.drive_hz, 0.45 * fs), fs) for _ in range(3)]
         self.rate_filter = [lowpass2(min(p.target_rate_hz, 0.45 * fs), fs) for _ in range(2)]
         self.target_filter = (None if p.target_lp_hz is None
                               else [lowpass2(min(p.target_lp_hz, 0.45 * fs), fs) for _ in range(3)])
@@ -218,6 +287,10 @@ class Fmpa3DPlanner(Planner3D):
         self.residual = ([0.0] * 3, [0.0] * 3)  # the residual channel's reference position and rate
         self.cancel = [0.0] * 4  # the counter-rotation c (about x, y) and its rate c'
         self._phi = [0.0] * 4  # the vehicle's pitch and roll from its rates, and l' (the low-pass's rate)
+        self.quiet = [lowpass2(min(p.quiet_band_hz, 0.45 * fs), fs) for _ in range(9)]
+        self.gate = (SpectralGate(min(p.quiet_gate_hz, 0.45 * fs), fs, *p.quiet_gate_m_s2, attack_s=p.quiet_attack_s,
+                                  release_s=p.quiet_release_s, n_channels=3) if p.quiet_gate_hz > 0.0 else None)
+        self.open = self.open_min = 1.0
         self._first = True
 
     def step(self, u: VehicleInput3D, state: Motion6) -> np.ndarray:
@@ -226,6 +299,28 @@ class Fmpa3DPlanner(Planner3D):
         fx, fy, fz = (float(v) for v in u.f_vehicle)
         wx, wy, wz = (float(v) for v in u.omega1_rad_s)
         ax, ay, az = (float(v) for v in u.alpha1_rad_s2)
+        rates = u.f_vehicle_rate is not None  # the target's rate from the input's rates, else by differences
+        if rates:
+            fdx, fdy, fdz = (float(v) for v in u.f_vehicle_rate)
+            jx, jy, jz = (0.0, 0.0, 0.0) if u.alpha1_rate_rad_s3 is None else (
+                float(v) for v in u.alpha1_rate_rad_s3)
+        if self.gate is not None:
+            # do no harm (the planar 3DOF-FMPA's quiet gate, module docstring): a sustained band
+            # above quiet_gate_hz in f_z and in the rotation's push at Q blends the input to its
+            # low band and scales its rates
+            x9 = (fx, fy, fz, wx, wy, wz, ax, ay, az)
+            if self._first:
+                for filt, x0 in zip(self.quiet, x9):
+                    filt.reset(x0)
+            low9 = [filt(v) for filt, v in zip(self.quiet, x9)]
+            lever = self._q_rest_z
+            w = self.open = self.gate.step(fz, lever * ax, lever * ay)
+            if w < self.open_min:
+                self.open_min = w
+            if w < 1.0:
+                fx, fy, fz, wx, wy, wz, ax, ay, az = (lo + w * (v - lo) for lo, v in zip(low9, x9))
+                if rates:
+                    fdx, fdy, fdz, jx, jy, jz = w * fdx, w * fdy, w * fdz, w * jx, w * jy, w * jz
         q, qd = state.q.tolist(), state.qd.tolist()
         cx_, cy_, cxd, cyd = self.cancel
         cxdd = cydd = 0.0
@@ -241,6 +336,13 @@ class Fmpa3DPlanner(Planner3D):
             cxdd, cydd = lxdd - ax, lydd - ay
             self._phi = [phx + wx * dt + 0.5 * ax * dt * dt, phy + wy * dt + 0.5 * ay * dt * dt,
                          lxd + lxdd * dt, lyd + lydd * dt]
+            if rates:
+                # f_c = f - c x f: f_c' = f' - c' x f - c x f'; alpha_c' = l''' (x, y: the
+                # low-pass's jerk, alpha1' cancels), alpha1' (z)
+                fdx, fdy, fdz = (fdx - cyd * fz - cy_ * fdz, fdy + cxd * fz + cx_ * fdz,
+                                 fdz + cyd * fx - cxd * fy + cy_ * fdx - cx_ * fdy)
+                jx = -w_c * w_c * cxd - 2.0 * w_c * lxdd
+                jy = -w_c * w_c * cyd - 2.0 * w_c * lydd
             fx, fy, fz = fx - cy_ * fz, fy + cx_ * fz, fz + cy_ * fx - cx_ * fy
             wx, wy, ax, ay = wx + cxd, wy + cyd, ax + cxdd, ay + cydd
         # the pendulum: driven by the pivot's specific force (low-passed), the vehicle's rotation;
@@ -252,7 +354,18 @@ class Fmpa3DPlanner(Planner3D):
                 filt.reset(x0)
             self.pendulum.reset(f_pivot)
         d0, d1, d2 = self.drive
-        self.pendulum.step((d0(f_pivot[0]), d1(f_pivot[1]), d2(f_pivot[2])), (wx, wy, wz), (ax, ay, az), dt)
+        if rates:
+            # f_pivot' (alpha' x P + alpha x (omega x P) + omega x (alpha x P)), low-passed as f_pivot
+            fpd = (fdx + (jy + ax * wz + wx * az) * pz, fdy + (-jx + ay * wz + wy * az) * pz,
+                   fdz - 2.0 * (wx * ax + wy * ay) * pz)
+            if self._first:
+                for filt, x0 in zip(self.drive_rate, fpd):
+                    filt.reset(x0)
+            e0, e1, e2 = self.drive_rate
+            self.pendulum.step((d0(f_pivot[0]), d1(f_pivot[1]), d2(f_pivot[2])), (wx, wy, wz), (ax, ay, az), dt,
+                               (e0(fpd[0]), e1(fpd[1]), e2(fpd[2])), (jx, jy, jz))
+        else:
+            self.pendulum.step((d0(f_pivot[0]), d1(f_pivot[1]), d2(f_pivot[2])), (wx, wy, wz), (ax, ay, az), dt)
         bob, bob_d, bob_dd = self.pendulum.bob_floats()
         # the target: the tray normal along the specific force at Q (Q moves with the bob)
         sx, sy, sz = bob[0], bob[1], self._q_rest_z + bob[2]
@@ -265,15 +378,37 @@ class Fmpa3DPlanner(Planner3D):
                 for filt, x0 in zip(self.target_filter, f_q):
                     filt.reset(x0)
             f_q = tuple(filt(v) for filt, v in zip(self.target_filter, f_q))
-        tx, ty = tilt_towards(f_q[0], f_q[1], f_q[2], self.limits.tilt_max_rad)
-        if self._first:
-            self.target_prev = (tx, ty)
-            for filt in self.rate_filter:
-                filt.reset(0.0)
-            self._first = False
         r0, r1 = self.rate_filter
-        txd, tyd = r0((tx - self.target_prev[0]) / dt), r1((ty - self.target_prev[1]) / dt)
+        if rates and self.target_filter is None:
+            # f_Q' = f' + alpha' x s + 3 alpha x s' + alpha x (omega x s) + omega x (alpha x s)
+            #        + omega x (omega x s') + 2 omega x s'' + s'''
+            jb = self.pendulum.bob_jerk_floats()
+            vx, vy, vz = bob_d
+            kx, ky, kz = wy * vz - wz * vy, wz * vx - wx * vz, wx * vy - wy * vx     # omega x s'
+            ex, ey, ez = ay * sz - az * sy, az * sx - ax * sz, ax * sy - ay * sx     # alpha x s
+            fqd = (fdx + (jy * sz - jz * sy) + 3.0 * (ay * vz - az * vy) + (ay * cz - az * cy)
+                   + (wy * ez - wz * ey) + (wy * kz - wz * ky) + 2.0 * (wy * bob_dd[2] - wz * bob_dd[1]) + jb[0],
+                   fdy + (jz * sx - jx * sz) + 3.0 * (az * vx - ax * vz) + (az * cx - ax * cz)
+                   + (wz * ex - wx * ez) + (wz * kx - wx * kz) + 2.0 * (wz * bob_dd[0] - wx * bob_dd[2]) + jb[1],
+                   fdz + (jx * sy - jy * sx) + 3.0 * (ax * vy - ay * vx) + (ax * cy - ay * cx)
+                   + (wx * ey - wy * ex) + (wx * ky - wy * kx) + 2.0 * (wx * bob_dd[1] - wy * bob_dd[0]) + jb[2])
+            tx, ty, txd, tyd = tilt_towards_rate(f_q[0], f_q[1], f_q[2], fqd[0], fqd[1], fqd[2],
+                                                 self.limits.tilt_max_rad)
+            if self._first:
+                r0.reset(txd)
+                r1.reset(tyd)
+                self._first = False
+            txd, tyd = r0(txd), r1(tyd)
+        else:
+            tx, ty = tilt_towards(f_q[0], f_q[1], f_q[2], self.limits.tilt_max_rad)
+            if self._first:
+                self.target_prev = (tx, ty)
+                r0.reset(0.0)
+                r1.reset(0.0)
+                self._first = False
+            txd, tyd = r0((tx - self.target_prev[0]) / dt), r1((ty - self.target_prev[1]) / dt)
         self.target_prev = (tx, ty)
+        self.target_rate = (txd, tyd)
         # the FMPA's look-ahead choice, in closed form (module docstring), on the tilt less the
         # counter-rotation; the counter-rotation's acceleration added
         w0, w1, den = self._w0, self._w1, self._den
@@ -333,3 +468,6 @@ class Fmpa3DPlanner(Planner3D):
                          ref_dd[1] + k_p * (ref[1] - q[1]) + k_d * (ref_d[1] - qd[1]),
                          ref_dd[2] + k_p * (ref[2] - q[2]) + k_d * (ref_d[2] - qd[2]),
                          a_x, a_y, -w_y * w_y * q[5] - 2.0 * w_y * qd[5]])
+
+    def diagnostics(self) -> dict:
+        return {"quiet_gate_open_min": self.open_min}
