@@ -15,13 +15,16 @@ Model (one block filter, block-diagonal F, Q, R; seven states, column vector):
 - the rate channel: omega1, alpha1 = omega1', alpha1' driven by white alpha1'' (white snap of
   theta1) with density `gyro_process_noise_psd` [(rad/s^4)^2/Hz]; a constant-alpha1' model.
 
-The discrete F(dt), Q(dt) are the exact discretisations. They are cached per dt (quantised to
-`dt_resolution_s`), so at a steady sample rate they are computed once. One block filter with
-a 3-row H was measured faster than three separate filterpy filters (about 19 us vs 53 us for
-predict + update in filterpy on the dev machine) because filterpy's cost is per call, not per
-element. The filter's state lives in a filterpy ``KalmanFilter`` (``kf.x``, ``kf.P``);
-`kalman_predict` / `kalman_update` are filterpy's predict / update without its per-call
-bookkeeping, bit for bit the same products (checked against filterpy in the tests).
+The discrete F(dt), Q(dt) are the exact discretisations, cached per dt (quantised to
+`dt_resolution_s`), so at a steady sample rate they are computed once. Two forms of the one
+filter: :class:`VehicleMotionEstimator` (the firmware's) runs the three independent channels as
+2x2, 2x2 and 3x3 filters in plain floats (F, Q, R block-diagonal and each block measured in its
+first state, so the joint filter is exactly the three small ones; about 5 us per update against
+19 us for the 7x7 arrays on the dev machine). :class:`FilterpyVehicleMotionEstimator` is the
+7x7 form on a filterpy ``KalmanFilter`` (``kf.x``, ``kf.P``): `kalman_predict` /
+`kalman_update` are filterpy's predict / update without its per-call bookkeeping, bit for bit
+the same products (checked against filterpy in the tests), and the scalar form is tested
+against it to rounding (both share the gate, re-initialisation and API code).
 
 Robustness:
 - time: the filter's own time only moves forward; a sample older than the filter's time
@@ -48,7 +51,8 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-__all__ = ["EstimatorParams", "VehicleMotionEstimate", "VehicleMotionEstimator", "VehicleMotionEstimate3D",
+__all__ = ["EstimatorParams", "VehicleMotionEstimate", "VehicleMotionEstimator", "FilterpyVehicleMotionEstimator",
+           "VehicleMotionEstimate3D",
            "VehicleMotionEstimator3D"]
 
 STANDARD_GRAVITY_M_S2 = 9.80665
@@ -215,7 +219,16 @@ def kalman_update(x: np.ndarray, cov: np.ndarray, z: np.ndarray, r: np.ndarray, 
 
 
 class VehicleMotionEstimator:
-    """Kalman filter over (f_y, f_y', f_z, f_z', omega1, alpha1, alpha1'); see module doc."""
+    """Kalman filter over (f_y, f_y', f_z, f_z', omega1, alpha1, alpha1'); see module doc.
+
+    This is the firmware's form: the three independent channels (f_y: 2 states, f_z: 2,
+    omega1/alpha1/alpha1': 3) run as 2x2, 2x2 and 3x3 filters in plain floats (F, Q, H, R and so
+    P are block-diagonal, each block measured in its first state, so the joint filter is exactly
+    the three small ones). :class:`FilterpyVehicleMotionEstimator` is the same filter on
+    filterpy's 7x7 arrays (the reference the tests compare this one with, to rounding). The
+    state is read as arrays through :attr:`x` (7, 1) and :attr:`P` (7, 7), copies assembled
+    on read.
+    """
 
     def __init__(self, params: EstimatorParams | None = None) -> None:
         self.params = (params or EstimatorParams()).validate()
@@ -227,22 +240,9 @@ class VehicleMotionEstimator:
         self._transition_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         # (F(h), h, diag(Q(h)) as floats) per cache key: the closed-form extrapolation of estimate_at
         self._extrapolation_cache: dict[int, tuple[np.ndarray, float, tuple[float, ...]]] = {}
-        # H and R for each non-empty subset of accepted channels (bit i = channel i accepted)
-        self._h_r_by_mask: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        for mask in range(1, 8):
-            rows = [i for i in range(3) if mask >> i & 1]
-            h = np.zeros((len(rows), _DIM_X))
-            for k, i in enumerate(rows):
-                h[k, _MEASURED_STATES[i]] = 1.0
-            self._h_r_by_mask[mask] = (h, np.diag(self._r_diag[rows]))
-        self._rows_by_mask = {m: [i for i in range(3) if m >> i & 1] for m in range(1, 8)}
-        self._z_column = np.zeros((3, 1))
-        self.kf = KalmanFilter(dim_x=_DIM_X, dim_z=3)
-        self.kf.H, self.kf.R = self._h_r_by_mask[7]
-        # filterpy's documented hook for the inverse of S (default numpy.linalg.inv): S is
-        # diagonal here (H picks one state of each independent block, R is diagonal), so its
-        # inverse is the reciprocal of the diagonal; anything else goes to numpy.linalg.inv
-        self.kf.inv = _inverse_diagonal_first
+        # the scalar form's (h, h^2/2, Q's entries) per cache key: predict, and estimate_at's
+        self._terms_cache: dict[int, tuple[float, ...]] = {}
+        self._extrapolation_terms_cache: dict[int, tuple[float, ...]] = {}
         self.reset()
 
     # ----------------------------------------------------------------- state
@@ -271,9 +271,30 @@ class VehicleMotionEstimator:
         """Time of the last sample that updated at least one channel [s]."""
         return self._t_last_accepted
 
+    @property
+    def x(self) -> np.ndarray:
+        """The state (7, 1), order of the module doc (a copy; zeros before the first sample)."""
+        if not self._initialised:
+            return np.zeros((_DIM_X, 1))
+        (fy, fyd, *_), (fz, fzd, *_) = self._force
+        return np.array([[fy], [fyd], [fz], [fzd], *([v] for v in self._rate[:3])])
+
+    @property
+    def P(self) -> np.ndarray:  # noqa: N802 (the filter's conventional name)
+        """The covariance (7, 7), block-diagonal (a copy; zeros before the first sample)."""
+        cov = np.zeros((_DIM_X, _DIM_X))
+        if not self._initialised:
+            return cov
+        for s, (_, _, a, b, c) in ((0, self._force[0]), (2, self._force[1])):
+            cov[s:s + 2, s:s + 2] = ((a, b), (b, c))
+        _, _, _, p00, p01, p02, p11, p12, p22 = self._rate
+        cov[4:7, 4:7] = ((p00, p01, p02), (p01, p11, p12), (p02, p12, p22))
+        return cov
+
     # ------------------------------------------------------------ the model
     def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """(F(dt), Q(dt)) of the filter's predict, cached per quantised dt."""
+        """(F(dt), Q(dt)) as 7x7 arrays, cached per quantised dt (the array form's predict;
+        the 3-D filter takes its blocks)."""
         key = round(dt / self.params.dt_resolution_s)
         cached = self._transition_cache.get(key)
         if cached is not None:
@@ -303,10 +324,10 @@ class VehicleMotionEstimator:
         return f
 
     def _extrapolation(self, dt: float) -> tuple[np.ndarray, float, tuple[float, ...]]:
-        """(F(h), h, diag Q(h)) for :meth:`estimate_at`, h the quantised dt: the same values as
-        :meth:`_transition`'s (diag Q as the same float products), in a cache of their own. The
-        look-ahead's dt changes every cycle, so this builds no full Q and does not evict the
-        filter's steady-rate entry."""
+        """(F(h), h, diag Q(h)) for the array form's `estimate_at`, h the quantised dt: the same
+        values as :meth:`_transition`'s (diag Q as the same float products), in a cache of their
+        own. The look-ahead's dt changes every cycle, so this builds no full Q and does not evict
+        the filter's steady-rate entry."""
         key = round(dt / self.params.dt_resolution_s)
         cached = self._extrapolation_cache.get(key)
         if cached is not None:
@@ -322,22 +343,114 @@ class VehicleMotionEstimator:
         self._extrapolation_cache[key] = cached
         return cached
 
+    def _terms(self, dt: float, cache: dict) -> tuple[float, ...]:
+        """(h, h^2/2, Qf00, Qf01, Qf11, Qw00, Qw01, Qw02, Qw11, Qw12, Qw22) for the quantised dt
+        h: F's and Q's non-zero entries as the same float products as :meth:`_transition`'s
+        (f: each force block, w: the rate block), cached in `cache` per key."""
+        key = round(dt / self.params.dt_resolution_s)
+        cached = cache.get(key)
+        if cached is not None:
+            return cached
+        h = key * self.params.dt_resolution_s
+        qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
+        h2, h3 = h * h, h * h * h
+        h4, h5 = h3 * h, h3 * h * h
+        cached = (h, h * h / 2.0, qa * (h3 / 3.0), qa * (h2 / 2.0), qa * h,
+                  qg * (h5 / 20.0), qg * (h4 / 8.0), qg * (h3 / 6.0), qg * (h3 / 3.0),
+                  qg * (h2 / 2.0), qg * h)
+        if len(cache) >= 64:
+            cache.clear()
+        cache[key] = cached
+        return cached
+
+    # ------------------------------------------ the numerical core (scalar form)
+    # The filter's state, per channel as floats: each force channel (f, f', Paa, Pab, Pbb), the
+    # rate channel (omega1, alpha1, alpha1', P00, P01, P02, P11, P12, P22) (symmetric blocks).
+    def _init_state(self) -> None:
+        self._force = [[0.0] * 5, [0.0] * 5]
+        self._rate = [0.0] * 9
+
+    def _predict(self, dt: float) -> None:
+        """x = F x, P = F P F^T + Q per block (the products the 7x7 form reduces to)."""
+        h, hh, qf00, qf01, qf11, q00, q01, q02, q11, q12, q22 = self._terms(dt, self._terms_cache)
+        for ch in self._force:
+            f, fd, a, b, c = ch
+            b_new = b + h * c
+            ch[0] = f + h * fd
+            ch[2] = (a + h * b) + h * b_new + qf00
+            ch[3] = b_new + qf01
+            ch[4] = c + qf11
+        r = self._rate
+        w, al, ad, p00, p01, p02, p11, p12, p22 = r
+        m00 = p00 + h * p01 + hh * p02
+        m01 = p01 + h * p11 + hh * p12
+        m02 = p02 + h * p12 + hh * p22
+        m11 = p11 + h * p12
+        m12 = p12 + h * p22
+        r[:] = (w + h * al + hh * ad, al + h * ad, ad,
+                m00 + h * m01 + hh * m02 + q00, m01 + h * m02 + q01, m02 + q02,
+                m11 + h * m12 + q11, m12 + q12, p22 + q22)
+
+    def _prior(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """(predicted measurement (f_y, f_z, omega1), its state variances P00 per channel)."""
+        fy, fz, r = self._force[0], self._force[1], self._rate
+        return (fy[0], fz[0], r[0]), (fy[2], fz[2], r[3])
+
+    def _fuse(self, mask: int, z: tuple[float, float, float]) -> None:
+        """Kalman update of the channels in `mask` (bit i: channel i) with z[i]: per channel the
+        scalar-measurement update P - P h h^T P / S (equal to the Joseph form; the measured
+        state's row as P0j R / S, without the cancellation)."""
+        r_f = self._r_f
+        for i in (0, 1):
+            if mask >> i & 1:
+                ch = self._force[i]
+                f, fd, a, b, c = ch
+                s = a + r_f
+                y = z[i] - f
+                ch[0] = f + (a / s) * y
+                ch[1] = fd + (b / s) * y
+                ch[2] = a * r_f / s
+                ch[3] = b * r_f / s
+                ch[4] = c - b * b / s
+        if mask & 4:
+            r_w = self._r_w
+            r = self._rate
+            w, al, ad, p00, p01, p02, p11, p12, p22 = r
+            s = p00 + r_w
+            y = z[2] - w
+            r[:] = (w + (p00 / s) * y, al + (p01 / s) * y, ad + (p02 / s) * y,
+                    p00 * r_w / s, p01 * r_w / s, p02 * r_w / s,
+                    p11 - p01 * p01 / s, p12 - p01 * p02 / s, p22 - p02 * p02 / s)
+
     def _initial_channel(self, channel: int, z: float) -> None:
         """(Re-)initialise one channel's block of x and P at measurement z."""
-        p, x, cov = self.params, self.kf.x, self.kf.P
+        p = self.params
         if channel < 2:
-            s = 2 * channel
-            idx, values = (s, s + 1), (z, 0.0)
-            variances = (self._r_f, p.initial_f_rate_std_m_s3 ** 2)
+            self._force[channel][:] = (z, 0.0, self._r_f, 0.0, p.initial_f_rate_std_m_s3 ** 2)
         else:
-            idx, values = (_OMEGA, _ALPHA, _ALPHA_RATE), (z, 0.0, 0.0)
-            variances = (self._r_w, p.initial_alpha_std_rad_s2 ** 2,
-                         p.initial_alpha_rate_std_rad_s3 ** 2)
-        cov[list(idx), :] = 0.0
-        cov[:, list(idx)] = 0.0
-        for i, value, var in zip(idx, values, variances):
-            x[i, 0] = value
-            cov[i, i] = var
+            self._rate[:] = (z, 0.0, 0.0, self._r_w, 0.0, 0.0, p.initial_alpha_std_rad_s2 ** 2,
+                             0.0, p.initial_alpha_rate_std_rad_s3 ** 2)
+
+    def _shift_state(self, d_f_y: float, d_f_z: float, d_omega1: float) -> None:
+        self._force[0][0] += d_f_y
+        self._force[1][0] += d_f_z
+        self._rate[0] += d_omega1
+
+    def _extrapolate(self, dt: float) -> tuple[float, ...]:
+        """(fy, fy', fz, fz', omega1, alpha1, alpha1', diag P(7)) extrapolated by dt >= 0."""
+        fy, fyd, a0, b0, c0 = self._force[0]
+        fz, fzd, a1, b1, c1 = self._force[1]
+        w, al, ad, p00, p01, p02, p11, p12, p22 = self._rate
+        if not dt > 0.0:
+            return fy, fyd, fz, fzd, w, al, ad, a0, c0, a1, c1, p00, p11, p22
+        h, hh, qf00, _, qf11, q00, _, _, q11, _, q22 = self._terms(dt, self._extrapolation_terms_cache)
+        h2 = h * h
+        return (fy + h * fyd, fyd, fz + h * fzd, fzd, w + h * al + hh * ad, al + h * ad, ad,
+                a0 + h * (b0 + b0) + h2 * c0 + qf00, c0 + qf11,
+                a1 + h * (b1 + b1) + h2 * c1 + qf00, c1 + qf11,
+                (p00 + h * (p01 + p01) + 0.5 * h2 * (p02 + p02) + h2 * p11
+                 + 0.5 * h2 * h * (p12 + p12) + 0.25 * h2 * h2 * p22 + q00),
+                p11 + h * (p12 + p12) + h2 * p22 + q11, p22 + q22)
 
     # ---------------------------------------------------------------- inputs
     @staticmethod
@@ -370,10 +483,8 @@ class VehicleMotionEstimator:
         if not math.isfinite(w):
             raise ValueError(f"omega1 must be finite, got {omega1!r}")
         z = (fy, fz, w)
-        kf = self.kf
         if not self._initialised:
-            kf.x = np.zeros((_DIM_X, 1))
-            kf.P = np.zeros((_DIM_X, _DIM_X))
+            self._init_state()
             for channel in range(3):
                 self._initial_channel(channel, z[channel])
             self._initialised = True
@@ -385,14 +496,12 @@ class VehicleMotionEstimator:
             raise ValueError(
                 f"t_sample {t!r} is before the filter time {self._t_filter!r}: time went backwards")
         if dt > 0.0:
-            f_dt, q_dt = self._transition(dt)
-            kf.x, kf.P = kalman_predict(kf.x, kf.P, f_dt, q_dt)
+            self._predict(dt)
             self._t_filter = t
         # per-channel NIS gate
-        x, cov = kf.x, kf.P
-        predicted = (float(x[_FY, 0]), float(x[_FZ, 0]), float(x[_OMEGA, 0]))
-        variances = (float(cov[_FY, _FY]) + self._r_f, float(cov[_FZ, _FZ]) + self._r_f,
-                     float(cov[_OMEGA, _OMEGA]) + self._r_w)
+        predicted, p_measured = self._prior()
+        r_f, r_w = self._r_f, self._r_w
+        variances = (p_measured[0] + r_f, p_measured[1] + r_f, p_measured[2] + r_w)
         gate = self._gate
         adapt_s = self.params.gate_adapt_s
         if adapt_s > 0.0:
@@ -423,14 +532,7 @@ class VehicleMotionEstimator:
                 self.reinitialised_count += 1
                 self._t_last_accepted = t
         if mask:
-            h, r = self._h_r_by_mask[mask]
-            rows = self._rows_by_mask[mask]
-            if mask == 7:
-                z_column = self._z_column  # only read by kalman_update, never kept
-                z_column[0, 0], z_column[1, 0], z_column[2, 0] = z
-            else:
-                z_column = np.array([[z[i]] for i in rows])
-            kf.x, kf.P = kalman_update(kf.x, kf.P, z_column, r, h, kf.inv)
+            self._fuse(mask, z)
             self._t_last_accepted = t
         self.update_count += 1
         return all_accepted
@@ -446,10 +548,7 @@ class VehicleMotionEstimator:
                 raise ValueError(f"{name} must be finite, got {v!r}")
         if not self._initialised:
             return
-        x = self.kf.x
-        x[_FY, 0] += d_f_y
-        x[_FZ, 0] += d_f_z
-        x[_OMEGA, 0] += d_omega1
+        self._shift_state(d_f_y, d_f_z, d_omega1)
 
     def predict_to(self, t: float) -> None:
         """Commit a prediction of the filter to time `t` [s] (t >= filter time).
@@ -463,17 +562,16 @@ class VehicleMotionEstimator:
         if dt < 0.0:
             raise ValueError(f"predict_to({t!r}) is before the filter time {self._t_filter!r}")
         if dt > 0.0:
-            f_dt, q_dt = self._transition(dt)
-            self.kf.x, self.kf.P = kalman_predict(self.kf.x, self.kf.P, f_dt, q_dt)
+            self._predict(dt)
             self._t_filter = t
 
     def estimate_at(self, t: float) -> VehicleMotionEstimate:
         """The state extrapolated to time `t` [s] (>= filter time) without changing the filter.
 
         The state is F(dt) x; of the covariance only the diagonal of F(dt) P F(dt)^T + Q(dt) is
-        reported, in closed form (no 7x7 products): F is block-diagonal with the blocks
-        [[1, h], [0, 1]] (each force channel) and [[1, h, h^2/2], [0, 1, h], [0, 0, 1]] (the
-        rate channel), so each diagonal entry takes only its own block of P.
+        reported, in closed form: F is block-diagonal with the blocks [[1, h], [0, 1]] (each
+        force channel) and [[1, h, h^2/2], [0, 1, h], [0, 0, 1]] (the rate channel), so each
+        diagonal entry takes only its own block of P.
         """
         t = float(t)
         if not math.isfinite(t):
@@ -483,29 +581,7 @@ class VehicleMotionEstimator:
         dt = t - self._t_filter
         if dt < 0.0:
             raise ValueError(f"estimate_at({t!r}) is before the filter time {self._t_filter!r}")
-        kf = self.kf
-        cov = kf.P
-        d0, d1, d2, d3, d4, d5, d6 = cov.diagonal().tolist()
-        if dt > 0.0:
-            f_dt, h, q = self._extrapolation(dt)
-            # the state by the matrix product (bit-identical to the filter's own predict)
-            fy, fyd, fz, fzd, w, a, ad = (f_dt @ kf.x).ravel().tolist()
-            h2 = h * h
-            p01 = float(cov[0, 1]) + float(cov[1, 0])
-            p23 = float(cov[2, 3]) + float(cov[3, 2])
-            p45 = float(cov[4, 5]) + float(cov[5, 4])
-            p46 = float(cov[4, 6]) + float(cov[6, 4])
-            p56 = float(cov[5, 6]) + float(cov[6, 5])
-            d0 = d0 + h * p01 + h2 * d1 + q[0]
-            d1 = d1 + q[1]
-            d2 = d2 + h * p23 + h2 * d3 + q[2]
-            d3 = d3 + q[3]
-            d4 = (d4 + h * p45 + 0.5 * h2 * p46 + h2 * d5 + 0.5 * h2 * h * p56
-                  + 0.25 * h2 * h2 * d6 + q[4])
-            d5 = d5 + h * p56 + h2 * d6 + q[5]
-            d6 = d6 + q[6]
-        else:
-            fy, fyd, fz, fzd, w, a, ad = kf.x.ravel().tolist()
+        fy, fyd, fz, fzd, w, a, ad, d0, d1, d2, d3, d4, d5, d6 = self._extrapolate(dt)
         # one read-only array, three read-only views of it (one allocation instead of three)
         values = _readonly(np.array((fy, fz, fyd, fzd, math.sqrt(d0), math.sqrt(d2))))
         return VehicleMotionEstimate(
@@ -524,6 +600,106 @@ class VehicleMotionEstimator:
     def _require_initialised(self) -> None:
         if not self._initialised:
             raise RuntimeError("VehicleMotionEstimator has no sample yet: call update() first")
+
+
+class FilterpyVehicleMotionEstimator(VehicleMotionEstimator):
+    """The same filter on filterpy's 7x7 arrays (``kf.x``, ``kf.P`` of a ``KalmanFilter``):
+    :func:`kalman_predict` / :func:`kalman_update` (filterpy's own products, Joseph form) with
+    a 3-row H over the accepted channels. The reference form: :class:`VehicleMotionEstimator`
+    is tested against it (agreement to rounding); the gate, re-initialisation and the public
+    API are the base class's."""
+
+    def __init__(self, params: EstimatorParams | None = None) -> None:
+        super().__init__(params)
+        # H and R for each non-empty subset of accepted channels (bit i = channel i accepted)
+        self._h_r_by_mask: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for mask in range(1, 8):
+            rows = [i for i in range(3) if mask >> i & 1]
+            h = np.zeros((len(rows), _DIM_X))
+            for k, i in enumerate(rows):
+                h[k, _MEASURED_STATES[i]] = 1.0
+            self._h_r_by_mask[mask] = (h, np.diag(self._r_diag[rows]))
+        self._rows_by_mask = {m: [i for i in range(3) if m >> i & 1] for m in range(1, 8)}
+        self._z_column = np.zeros((3, 1))
+        self.kf = KalmanFilter(dim_x=_DIM_X, dim_z=3)
+        self.kf.H, self.kf.R = self._h_r_by_mask[7]
+        # filterpy's documented hook for the inverse of S (default numpy.linalg.inv): S is
+        # diagonal here (H picks one state of each independent block, R is diagonal), so its
+        # inverse is the reciprocal of the diagonal; anything else goes to numpy.linalg.inv
+        self.kf.inv = _inverse_diagonal_first
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.kf.x.copy() if self._initialised else np.zeros((_DIM_X, 1))
+
+    @property
+    def P(self) -> np.ndarray:  # noqa: N802
+        return self.kf.P.copy() if self._initialised else np.zeros((_DIM_X, _DIM_X))
+
+    def _init_state(self) -> None:
+        self.kf.x = np.zeros((_DIM_X, 1))
+        self.kf.P = np.zeros((_DIM_X, _DIM_X))
+
+    def _predict(self, dt: float) -> None:
+        f_dt, q_dt = self._transition(dt)
+        self.kf.x, self.kf.P = kalman_predict(self.kf.x, self.kf.P, f_dt, q_dt)
+
+    def _prior(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        x, cov = self.kf.x, self.kf.P
+        return ((float(x[_FY, 0]), float(x[_FZ, 0]), float(x[_OMEGA, 0])),
+                (float(cov[_FY, _FY]), float(cov[_FZ, _FZ]), float(cov[_OMEGA, _OMEGA])))
+
+    def _fuse(self, mask: int, z: tuple[float, float, float]) -> None:
+        kf = self.kf
+        h, r = self._h_r_by_mask[mask]
+        if mask == 7:
+            z_column = self._z_column  # only read by kalman_update, never kept
+            z_column[0, 0], z_column[1, 0], z_column[2, 0] = z
+        else:
+            z_column = np.array([[z[i]] for i in self._rows_by_mask[mask]])
+        kf.x, kf.P = kalman_update(kf.x, kf.P, z_column, r, h, kf.inv)
+
+    def _initial_channel(self, channel: int, z: float) -> None:
+        p, x, cov = self.params, self.kf.x, self.kf.P
+        if channel < 2:
+            s = 2 * channel
+            idx, values = (s, s + 1), (z, 0.0)
+            variances = (self._r_f, p.initial_f_rate_std_m_s3 ** 2)
+        else:
+            idx, values = (_OMEGA, _ALPHA, _ALPHA_RATE), (z, 0.0, 0.0)
+            variances = (self._r_w, p.initial_alpha_std_rad_s2 ** 2,
+                         p.initial_alpha_rate_std_rad_s3 ** 2)
+        cov[list(idx), :] = 0.0
+        cov[:, list(idx)] = 0.0
+        for i, value, var in zip(idx, values, variances):
+            x[i, 0] = value
+            cov[i, i] = var
+
+    def _shift_state(self, d_f_y: float, d_f_z: float, d_omega1: float) -> None:
+        x = self.kf.x
+        x[_FY, 0] += d_f_y
+        x[_FZ, 0] += d_f_z
+        x[_OMEGA, 0] += d_omega1
+
+    def _extrapolate(self, dt: float) -> tuple[float, ...]:
+        kf = self.kf
+        cov = kf.P
+        d0, d1, d2, d3, d4, d5, d6 = cov.diagonal().tolist()
+        if not dt > 0.0:
+            return (*kf.x.ravel().tolist(), d0, d1, d2, d3, d4, d5, d6)
+        f_dt, h, q = self._extrapolation(dt)
+        state = (f_dt @ kf.x).ravel().tolist()  # bit-identical to the filter's own predict
+        h2 = h * h
+        p01 = float(cov[0, 1]) + float(cov[1, 0])
+        p23 = float(cov[2, 3]) + float(cov[3, 2])
+        p45 = float(cov[4, 5]) + float(cov[5, 4])
+        p46 = float(cov[4, 6]) + float(cov[6, 4])
+        p56 = float(cov[5, 6]) + float(cov[6, 5])
+        return (*state,
+                d0 + h * p01 + h2 * d1 + q[0], d1 + q[1], d2 + h * p23 + h2 * d3 + q[2], d3 + q[3],
+                (d4 + h * p45 + 0.5 * h2 * p46 + h2 * d5 + 0.5 * h2 * h * p56
+                 + 0.25 * h2 * h2 * d6 + q[4]),
+                d5 + h * p56 + h2 * d6 + q[5], d6 + q[6])
 
 
 # ---------------------------------------------------------------------------------------------

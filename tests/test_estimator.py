@@ -5,7 +5,8 @@ import timeit
 import numpy as np
 import pytest
 
-from firmware_py.estimator import EstimatorParams, VehicleMotionEstimate, VehicleMotionEstimator
+from firmware_py.estimator import (EstimatorParams, FilterpyVehicleMotionEstimator, VehicleMotionEstimate,
+                                   VehicleMotionEstimator)
 
 DT = 0.005
 T_PROFILE = 6 * math.pi / 8  # docs/PHYSICS.md, scenarios: horizontal
@@ -107,10 +108,10 @@ def test_estimate_at_does_not_change_the_filter():
     ts, f, w = noisy_samples(duration=1.5)
     for t, fk, wk in zip(ts, f, w):
         est.update(t, fk, wk)
-    x_before, p_before = est.kf.x.copy(), est.kf.P.copy()
+    x_before, p_before = est.x, est.P
     a = est.estimate_at(ts[-1] + 0.03)
     b = est.estimate_at(ts[-1] + 0.03)
-    assert np.array_equal(est.kf.x, x_before) and np.array_equal(est.kf.P, p_before)
+    assert np.array_equal(est.x, x_before) and np.array_equal(est.P, p_before)
     assert np.array_equal(a.f_imu_vehicle, b.f_imu_vehicle)
     assert a.covariance_trace == b.covariance_trace
     now = est.estimate_at(ts[-1])
@@ -305,11 +306,16 @@ def test_lean_kalman_predict_and_update_are_filterpy_bit_for_bit(seed, dim_z, di
 @settings(derandomize=True, max_examples=60, deadline=None)
 @given(dt=st.floats(1e-5, 0.5))
 def test_extrapolation_terms_are_the_transition_bit_for_bit(dt):
-    """estimate_at's F(h) and diag Q(h) (no full Q built) equal the filter's predict terms."""
+    """estimate_at's F(h) and diag Q(h) (no full Q built) and the scalar form's terms equal the
+    filter's predict terms."""
     est = VehicleMotionEstimator()
     f_x, h, q_diag = est._extrapolation(dt)
     f, q = est._transition(dt)
     assert np.array_equal(f_x, f) and q_diag == tuple(q.diagonal().tolist())
+    h_s, hh, qf00, qf01, qf11, q00, q01, q02, q11, q12, q22 = est._terms(dt, {})
+    assert (h_s, hh) == (h, f[4, 6]) and f[0, 1] == f[2, 3] == f[4, 5] == f[5, 6] == h
+    assert (qf00, qf01, qf11) == (q[0, 0], q[0, 1], q[1, 1]) == (q[2, 2], q[2, 3], q[3, 3])
+    assert (q00, q01, q02, q11, q12, q22) == (q[4, 4], q[4, 5], q[4, 6], q[5, 5], q[5, 6], q[6, 6])
     assert h == round(dt / est.params.dt_resolution_s) * est.params.dt_resolution_s
 
 
@@ -339,3 +345,70 @@ def test_vibration_is_signal_not_outliers_with_the_adaptive_gate():
     assert adaptive.rejected_count < 0.02 * adaptive.update_count
     assert np.max(np.abs(adaptive_err[:, 1])) < 0.5 * np.max(np.abs(fixed_err[:, 1]))
     assert abs(np.mean(adaptive_err[:, 1])) < 0.05
+
+
+# ---- the scalar (firmware) form against the filterpy array form ----
+
+@settings(derandomize=True, max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), gate_adapt_s=st.sampled_from([0.0, 0.05, 0.5]),
+       n=st.integers(2, 400))
+def test_scalar_form_follows_the_filterpy_form(seed, gate_adapt_s, n):
+    """Random sample sequences with irregular dt (incl. repeated times), spikes that the gate
+    rejects, steps long enough for re-initialisation, shift and predict_to: the scalar
+    per-channel filter gives the 7x7 filterpy filter's gate decisions, counters, state,
+    covariance and estimates, to rounding."""
+    rng = np.random.default_rng(seed)
+    params = EstimatorParams(gate_adapt_s=gate_adapt_s, max_consecutive_rejections=int(rng.integers(1, 6)))
+    fast, ref = VehicleMotionEstimator(params), FilterpyVehicleMotionEstimator(params)
+    t = float(rng.uniform(-5.0, 5.0))
+    offset = np.zeros(3)
+    for _ in range(n):
+        t += float(rng.choice([0.0, 0.005, rng.uniform(1e-4, 0.05), rng.uniform(0.05, 0.5)],
+                              p=[0.05, 0.6, 0.3, 0.05]))
+        if rng.random() < 0.02:               # a step: the gate rejects it until re-initialisation
+            offset += rng.normal(0.0, (2.0, 2.0, 0.3)) * (rng.random(3) < 0.5)
+        z = offset + np.array([math.sin(3 * t), G + 0.5 * math.cos(t), 0.2 * math.sin(5 * t)])
+        z += rng.normal(0.0, (0.015, 0.015, 2e-3))
+        if rng.random() < 0.05:               # a spike on some channels
+            z += rng.normal(0.0, (3.0, 3.0, 0.5)) * (rng.random(3) < 0.5)
+        f_imu = (float(z[0]), float(z[1])) if rng.random() < 0.5 else z[:2]
+        assert fast.update(t, f_imu, float(z[2])) == ref.update(t, f_imu, float(z[2]))
+        if rng.random() < 0.02:
+            d = rng.normal(0.0, 0.1, 3)
+            fast.shift(*d)
+            ref.shift(*d)
+        if rng.random() < 0.02:
+            t += float(rng.uniform(0.0, 0.02))
+            fast.predict_to(t)
+            ref.predict_to(t)
+    assert (fast.rejected_count, fast.reinitialised_count, fast.update_count) == \
+        (ref.rejected_count, ref.reinitialised_count, ref.update_count)
+    assert fast.t_last_accepted_s == ref.t_last_accepted_s and fast.t_filter_s == ref.t_filter_s
+    p_fast, p_ref = fast.P, ref.P
+    np.testing.assert_allclose(fast.x, ref.x, rtol=1e-9, atol=1e-12)
+    scale = np.sqrt(np.outer(np.diag(p_ref), np.diag(p_ref)))   # correlations to 1e-9
+    assert np.all(np.abs(p_fast - p_ref) <= 1e-9 * scale)
+    assert np.all(p_fast[np.abs(p_ref) == 0.0] == 0.0)        # the blocks stay independent
+    for lead in (0.0, 0.013, 0.2):
+        a, b = fast.estimate_at(t + lead), ref.estimate_at(t + lead)
+        for name in ("f_imu_vehicle", "f_imu_rate_vehicle", "omega1_rad_s", "alpha1_rad_s2",
+                     "alpha1_rate_rad_s3", "covariance_trace", "f_imu_std_vehicle", "omega1_std_rad_s"):
+            np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-9, atol=1e-12,
+                                       err_msg=name)
+        assert a.age_s == b.age_s
+
+
+def test_scalar_form_state_arrays_before_and_after_reset():
+    est = VehicleMotionEstimator()
+    assert not est.x.any() and not est.P.any()
+    est.update(0.0, (0.3, G), 0.01)
+    assert est.x[[0, 2, 4], 0].tolist() == [0.3, G, 0.01]
+    assert np.array_equal(est.P, _initialised_p(est))
+    est.reset()
+    assert not est.is_initialised and not est.x.any()
+
+
+def _initialised_p(est):
+    p = est.params
+    return np.diag([est._r_f, p.initial_f_rate_std_m_s3 ** 2, est._r_f, p.initial_f_rate_std_m_s3 ** 2,
+                    est._r_w, p.initial_alpha_std_rad_s2 ** 2, p.initial_alpha_rate_std_rad_s3 ** 2])
