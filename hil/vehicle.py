@@ -229,8 +229,20 @@ class WaveScenario(VehicleTrajectory):
         return (4.0 * f / k) * (0.375 * u - 0.25 * np.sin(2.0 * u) + np.sin(4.0 * u) / 32.0)
 
     def _speed_y(self, y: float) -> float:
-        slope = self._slope(y)[0]
-        return self.p.v_m_s / math.sqrt(1.0 + float(slope) ** 2)
+        """dy/dt [m/s] at road position y [m] (constant path speed): the ODE's right-hand side,
+        z'(y) of :meth:`_slope` in scalar math (the solver calls it ~30 000 times per load; the
+        array form took a tenth of a 20 s HIL run's CPU)."""
+        y = float(y)
+        if not self.y_start <= y <= self.y_end:
+            return self.p.v_m_s
+        f = self.p.f
+        ky = self.k * (y - self.y_start)
+        if self.p.profile == "cosine":
+            slope = f * (1.0 - math.cos(ky))
+        else:
+            sn = math.sin(0.5 * ky)
+            slope = 2.0 * f * sn**4
+        return self.p.v_m_s / math.sqrt(1.0 + slope * slope)
 
     def sample(self, t_s) -> PlanarMotion:
         t = np.asarray(t_s, dtype=float)
