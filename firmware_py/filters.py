@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["Biquad", "lowpass2", "highpass2", "lowpass1", "highpass1", "bilinear2", "SpectralGate"]
+__all__ = ["Biquad", "lowpass2", "highpass2", "lowpass1", "highpass1", "bilinear2", "SpectralGate", "check_quiet_gate"]
 
 
 class Biquad:
@@ -139,3 +139,18 @@ class SpectralGate:
             rms = math.sqrt(power)
             self.weight = (hi2 ** 0.5 - rms) / (hi2 ** 0.5 - lo2 ** 0.5)
         return self.weight
+
+
+def check_quiet_gate(section: str, corner_hz: float, rms_m_s2, band_hz: float, attack_s: float,
+                     release_s: float) -> None:
+    """Validate a planner's quiet-gate keys (``quiet_gate_hz`` >= 0, 0: off; ``quiet_gate_m_s2`` =
+    [lo, hi] with 0 <= lo < hi; ``quiet_band_hz``, ``quiet_attack_s``, ``quiet_release_s`` > 0);
+    the ValueError names ``section.key``."""
+    if not (math.isfinite(corner_hz) and corner_hz >= 0.0):
+        raise ValueError(f"{section}.quiet_gate_hz must be >= 0 (0: no gate), got {corner_hz!r}")
+    lo, hi = rms_m_s2
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo < hi):
+        raise ValueError(f"{section}.quiet_gate_m_s2 must be [lo, hi] with 0 <= lo < hi, got {rms_m_s2!r}")
+    for name, value in (("quiet_band_hz", band_hz), ("quiet_attack_s", attack_s), ("quiet_release_s", release_s)):
+        if not (math.isfinite(value) and value > 0.0):
+            raise ValueError(f"{section}.{name} must be a positive number, got {value!r}")

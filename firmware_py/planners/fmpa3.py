@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..cost import CostParams
-from ..filters import SpectralGate, lowpass2
+from ..filters import SpectralGate, check_quiet_gate, lowpass2
 from ..model import ObjectParams, PlanarMotion
 from ..platform import PlatformLimits
 from .base import Planner, VehicleInput
@@ -89,16 +89,8 @@ class Fmpa3Params:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"planner.fmpa3.{name} must be a positive number, got {value!r}")
-        if not (math.isfinite(self.quiet_gate_hz) and self.quiet_gate_hz >= 0.0):
-            raise ValueError(f"planner.fmpa3.quiet_gate_hz must be >= 0 (0: no gate), got {self.quiet_gate_hz!r}")
-        lo, hi = self.quiet_gate_m_s2
-        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo < hi):
-            raise ValueError(f"planner.fmpa3.quiet_gate_m_s2 must be [lo, hi] with 0 <= lo < hi, "
-                             f"got {self.quiet_gate_m_s2!r}")
-        for name in ("quiet_band_hz", "quiet_attack_s", "quiet_release_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"planner.fmpa3.{name} must be a positive number, got {value!r}")
+        check_quiet_gate("planner.fmpa3", self.quiet_gate_hz, self.quiet_gate_m_s2, self.quiet_band_hz,
+                         self.quiet_attack_s, self.quiet_release_s)
         if self.low_hz >= self.mid_hz:
             raise ValueError(f"planner.fmpa3.low_hz ({self.low_hz}) must be below mid_hz ({self.mid_hz})")
 

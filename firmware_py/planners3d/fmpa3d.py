@@ -74,7 +74,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..filters import SpectralGate, lowpass2
+from ..filters import SpectralGate, check_quiet_gate, lowpass2
 from ..model3d import Motion6, Object3DParams
 from ..planners.pendulum import PendulumParams
 from ..platform3d import Platform3DLimits
@@ -126,16 +126,8 @@ class Fmpa3DParams:
             raise ValueError(f"planner.fmpa3d.target_lp_hz must be a positive number, got {self.target_lp_hz!r}")
         if self.rotate_about_m is not None and not (math.isfinite(self.rotate_about_m) and self.rotate_about_m >= 0):
             raise ValueError(f"planner.fmpa3d.rotate_about_m must be >= 0, got {self.rotate_about_m!r}")
-        if not (math.isfinite(self.quiet_gate_hz) and self.quiet_gate_hz >= 0.0):
-            raise ValueError(f"planner.fmpa3d.quiet_gate_hz must be >= 0 (0: no gate), got {self.quiet_gate_hz!r}")
-        lo, hi = self.quiet_gate_m_s2
-        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo < hi):
-            raise ValueError(f"planner.fmpa3d.quiet_gate_m_s2 must be [lo, hi] with 0 <= lo < hi, "
-                             f"got {self.quiet_gate_m_s2!r}")
-        for name in ("quiet_band_hz", "quiet_attack_s", "quiet_release_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"planner.fmpa3d.{name} must be a positive number, got {value!r}")
+        check_quiet_gate("planner.fmpa3d", self.quiet_gate_hz, self.quiet_gate_m_s2, self.quiet_band_hz,
+                         self.quiet_attack_s, self.quiet_release_s)
 
 
 class SphericalPendulum:
