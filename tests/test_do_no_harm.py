@@ -1,0 +1,46 @@
+"""Issue 9, item 1: the default planner against the flat tray on a seeded sample of the generated
+families, in the HIL (the same path as ``aac hil``), nominal hardware.
+
+Seeds 300 (scenario) and 5 (sensor noise) were not used to tune anything. What holds today is
+asserted with a margin (a regression back to the chasing planner of before the quiet gate and the
+adaptive estimator gate gave 1.24x on rough:300, 2.30x on vibration:300 and 1.45x on sill:300);
+the issue's bound itself, never worse than the flat tray, is not met on the floors (measured
+1.05x, 1.06x, 1.02x: docs/PLANNERS.md) and stands as a strict xfail.
+"""
+from __future__ import annotations
+
+import pytest
+
+from tools.config import config_from_dict
+from tools.hil import run_hil_spec
+
+NOISE_SEED = 5
+FLOORS = ("rough:300", "vibration:300", "sill:300")
+MANOEUVRES = ("accel:300", "ramp:300")
+
+
+@pytest.fixture(scope="module")
+def ratios():
+    config = config_from_dict({"hil": {"duration_s": 6.0}})
+    out = {}
+    for scenario in FLOORS + MANOEUVRES:
+        mu = {p: run_hil_spec(scenario, p, config, seed=NOISE_SEED).metrics["mu_peak"]
+              for p in ("fmpa3", "unactuated")}
+        out[scenario] = mu["fmpa3"] / mu["unactuated"]
+    return out
+
+
+@pytest.mark.parametrize("scenario", FLOORS)
+def test_floors_no_longer_made_much_worse(ratios, scenario):
+    assert ratios[scenario] <= 1.15, ratios
+
+
+@pytest.mark.parametrize("scenario", MANOEUVRES)
+def test_braking_and_ramps_within_0_3_of_the_flat_tray(ratios, scenario):
+    assert ratios[scenario] <= 0.3, ratios
+
+
+@pytest.mark.xfail(strict=True, reason="issue 9 open: 1.02-1.06x of the flat tray on rough, "
+                                       "vibration and sill (docs/PLANNERS.md, 'Do no harm on floors')")
+def test_floors_never_worse_than_the_flat_tray(ratios):
+    assert max(ratios[s] for s in FLOORS) <= 1.0, ratios
