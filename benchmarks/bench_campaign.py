@@ -134,10 +134,14 @@ def main(argv=None) -> int:
     parser.add_argument("--profile", action="store_true", help="cProfile of the 20 s run")
     args = parser.parse_args(argv)
 
+    # The first run in a process also pays its one-time costs (the drives' EDS files parsed, first
+    # calls' caches); a campaign worker pays them once for all its runs, so the next run is what a
+    # run of a campaign costs.
     for bus, integ in (("lockstep", "exact"), ("virtual", "rk4")):
-        wall, cpu, mu = hil_speed(bus, integ)
-        print(f"HIL 20 s wave, fmpa3, bus {bus:8s} drives {integ:5s}: {wall:5.2f}x real time (wall), "
-              f"{cpu:5.2f}x per CPU second; mu_peak {mu:.6f}")
+        for which in ("first run in this process", "next run (as in a campaign worker)"):
+            wall, cpu, mu = hil_speed(bus, integ)
+            print(f"HIL 20 s wave, fmpa3, bus {bus:8s} drives {integ:5s}, {which}: {wall:5.2f}x real time "
+                  f"(wall), {cpu:5.2f}x per CPU second; mu_peak {mu:.6f}")
     if args.profile:
         sim_s, cpu_s, rows = cpu_split()
         print(f"CPU split of the 20 s run (lockstep, exact; {cpu_s:.2f} s CPU for {sim_s:.1f} s "
