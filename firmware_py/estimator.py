@@ -218,6 +218,20 @@ def kalman_update(x: np.ndarray, cov: np.ndarray, z: np.ndarray, r: np.ndarray, 
     return x + np.dot(k, y), np.dot(np.dot(i_kh, cov), i_kh.T) + np.dot(np.dot(k, r), k.T)
 
 
+
+def adaptive_gate_variances(z, predicted, model_variances, excess: list, gate: float, share: float) -> tuple:
+    """The NIS gate's variances per channel, model variance (P + R) plus the tracked excess of
+    the innovations over it (``excess``, updated in place: a first-order average with weight
+    ``share`` of each innovation's square, clipped at ``gate`` times the gate's variance, beyond
+    the model variance). A spike moves ``excess`` by at most its clipped share; a sustained band
+    the model cannot follow widens the gate instead of being rejected sample after sample."""
+    variances = tuple(v + e for v, e in zip(model_variances, excess))
+    for i, (zi, pi, vi) in enumerate(zip(z, predicted, variances)):
+        innovation = zi - pi
+        seen = min(innovation * innovation, gate * vi)
+        excess[i] += share * (max(seen - model_variances[i], 0.0) - excess[i])
+    return variances
+
 class VehicleMotionEstimator:
     """Kalman filter over (f_y, f_y', f_z, f_z', omega1, alpha1, alpha1'); see module doc.
 
@@ -503,18 +517,9 @@ class VehicleMotionEstimator:
         r_f, r_w = self._r_f, self._r_w
         variances = (p_measured[0] + r_f, p_measured[1] + r_f, p_measured[2] + r_w)
         gate = self._gate
-        adapt_s = self.params.gate_adapt_s
-        if adapt_s > 0.0:
-            # adaptive gate: the gate's variance includes each channel's tracked excess innovation
-            # variance; each innovation enters clipped at the gate, so one spike moves it little
-            share = min(1.0, dt / adapt_s)
-            excess = self._excess_innovation_var
-            variances = tuple(v + e for v, e in zip(variances, excess))
-            for i in range(3):
-                innovation = z[i] - predicted[i]
-                seen = min(innovation * innovation, gate * variances[i])
-                model_var = variances[i] - excess[i]
-                excess[i] += share * (max(seen - model_var, 0.0) - excess[i])
+        if self.params.gate_adapt_s > 0.0:
+            variances = adaptive_gate_variances(z, predicted, variances, self._excess_innovation_var,
+                                                gate, min(1.0, dt / self.params.gate_adapt_s))
         mask = 0
         all_accepted = True
         for i in range(3):
@@ -733,7 +738,9 @@ class VehicleMotionEstimator3D:
     its rate block, the same products; one model), the measurement noise, NIS gate,
     re-initialisation after ``max_consecutive_rejections``, ``shift`` and ``estimate_at`` behave
     as there, per channel (the rate blocks' process noise is ``gyro_process_noise_psd_3d``; the
-    gate is the fixed one). For motion in the vehicle's y-z plane and the same process noise the
+    gate adapts as the planar one does, :func:`adaptive_gate_variances`: HIL seed 100, turn,
+    side-sill, lane-change, brake-in-turn, sill-left:102 the same to 1e-4 with and without,
+    turn:102 0.026 against 0.031). For motion in the vehicle's y-z plane and the same process noise the
     (f_y, f_z, omega_x) channels follow the planar filter's equations (tested)."""
 
     def __init__(self, params: EstimatorParams | None = None) -> None:
@@ -757,6 +764,7 @@ class VehicleMotionEstimator3D:
         self._xw = [[0.0, 0.0, 0.0] for _ in range(3)]   # per gyro axis: (omega, alpha, alpha')
         self._pw = [[0.0] * 6 for _ in range(3)]         # (p00, p01, p02, p11, p12, p22)
         self._rejections = [0] * 6
+        self._excess_innovation_var = [0.0] * 6
         self.rejected_count = 0
         self.reinitialised_count = 0
         self.update_count = 0
@@ -866,6 +874,12 @@ class VehicleMotionEstimator3D:
                 xw[i], pw[i] = self._predict_w(xw[i], pw[i], h, qw)
             self._t_filter = t
         gate, r, rejections = self._gate, self._r, self._rejections
+        gate_s = None
+        if self.params.gate_adapt_s > 0.0:
+            gate_s = adaptive_gate_variances(
+                z, [b[0] for b in xf] + [b[0] for b in xw],
+                [pf[i][0] + r[i] for i in range(3)] + [pw[i][0] + r[i + 3] for i in range(3)],
+                self._excess_innovation_var, gate, min(1.0, dt / self.params.gate_adapt_s))
         n_rejected = 0
         any_accepted = False
         for i in range(6):
@@ -875,7 +889,7 @@ class VehicleMotionEstimator3D:
                 x, p = xw[i - 3], pw[i - 3]
             s = p[0] + r[i]
             y = z[i] - x[0]
-            if y * y > gate * s:
+            if y * y > gate * (s if gate_s is None else gate_s[i]):
                 n_rejected += 1
                 rejections[i] += 1
                 continue

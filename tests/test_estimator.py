@@ -412,3 +412,23 @@ def _initialised_p(est):
     p = est.params
     return np.diag([est._r_f, p.initial_f_rate_std_m_s3 ** 2, est._r_f, p.initial_f_rate_std_m_s3 ** 2,
                     est._r_w, p.initial_alpha_std_rad_s2 ** 2, p.initial_alpha_rate_std_rad_s3 ** 2])
+
+
+def test_the_3d_filter_gate_adapts_to_vibration_too():
+    """The 6-axis filter shares the adaptive gate: on the same 8 Hz floor (z and pitch) the fixed
+    gate re-initialises again and again, the adaptive one tracks it."""
+    from firmware_py.estimator import VehicleMotionEstimator3D
+
+    def run(params):
+        est = VehicleMotionEstimator3D(params)
+        rng = np.random.default_rng(7)
+        for k in range(int(4.0 / DT)):
+            t = k * DT
+            s = math.sin(2 * math.pi * 8.0 * t)
+            f = np.array([0.0, 0.1 * s, G + 1.5 * s]) + rng.normal(0.0, 0.02, 3)
+            est.update(t, f, np.array([0.05 * math.cos(2 * math.pi * 8.0 * t), 0.0, 0.0]))
+        return est
+
+    fixed, adaptive = run(EstimatorParams(gate_adapt_s=0.0)), run(EstimatorParams())
+    assert fixed.reinitialised_count > 10
+    assert adaptive.reinitialised_count <= 3
