@@ -232,7 +232,35 @@ def adaptive_gate_variances(z, predicted, model_variances, excess: list, gate: f
         excess[i] += share * (max(seen - model_variances[i], 0.0) - excess[i])
     return variances
 
-class VehicleMotionEstimator:
+
+class _FilterClock:
+    """What both filters keep of time and of their gate's history (the bookkeeping part of
+    ``reset``; the state itself is each filter's)."""
+
+    def _reset_clock(self, n_channels: int) -> None:
+        self._initialised = False
+        self._t_filter = math.nan
+        self._t_last_accepted = math.nan
+        self._excess_innovation_var = [0.0] * n_channels
+        self.rejected_count = 0
+        self.reinitialised_count = 0
+        self.update_count = 0
+
+    @property
+    def is_initialised(self) -> bool:
+        return self._initialised
+
+    @property
+    def t_filter_s(self) -> float:
+        """Time the filter state refers to [s] (nan before the first sample)."""
+        return self._t_filter
+
+    @property
+    def t_last_accepted_s(self) -> float:
+        """Time of the last sample that updated at least one channel [s]."""
+        return self._t_last_accepted
+
+class VehicleMotionEstimator(_FilterClock):
     """Kalman filter over (f_y, f_y', f_z, f_z', omega1, alpha1, alpha1'); see module doc.
 
     This is the firmware's form: the three independent channels (f_y: 2 states, f_z: 2,
@@ -262,28 +290,8 @@ class VehicleMotionEstimator:
     # ----------------------------------------------------------------- state
     def reset(self) -> None:
         """Forget everything; the next `update` initialises the filter."""
-        self._initialised = False
-        self._t_filter = math.nan
-        self._t_last_accepted = math.nan
+        self._reset_clock(3)
         self._consecutive_rejections = [0, 0, 0]
-        self.rejected_count = 0
-        self.reinitialised_count = 0
-        self._excess_innovation_var = [0.0, 0.0, 0.0]
-        self.update_count = 0
-
-    @property
-    def is_initialised(self) -> bool:
-        return self._initialised
-
-    @property
-    def t_filter_s(self) -> float:
-        """Time the filter state refers to [s] (nan before the first sample)."""
-        return self._t_filter
-
-    @property
-    def t_last_accepted_s(self) -> float:
-        """Time of the last sample that updated at least one channel [s]."""
-        return self._t_last_accepted
 
     @property
     def x(self) -> np.ndarray:
@@ -727,7 +735,7 @@ class VehicleMotionEstimate3D:
     omega1_std_rad_s: np.ndarray     # 1-sigma of omega1_rad_s [rad/s]
 
 
-class VehicleMotionEstimator3D:
+class VehicleMotionEstimator3D(_FilterClock):
     """The planar filter's model on all six IMU channels: per force axis (value, rate) driven by
     white d2f/dt2, per gyro axis (omega, alpha, alpha') driven by white alpha''; 15 states.
 
@@ -756,30 +764,12 @@ class VehicleMotionEstimator3D:
 
     def reset(self) -> None:
         """Forget everything; the next `update` initialises the filter."""
-        self._initialised = False
-        self._t_filter = math.nan
-        self._t_last_accepted = math.nan
+        self._reset_clock(6)
         self._xf = [[0.0, 0.0] for _ in range(3)]        # per force axis: (f, f')
         self._pf = [[0.0] * 3 for _ in range(3)]         # its covariance (p00, p01, p11)
         self._xw = [[0.0, 0.0, 0.0] for _ in range(3)]   # per gyro axis: (omega, alpha, alpha')
         self._pw = [[0.0] * 6 for _ in range(3)]         # (p00, p01, p02, p11, p12, p22)
         self._rejections = [0] * 6
-        self._excess_innovation_var = [0.0] * 6
-        self.rejected_count = 0
-        self.reinitialised_count = 0
-        self.update_count = 0
-
-    @property
-    def is_initialised(self) -> bool:
-        return self._initialised
-
-    @property
-    def t_filter_s(self) -> float:
-        return self._t_filter
-
-    @property
-    def t_last_accepted_s(self) -> float:
-        return self._t_last_accepted
 
     def _blocks(self, dt: float):
         """(h, Q_f, Q_w) for dt quantised to ``dt_resolution_s``: the step and the process noise
