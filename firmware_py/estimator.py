@@ -246,6 +246,27 @@ class _FilterClock:
         self.reinitialised_count = 0
         self.update_count = 0
 
+    def _init_state(self) -> None:
+        """Set up the state before the first sample's channels are initialised (a filter that
+        keeps it elsewhere overrides this)."""
+
+    def _step_clock(self, t: float, z) -> float | None:
+        """The first sample initialises every channel at its measurement z[i] and gives None;
+        later ones give dt = t - filter time >= 0 (ValueError for a sample before it)."""
+        if not self._initialised:
+            self._init_state()
+            for channel, value in enumerate(z):
+                self._initial_channel(channel, value)
+            self._initialised = True
+            self._t_filter = self._t_last_accepted = t
+            self.update_count += 1
+            return None
+        dt = t - self._t_filter
+        if dt < 0.0:
+            raise ValueError(
+                f"t_sample {t!r} is before the filter time {self._t_filter!r}: time went backwards")
+        return dt
+
     @property
     def is_initialised(self) -> bool:
         return self._initialised
@@ -505,18 +526,9 @@ class VehicleMotionEstimator(_FilterClock):
         if not math.isfinite(w):
             raise ValueError(f"omega1 must be finite, got {omega1!r}")
         z = (fy, fz, w)
-        if not self._initialised:
-            self._init_state()
-            for channel in range(3):
-                self._initial_channel(channel, z[channel])
-            self._initialised = True
-            self._t_filter = self._t_last_accepted = t
-            self.update_count += 1
+        dt = self._step_clock(t, z)
+        if dt is None:
             return True
-        dt = t - self._t_filter
-        if dt < 0.0:
-            raise ValueError(
-                f"t_sample {t!r} is before the filter time {self._t_filter!r}: time went backwards")
         if dt > 0.0:
             self._predict(dt)
             self._t_filter = t
@@ -774,21 +786,9 @@ class VehicleMotionEstimator3D(_FilterClock):
     def _blocks(self, dt: float):
         """(h, Q_f, Q_w) for dt quantised to ``dt_resolution_s``: the step and the process noise
         of a force block (q00, q01, q11) and of a rate block (q00, q01, q02, q11, q12, q22), the
-        planar filter's products (:meth:`VehicleMotionEstimator._transition`)."""
-        key = round(dt / self.params.dt_resolution_s)
-        cached = self._cache.get(key)
-        if cached is not None:
-            return cached
-        h = key * self.params.dt_resolution_s
-        qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
-        h2, h3 = h * h, h * h * h
-        h4, h5 = h3 * h, h3 * h * h
-        cached = (h, (qa * (h3 / 3.0), qa * (h2 / 2.0), qa * h),
-                  (qg * (h5 / 20.0), qg * (h4 / 8.0), qg * (h3 / 6.0), qg * (h3 / 3.0), qg * (h2 / 2.0), qg * h))
-        if len(self._cache) >= 64:
-            self._cache.clear()
-        self._cache[key] = cached
-        return cached
+        planar filter's own terms (:meth:`VehicleMotionEstimator._terms`, cached here)."""
+        terms = self._model._terms(dt, self._cache)
+        return terms[0], terms[2:5], terms[5:]
 
     @staticmethod
     def _predict_f(x, p, h, q):
@@ -845,17 +845,9 @@ class VehicleMotionEstimator3D(_FilterClock):
         if not math.isfinite(t):
             raise ValueError(f"t_sample must be finite, got {t!r}")
         z = self._vector("f_imu", f_imu) + self._vector("omega1", omega1)
-        if not self._initialised:
-            for i in range(6):
-                self._initial_channel(i, z[i])
-            self._initialised = True
-            self._t_filter = self._t_last_accepted = t
-            self.update_count += 1
+        dt = self._step_clock(t, z)
+        if dt is None:
             return True
-        dt = t - self._t_filter
-        if dt < 0.0:
-            raise ValueError(
-                f"t_sample {t!r} is before the filter time {self._t_filter!r}: time went backwards")
         xf, pf, xw, pw = self._xf, self._pf, self._xw, self._pw
         if dt > 0.0:
             h, qf, qw = self._blocks(dt)
