@@ -39,6 +39,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import osqp
@@ -138,32 +139,36 @@ class MpcParams:
     eps: float = 1e-4
     brake_time_s: float = 0.1
 
+    #: the config section (error messages) and the number of axes the per-axis tuples hold
+    SECTION: ClassVar[str] = "planner.mpc"
+    N_AXES: ClassVar[int] = len(AXES)
+
     def __post_init__(self) -> None:
         if len(self.block_steps) < 2 or any(not isinstance(b, int) or isinstance(b, bool) or b < 1
                                              for b in self.block_steps):
-            raise ValueError(f"planner.mpc.block_steps must be >= 2 integers >= 1, got {self.block_steps!r}")
+            raise ValueError(f"{self.SECTION}.block_steps must be >= 2 integers >= 1, got {self.block_steps!r}")
         for name in ("input_lowpass_hz", "pitch_lowpass_hz", "target_lowpass_hz", "prediction_decay_s", "rate_lowpass_hz", "weight_friction", "weight_slack",
                      "friction_share", "drive_damping", "eps", "brake_time_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"planner.mpc.{name} must be a positive number, got {value!r}")
+                raise ValueError(f"{self.SECTION}.{name} must be a positive number, got {value!r}")
         for name in ("weight_tipping", "f_n_min_m_s2", "n_min_min_m_s2", "drive_delay_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"planner.mpc.{name} must be a number >= 0, got {value!r}")
+                raise ValueError(f"{self.SECTION}.{name} must be a number >= 0, got {value!r}")
         for name in ("weight_jerk", "weight_acceleration", "weight_position", "weight_rate", "weight_terminal_rate"):
             value = getattr(self, name)
-            if len(value) != len(AXES) or any(not (math.isfinite(v) and v >= 0) for v in value):
-                raise ValueError(f"planner.mpc.{name} must be {len(AXES)} numbers >= 0, got {value!r}")
+            if len(value) != self.N_AXES or any(not (math.isfinite(v) and v >= 0) for v in value):
+                raise ValueError(f"{self.SECTION}.{name} must be {self.N_AXES} numbers >= 0, got {value!r}")
         if self.drive_bandwidth_hz is not None and not (math.isfinite(self.drive_bandwidth_hz)
                                                         and self.drive_bandwidth_hz > 0):
-            raise ValueError(f"planner.mpc.drive_bandwidth_hz must be > 0 or omitted, got {self.drive_bandwidth_hz!r}")
+            raise ValueError(f"{self.SECTION}.drive_bandwidth_hz must be > 0 or omitted, got {self.drive_bandwidth_hz!r}")
         for name in ("leg_knots", "max_iter", "refresh_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"planner.mpc.{name} must be an integer >= 1, got {value!r}")
+                raise ValueError(f"{self.SECTION}.{name} must be an integer >= 1, got {value!r}")
         if self.friction_share > 1.0:
-            raise ValueError(f"planner.mpc.friction_share must lie in (0, 1], got {self.friction_share!r}")
+            raise ValueError(f"{self.SECTION}.friction_share must lie in (0, 1], got {self.friction_share!r}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -360,6 +365,25 @@ class MpcPlanner(Planner):
     #: (max_iter 30: every solve capped, ideal horizontal 2.4; 50: as good as 100)
     OSQP_SETTINGS = {"polishing": False, "check_termination": 5, "adaptive_rho": True, "adaptive_rho_interval": 50}
 
+    # ---- what a subclass over other axes (the 6-DOF :class:`..planners3d.mpc3d.Mpc3DPlanner`)
+    # replaces: the axes, the object's outputs and rows, the input's prediction, the legs' pose
+    #: the tray coordinates the QP moves (its variable blocks, in order)
+    axes: ClassVar[tuple[str, ...]] = AXES
+    #: the column(s) of the axes that tilt (the tilt target of ``weight_position``, the refresh test)
+    TILT_COLS: ClassVar = 2
+    #: the contact outputs (rows of :func:`contact_linear`) that are tangential forces (friction
+    #: cost) and the (moment, base side) pairs of the tipping cost
+    TANGENTIAL: ClassVar[tuple[int, ...]] = (0,)
+    #: the number of contact outputs (planar: f_t, f_n, m_r)
+    N_OUT: ClassVar[int] = 3
+    #: object rows (each one per force knot) and the sign of the slack in them
+    OBJECT_ROWS: ClassVar[tuple[tuple[str, float], ...]] = (
+        ("fric_pos", -1.0), ("fric_neg", -1.0), ("f_n", 1.0), ("tip_pos", 1.0), ("tip_neg", 1.0))
+    #: linearisation-point tolerances of the predicted vehicle channels (see _needs_refresh)
+    REFRESH_TOL: ClassVar[tuple[float, ...]] = (0.2, 0.2, 0.05, 0.5)
+    #: the pose change per axis after which the legs are linearised again
+    LEG_TOL: ClassVar[tuple[float, ...]] = (0.002, 0.002, 0.01)
+
     def __init__(self, params: MpcParams = MpcParams(), model: ObjectParams = ObjectParams(),
                  cost: CostParams = CostParams(), limits: PlatformLimits = PlatformLimits(),
                  geometry=None, leg_rate_max_m_s: float = 0.5):
@@ -373,6 +397,18 @@ class MpcPlanner(Planner):
         self.leg_rate_max_m_s = float(leg_rate_max_m_s)
         self.leg_margin_m = float(limits.leg_margin_m)
 
+    def _limit_arrays(self):
+        """(q_max, qd_max, qdd_max) per axis."""
+        return self.limits.q_max, self.limits.qd_max, self.limits.qdd_max
+
+    def _tipping(self):
+        """((output row, base side [m]), ...) of the tipping cost."""
+        return ((2, self.model.b),)
+
+    def _axes_of(self, v) -> np.ndarray:
+        """The QP's axes of a fed-back state vector."""
+        return np.array(v, dtype=float)
+
     # ------------------------------------------------------------------ set-up
     def reset(self, dt_s: float) -> None:
         super().reset(dt_s)
@@ -381,7 +417,8 @@ class MpcPlanner(Planner):
         fs = 1.0 / dt
         self.delay_steps = int(round(p.drive_delay_s / dt))
         self.bm = bm = BlockedModel(dt, p.block_steps, self.delay_steps, p.drive_bandwidth_hz, p.drive_damping)
-        nb, na = bm.n_blocks, len(AXES)
+        self._q_max, self._qd_max, self._qdd_max = self._limit_arrays()
+        nb, na = bm.n_blocks, len(self.axes)
         self.na, self.nb = na, nb
         self.n_u = na * nb
         self.n_var = self.n_u + 1
@@ -393,19 +430,7 @@ class MpcPlanner(Planner):
         self.tau_state = dt * bm.ends.astype(float)
         self.w_knot = bm.durations_s
         self.leg_idx = np.unique(np.round(np.linspace(0, nb - 1, min(p.leg_knots, nb))).astype(int))
-        # the input's low band
-        corner = min(p.input_lowpass_hz, 0.45 * fs)
-        corner_pitch = min(p.pitch_lowpass_hz, 0.45 * fs)
-        self.lowpass = [lowpass2(corner, fs), lowpass2(corner, fs),
-                        lowpass2(corner_pitch, fs), lowpass2(corner_pitch, fs)]   # f_y, f_z, omega1, alpha1
-        lead = math.sqrt(2.0) / (2.0 * math.pi)
-        self.lowpass_lead_s = np.array([lead / corner, lead / corner, lead / corner_pitch, lead / corner_pitch])
-        self.target_lowpass = [lowpass2(min(p.target_lowpass_hz, 0.45 * fs), fs) for _ in range(2)]
-        self.rate_lowpass = [lowpass1(min(p.rate_lowpass_hz, 0.45 * fs), fs) for _ in range(4)]
-        T = p.prediction_decay_s
-        self._ramp_force = self.lowpass_lead_s[:, None] + T * (1.0 - np.exp(-self.tau_force / T))[None, :]
-        self._ramp_state = self.lowpass_lead_s[:2, None] + T * (1.0 - np.exp(-self.tau_state / T))[None, :]
-        self._low_prev = None
+        self._reset_input()
         # model state per axis, history for the delay
         self.x_axes = np.zeros((na, bm.nx))
         self._fb_hist = deque(maxlen=self.delay_steps + 1)
@@ -419,17 +444,34 @@ class MpcPlanner(Planner):
         self.solve_us = deque(maxlen=1 << 16)
         self._solver = None
         self._ext = None        # OSQP's extension object (see _solve)
-        self._lin = None        # (theta2 knots, f_y, f_z, omega1, alpha1) of the last matrix refresh
+        self._lin = None        # (tilt knots, predicted vehicle channels) of the last matrix refresh
         self._leg_lin = None    # pose of the last leg Jacobian
         self._steps_since_refresh = 0
-        #: linearisation-point tolerances of (f_y, f_z, omega1, alpha1), see _needs_refresh
-        self._refresh_tol = np.array([0.2, 0.2, 0.05, 0.5])
-        self._leg_tol = np.array([0.002, 0.002, 0.01])
+        self._refresh_tol = np.array(self.REFRESH_TOL)
+        self._leg_tol = np.array(self.LEG_TOL)
+
+    def _reset_input(self) -> None:
+        """The input's low-pass filters and the prediction's ramps (planar: f_y, f_z, omega1, alpha1)."""
+        p, dt = self.params, self.dt_s
+        fs = 1.0 / dt
+        # the input's low band
+        corner = min(p.input_lowpass_hz, 0.45 * fs)
+        corner_pitch = min(p.pitch_lowpass_hz, 0.45 * fs)
+        self.lowpass = [lowpass2(corner, fs), lowpass2(corner, fs),
+                        lowpass2(corner_pitch, fs), lowpass2(corner_pitch, fs)]   # f_y, f_z, omega1, alpha1
+        lead = math.sqrt(2.0) / (2.0 * math.pi)
+        self.lowpass_lead_s = np.array([lead / corner, lead / corner, lead / corner_pitch, lead / corner_pitch])
+        self.target_lowpass = [lowpass2(min(p.target_lowpass_hz, 0.45 * fs), fs) for _ in range(2)]
+        self.rate_lowpass = [lowpass1(min(p.rate_lowpass_hz, 0.45 * fs), fs) for _ in range(4)]
+        T = p.prediction_decay_s
+        self._ramp_force = self.lowpass_lead_s[:, None] + T * (1.0 - np.exp(-self.tau_force / T))[None, :]
+        self._ramp_state = self.lowpass_lead_s[:2, None] + T * (1.0 - np.exp(-self.tau_state / T))[None, :]
+        self._low_prev = None
 
     def _build_cost_maps(self) -> None:
         p, bm, S = self.params, self.bm, self.COST_SCALE
         nb, na = self.nb, self.na
-        q_max, qd_max = self.limits.q_max, self.limits.qd_max
+        q_max, qd_max = self._q_max, self._qd_max
         D = np.eye(nb) - np.eye(nb, k=-1)
         jerk_scale = 1.0 / np.concatenate(([self.dt_s], 0.5 * (bm.durations_s[1:] + bm.durations_s[:-1])))
         Dw = D * jerk_scale[:, None]
@@ -451,7 +493,15 @@ class MpcPlanner(Planner):
         self._M_rate = dur * self.Sqd_u
         self._jerk_row = Dw[0] * jerk_scale[0]    # times u_prev
         self._wk = S * p.weight_friction * self.w_knot / self.model.g ** 2
-        self._wt = S * p.weight_tipping * self.w_knot / (0.5 * self.model.g * self.model.b) ** 2
+        self._wt = [(o, S * p.weight_tipping * self.w_knot / (0.5 * self.model.g * b) ** 2) for o, b in self._tipping()]
+
+    def _extra_rows(self):
+        """((name, count), ...) of further hard rows after the legs' (planar: none); their
+        mask, matrix and bounds are the subclass's (:meth:`_fill_extra_rows`)."""
+        return ()
+
+    def _fill_extra_rows(self, mask, A, l, u) -> None:
+        """Set the fixed mask, matrix and bounds of :meth:`_extra_rows`."""
 
     def _build_structure(self) -> None:
         """Row layout of A and the fixed sparsity (dense blocks stored whole)."""
@@ -459,9 +509,9 @@ class MpcPlanner(Planner):
         kl = self.leg_idx.size
         rows = {}
         r = 0
-        for name, count in (("box", self.n_var), ("q", na * nb), ("qd", na * nb), ("leg", 6 * kl),
-                            ("legd", 6 * kl), ("fric_pos", nb), ("fric_neg", nb), ("f_n", nb),
-                            ("tip_pos", nb), ("tip_neg", nb)):
+        for name, count in ((("box", self.n_var), ("q", na * nb), ("qd", na * nb), ("leg", 6 * kl),
+                             ("legd", 6 * kl)) + tuple(self._extra_rows())
+                            + tuple((name, nb) for name, _ in self.OBJECT_ROWS)):
             rows[name] = slice(r, r + count)
             r += count
         self.rows = rows
@@ -475,10 +525,10 @@ class MpcPlanner(Planner):
         A[rows["box"], :] = np.eye(self.n_var)
         # the limiter downstream brakes with BRAKE_SHARE of the acceleration limit: plans that
         # brake harder would be clamped there, so the plan keeps to the same share
-        qdd_max = PlatformLimiter.BRAKE_SHARE * self.limits.qdd_max
+        qdd_max = PlatformLimiter.BRAKE_SHARE * self._qdd_max
         l[rows["box"]] = np.concatenate((np.repeat(-qdd_max, nb), [0.0]))
         u[rows["box"]] = np.concatenate((np.repeat(qdd_max, nb), [inf]))
-        q_max, qd_max = self.limits.q_max, self.limits.qd_max
+        q_max, qd_max = self._q_max, self._qd_max
         for name, m_u, lim in (("q", self.Sq_u, q_max), ("qd", self.Sqd_u, qd_max)):
             start = rows[name].start
             for i in range(na):
@@ -487,7 +537,8 @@ class MpcPlanner(Planner):
                 A[rr, i * nb:(i + 1) * nb] = m_u
         for name in ("leg", "legd"):
             mask[rows[name], :nu] = True
-        for name, sign in (("fric_pos", -1.0), ("fric_neg", -1.0), ("f_n", 1.0), ("tip_pos", 1.0), ("tip_neg", 1.0)):
+        self._fill_extra_rows(mask, A, l, u)
+        for name, sign in self.OBJECT_ROWS:
             mask[rows[name], :nu] = True
             mask[rows[name], self.i_obj] = True
             A[rows[name], self.i_obj] = sign
@@ -500,8 +551,8 @@ class MpcPlanner(Planner):
         self.q_lin[self.n_u:] = w
         self._A_mask_T = mask.T.copy()
         self._P_mask_T = self.P_mask.T.copy()
-        # the object's rows, as (row slice, which output combination) for the refresh
-        self.A_out = np.zeros((3, nb, nu))
+        # the object's outputs' rows (n_out, kf, nu), rebuilt on a refresh
+        self.A_out = np.zeros((self.N_OUT, nb, nu))
 
     # ------------------------------------------------------------------ per step
     def _predict_vehicle(self, u: VehicleInput):
@@ -529,7 +580,7 @@ class MpcPlanner(Planner):
     def _update_model_state(self, state: PlanarMotion) -> None:
         """The model's state per axis from the fed-back reference (q, qd) and the delay's history."""
         bm = self.bm
-        q, qd = np.array(state.q, dtype=float), np.array(state.qd, dtype=float)
+        q, qd = self._axes_of(state.q), self._axes_of(state.qd)
         applied = self.u_prev if self._qd_prev is None else (qd - self._qd_prev) / self.dt_s
         self._qd_prev = qd
         if not self._fb_hist:
@@ -547,6 +598,40 @@ class MpcPlanner(Planner):
         q_old, qd_old = self._fb_hist[0]
         self.x_axes[:, 0], self.x_axes[:, 1] = q_old, qd_old
 
+    def _contact(self, veh: np.ndarray, q, qd, qdd, jacobian: bool):
+        """The object's outputs (N_OUT, k) at the knots and their Jacobian (N_OUT, k, 3, na)
+        with respect to the tray's (q, qd, qdd) per axis (None without ``jacobian``)."""
+        return contact_linear(self.model, veh[0], veh[1], veh[2], veh[3], q, qd, qdd, jacobian=jacobian)
+
+    def _object_bounds(self, c: np.ndarray, refresh: bool) -> None:
+        """The object's soft rows from the outputs' constant parts c (N_OUT, kf) (bounds every
+        step, the matrix rows from ``A_out`` on a refresh): |f_t| <= m f_n, f_n >= f_n_min,
+        f_n / 2 -+ m_r / b >= n_min_min."""
+        p, A, l, ub, rows = self.params, self.A, self.l, self.u, self.rows
+        c_ft, c_fn, c_mr = c
+        m = p.friction_share * self.model.mu_s
+        b = self.model.b
+        ub[rows["fric_pos"]] = -(c_ft - m * c_fn)
+        ub[rows["fric_neg"]] = -(-c_ft - m * c_fn)
+        l[rows["f_n"]] = p.f_n_min_m_s2 - c_fn
+        l[rows["tip_pos"]] = p.n_min_min_m_s2 - (0.5 * c_fn - c_mr / b)
+        l[rows["tip_neg"]] = p.n_min_min_m_s2 - (0.5 * c_fn + c_mr / b)
+        if refresh:
+            nu = self.n_u
+            A_ft, A_fn, A_mr = self.A_out
+            A[rows["fric_pos"], :nu] = A_ft - m * A_fn
+            A[rows["fric_neg"], :nu] = -A_ft - m * A_fn
+            A[rows["f_n"], :nu] = A_fn
+            A[rows["tip_pos"], :nu] = 0.5 * A_fn - A_mr / b
+            A[rows["tip_neg"], :nu] = 0.5 * A_fn + A_mr / b
+
+    def _pose6(self, q0: np.ndarray) -> np.ndarray:
+        """The kinematics' pose of the QP's axes q0."""
+        return self.kin.planar_to_pose6(q0[0], q0[1], q0[2], self.geometry.h0_m)
+
+    #: the columns of the kinematics' pose (x, y, z, rx, ry, rz) that are the QP's axes
+    LEG_COLS: ClassVar = slice(1, 4)
+
     def step(self, u: VehicleInput, state: PlanarMotion) -> np.ndarray:
         t0 = time.perf_counter()
         p = self.params
@@ -559,46 +644,54 @@ class MpcPlanner(Planner):
         nom_q = free_q + self.Fq_u @ U_nom.T
         nom_qd = self.Fqd_x @ X.T + self.Fqd_u @ U_nom.T
         nom_qdd = self.Fqdd_x @ X.T + self.Fqdd_u @ U_nom.T
-        refresh = self._needs_refresh(nom_q[:, 2], veh)
-        vals, jac = contact_linear(self.model, veh[0], veh[1], veh[2], veh[3], nom_q, nom_qd, nom_qdd,
-                                   jacobian=refresh)
+        refresh = self._needs_refresh(nom_q[:, self.TILT_COLS], veh)
+        vals, jac = self._contact(veh, nom_q, nom_qd, nom_qdd, jacobian=refresh)
         if refresh:
-            # out(U) = vals + sum_v jac_v G_v (U - U_nom): the rows A_out (3, kf, nu)
+            # out(U) = vals + sum_v jac_v G_v (U - U_nom): the rows A_out (N_OUT, kf, nu)
             for i in range(na):
                 self.A_out[:, :, i * nb:(i + 1) * nb] = (
                     jac[:, :, 0, i, None] * self.Fq_u + jac[:, :, 1, i, None] * self.Fqd_u
                     + jac[:, :, 2, i, None] * self.Fqdd_u)
-        A_ft, A_fn, A_mr = self.A_out
-        c_ft, c_fn, c_mr = vals - self.A_out @ U_nom.reshape(-1)
+        A_out = self.A_out
+        c = vals - A_out @ U_nom.reshape(-1)
         # ---- cost: the linear term every step, the quadratic one on a refresh
         ql = self.q_lin
-        qu = 2.0 * (A_ft.T @ (self._wk * c_ft))
+        qu = None
+        for o in self.TANGENTIAL:
+            term = 2.0 * (A_out[o].T @ (self._wk * c[o]))
+            qu = term if qu is None else qu + term
         if p.weight_tipping > 0:
-            qu += 2.0 * (A_mr.T @ (self._wt * c_mr))
+            for o, wt in self._wt:
+                qu += 2.0 * (A_out[o].T @ (wt * c[o]))
         S_free_q = self.Sq_x @ X.T                        # (ks, na)
         S_free_qd = self.Sqd_x @ X.T
         tilt_target = self.tilt_target
         dev = S_free_q.copy()
-        dev[:, 2] -= tilt_target
+        dev[:, self.TILT_COLS] -= tilt_target
         qu_axes = (self._w_pos[:, None] * (dev.T @ self._M_pos) + self._w_rate[:, None] * (S_free_qd.T @ self._M_rate)
                    + self._w_term[:, None] * np.outer(S_free_qd[-1], self.Sqd_u[-1])
                    - self._w_jerk[:, None] * np.outer(self.u_prev, self._jerk_row))
         ql[:nu] = qu + qu_axes.reshape(-1)
         if refresh:
-            Pu = 2.0 * (A_ft.T @ (self._wk[:, None] * A_ft))
+            Pu = None
+            for o in self.TANGENTIAL:
+                term = 2.0 * (A_out[o].T @ (self._wk[:, None] * A_out[o]))
+                Pu = term if Pu is None else Pu + term
             if p.weight_tipping > 0:
-                Pu += 2.0 * (A_mr.T @ (self._wt[:, None] * A_mr))
+                for o, wt in self._wt:
+                    Pu += 2.0 * (A_out[o].T @ (wt[:, None] * A_out[o]))
             self.P[:nu, :nu] = self.P_u_const + Pu
         # ---- constraints
         A, l, ub, rows = self.A, self.l, self.u, self.rows
-        q_max, qd_max = self.limits.q_max, self.limits.qd_max
+        q_max, qd_max = self._q_max, self._qd_max
         sq, sqd = rows["q"], rows["qd"]
         ub[sq] = (q_max[:, None] - S_free_q.T).reshape(-1)
         l[sq] = (-q_max[:, None] - S_free_q.T).reshape(-1)
         ub[sqd] = (qd_max[:, None] - S_free_qd.T).reshape(-1)
         l[sqd] = (-qd_max[:, None] - S_free_qd.T).reshape(-1)
+        self._extra_bounds(S_free_q)
         # legs, linearised about the current pose: l = l0 + J (q - q0), l' = J qd
-        q0 = np.asarray(state.q, dtype=float)
+        q0 = self._axes_of(state.q)
         leg_refresh = self._leg_lin is None or bool((np.abs(q0 - self._leg_lin) > self._leg_tol).any())
         if leg_refresh:
             self._legs_linearise(q0)
@@ -611,23 +704,13 @@ class MpcPlanner(Planner):
         vmax = self.leg_rate_max_m_s
         ub[rows["legd"]] = (vmax - legd_free).reshape(-1)
         l[rows["legd"]] = (-vmax - legd_free).reshape(-1)
-        # object: |f_t| <= m f_n, f_n >= f_n_min, f_n / 2 -+ m_r / b >= n_min_min
-        m = p.friction_share * self.model.mu_s
-        b = self.model.b
-        ub[rows["fric_pos"]] = -(c_ft - m * c_fn)
-        ub[rows["fric_neg"]] = -(-c_ft - m * c_fn)
-        l[rows["f_n"]] = p.f_n_min_m_s2 - c_fn
-        l[rows["tip_pos"]] = p.n_min_min_m_s2 - (0.5 * c_fn - c_mr / b)
-        l[rows["tip_neg"]] = p.n_min_min_m_s2 - (0.5 * c_fn + c_mr / b)
-        if refresh:
-            A[rows["fric_pos"], :nu] = A_ft - m * A_fn
-            A[rows["fric_neg"], :nu] = -A_ft - m * A_fn
-            A[rows["f_n"], :nu] = A_fn
-            A[rows["tip_pos"], :nu] = 0.5 * A_fn - A_mr / b
-            A[rows["tip_neg"], :nu] = 0.5 * A_fn + A_mr / b
+        self._object_bounds(c, refresh)
         command = self._solve(refresh or leg_refresh, state, p_changed=refresh)
         self.solve_us.append((time.perf_counter() - t0) * 1e6)
         return command
+
+    def _extra_bounds(self, S_free_q: np.ndarray) -> None:
+        """Bounds of :meth:`_extra_rows` for the free response at the state knots (ks, na)."""
 
     def _needs_refresh(self, theta_knots: np.ndarray, veh: np.ndarray) -> bool:
         """Rebuild the matrices when the linearisation point moved (tilt 0.01 rad, force
@@ -645,9 +728,9 @@ class MpcPlanner(Planner):
         return False
 
     def _legs_linearise(self, q0: np.ndarray) -> None:
-        pose = self.kin.planar_to_pose6(q0[0], q0[1], q0[2], self.geometry.h0_m)
+        pose = self._pose6(q0)
         jac6 = self.kin.jacobian(self.geometry, pose)
-        self._J = J = np.ascontiguousarray(jac6[:, 1:4])            # (6, 3): y, z, rx
+        self._J = J = np.ascontiguousarray(jac6[:, self.LEG_COLS])  # (6, na): planar y, z, rx
         self._l0 = self.kin.inverse_kinematics(self.geometry, pose)
         self._leg_lin = q0.copy()
         nb, kl = self.nb, self.leg_idx.size
@@ -718,8 +801,8 @@ class MpcPlanner(Planner):
     def _fallback(self, state: PlanarMotion) -> np.ndarray:
         """Brake the tray's motion (every axis's rate to zero with ``brake_time_s``), counted."""
         self.fallbacks += 1
-        qdd_max = PlatformLimiter.BRAKE_SHARE * self.limits.qdd_max
-        cmd = np.clip(-np.asarray(state.qd, float) / self.params.brake_time_s, -qdd_max, qdd_max)
+        qdd_max = PlatformLimiter.BRAKE_SHARE * self._qdd_max
+        cmd = np.clip(-self._axes_of(state.qd) / self.params.brake_time_s, -qdd_max, qdd_max)
         self.U = np.repeat(cmd[:, None], self.nb, axis=1)
         self.u_prev = cmd
         self._solver = None    # set up afresh next step
