@@ -68,7 +68,7 @@ from .model import ObjectParams, PlanarMotion, contact_vehicle_scalar
 from .model3d import (Motion6, Object3DParams, base_specific_force3_rate_scalar, base_specific_force3_scalar,
                       contact_vehicle3_scalar_fn)
 from .planners import PlannerParams, VehicleInput, make_planner
-from .planners3d import Fmpa3DParams, VehicleInput3D, make_planner3d
+from .planners3d import Fmpa3DParams, Mpc3DParams, VehicleInput3D, make_planner3d
 from .platform import PlanarLegChecker, PlatformLimits, ScalarPlatformLimiter
 from .platform3d import Platform3DLimits, ScalarLegChecker3D, ScalarPlatform3DLimiter
 from .filters import lowpass2
@@ -138,7 +138,7 @@ class FirmwareParams:
     """"planar": the planar firmware (y2, z2, theta2; the IMU's f_y, f_z, omega_x); "3d": the
     6-DOF firmware (all six IMU channels, a 6-DOF planner, the 6-DOF limiter and the full
     inverse kinematics, docs/HIL3D.md); "auto": "3d" for a planner that only exists in 6-DOF
-    (fmpa3d), else "planar". ``aac hil`` on a 3-D scenario sets "3d"."""
+    (fmpa3d, mpc3d), else "planar". ``aac hil`` on a 3-D scenario sets "3d"."""
     imu_max_age_s: float = 0.02
     """An IMU reading older than this is stale (3 ms latency + 3 lost samples)."""
     imu_hold_s: float = 0.5
@@ -356,7 +356,8 @@ class FirmwareParams:
         """Whether the 6-DOF firmware runs (see ``motion``)."""
         if self.motion == "auto":
             from .planners import PLANNER_NAMES
-            return self.planner not in PLANNER_NAMES and self.planner == "fmpa3d"
+            from .planners3d import PLANNER3D_NAMES
+            return self.planner not in PLANNER_NAMES and self.planner in PLANNER3D_NAMES
         return self.motion == "3d"
 
     @property
@@ -401,6 +402,7 @@ class FirmwareConfig:
     limits3d: Platform3DLimits | None = None
     """The 6-DOF limits (None: the planar limits' 6-DOF form, Platform3DLimits.from_planar)."""
     fmpa3d: Fmpa3DParams = field(default_factory=Fmpa3DParams)
+    mpc3d: Mpc3DParams = field(default_factory=Mpc3DParams)
 
     @classmethod
     def from_config(cls, config: Any) -> "FirmwareConfig":
@@ -423,7 +425,8 @@ class FirmwareConfig:
             leg_rate_max_m_s=getattr(platform, "leg_rate_max_m_s", 0.5),
             model3d=config.model3d_params() if hasattr(config, "model3d_params") else None,
             limits3d=config.limits3d() if hasattr(config, "limits3d") else None,
-            fmpa3d=getattr(getattr(config, "planner", None), "fmpa3d", None) or Fmpa3DParams())
+            fmpa3d=getattr(getattr(config, "planner", None), "fmpa3d", None) or Fmpa3DParams(),
+            mpc3d=getattr(getattr(config, "planner", None), "mpc3d", None) or Mpc3DParams())
 
     def object3d(self) -> Object3DParams:
         return self.model3d if self.model3d is not None else Object3DParams.from_planar(self.model)
@@ -507,7 +510,8 @@ class Firmware:
             self.model3d = cfg.object3d()
             limits3d = cfg.platform3d_limits()
             self.estimator = VehicleMotionEstimator3D(cfg.estimator)
-            self.planner = make_planner3d(p.planner, self.model3d, limits3d, cfg.planner.washout, cfg.fmpa3d)
+            self.planner = make_planner3d(p.planner, self.model3d, limits3d, cfg.planner.washout, cfg.fmpa3d,
+                                          cfg.mpc3d, self.geometry, cfg.leg_rate_max_m_s)
             self.kin = LegKinematics6(self.geometry)
             self.limiter = ScalarPlatform3DLimiter(
                 limits3d, ScalarLegChecker3D(self.geometry, cfg.leg_rate_max_m_s, limits3d.leg_margin_m))

@@ -56,6 +56,7 @@ __all__ = [
     "contact_vehicle3",
     "contact_vehicle3_scalar",
     "contact_vehicle3_scalar_fn",
+    "contact_outputs3_fn",
     "spin_lever_m",
     "planar_contact",
 ]
@@ -384,24 +385,15 @@ def contact_vehicle3(f_imu_vehicle, omega1, alpha1, r_imu_vehicle_m, platform: M
     return contact_from_tray3(_mtv(r2, f_q), w1_3 + w2, _mtv(r2, a1) + np.cross(w1_3, w2) + a2, p)
 
 
-@functools.lru_cache(maxsize=16)
-def contact_vehicle3_scalar_fn(p: Object3DParams):
-    """The scalar vehicle form with the object's constants bound.
-
-    ``fn(f_base, omega1, alpha1, q2, qd2, qdd2) -> (f_tx, f_ty, f_n, mu, m_x, m_y, m_z, n_min,
-    spin_margin)``: ``f_base`` the specific force at the *base centre* in vehicle axes (carry an
-    IMU reading there with :func:`base_specific_force3` first), ``omega1``, ``alpha1`` the
-    vehicle's body rates (3 floats each), ``q2, qd2, qdd2`` the platform's coordinates and their
-    time derivatives (6 floats each). Plain float arithmetic (about 10x faster than the array
-    form for one instant); tested against :func:`contact_vehicle3`.
-    """
+def _contact_outputs_fn(p: Object3DParams, sin, cos):
+    """The vehicle form's arithmetic up to its outputs, the object's constants bound:
+    ``core(f_base, omega1, alpha1, q2, qd2, qdd2) -> (f_tx, f_ty, f_n, m_x, m_y, m_z)``, each
+    argument a sequence of its components (3 or 6). Elementwise: plain floats with math's sin and
+    cos (:func:`contact_vehicle3_scalar_fn`), arrays with numpy's (:func:`contact_outputs3_fn`)."""
     g_dz, h0 = float(p.dz), float(p.h0)
     kx, ky, kz = float(p.k_xx), float(p.k_yy), float(p.k_zz)
-    inv_bx, inv_by = 1.0 / p.b_x, 1.0 / p.b_y
-    spin = float(p.mu_s) * p.spin_lever_m
-    cos, sin, sqrt, inf = math.cos, math.sin, math.sqrt, math.inf
 
-    def fn(f_base, omega1, alpha1, q2, qd2, qdd2):
+    def core(f_base, omega1, alpha1, q2, qd2, qdd2):
         fx, fy, fz = f_base
         wx, wy, wz = omega1
         ax, ay, az = alpha1
@@ -455,6 +447,40 @@ def contact_vehicle3_scalar_fn(p: Object3DParams):
         hz = kz * alz + (ox * ky * oy - oy * kx * ox)
         m_x = hx - g_dz * f_ty
         m_y = hy + g_dz * f_tx
+        return f_tx, f_ty, f_n, m_x, m_y, hz
+
+    return core
+
+
+@functools.lru_cache(maxsize=16)
+def contact_outputs3_fn(p: Object3DParams):
+    """The vehicle form's outputs over arrays (a planner's prediction knots), constants bound:
+    ``fn(f_base, omega1, alpha1, q2, qd2, qdd2) -> (f_tx, f_ty, f_n, m_x, m_y, m_z)``, each
+    argument with its components on the *first* axis ((3, ...) resp. (6, ...)), f_base at the
+    base centre (as for :func:`contact_vehicle3_scalar_fn`). Elementwise numpy: one call
+    evaluates many knots (and finite-difference perturbations of them) for the cost of a few;
+    tested against :func:`contact_vehicle3`."""
+    return _contact_outputs_fn(p, np.sin, np.cos)
+
+
+@functools.lru_cache(maxsize=16)
+def contact_vehicle3_scalar_fn(p: Object3DParams):
+    """The scalar vehicle form with the object's constants bound.
+
+    ``fn(f_base, omega1, alpha1, q2, qd2, qdd2) -> (f_tx, f_ty, f_n, mu, m_x, m_y, m_z, n_min,
+    spin_margin)``: ``f_base`` the specific force at the *base centre* in vehicle axes (carry an
+    IMU reading there with :func:`base_specific_force3` first), ``omega1``, ``alpha1`` the
+    vehicle's body rates (3 floats each), ``q2, qd2, qdd2`` the platform's coordinates and their
+    time derivatives (6 floats each). Plain float arithmetic (about 10x faster than the array
+    form for one instant); tested against :func:`contact_vehicle3`.
+    """
+    core = _contact_outputs_fn(p, math.sin, math.cos)
+    inv_bx, inv_by = 1.0 / p.b_x, 1.0 / p.b_y
+    spin = float(p.mu_s) * p.spin_lever_m
+    sqrt, inf = math.sqrt, math.inf
+
+    def fn(f_base, omega1, alpha1, q2, qd2, qdd2):
+        f_tx, f_ty, f_n, m_x, m_y, hz = core(f_base, omega1, alpha1, q2, qd2, qdd2)
         mu = sqrt(f_tx * f_tx + f_ty * f_ty) / f_n if f_n > 0.0 else inf
         tip_x = (m_x if m_x >= 0.0 else -m_x) * inv_by
         tip_y = (m_y if m_y >= 0.0 else -m_y) * inv_bx

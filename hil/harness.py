@@ -483,14 +483,14 @@ def default_firmware_factory(config, planner_name: str, bus: can.BusABC, clock) 
 
 def firmware_config3d(planner_name: str, config):
     """(the 6-DOF planner's name, the configuration with ``firmware.motion = "3d"``) for a run on
-    a 3-D scenario: a planar planner name maps to its 3-D twin (fmpa3 -> fmpa3d, unactuated and
+    a 3-D scenario: a planar planner name maps to its 3-D twin (fmpa3 -> fmpa3d, mpc -> mpc3d, unactuated and
     washout keep their names: ``tools.simulate3d.PLANNER3D_OF``); ValueError naming the 3-D
     planners for a planner without one."""
     from firmware_py.planners3d import PLANNER3D_NAMES
-    twins = {"unactuated": "unactuated", "washout": "washout", "fmpa3": "fmpa3d", "fmpa3d": "fmpa3d"}
+    from firmware_py.planners3d import PLANNER3D_OF as twins
     if planner_name not in twins:
         raise ValueError(f"planner {planner_name!r} has no 3-D form: for a 3-D scenario use one of "
-                         f"{', '.join(PLANNER3D_NAMES)} (fmpa3 runs as fmpa3d)")
+                         f"{', '.join(PLANNER3D_NAMES)} (fmpa3 runs as fmpa3d, mpc as mpc3d)")
     name3d = twins[planner_name]
     firmware = getattr(config, "firmware", None)
     if firmware is not None and dataclasses.is_dataclass(config):

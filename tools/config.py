@@ -12,7 +12,7 @@ a :class:`ConfigError` that names the file and the dotted key.
     [platform.limits]   tilt, rate, stroke       (firmware_py.platform.PlatformLimits)
     [cost]              c1..c14 and limits       (firmware_py.cost.CostParams)
     [planner.NAME]      per-planner parameters   (firmware_py.planners.PlannerParams; 3-D:
-                        [planner.fmpa3d], firmware_py.planners3d.Fmpa3DParams; the 3-D washout
+                        [planner.fmpa3d], [planner.mpc3d] (firmware_py.planners3d); the 3-D washout
                         reads [planner.washout])
     [scenario.NAME]     horizontal, wave, and the families rough, sill, vibration, accel, ramp
                                                  (hil.vehicle.ScenarioParams, hil/families.py);
@@ -51,7 +51,7 @@ from firmware_py.kinematics import GeometryParams, StewartGeometry
 from firmware_py.model import ObjectParams
 from firmware_py.model3d import Object3DParams
 from firmware_py.planners import PlannerParams
-from firmware_py.planners3d import Fmpa3DParams
+from firmware_py.planners3d import Fmpa3DParams, Mpc3DParams
 from firmware_py.platform import PlatformLimits
 from firmware_py.platform3d import Platform3DLimits
 from firmware_py.trajectory import LegLimits
@@ -115,9 +115,11 @@ class ScenarioSection(ScenarioParams):
 class PlannerSection(PlannerParams):
     """The ``[planner]`` section: the planar planners' tables (:class:`firmware_py.planners.
     PlannerParams`) and ``[planner.fmpa3d]`` (``[planner.fmpa3d.pendulum]`` its pendulum) of the
-    6-DOF FMPA (:class:`firmware_py.planners3d.Fmpa3DParams`)."""
+    6-DOF FMPA (:class:`firmware_py.planners3d.Fmpa3DParams`), ``[planner.mpc3d]`` of the 6-DOF
+    MPC (:class:`firmware_py.planners3d.Mpc3DParams`)."""
 
     fmpa3d: Fmpa3DParams = field(default_factory=Fmpa3DParams)
+    mpc3d: Mpc3DParams = field(default_factory=Mpc3DParams)
 
 
 @dataclass(frozen=True)

@@ -209,15 +209,13 @@ def write_hil3d_run(result: HilResult, reference, staging: Path, planner_request
 def ideal_reference3d(planner_name: str, config: Config, scenario):
     """The 3-D ideal run (:func:`tools.simulate3d.run_simulation3d`) of ``planner_name``'s 6-DOF
     twin on ``scenario``: the reference of a 3-D HIL run. ValueError for a planner with no twin."""
-    from firmware_py.planners3d import make_planner3d
     from hil.harness import firmware_config3d
 
-    from .simulate3d import run_simulation3d, settings_from_config
+    from .simulate3d import planner3d_from_config, run_simulation3d, settings_from_config
 
     name3d, _ = firmware_config3d(planner_name, config)
     settings = settings_from_config(config)
-    planner = make_planner3d(name3d, settings.model, settings.limits, config.planner.washout,
-                             config.planner.fmpa3d)
+    planner = planner3d_from_config(name3d, config, settings)
     return run_simulation3d(scenario, planner, settings)
 
 

@@ -25,7 +25,7 @@ from firmware_py.kinematics import GeometryParams, StewartGeometry
 from firmware_py.model import ContactForces
 from firmware_py.model3d import (Contact3D, Motion6, Object3DParams, contact_world3, specific_force_vehicle3,
                                  vehicle_body_rates)
-from firmware_py.planners3d import PLANNER3D_NAMES, Planner3D, VehicleInput3D, make_planner3d
+from firmware_py.planners3d import PLANNER3D_NAMES, PLANNER3D_OF, Planner3D, VehicleInput3D, make_planner3d
 from firmware_py.platform3d import (LegChecker3D, Platform3DLimits, ScalarLegChecker3D, ScalarPlatform3DLimiter,
                                    motion_limits_report)
 from hil.scenarios3d import VehicleTrajectory3D, load_scenario3d
@@ -38,9 +38,6 @@ __all__ = ["Simulation3DSettings", "Simulation3DResult", "run_simulation3d", "co
            "plot_run3d", "PLANNER3D_OF", "planner3d_name", "settings_from_config", "simulate3d_run",
            "simulate3d_command", "main"]
 
-#: The command line's planner names -> the 6-DOF planner run on a 3-D scenario: the planar
-#: planners that have a 3-D form (fmpa3's generalisation is fmpa3d); the others have none.
-PLANNER3D_OF = {"unactuated": "unactuated", "washout": "washout", "fmpa3": "fmpa3d", "fmpa3d": "fmpa3d"}
 
 
 @dataclass(frozen=True)
@@ -86,8 +83,16 @@ def planner3d_name(name: str) -> str:
     planners when it has no 3-D form."""
     if name not in PLANNER3D_OF:
         raise ValueError(f"planner {name!r} has no 3-D form: for a 3-D scenario use one of "
-                         f"{', '.join(PLANNER3D_NAMES)} (fmpa3 runs as fmpa3d)")
+                         f"{', '.join(PLANNER3D_NAMES)} (fmpa3 runs as fmpa3d, mpc as mpc3d)")
     return PLANNER3D_OF[name]
+
+
+def planner3d_from_config(name3d: str, config, settings: Simulation3DSettings | None = None) -> Planner3D:
+    """The 6-DOF planner ``name3d`` with its ``[planner.*]`` table of ``config`` (a
+    :class:`tools.config.Config`) and the run's object, limits and legs."""
+    s = settings if settings is not None else settings_from_config(config)
+    return make_planner3d(name3d, s.model, s.limits, config.planner.washout, config.planner.fmpa3d,
+                          config.planner.mpc3d, StewartGeometry.from_params(s.geometry), s.leg_rate_max_m_s)
 
 
 def settings_from_config(config) -> Simulation3DSettings:
@@ -275,7 +280,7 @@ def simulate3d_run(scenario_spec: str, planner_name: str, out_dir: Path, config,
         return EXIT_BAD_INPUT
     scenario = load_scenario3d(scenario_spec, config.scenario.scenarios3d(), config.scenario)
     settings = settings_from_config(config)
-    planner = make_planner3d(name3d, settings.model, settings.limits, config.planner.washout, config.planner.fmpa3d)
+    planner = planner3d_from_config(name3d, config, settings)
     result = run_simulation3d(scenario, planner, settings, progress=Progress("simulate", enabled=not quiet))
     summary = {**summary3d(result), "mode": "simulate", "model": "3-D",
                "planner_requested": planner_name, "config": config_to_dict(config)}

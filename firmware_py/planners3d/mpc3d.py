@@ -1,0 +1,256 @@
+"""The constrained receding-horizon planner (MPC) in 6-DOF: the planar MPC
+(:class:`firmware_py.planners.mpc.MpcPlanner`, one warm-started OSQP problem per control step)
+over five of the tray's coordinates, x2, y2, z2, rx2, ry2; the yaw rz2 is held at 0 by a PD law
+outside the QP (no planner needs yaw, DESIGN.md section 10).
+
+The formulation is the planar one with more blocks (docs/PLANNERS.md, "mpc3d"):
+
+- variables: per axis the blocked reference accelerations (the same :class:`BlockedModel`, the
+  same block lengths), plus one slack on the object's limits;
+- prediction: the vehicle's low band (specific force f, body rates omega1 and alpha1, all three
+  axes) extrapolated over the horizon with a decaying rate, as the planar MPC does on f_y, f_z,
+  omega_x, alpha_x; the drives' lag and delay are in the per-axis model when configured;
+- the object's outputs at the force knots (f_tx, f_ty, f_n, m_x, m_y: the vehicle form of
+  :mod:`firmware_py.model3d`, :func:`~firmware_py.model3d.contact_outputs3_fn`) linearised about
+  the previous plan by central differences over the knots in one vectorised call;
+- cost: (f_tx^2 + f_ty^2) / g^2 integrated, jerk, return to centre (the tilt pair to
+  :func:`.base.tilt_towards` of the low-passed force), rates, terminal rate, slack;
+- hard rows: acceleration box, the stroke box, the tilt cone as the octagon circumscribing it
+  (|rx|, |ry| <= tilt_max and |rx +- ry| <= sqrt(2) tilt_max: the QP never forbids a tilt the
+  limiter admits, so a state inside the cone is always feasible; the limiter downstream clips
+  the exact cone, at most 8 % smaller on the octagon's corners), the rates per axis, every leg's
+  length and rate through the 6-DOF Jacobian (rz column dropped);
+- soft rows (one slack): the friction cone as a polygon of ``friction_faces`` faces inscribed in
+  |f_t| <= friction_share mu_s f_n, f_n >= f_n_min, and the four tipping edges of the
+  rectangular base (f_n / 2 -+ m_x / b_y, f_n / 2 -+ m_y / b_x >= n_min_min).
+
+On planar input (f_x = 0, no roll or yaw) the x2 and ry2 plans are 0 and the rest is the planar
+MPC's problem with the cone's polygon for its two friction rows (tests/test_mpc3d.py).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from ..filters import lowpass1, lowpass2
+from ..model3d import Motion6, Object3DParams, contact_outputs3_fn
+from ..planners.mpc import MpcParams, MpcPlanner
+from ..platform3d import Platform3DLimits
+from .base import Planner3D, VehicleInput3D, tilt_towards
+
+__all__ = ["AXES3D", "Mpc3DParams", "Mpc3DPlanner", "contact_linear3"]
+
+#: the tray coordinates the 6-DOF QP moves (rz2 is held outside it)
+AXES3D = ("x2", "y2", "z2", "rx2", "ry2")
+#: their columns in the 6-DOF coordinates (x, y, z, rx, ry, rz)
+_COLS = np.arange(5)
+
+
+@dataclass(frozen=True)
+class Mpc3DParams(MpcParams):
+    """The ``[planner.mpc3d]`` section: :class:`~firmware_py.planners.mpc.MpcParams`' keys with
+    the per-axis tuples over (x2, y2, z2, rx2, ry2) (``pitch_lowpass_hz`` applies to all three
+    body rates), plus:
+
+    Attributes:
+        friction_faces: faces of the polygon standing for the friction cone (>= 4, even).
+        yaw_hold_hz: the PD law holding rz2 at 0 [Hz].
+    """
+
+    weight_jerk: tuple[float, float, float, float, float] = (1e-7, 1e-7, 1e-7, 1e-8, 1e-8)
+    weight_acceleration: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    weight_position: tuple[float, float, float, float, float] = (0.05, 0.05, 0.05, 0.5, 0.5)
+    weight_rate: tuple[float, float, float, float, float] = (3.0, 3.0, 3.0, 3.0, 3.0)
+    weight_terminal_rate: tuple[float, float, float, float, float] = (0.1, 0.1, 0.1, 0.1, 0.1)
+    friction_faces: int = 8
+    yaw_hold_hz: float = 2.0
+
+    SECTION: ClassVar[str] = "planner.mpc3d"
+    N_AXES: ClassVar[int] = len(AXES3D)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        f = self.friction_faces
+        if isinstance(f, bool) or not isinstance(f, int) or f < 4 or f % 2:
+            raise ValueError(f"{self.SECTION}.friction_faces must be an even integer >= 4, got {f!r}")
+        if not (isinstance(self.yaw_hold_hz, (int, float)) and math.isfinite(self.yaw_hold_hz) and self.yaw_hold_hz > 0):
+            raise ValueError(f"{self.SECTION}.yaw_hold_hz must be a positive number, got {self.yaw_hold_hz!r}")
+
+
+def contact_linear3(p: Object3DParams, veh: np.ndarray, q, qd, qdd, yaw_rad: float = 0.0,
+                    jacobian: bool = True, step: float = 1e-5):
+    """The object's outputs (f_tx, f_ty, f_n, m_x, m_y) at knots and their Jacobian with respect
+    to the tray's (q, qd, qdd) on :data:`AXES3D`.
+
+    ``veh`` (9, k): the vehicle's specific force at the base centre, omega1, alpha1 (vehicle
+    axes); q, qd, qdd (k, 5) in :data:`AXES3D` order (rz2 = ``yaw_rad``, its rates 0). Returns
+    (values (5, k), jac (5, k, 3, 5)) with jac[o, k, v, a] = d out_o / d (v-th derivative of
+    axis a), by central differences of ``step`` (the outputs are linear in qdd, quadratic in qd:
+    exact there up to rounding; O(step^2) in q); jac is None with ``jacobian=False``.
+    """
+    fn = contact_outputs3_fn(p)
+    k = q.shape[0]
+    f, w, a = veh[0:3], veh[3:6], veh[6:9]
+    motion = np.zeros((3, 6, k))                        # (derivative, coordinate, knot)
+    motion[0, :5], motion[1, :5], motion[2, :5] = q.T, qd.T, qdd.T
+    motion[0, 5] = yaw_rad
+    if not jacobian:
+        out = fn(f, w, a, motion[0], motion[1], motion[2])
+        return np.stack(out[:5]), None
+    n = 1 + 2 * 15
+    pert = np.broadcast_to(motion[:, :, None, :], (3, 6, n, k)).copy()
+    j = 1
+    for v in range(3):
+        for ax in range(5):
+            pert[v, ax, j] += step
+            pert[v, ax, j + 1] -= step
+            j += 2
+    fb = np.broadcast_to(f[:, None, :], (3, n, k))
+    wb = np.broadcast_to(w[:, None, :], (3, n, k))
+    ab = np.broadcast_to(a[:, None, :], (3, n, k))
+    out = np.stack(fn(fb, wb, ab, pert[0], pert[1], pert[2])[:5])     # (5, n, k)
+    d = (out[:, 1::2] - out[:, 2::2]) / (2.0 * step)                  # (5, 15, k)
+    jac = d.reshape(5, 3, 5, k).transpose(0, 3, 1, 2)                 # (5, k, 3, 5)
+    return out[:, 0], np.ascontiguousarray(jac)
+
+
+class Mpc3DPlanner(MpcPlanner, Planner3D):
+    """The 6-DOF receding-horizon QP planner (module docstring); the QP's assembly, solve and
+    fallback are :class:`MpcPlanner`'s, over :data:`AXES3D`."""
+
+    name = "mpc3d"
+    axes = AXES3D
+    TILT_COLS = slice(3, 5)
+    TANGENTIAL = (0, 1)
+    N_OUT = 5
+    REFRESH_TOL = (0.2, 0.2, 0.2, 0.05, 0.05, 0.05, 0.5, 0.5, 0.5)
+    LEG_TOL = (0.002, 0.002, 0.002, 0.01, 0.01)
+    LEG_COLS = slice(0, 5)
+
+    def __init__(self, params: Mpc3DParams = Mpc3DParams(), model: Object3DParams = Object3DParams(),
+                 limits: Platform3DLimits = Platform3DLimits(), geometry=None, leg_rate_max_m_s: float = 0.5):
+        super().__init__(params, model, None, limits, geometry, leg_rate_max_m_s)
+        nf = params.friction_faces
+        angles = 2.0 * math.pi * np.arange(nf) / nf
+        self._faces = np.stack((np.cos(angles), np.sin(angles)), axis=1)     # (nf, 2)
+        self.OBJECT_ROWS = (tuple((f"fric_{i}", -1.0) for i in range(nf))
+                            + (("f_n", 1.0), ("tip_x_pos", 1.0), ("tip_x_neg", 1.0),
+                               ("tip_y_pos", 1.0), ("tip_y_neg", 1.0)))
+
+    # ------------------------------------------------------------------ the hooks
+    def _limit_arrays(self):
+        L = self.limits
+        s, t = (L.stroke_max_m, L.stroke_rate_max_m_s, L.stroke_acc_max_m_s2), \
+            (L.tilt_max_rad, L.tilt_rate_max_rad_s, L.tilt_acc_max_rad_s2)
+        return tuple(np.array([s[i], s[i], s[i], t[i], t[i]]) for i in range(3))
+
+    def _tipping(self):
+        return ((3, self.model.b_y), (4, self.model.b_x))
+
+    def _axes_of(self, v) -> np.ndarray:
+        return np.asarray(v, dtype=float)[_COLS]
+
+    def _pose6(self, q0: np.ndarray) -> np.ndarray:
+        return np.array([q0[0], q0[1], self.geometry.h0_m + q0[2], q0[3], q0[4], self._yaw])
+
+    def _extra_rows(self):
+        return (("tilt_diag", 2 * self.nb),)
+
+    def _fill_extra_rows(self, mask, A, l, u) -> None:
+        nb, r = self.nb, self.rows["tilt_diag"]
+        rx, ry = slice(3 * nb, 4 * nb), slice(4 * nb, 5 * nb)
+        plus, minus = slice(r.start, r.start + nb), slice(r.start + nb, r.stop)
+        for rows, sign in ((plus, 1.0), (minus, -1.0)):
+            mask[rows, rx] = True
+            mask[rows, ry] = True
+            A[rows, rx] = self.Sq_u
+            A[rows, ry] = sign * self.Sq_u
+
+    def _extra_bounds(self, S_free_q: np.ndarray) -> None:
+        lim = math.sqrt(2.0) * self._q_max[3]
+        free = np.concatenate((S_free_q[:, 3] + S_free_q[:, 4], S_free_q[:, 3] - S_free_q[:, 4]))
+        r = self.rows["tilt_diag"]
+        self.u[r] = lim - free
+        self.l[r] = -lim - free
+
+    def _reset_input(self) -> None:
+        p, dt = self.params, self.dt_s
+        fs = 1.0 / dt
+        corner = min(p.input_lowpass_hz, 0.45 * fs)
+        corner_rot = min(p.pitch_lowpass_hz, 0.45 * fs)
+        corners = np.array([corner] * 3 + [corner_rot] * 6)          # f (3), omega1 (3), alpha1 (3)
+        self.lowpass = [lowpass2(c, fs) for c in corners]
+        lead = math.sqrt(2.0) / (2.0 * math.pi)
+        self.lowpass_lead_s = lead / corners
+        self.target_lowpass = [lowpass2(min(p.target_lowpass_hz, 0.45 * fs), fs) for _ in range(3)]
+        self.rate_lowpass = [lowpass1(min(p.rate_lowpass_hz, 0.45 * fs), fs) for _ in range(9)]
+        T = p.prediction_decay_s
+        self._ramp_force = self.lowpass_lead_s[:, None] + T * (1.0 - np.exp(-self.tau_force / T))[None, :]
+        self._low_prev = None
+        self._yaw = 0.0
+        self._yaw_rate = 0.0
+
+    def _predict_vehicle(self, u: VehicleInput3D):
+        """Low band of (f, omega1, alpha1) extrapolated at the force knots (9, kf)."""
+        x = np.concatenate((np.asarray(u.f_vehicle, float), np.asarray(u.omega1_rad_s, float),
+                            np.asarray(u.alpha1_rad_s2, float)))
+        if self._low_prev is None:
+            for filt, x0 in zip(self.lowpass, x):
+                filt.reset(x0)
+            for filt, x0 in zip(self.target_lowpass, x[:3]):
+                filt.reset(x0)
+        target = [filt(v) for filt, v in zip(self.target_lowpass, x[:3])]
+        self.tilt_target = np.array(tilt_towards(*target, self.limits.tilt_max_rad))
+        low = np.array([filt(v) for filt, v in zip(self.lowpass, x)])
+        if self._low_prev is None:
+            for filt in self.rate_lowpass:
+                filt.reset(0.0)
+            rate = np.zeros(9)
+        else:
+            rate = np.array([filt(v) for filt, v in zip(self.rate_lowpass, (low - self._low_prev) / self.dt_s)])
+        self._low_prev = low
+        pred = low[:, None] + rate[:, None] * self._ramp_force
+        # the body rates integrate the body accelerations' low band (held)
+        pred[3:6] = (low[3:6] + rate[3:6] * self.lowpass_lead_s[3:6])[:, None] + low[6:9, None] * self.tau_force
+        return pred, None
+
+    def _contact(self, veh, q, qd, qdd, jacobian: bool):
+        return contact_linear3(self.model, veh, q, qd, qdd, self._yaw, jacobian=jacobian)
+
+    def _object_bounds(self, c: np.ndarray, refresh: bool) -> None:
+        """Friction polygon n_j . f_t <= m cos(pi / nf) f_n (inscribed in the share of the cone),
+        f_n >= f_n_min, the four edges f_n / 2 -+ m_x / b_y, f_n / 2 -+ m_y / b_x >= n_min_min."""
+        p, A, l, ub, rows = self.params, self.A, self.l, self.u, self.rows
+        nf = len(self._faces)
+        m = p.friction_share * self.model.mu_s * math.cos(math.pi / nf)
+        by, bx = self.model.b_y, self.model.b_x
+        c_tx, c_ty, c_fn, c_mx, c_my = c
+        for i, (nx, ny) in enumerate(self._faces):
+            ub[rows[f"fric_{i}"]] = -(nx * c_tx + ny * c_ty - m * c_fn)
+        l[rows["f_n"]] = p.f_n_min_m_s2 - c_fn
+        l[rows["tip_x_pos"]] = p.n_min_min_m_s2 - (0.5 * c_fn - c_mx / by)
+        l[rows["tip_x_neg"]] = p.n_min_min_m_s2 - (0.5 * c_fn + c_mx / by)
+        l[rows["tip_y_pos"]] = p.n_min_min_m_s2 - (0.5 * c_fn - c_my / bx)
+        l[rows["tip_y_neg"]] = p.n_min_min_m_s2 - (0.5 * c_fn + c_my / bx)
+        if refresh:
+            nu = self.n_u
+            A_tx, A_ty, A_fn, A_mx, A_my = self.A_out
+            for i, (nx, ny) in enumerate(self._faces):
+                A[rows[f"fric_{i}"], :nu] = nx * A_tx + ny * A_ty - m * A_fn
+            A[rows["f_n"], :nu] = A_fn
+            A[rows["tip_x_pos"], :nu] = 0.5 * A_fn - A_mx / by
+            A[rows["tip_x_neg"], :nu] = 0.5 * A_fn + A_mx / by
+            A[rows["tip_y_pos"], :nu] = 0.5 * A_fn - A_my / bx
+            A[rows["tip_y_neg"], :nu] = 0.5 * A_fn + A_my / bx
+
+    # ------------------------------------------------------------------ the step
+    def step(self, u: VehicleInput3D, state: Motion6) -> np.ndarray:
+        """(x2'', y2'', z2'', rx2'', ry2'', rz2'') for [t, t + dt): the QP's five, the yaw's PD."""
+        self._yaw = float(state.q[5])
+        cmd = super().step(u, state)
+        w = 2.0 * math.pi * self.params.yaw_hold_hz
+        yaw_acc = -(w * w) * self._yaw - 2.0 * w * float(state.qd[5])
+        return np.array([cmd[0], cmd[1], cmd[2], cmd[3], cmd[4], yaw_acc])
