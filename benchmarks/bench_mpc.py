@@ -8,6 +8,11 @@ the thread CPU time (``time.thread_time``) excludes the time the thread was not 
 The budget (issue 9): p99 <= 1 ms at 200 Hz. For the firmware's whole cycle in the timing
 check's compute-alone mode: ``aac timing --rate 200 --duration 20 --simulated-clock --config F``
 (or ``--planner mpc``).
+
+A 3-D scenario (``turn``, ``lane-change``, ``slalom``, ``side-sill``, ``brake-in-turn``,
+``turn:SEED``, ...) times the 6-DOF MPC (``mpc3d``, what ``--planner mpc`` runs there) the same
+way in the 3-D ideal loop (:func:`tools.simulate3d.run_simulation3d`, its limiter and IK); the
+3-D firmware's whole cycle with it: ``benchmarks/bench_firmware3d.py --planner mpc``.
 """
 from __future__ import annotations
 
@@ -52,6 +57,36 @@ def bench(scenario_name: str, cfg) -> dict:
             "refreshes": d["mpc_refreshes"], "fallbacks": d["mpc_fallbacks"], "inaccurate": d["mpc_inaccurate"]}
 
 
+def bench3d(scenario_name: str, cfg) -> dict:
+    """:func:`bench` for the 6-DOF MPC on a 3-D scenario (the ideal 3-D loop)."""
+    from hil.scenarios3d import load_scenario3d
+    from tools.simulate3d import planner3d_from_config, run_simulation3d, settings_from_config
+
+    settings = settings_from_config(cfg)
+    planner = planner3d_from_config("mpc3d", cfg, settings)
+    times, cpu = [], []
+    inner = planner.step
+
+    def timed(u, state):
+        started, started_cpu = time.perf_counter(), time.thread_time()
+        command = inner(u, state)
+        times.append(time.perf_counter() - started)
+        cpu.append(time.thread_time() - started_cpu)
+        return command
+
+    planner.step = timed
+    scenario = load_scenario3d(scenario_name, cfg.scenario.scenarios3d(), cfg.scenario)
+    result = run_simulation3d(scenario, planner, settings)
+    us, cpu_us = np.asarray(times) * 1e6, np.asarray(cpu) * 1e6
+    d = planner.diagnostics()
+    return {"scenario": scenario_name, "steps": len(us), "median": float(np.median(us)),
+            "p99": float(np.percentile(us, 99)), "max": float(np.max(us)),
+            "cpu_median": float(np.median(cpu_us)), "cpu_p99": float(np.percentile(cpu_us, 99)),
+            "iterations_mean": d["mpc_iterations_mean"], "iterations_max": d["mpc_iterations_max"],
+            "refreshes": d["mpc_refreshes"], "fallbacks": d["mpc_fallbacks"], "inaccurate": d["mpc_inaccurate"],
+            "mu_peak": result.metrics["mu_peak"]}
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", action="append", help="scenario (repeatable; default horizontal and wave)")
@@ -61,8 +96,9 @@ def main(argv=None) -> None:
     print("| scenario | steps | median [us] | p99 [us] | max [us] | thread CPU median / p99 [us] "
           "| OSQP iterations mean / max | matrix refreshes | fallbacks | capped solves |")
     print("|---|---|---|---|---|---|---|---|---|---|")
+    from hil.scenarios3d import is_scenario3d
     for name in args.scenario or ("horizontal", "wave"):
-        r = bench(name, cfg)
+        r = bench3d(name, cfg) if is_scenario3d(name) else bench(name, cfg)
         print(f"| {r['scenario']} | {r['steps']} | {r['median']:.0f} | {r['p99']:.0f} | {r['max']:.0f} "
               f"| {r['cpu_median']:.0f} / {r['cpu_p99']:.0f} "
               f"| {r['iterations_mean']:.1f} / {r['iterations_max']} | {r['refreshes']} | {r['fallbacks']} "

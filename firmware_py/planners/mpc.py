@@ -689,7 +689,7 @@ class MpcPlanner(Planner):
         l[sq] = (-q_max[:, None] - S_free_q.T).reshape(-1)
         ub[sqd] = (qd_max[:, None] - S_free_qd.T).reshape(-1)
         l[sqd] = (-qd_max[:, None] - S_free_qd.T).reshape(-1)
-        self._extra_bounds(S_free_q)
+        self._extra_bounds(S_free_q, S_free_qd)
         # legs, linearised about the current pose: l = l0 + J (q - q0), l' = J qd
         q0 = self._axes_of(state.q)
         leg_refresh = self._leg_lin is None or bool((np.abs(q0 - self._leg_lin) > self._leg_tol).any())
@@ -709,8 +709,8 @@ class MpcPlanner(Planner):
         self.solve_us.append((time.perf_counter() - t0) * 1e6)
         return command
 
-    def _extra_bounds(self, S_free_q: np.ndarray) -> None:
-        """Bounds of :meth:`_extra_rows` for the free response at the state knots (ks, na)."""
+    def _extra_bounds(self, S_free_q: np.ndarray, S_free_qd: np.ndarray) -> None:
+        """Bounds of :meth:`_extra_rows` for the free response (q, qd) at the state knots (ks, na)."""
 
     def _needs_refresh(self, theta_knots: np.ndarray, veh: np.ndarray) -> bool:
         """Rebuild the matrices when the linearisation point moved (tilt 0.01 rad, force

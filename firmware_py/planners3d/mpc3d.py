@@ -18,8 +18,10 @@ The formulation is the planar one with more blocks (docs/PLANNERS.md, "mpc3d"):
 - hard rows: acceleration box, the stroke box, the tilt cone as the octagon circumscribing it
   (|rx|, |ry| <= tilt_max and |rx +- ry| <= sqrt(2) tilt_max: the QP never forbids a tilt the
   limiter admits, so a state inside the cone is always feasible; the limiter downstream clips
-  the exact cone, at most 8 % smaller on the octagon's corners), the rates per axis, every leg's
-  length and rate through the 6-DOF Jacobian (rz column dropped);
+  the exact cone, at most 8 % smaller on the octagon's corners), the same octagons for the tilt
+  rate's and the tilt acceleration's norm limits (the latter at the box's 0.9 share: inside the
+  limiter's norm), the translation rates per axis, every leg's length and rate through the
+  6-DOF Jacobian (rz column dropped);
 - soft rows (one slack): the friction cone as a polygon of ``friction_faces`` faces inscribed in
   |f_t| <= friction_share mu_s f_n, f_n >= f_n_min, and the four tipping edges of the
   rectangular base (f_n / 2 -+ m_x / b_y, f_n / 2 -+ m_y / b_x >= n_min_min).
@@ -38,6 +40,7 @@ import numpy as np
 from ..filters import lowpass1, lowpass2
 from ..model3d import Motion6, Object3DParams, contact_outputs3_fn
 from ..planners.mpc import MpcParams, MpcPlanner
+from ..platform import PlatformLimiter
 from ..platform3d import Platform3DLimits
 from .base import Planner3D, VehicleInput3D, tilt_towards
 
@@ -65,7 +68,10 @@ class Mpc3DParams(MpcParams):
     weight_position: tuple[float, float, float, float, float] = (0.05, 0.05, 0.05, 0.5, 0.5)
     weight_rate: tuple[float, float, float, float, float] = (3.0, 3.0, 3.0, 3.0, 3.0)
     weight_terminal_rate: tuple[float, float, float, float, float] = (0.1, 0.1, 0.1, 0.1, 0.1)
-    friction_faces: int = 8
+    block_steps: tuple[int, ...] = (1, 3, 6, 12, 24, 54)
+    leg_knots: int = 2
+    eps: float = 1e-3
+    friction_faces: int = 6
     yaw_hold_hz: float = 2.0
 
     SECTION: ClassVar[str] = "planner.mpc3d"
@@ -156,25 +162,59 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
     def _pose6(self, q0: np.ndarray) -> np.ndarray:
         return np.array([q0[0], q0[1], self.geometry.h0_m + q0[2], q0[3], q0[4], self._yaw])
 
+    def _build_structure(self) -> None:
+        """The planar layout, then the causal sparsity: a row at knot j (state, leg and object
+        rows alike) cannot depend on a block after j, and those entries (exact zeros of the
+        maps) are dropped from the fixed sparsity (about half the dense blocks' entries: a
+        cheaper matrix update and factorisation)."""
+        super()._build_structure()
+        nb, nu, rows = self.nb, self.n_u, self.rows
+        knot = np.full(self.n_con, -1)
+        for name in ("q", "qd"):
+            r = rows[name]
+            knot[r] = np.tile(np.arange(nb), self.na)
+        for name in ("leg", "legd"):
+            knot[rows[name]] = np.tile(self.leg_idx, 6)
+        for name in ("tilt_diag", "tiltd_diag", "tiltdd_diag"):
+            knot[rows[name]] = np.tile(np.arange(nb), 2)
+        for name, _ in self.OBJECT_ROWS:
+            knot[rows[name]] = np.arange(nb)
+        block = np.tile(np.arange(nb), self.na)                   # of each variable column
+        future = (knot[:, None] >= 0) & (block[None, :] > knot[:, None])
+        assert not np.any(self.A[:, :nu][future]), "a knot's row depends on a later block"
+        self.A_mask[:, :nu] &= ~future
+        self._A_mask_T = self.A_mask.T.copy()
+        self._future = future
+        r0, r1 = rows["fric_0"].start, rows[f"fric_{len(self._faces) - 1}"].stop
+        self._fric_rows = slice(r0, r1)
+
     def _extra_rows(self):
-        return (("tilt_diag", 2 * self.nb),)
+        """The tilt pair's diagonal faces of the octagons circumscribing the cone's norm limits:
+        tilt and tilt rate at the state knots, tilt acceleration per block."""
+        return tuple((name, 2 * self.nb) for name in ("tilt_diag", "tiltd_diag", "tiltdd_diag"))
 
     def _fill_extra_rows(self, mask, A, l, u) -> None:
-        nb, r = self.nb, self.rows["tilt_diag"]
+        nb = self.nb
         rx, ry = slice(3 * nb, 4 * nb), slice(4 * nb, 5 * nb)
-        plus, minus = slice(r.start, r.start + nb), slice(r.start + nb, r.stop)
-        for rows, sign in ((plus, 1.0), (minus, -1.0)):
-            mask[rows, rx] = True
-            mask[rows, ry] = True
-            A[rows, rx] = self.Sq_u
-            A[rows, ry] = sign * self.Sq_u
+        for name, m_u in (("tilt_diag", self.Sq_u), ("tiltd_diag", self.Sqd_u), ("tiltdd_diag", np.eye(nb))):
+            r = self.rows[name]
+            for rows, sign in ((slice(r.start, r.start + nb), 1.0), (slice(r.start + nb, r.stop), -1.0)):
+                mask[rows, rx] = True
+                mask[rows, ry] = True
+                A[rows, rx] = m_u
+                A[rows, ry] = sign * m_u
+        # the acceleration's octagon at the box's share of the limit (fixed bounds)
+        lim = math.sqrt(2.0) * PlatformLimiter.BRAKE_SHARE * self._qdd_max[3]
+        u[self.rows["tiltdd_diag"]] = lim
+        l[self.rows["tiltdd_diag"]] = -lim
 
-    def _extra_bounds(self, S_free_q: np.ndarray) -> None:
-        lim = math.sqrt(2.0) * self._q_max[3]
-        free = np.concatenate((S_free_q[:, 3] + S_free_q[:, 4], S_free_q[:, 3] - S_free_q[:, 4]))
-        r = self.rows["tilt_diag"]
-        self.u[r] = lim - free
-        self.l[r] = -lim - free
+    def _extra_bounds(self, S_free_q: np.ndarray, S_free_qd: np.ndarray) -> None:
+        for name, free, limit in (("tilt_diag", S_free_q, self._q_max[3]), ("tiltd_diag", S_free_qd, self._qd_max[3])):
+            lim = math.sqrt(2.0) * limit
+            both = np.concatenate((free[:, 3] + free[:, 4], free[:, 3] - free[:, 4]))
+            r = self.rows[name]
+            self.u[r] = lim - both
+            self.l[r] = -lim - both
 
     def _reset_input(self) -> None:
         p, dt = self.params, self.dt_s
@@ -228,8 +268,8 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
         m = p.friction_share * self.model.mu_s * math.cos(math.pi / nf)
         by, bx = self.model.b_y, self.model.b_x
         c_tx, c_ty, c_fn, c_mx, c_my = c
-        for i, (nx, ny) in enumerate(self._faces):
-            ub[rows[f"fric_{i}"]] = -(nx * c_tx + ny * c_ty - m * c_fn)
+        faces = self._faces
+        ub[self._fric_rows] = -(faces[:, :1] * c_tx + faces[:, 1:] * c_ty - m * c_fn).reshape(-1)
         l[rows["f_n"]] = p.f_n_min_m_s2 - c_fn
         l[rows["tip_x_pos"]] = p.n_min_min_m_s2 - (0.5 * c_fn - c_mx / by)
         l[rows["tip_x_neg"]] = p.n_min_min_m_s2 - (0.5 * c_fn + c_mx / by)
@@ -238,8 +278,8 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
         if refresh:
             nu = self.n_u
             A_tx, A_ty, A_fn, A_mx, A_my = self.A_out
-            for i, (nx, ny) in enumerate(self._faces):
-                A[rows[f"fric_{i}"], :nu] = nx * A_tx + ny * A_ty - m * A_fn
+            A[self._fric_rows, :nu] = (faces[:, 0, None, None] * A_tx + faces[:, 1, None, None] * A_ty
+                                       - m * A_fn).reshape(-1, nu)
             A[rows["f_n"], :nu] = A_fn
             A[rows["tip_x_pos"], :nu] = 0.5 * A_fn - A_mx / by
             A[rows["tip_x_neg"], :nu] = 0.5 * A_fn + A_mx / by
