@@ -37,7 +37,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ..filters import lowpass1, lowpass2
+from ..filters import SpectralGate, check_quiet_gate, lowpass1, lowpass2
 from ..model3d import Motion6, Object3DParams, contact_outputs3_fn
 from ..planners.mpc import MpcParams, MpcPlanner
 from ..platform import PlatformLimiter
@@ -61,6 +61,11 @@ class Mpc3DParams(MpcParams):
     Attributes:
         friction_faces: faces of the polygon standing for the friction cone (>= 4, even).
         yaw_hold_hz: the PD law holding rz2 at 0 [Hz].
+        quiet_gate_hz, quiet_gate_m_s2, quiet_band_hz, quiet_attack_s, quiet_release_s: the
+            do-no-harm gate of :class:`~.fmpa3d.Fmpa3DParams` (the same keys and defaults; 0 Hz:
+            off): a sustained band above quiet_gate_hz in f_z and in the rotation's push at the
+            object, (h0 + dz) alpha1 about x and y, blends the whole input to its quiet_band_hz
+            low band before the prediction sees it.
     """
 
     weight_jerk: tuple[float, float, float, float, float] = (1e-7, 1e-7, 1e-7, 1e-8, 1e-8)
@@ -73,6 +78,11 @@ class Mpc3DParams(MpcParams):
     eps: float = 1e-3
     friction_faces: int = 6
     yaw_hold_hz: float = 2.0
+    quiet_gate_hz: float = 4.0
+    quiet_gate_m_s2: tuple[float, float] = (0.15, 0.3)
+    quiet_band_hz: float = 0.1
+    quiet_attack_s: float = 0.05
+    quiet_release_s: float = 1.0
 
     SECTION: ClassVar[str] = "planner.mpc3d"
     N_AXES: ClassVar[int] = len(AXES3D)
@@ -84,6 +94,8 @@ class Mpc3DParams(MpcParams):
             raise ValueError(f"{self.SECTION}.friction_faces must be an even integer >= 4, got {f!r}")
         if not (isinstance(self.yaw_hold_hz, (int, float)) and math.isfinite(self.yaw_hold_hz) and self.yaw_hold_hz > 0):
             raise ValueError(f"{self.SECTION}.yaw_hold_hz must be a positive number, got {self.yaw_hold_hz!r}")
+        check_quiet_gate(self.SECTION, self.quiet_gate_hz, self.quiet_gate_m_s2, self.quiet_band_hz,
+                         self.quiet_attack_s, self.quiet_release_s)
 
 
 def contact_linear3(p: Object3DParams, veh: np.ndarray, q, qd, qdd, yaw_rad: float = 0.0,
@@ -231,12 +243,27 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
         self._ramp_force = self.lowpass_lead_s[:, None] + T * (1.0 - np.exp(-self.tau_force / T))[None, :]
         self._low_prev = None
         self._yaw = 0.0
-        self._yaw_rate = 0.0
+        self.quiet = [lowpass2(min(p.quiet_band_hz, 0.45 * fs), fs) for _ in range(9)]
+        self.gate = (SpectralGate(min(p.quiet_gate_hz, 0.45 * fs), fs, *p.quiet_gate_m_s2, attack_s=p.quiet_attack_s,
+                                  release_s=p.quiet_release_s, n_channels=3) if p.quiet_gate_hz > 0.0 else None)
+        self._lever_m = self.model.h0 + self.model.dz
+        self.open_min = 1.0
 
     def _predict_vehicle(self, u: VehicleInput3D):
         """Low band of (f, omega1, alpha1) extrapolated at the force knots (9, kf)."""
         x = np.concatenate((np.asarray(u.f_vehicle, float), np.asarray(u.omega1_rad_s, float),
                             np.asarray(u.alpha1_rad_s2, float)))
+        if self.gate is not None:
+            # do no harm (fmpa3d's quiet gate): a sustained fast band in f_z and in the
+            # rotation's push at the object blends the input to its quiet low band
+            if self._low_prev is None:
+                for filt, x0 in zip(self.quiet, x):
+                    filt.reset(x0)
+            quiet = np.array([filt(v) for filt, v in zip(self.quiet, x)])
+            w = self.gate.step(x[2], self._lever_m * x[6], self._lever_m * x[7])
+            self.open_min = min(self.open_min, w)
+            if w < 1.0:
+                x = quiet + w * (x - quiet)
         if self._low_prev is None:
             for filt, x0 in zip(self.lowpass, x):
                 filt.reset(x0)
@@ -285,6 +312,9 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
             A[rows["tip_x_neg"], :nu] = 0.5 * A_fn + A_mx / by
             A[rows["tip_y_pos"], :nu] = 0.5 * A_fn - A_my / bx
             A[rows["tip_y_neg"], :nu] = 0.5 * A_fn + A_my / bx
+
+    def diagnostics(self) -> dict:
+        return {**super().diagnostics(), "quiet_gate_open_min": self.open_min}
 
     # ------------------------------------------------------------------ the step
     def step(self, u: VehicleInput3D, state: Motion6) -> np.ndarray:
