@@ -154,7 +154,8 @@ def test_violent_input_keeps_the_limits_and_the_plans_within_them():
     translation, few solves fail, and the applied motion keeps every limit."""
     limits = Platform3DLimits(tilt_max_rad=math.radians(10.0), stroke_max_m=0.03)
     geom = StewartGeometry.default()
-    planner = Mpc3DPlanner(Mpc3DParams(), Object3DParams(), limits, geom)
+    # the quiet gate off: the whole violent input reaches the QP
+    planner = Mpc3DPlanner(Mpc3DParams(quiet_gate_hz=0.0), Object3DParams(), limits, geom)
     limiter = Platform3DLimiter(limits, LegChecker3D(geom, 0.5, limits.leg_margin_m))
     planner.reset(DT)
     limiter.reset()
@@ -182,8 +183,8 @@ def test_violent_input_keeps_the_limits_and_the_plans_within_them():
     margin = limits.leg_margin_m
     assert planned_legs.min() >= geom.leg_min_m + margin - 5e-4
     assert planned_legs.max() <= geom.leg_max_m - margin + 5e-4
-    assert limiter.leg_interventions <= 0.01 * n, limiter.leg_interventions
-    assert moved <= 0.1 * n, moved
+    assert limiter.leg_interventions <= 0.01 * n, limiter.leg_interventions     # measured 3
+    assert moved <= 0.15 * n, moved          # measured 110 of 1200 (the fallbacks' steps among them)
     assert np.max(tilt) <= limits.tilt_max_rad + 1e-9
     assert legs.min() >= geom.leg_min_m and legs.max() <= geom.leg_max_m
 

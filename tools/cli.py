@@ -67,7 +67,8 @@ _SCENARIO3D_HELP = ("; 3-D (6-DOF model, docs/PHYSICS3D.md): turn, lane-change, 
                     "brake-in-turn (parameters in [scenario.NAME]) or a CSV file with the columns "
                     "t,x1,y1,z1,rx1,ry1,rz1[,vx1..vrz1,ax1..arz1]")
 _PLANNER3D_HELP = ("; on a 3-D scenario: unactuated, washout (its 3-D form), fmpa3 or fmpa3d (the 6-DOF "
-                   "FMPA, [planner.fmpa3d]); the other planners have no 3-D form (exit 2); fmpa3d "
+                   "FMPA, [planner.fmpa3d]), mpc (the 6-DOF MPC mpc3d, [planner.mpc3d]); the other "
+                   "planners have no 3-D form (exit 2); fmpa3d "
                    "on a planar scenario runs it in 3-D")
 
 
