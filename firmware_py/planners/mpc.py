@@ -4,7 +4,8 @@ Decision variables: the tray's accelerations per axis, held over ``block_steps``
 short blocks first, long ones later, 0.5 s in 8 blocks by default), plus a slack on the object's
 limits. The state layout is
 per axis (:data:`AXES`, here y2, z2, theta2): every axis shares the same 1-D model, so adding
-the roll and x axes (issue 11) adds blocks, not structure.
+the roll and x axes adds blocks, not structure: :class:`firmware_py.planners3d.mpc3d.
+Mpc3DPlanner` is this planner over (x2, y2, z2, rx2, ry2) through the hooks of :class:`MpcPlanner`.
 
 Per axis the model predicts the *actual* tray motion from the reference accelerations: a double
 integrator behind ``drive_delay_s`` (whole steps) and, when ``drive_bandwidth_hz`` is set, the
@@ -414,7 +415,6 @@ class MpcPlanner(Planner):
         super().reset(dt_s)
         p = self.params
         dt = self.dt_s
-        fs = 1.0 / dt
         self.delay_steps = int(round(p.drive_delay_s / dt))
         self.bm = bm = BlockedModel(dt, p.block_steps, self.delay_steps, p.drive_bandwidth_hz, p.drive_damping)
         self._q_max, self._qd_max, self._qdd_max = self._limit_arrays()
