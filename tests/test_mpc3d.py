@@ -233,3 +233,20 @@ def test_mpc3d_parameters_from_config_and_bad_values_named():
     with pytest.raises(ConfigError, match="planner.mpc.weight_rate"):
         config_from_dict({"planner": {"mpc": {"weight_rate": [1, 1, 1, 1, 1]}}})
     assert replace(Mpc3DParams(), eps=1e-4).eps == 1e-4
+
+
+def test_hil_turn_entry_runs_mpc_as_mpc3d_in_the_6dof_firmware():
+    """``aac hil --scenario turn --planner mpc``'s run, cut to the turn's entry (1.6 s, seed 3):
+    the 6-DOF firmware runs mpc3d, without faults or planner errors, and compensates (the flat
+    tray's mu on this window is ~0.3)."""
+    import dataclasses
+
+    from hil.harness import run_hil
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, hil=dataclasses.replace(cfg.hil, duration_s=1.6))
+    scenario = load_scenario3d("turn", cfg.scenario.scenarios3d(), cfg.scenario)
+    result = run_hil(scenario, "mpc", cfg, seed=3)
+    print("HIL turn entry, mpc3d:", result.planner_name, result.metrics["mu_peak"])
+    assert result.planner_name == "mpc3d"
+    assert result.firmware_counters["faults"] == 0 and result.firmware_counters["planner_errors"] == 0
+    assert result.metrics["mu_peak"] < 0.1
