@@ -57,6 +57,7 @@ __all__ = [
     "contact_vehicle3_scalar",
     "contact_vehicle3_scalar_fn",
     "contact_outputs3_fn",
+    "contact_outputs3_scalar_fn",
     "spin_lever_m",
     "planar_contact",
 ]
@@ -464,6 +465,13 @@ def contact_outputs3_fn(p: Object3DParams):
 
 
 @functools.lru_cache(maxsize=16)
+def contact_outputs3_scalar_fn(p: Object3DParams):
+    """:func:`contact_outputs3_fn` for one instant in plain floats (3- and 6-sequences of floats
+    in, six floats out; ~4 us, a few times faster per instant than the array form's call)."""
+    return _contact_outputs_fn(p, math.sin, math.cos)
+
+
+@functools.lru_cache(maxsize=16)
 def contact_vehicle3_scalar_fn(p: Object3DParams):
     """The scalar vehicle form with the object's constants bound.
 
@@ -474,7 +482,7 @@ def contact_vehicle3_scalar_fn(p: Object3DParams):
     time derivatives (6 floats each). Plain float arithmetic (about 10x faster than the array
     form for one instant); tested against :func:`contact_vehicle3`.
     """
-    core = _contact_outputs_fn(p, math.sin, math.cos)
+    core = contact_outputs3_scalar_fn(p)
     inv_bx, inv_by = 1.0 / p.b_x, 1.0 / p.b_y
     spin = float(p.mu_s) * p.spin_lever_m
     sqrt, inf = math.sqrt, math.inf

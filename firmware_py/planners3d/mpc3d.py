@@ -38,7 +38,7 @@ from typing import ClassVar
 import numpy as np
 
 from ..filters import SpectralGate, check_quiet_gate, lowpass1, lowpass2
-from ..model3d import Motion6, Object3DParams, contact_outputs3_fn
+from ..model3d import Motion6, Object3DParams, contact_outputs3_fn, contact_outputs3_scalar_fn
 from ..planners.mpc import MpcParams, MpcPlanner
 from ..platform import PlatformLimiter
 from ..platform3d import Platform3DLimits
@@ -109,15 +109,18 @@ def contact_linear3(p: Object3DParams, veh: np.ndarray, q, qd, qdd, yaw_rad: flo
     axis a), by central differences of ``step`` (the outputs are linear in qdd, quadratic in qd:
     exact there up to rounding; O(step^2) in q); jac is None with ``jacobian=False``.
     """
-    fn = contact_outputs3_fn(p)
     k = q.shape[0]
     f, w, a = veh[0:3], veh[3:6], veh[6:9]
     motion = np.zeros((3, 6, k))                        # (derivative, coordinate, knot)
     motion[0, :5], motion[1, :5], motion[2, :5] = q.T, qd.T, qdd.T
     motion[0, 5] = yaw_rad
     if not jacobian:
-        out = fn(f, w, a, motion[0], motion[1], motion[2])
-        return np.stack(out[:5]), None
+        # a few knots: the scalar form per knot is cheaper than the array form's call
+        core = contact_outputs3_scalar_fn(p)
+        vt, mt = veh.T.tolist(), motion.transpose(2, 0, 1).tolist()
+        out = [core(v[0:3], v[3:6], v[6:9], m[0], m[1], m[2])[:5] for v, m in zip(vt, mt)]
+        return np.array(out).T, None
+    fn = contact_outputs3_fn(p)
     n = 1 + 2 * 15
     pert = np.broadcast_to(motion[:, :, None, :], (3, 6, n, k)).copy()
     j = 1
