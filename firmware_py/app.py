@@ -166,6 +166,22 @@ class FirmwareParams:
     the lag inverse (x'' / w_n^2, 2 zeta / w_n x'') each change becomes a step of the setpoint's
     velocity, asking for setpoint accelerations of ~40 m/s^2 and jerks of ~10^4 m/s^3 that Ruckig
     must clip, which made the legs lag the reference by 4 cycles."""
+    lead_jerk_hz: float = 0.0
+    """Low-pass [Hz] of the legs' reference jerk (the rate of the low-passed acceleration above):
+    with it the command adds the jerk's term of the output lead through the lag inverse, k_j times
+    the jerk with k_j = d^3 / 6 + k_v d^2 / 2 + k_a d (d = output lead + drive delay,
+    ``LagCompensator.jerk_gain``), which the second-order command x + k_v x' + k_a x'' leaves out
+    (0: left out, the planar default)."""
+    output_lead_3d_s: float | None = None
+    """output_lead_s of the 6-DOF firmware (None: output_lead_s); see lead_jerk_3d_hz."""
+    lead_acceleration_3d_hz: float | None = None
+    """lead_acceleration_hz of the 6-DOF firmware (None: lead_acceleration_hz)."""
+    lead_jerk_3d_hz: float | None = None
+    """lead_jerk_hz of the 6-DOF firmware (None: lead_jerk_hz). The 6-DOF planners' tilt runs into
+    the tilt-rate limit (brake-in-turn) and reverses within 0.1 s (the lane change's end); behind
+    the planar output stage (46 ms lead, 5 Hz acceleration low-pass, no jerk term, whose command
+    over the reference is 1.5x at 1.5 Hz, 2x at 2 Hz) the tray overshot those corners (2.2 rad/s
+    against the 1.5 rad/s limit; docs/HIL3D.md)."""
     output_band_hz: float = 1.5
     """Corner [Hz] above which the lag inverse and output lead fade out
     (``firmware_py.trajectory.BandLimitedInverse``; 0: no fading). Above the drives' bandwidth
@@ -306,8 +322,15 @@ class FirmwareParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 0.5):
                 raise ValueError(f"firmware.{name} must lie in [0, 0.5] s, got {value!r}")
-        if not (math.isfinite(self.lead_acceleration_hz) and self.lead_acceleration_hz >= 0):
-            raise ValueError(f"firmware.lead_acceleration_hz must be >= 0, got {self.lead_acceleration_hz!r}")
+        if self.output_lead_3d_s is not None and not (math.isfinite(self.output_lead_3d_s)
+                                                      and 0.0 <= self.output_lead_3d_s <= 0.5):
+            raise ValueError(f"firmware.output_lead_3d_s must lie in [0, 0.5] s, got {self.output_lead_3d_s!r}")
+        for name in ("lead_acceleration_hz", "lead_jerk_hz", "lead_acceleration_3d_hz", "lead_jerk_3d_hz"):
+            value = getattr(self, name)
+            if value is None and name.endswith("3d_hz"):
+                continue
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"firmware.{name} must be >= 0, got {value!r}")
         if not (math.isfinite(self.output_band_hz) and 0.0 <= self.output_band_hz < 0.5 * self.rate_hz):
             raise ValueError(f"firmware.output_band_hz must lie in [0, rate_hz / 2) Hz, "
                              f"got {self.output_band_hz!r}")
@@ -350,6 +373,16 @@ class FirmwareParams:
             hint = " (a 6-DOF planner: set firmware.motion = '3d')" if self.planner in PLANNER3D_NAMES else ""
             raise ValueError(f"firmware.planner {self.planner!r} unknown: choose one of "
                              f"{', '.join(PLANNER_NAMES)}{hint}")
+
+    def output_lead_terms(self) -> tuple[float, float, float]:
+        """(output lead [s], the acceleration's low-pass [Hz], the jerk's [Hz]) of the output stage
+        of the form that runs: the 6-DOF firmware's ``*_3d`` values where set."""
+        if not self.is_3d:
+            return self.output_lead_s, self.lead_acceleration_hz, self.lead_jerk_hz
+        pick = (lambda v3, v: v if v3 is None else v3)
+        return (pick(self.output_lead_3d_s, self.output_lead_s),
+                pick(self.lead_acceleration_3d_hz, self.lead_acceleration_hz),
+                pick(self.lead_jerk_3d_hz, self.lead_jerk_hz))
 
     @property
     def is_3d(self) -> bool:
@@ -530,6 +563,7 @@ class Firmware:
         # with the longest of the legs' and the reference's delays (None: every leg is the
         # reference, or output_reference_drive = (): each leg's own model); the delay beyond the
         # reference's is predicted by the estimator
+        lead_s, acc_hz, jerk_hz = p.output_lead_terms()   # the planar or the 6-DOF firmware's
         ref = tuple(p.output_reference_drive) if p.lag_compensation else ()
         models = p.drive_models()
         delay_shift = 0.0
@@ -538,9 +572,9 @@ class Firmware:
             delay_shift = delay_common - ref[2]
             self.lookahead_s += delay_shift
             models_eq = [(f, z, delay_common - d) for f, z, d in models]
-            self.lags = [LagCompensator(ref[0], ref[1], p.output_lead_s + ref[2]) for _ in models]
+            self.lags = [LagCompensator(ref[0], ref[1], lead_s + ref[2]) for _ in models]
         else:
-            self.lags = [LagCompensator(f, z, p.output_lead_s + d) for f, z, d in models]
+            self.lags = [LagCompensator(f, z, lead_s + d) for f, z, d in models]
         self.delay_shift_s = delay_shift
         eq = DriveEqualizer(models_eq, ref[:2], p.rate_hz,
                             (cfg.actuator.length_min_m, cfg.actuator.length_max_m)) if ref else None
@@ -553,8 +587,8 @@ class Firmware:
                                                p.output_gate_hz, tuple(
                                                    p.output_gate_speed_3d_m_s if self.is_3d and
                                                    p.output_gate_speed_3d_m_s is not None else p.output_gate_speed_m_s))
-        self._lead_filters = ([lowpass2(min(p.lead_acceleration_hz, 0.45 * p.rate_hz), p.rate_hz) for _ in range(6)]
-                              if p.lead_acceleration_hz > 0 else None)
+        self._lead_filters = ([lowpass2(min(acc_hz, 0.45 * p.rate_hz), p.rate_hz) for _ in range(6)]
+                              if acc_hz > 0 else None)
         self.safe_stop = LegSafeStop(self.setpoints, self.neutral_legs, p.safe_state)
         self.lifecycle = Lifecycle()
         self.model = cfg.model
@@ -572,6 +606,11 @@ class Firmware:
         gains = [lag.feedforward_gains(p.lag_compensation) for lag in self.lags]
         self._k_v_legs = [g[0] for g in gains]
         self._k_a_legs = [g[1] for g in gains]
+        # the jerk's term of the lead (lead_jerk_hz): k_j, the jerk's low-pass, the last acceleration
+        self._k_j_legs = [lag.jerk_gain(p.lag_compensation) for lag in self.lags] if jerk_hz > 0 else None
+        self._jerk_filters = ([lowpass2(min(jerk_hz, 0.45 * p.rate_hz), p.rate_hz) for _ in range(6)]
+                              if jerk_hz > 0 else None)
+        self._a_prev = [None] * 6
         self._k_v = self._k_v_legs[0]   # (kept for readers of the common gains)
         self._k_a = self._k_a_legs[0]
         self._wn_stop = 2.0 * math.pi * p.stop_ramp_hz
@@ -1031,6 +1070,9 @@ class Firmware:
                 self.planner.reset(dt)
                 for lead_filter in self._lead_filters or ():
                     lead_filter.reset(0.0)  # forget the hold or ramp motion: tracking starts afresh
+                self._a_prev = [None] * 6
+                for jerk_filter in self._jerk_filters or ():
+                    jerk_filter.reset(0.0)
                 self._was_tracking = True
             self._t_stale_since = None
             self._mode = "track"
@@ -1090,13 +1132,20 @@ class Firmware:
             scale_v = scale_a = 1.0
         filters = self._lead_filters
         band = self.band_inverse
+        k_j_legs, jerk_filters, a_prev = self._k_j_legs, self._jerk_filters, self._a_prev
         for i in range(6):
             v = leg_v[i]
             a = leg_a[i] if filters is None else filters[i](leg_a[i])
             leg_a[i] = a
             k_v = scale_v * k_v_legs[i] + extra  # the learnt correction tau u' + kappa u''
             k_a = scale_a * k_a_legs[i] + extra * k_v_legs[i] + kappa
-            u_l[i], u_v[i] = band.step(i, legs[i], v, a, k_v, k_a)
+            if k_j_legs is None:
+                u_l[i], u_v[i] = band.step(i, legs[i], v, a, k_v, k_a)
+            else:
+                jerk = jerk_filters[i](0.0 if a_prev[i] is None else (a - a_prev[i]) / dt)
+                a_prev[i] = a
+                k_j = scale_a * k_j_legs[i] + extra * k_a_legs[i]   # the learnt tau's share, as k_a's
+                u_l[i], u_v[i] = band.step(i, legs[i], v, a, k_v, k_a, jerk, k_j)
         t4 = perf()
         tk[1] = t4
         # ---- trajectory

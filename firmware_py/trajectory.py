@@ -411,6 +411,14 @@ class LagCompensator:
         k_a = self._k_acceleration if invert_lag else 0.0
         return k_v + tau, k_a + k_v * tau + 0.5 * tau * tau
 
+    def jerk_gain(self, invert_lag: bool = True) -> float:
+        """k_j [s^3]: the jerk's term of the Taylor lead by tau through the lag inverse,
+        tau^3 / 6 + k_v tau^2 / 2 + k_a tau (``invert_lag=False``: tau^3 / 6)."""
+        tau = self.transport_delay_s
+        k_v = self._k_velocity if invert_lag else 0.0
+        k_a = self._k_acceleration if invert_lag else 0.0
+        return tau ** 3 / 6.0 + k_v * tau * tau / 2.0 + k_a * tau
+
     def command(self, position, velocity, acceleration, jerk=None) -> np.ndarray:
         """Position command [m] for reference position/velocity/acceleration (same shapes)."""
         x = np.asarray(position, dtype=float)
@@ -617,13 +625,14 @@ class BandLimitedInverse:
         self._power_fast = [0.0] * len(self._primed)
 
     def step(self, leg: int, position_m: float, velocity_m_s: float, acceleration_m_s2: float,
-             k_v_s: float, k_a_s2: float) -> tuple[float, float]:
-        """(command position [m], its rate [m/s]) for one leg's reference this cycle."""
+             k_v_s: float, k_a_s2: float, jerk_m_s3: float = 0.0, k_j_s3: float = 0.0) -> tuple[float, float]:
+        """(command position [m], its rate [m/s]) for one leg's reference this cycle; with
+        ``k_j_s3`` the command adds ``k_j_s3 * jerk_m_s3`` (its rate ``k_a_s2 * jerk_m_s3``)."""
         if self._filters is None:
-            return (position_m + k_v_s * velocity_m_s + k_a_s2 * acceleration_m_s2,
-                    velocity_m_s + k_v_s * acceleration_m_s2)
+            return (position_m + k_v_s * velocity_m_s + k_a_s2 * acceleration_m_s2 + k_j_s3 * jerk_m_s3,
+                    velocity_m_s + k_v_s * acceleration_m_s2 + k_a_s2 * jerk_m_s3)
         h = self.passthrough
-        y = (1.0 - h) * position_m + k_v_s * velocity_m_s + k_a_s2 * acceleration_m_s2
+        y = (1.0 - h) * position_m + k_v_s * velocity_m_s + k_a_s2 * acceleration_m_s2 + k_j_s3 * jerk_m_s3
         filt = self._filters[leg]
         gates = self._gate_filters
         if not self._primed[leg]:
@@ -648,8 +657,8 @@ class BandLimitedInverse:
         self.gate[leg] = g
         if g == 0.0:
             return u, u_v
-        full = position_m + k_v_s * velocity_m_s + k_a_s2 * acceleration_m_s2
-        full_v = velocity_m_s + k_v_s * acceleration_m_s2
+        full = position_m + k_v_s * velocity_m_s + k_a_s2 * acceleration_m_s2 + k_j_s3 * jerk_m_s3
+        full_v = velocity_m_s + k_v_s * acceleration_m_s2 + k_a_s2 * jerk_m_s3
         return u + g * (full - u), u_v + g * (full_v - u_v)
 
     def frequency_response(self, f_hz, k_v_s: float, k_a_s2: float) -> np.ndarray:
