@@ -661,12 +661,12 @@ class BandLimitedInverse:
         full_v = velocity_m_s + k_v_s * acceleration_m_s2 + k_a_s2 * jerk_m_s3
         return u + g * (full - u), u_v + g * (full_v - u_v)
 
-    def frequency_response(self, f_hz, k_v_s: float, k_a_s2: float) -> np.ndarray:
+    def frequency_response(self, f_hz, k_v_s: float, k_a_s2: float, k_j_s3: float = 0.0) -> np.ndarray:
         """F(e^{j w dt}) of command over reference position at f_hz (array), with the reference's
-        rate and acceleration taken exact (j w x, -w^2 x)."""
+        rate, acceleration and jerk taken exact (j w x, -w^2 x, -j w^3 x)."""
         f = np.asarray(f_hz, dtype=float)
         jw = 2j * np.pi * f
-        d = 1.0 + k_v_s * jw + k_a_s2 * jw * jw
+        d = 1.0 + k_v_s * jw + k_a_s2 * jw * jw + k_j_s3 * jw ** 3
         if self._filters is None:
             return d
         b = self._filters[0]

@@ -118,3 +118,44 @@ def test_bad_parameters_raise(kwargs, match):
 def test_firmware_params_reject_bad_band(key, value):
     with pytest.raises(ValueError, match=key):
         FirmwareParams(**{key: value})
+
+
+def test_jerk_term_enters_the_command_and_its_rate():
+    """k_j j is added to the command (and k_a j to its rate) on every path: off, faded, open gate."""
+    off = BandLimitedInverse(0.0, RATE_HZ)
+    assert off.step(0, 0.4, 0.1, 1.0, 0.12, 0.008, 20.0, 2e-4) == pytest.approx(
+        (0.4 + 0.012 + 0.008 + 0.004, 0.1 + 0.12 + 0.16))
+    # a sine through the faded stage settles to the response with the jerk's term
+    stage = BandLimitedInverse(1.5, RATE_HZ, 0.0, n_legs=1)
+    k_v, k_a, k_j = 0.12, 0.008, 2.3e-4
+    for f in (0.5, 2.0):
+        w = 2 * math.pi * f
+        t = np.arange(0.0, 8.0, 1.0 / RATE_HZ)
+        u = np.array([stage.step(0, 0.4 + 0.01 * math.sin(w * ti), 0.01 * w * math.cos(w * ti),
+                                 -0.01 * w * w * math.sin(w * ti), k_v, k_a,
+                                 -0.01 * w ** 3 * math.cos(w * ti), k_j)[0] for ti in t])
+        settled = t > 4.0
+        basis = np.column_stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)])[settled]
+        c, *_ = np.linalg.lstsq(basis, u[settled], rcond=None)
+        measured = complex(c[0], c[1]) / 0.01
+        predicted = complex(stage.frequency_response([f], k_v, k_a, k_j)[0])
+        assert abs(measured - predicted) < 0.02 * max(1.0, abs(predicted)), (f, measured, predicted)
+        stage.reset()
+
+
+def test_jerk_term_removes_the_lead_s_overshoot_at_the_drives_bandwidth():
+    """The second-order command x + k_v x' + k_a x'' over the drive and the delay it leads
+    overshoots 1.45x at 2 Hz (the Taylor lead's jerk term left out); with k_j (LagCompensator.
+    jerk_gain) the unfaded command over the drive is within 3 % of 1 in gain up to 2 Hz (the
+    phase within 8 deg: the lead's fourth-order term)."""
+    p = FirmwareParams()
+    lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping, p.output_lead_s + p.drive_delay_s)
+    k_v, k_a = lag.feedforward_gains(True)
+    k_j = lag.jerk_gain(True)
+    low = np.array([0.5, 1.0, 1.5, 2.0])
+    plain = BandLimitedInverse(0.0, RATE_HZ)
+    without = plain.frequency_response(low, k_v, k_a) * _drive_with_delay(p, low)
+    with_jerk = plain.frequency_response(low, k_v, k_a, k_j) * _drive_with_delay(p, low)
+    assert abs(without[-1]) > 1.3
+    assert np.all(np.abs(np.abs(with_jerk) - 1.0) < 0.03), np.abs(with_jerk)
+    assert np.all(np.abs(np.angle(with_jerk)) < np.radians(8.0)), np.degrees(np.angle(with_jerk))

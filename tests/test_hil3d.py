@@ -259,6 +259,20 @@ def test_firmware_motion_key():
         firmware_config3d("oca", Config())
 
 
+def test_output_lead_terms_of_each_form():
+    """The 6-DOF firmware's output stage takes the *_3d values where set; the planar one never."""
+    corners = dict(output_lead_3d_s=0.03, lead_acceleration_3d_hz=5.0, lead_jerk_3d_hz=8.0)
+    planar = FirmwareParams(**corners)
+    assert planar.output_lead_terms() == (planar.output_lead_s, planar.lead_acceleration_hz, planar.lead_jerk_hz)
+    assert FirmwareParams(planner="fmpa3d", **corners).output_lead_terms() == (0.03, 5.0, 8.0)
+    default3d = FirmwareParams(planner="fmpa3d", lead_jerk_hz=6.0)   # None: the planar values
+    assert default3d.output_lead_terms() == (default3d.output_lead_s, default3d.lead_acceleration_hz, 6.0)
+    for key, value in (("output_lead_3d_s", -0.01), ("output_lead_3d_s", 0.6), ("lead_jerk_hz", -1.0),
+                       ("lead_jerk_3d_hz", math.nan), ("lead_acceleration_3d_hz", -2.0)):
+        with pytest.raises(ValueError, match=f"firmware.{key}"):
+            FirmwareParams(**{key: value})
+
+
 def test_the_base_force_rate_is_the_derivative_of_the_carried_force():
     """f_O' (what the 3-D firmware hands fmpa3d as f_vehicle_rate) against central differences of
     f_O along a smooth motion; with alpha1' zeroed the alpha' x r term is the only difference."""
@@ -327,3 +341,23 @@ def test_hil3d_trajectory_columns(turn_runs):
     np.testing.assert_allclose(cols["mu"], np.hypot(cols["f_tx"], cols["f_ty"]) / cols["f_n"], rtol=1e-12)
     assert np.max(np.abs(cols["ry2"])) > math.radians(8.0)     # the tray rolled: a 6-DOF pose
     assert np.max(np.abs(cols["rz1"])) > 0.2                   # and the vehicle turned
+
+
+def test_hil_brake_in_turn_with_the_lead_s_jerk_term():
+    """docs/hil3d-corners.toml (the lead's jerk term, 30 ms lead) on brake-in-turn, seed 3 (not
+    tuned on): the tray overshoots the 1.5 rad/s tilt-rate limit less than behind the default
+    output stage (1.74 against 2.06 rad/s) and stays under 0.3x the flat tray (0.24x; default 0.33x)."""
+    cfg = Config()
+    scenario = load_scenario3d("brake-in-turn", cfg.scenario.scenarios3d(), cfg.scenario)
+    corners = dataclasses.replace(cfg, firmware=dataclasses.replace(
+        cfg.firmware, output_lead_3d_s=0.03, lead_acceleration_3d_hz=5.0, lead_jerk_3d_hz=8.0))
+    runs = {name: run_hil(scenario, "fmpa3", c, seed=3) for name, c in (("default", cfg), ("corners", corners))}
+    flat = contact_world3(runs["corners"].record.vehicle6, Motion6.zeros(runs["corners"].t_s.shape),
+                          cfg.model3d_params())
+    mu_flat = float(np.max(flat.mu))
+    m, m0 = runs["corners"].metrics, runs["default"].metrics
+    print(f"HIL brake-in-turn seed 3: flat {mu_flat:.4f}, default {m0['mu_peak']:.4f} "
+          f"({m0['tilt_rate_peak_rad_s']:.2f} rad/s), jerk term {m['mu_peak']:.4f} ({m['tilt_rate_peak_rad_s']:.2f} rad/s)")
+    assert runs["corners"].firmware_counters["faults"] == 0
+    assert m["mu_peak"] < 0.3 * mu_flat
+    assert m["tilt_rate_peak_rad_s"] < m0["tilt_rate_peak_rad_s"] - 0.2

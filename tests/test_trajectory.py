@@ -246,3 +246,15 @@ def test_deterministic_and_step_cost_reported(capsys):
         print(f"\n[trajectory] SetpointGenerator.step: {cost * 1e6:.1f} us per cycle")
     assert isinstance(gen.step(np.full(6, 0.4)), LegSetpoint)
     assert cost < 0.01  # sanity only
+
+
+def test_lag_compensator_jerk_gain_is_the_command_s_jerk_term():
+    """command(x, v, a, jerk) = x + k_v v + k_a a + k_j jerk with (k_v, k_a) = feedforward_gains()
+    and k_j = jerk_gain(): the lead by tau to third order through the lag inverse."""
+    comp = LagCompensator(3.0, 0.7, transport_delay_s=0.05)
+    x, v, a, j = 0.4, 0.1, 1.0, 30.0
+    k_v, k_a = comp.feedforward_gains(True)
+    k_j = comp.jerk_gain(True)
+    assert comp.command(x, v, a, jerk=j) == pytest.approx(x + k_v * v + k_a * a + k_j * j, rel=1e-12)
+    assert comp.jerk_gain(False) == pytest.approx(0.05 ** 3 / 6)
+    assert LagCompensator(3.0, 0.7).jerk_gain(True) == 0.0   # no lead, no jerk term
