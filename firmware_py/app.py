@@ -73,6 +73,7 @@ from .platform import PlanarLegChecker, PlatformLimits, ScalarPlatformLimiter
 from .platform3d import Platform3DLimits, ScalarLegChecker3D, ScalarPlatform3DLimiter
 from .filters import lowpass2
 from .identification import DrivePredictor
+from .supervisor import AuthoritySupervisor, SupervisorParams, TrayRealisation, blend_target
 from .trajectory import (BandLimitedInverse, DriveEqualizer, LagCompensator, LeadAdapter, LegLimits,
                          SetpointGenerator)
 
@@ -264,6 +265,9 @@ class FirmwareParams:
     """The ``[firmware.drives]`` section: the drives' bring-up (hal.drive_bringup)."""
     imu_bias: ImuBiasParams = field(default_factory=ImuBiasParams)
     """IMU offsets: bring-up calibration at standstill and ZUPT (firmware_py.imu_bias)."""
+    supervisor: SupervisorParams = field(default_factory=SupervisorParams)
+    """The ``[firmware.supervisor]`` section: the do-no-harm authority monitor
+    (firmware_py.supervisor, docs/SUPERVISOR.md; planar firmware)."""
 
     def __post_init__(self) -> None:
         positive = ("rate_hz", "imu_max_age_s", "imu_hold_s", "heartbeat_timeout_s",
@@ -574,6 +578,23 @@ class Firmware:
         self._k_a_legs = [g[1] for g in gains]
         self._k_v = self._k_v_legs[0]   # (kept for readers of the common gains)
         self._k_a = self._k_a_legs[0]
+        # do-no-harm supervisor (planar): the planner runs on its own reference (the shadow
+        # limiter); the limiter below tracks k times it (firmware_py.supervisor)
+        sp = p.supervisor
+        self.supervisor = None
+        self.shadow_limiter = None
+        self.realisation = None
+        if sp.enabled and not self.is_3d:
+            self.supervisor = AuthoritySupervisor(sp, self.dt_s)
+            self.shadow_limiter = ScalarPlatformLimiter(cfg.limits, self.limiter.leg_checker,
+                                                        translates=self.planner.translates)
+            if sp.realise_drives:
+                drive = ref[:2] if ref else models[0][:2]
+                self.realisation = TrayRealisation(
+                    3, p.rate_hz, p.output_band_hz, p.output_band_passthrough, self._k_v, self._k_a,
+                    drive[0], drive[1], p.output_lead_s + (ref[2] if ref else models[0][2]),
+                    p.lead_acceleration_hz)
+        self._sup_gate = 1.0
         self._wn_stop = 2.0 * math.pi * p.stop_ramp_hz
         # timing ring: rows = STAGES + total, microseconds
         self._times = np.zeros((len(STAGES) + 1, p.timing_capacity))
@@ -1031,6 +1052,11 @@ class Firmware:
                 self.planner.reset(dt)
                 for lead_filter in self._lead_filters or ():
                     lead_filter.reset(0.0)  # forget the hold or ramp motion: tracking starts afresh
+                if self.supervisor is not None:   # the planner's reference starts where the tray is
+                    self.supervisor.reset()
+                    self.shadow_limiter.reset(state)
+                    if self.realisation is not None:
+                        self.realisation.reset(state.q.tolist())
                 self._was_tracking = True
             self._t_stale_since = None
             self._mode = "track"
@@ -1043,7 +1069,8 @@ class Firmware:
             else:
                 u = VehicleInput(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2,
                                  np.array(self._last_f_base_rate), e.alpha1_rate_rad_s3)
-                command = self.planner.step(u, state)
+                command = self.planner.step(u, state if self.supervisor is None
+                                            else self.shadow_limiter.state)
                 if command.__class__ is np.ndarray and command.dtype == np.float64 \
                         and command.shape == (3,):
                     c0, c1, c2 = command.tolist()
@@ -1053,6 +1080,8 @@ class Firmware:
             if not finite:
                 self.planner_errors += 1
                 command = np.zeros(qdd.shape[0])
+            if self.supervisor is not None:
+                command = self._supervise(command, state, e)
             qdd[:] = command
         else:
             self._was_tracking = False
@@ -1114,6 +1143,41 @@ class Firmware:
         if self.is_3d:   # the planar part (y2, z2, rx2)
             return sp.position, (float(q[1]), float(q[2]), float(q[3]))
         return sp.position, (float(q[0]), float(q[1]), float(q[2]))
+
+    SUPERVISOR_TRACK_HZ = 8.0
+    """Bandwidth [Hz] of the PD with which the limiter's reference tracks k times the planner's
+    (the remainder the product's exact derivatives leave: integration, clamping)."""
+
+    def _supervise(self, command: np.ndarray, state: PlanarMotion, e: Any) -> np.ndarray:
+        """The do-no-harm supervisor's cycle (planar): the planner's command moves its own
+        reference (the shadow limiter); mu on that reference as the drives will realise it and
+        on the flat tray set the authority k; returns the acceleration that makes the limiter's
+        reference follow k times the planner's."""
+        dt = self.dt_s
+        planned = self.shadow_limiter.step(command, dt)   # (q, qd at t; qdd over [t, t + dt))
+        q_s, qd_s, qdd_s = planned.q.tolist(), planned.qd.tolist(), planned.qdd.tolist()
+        sup = self.supervisor
+        if sup.k >= 0.999:   # the output gate as it is while the planner's motion goes out whole
+            self._sup_gate = self.band_inverse.gate[-1]
+        if self.realisation is not None:
+            q_r, qd_r, qdd_r = self.realisation.step(q_s, qd_s, qdd_s, self._sup_gate)
+        else:
+            q_r, qd_r, qdd_r = q_s, qd_s, qdd_s
+        fy, fz = self._last_f_base
+        w, a = float(e.omega1_rad_s), float(e.alpha1_rad_s2)
+        model = self.model
+        comp = contact_vehicle_scalar(fy, fz, w, a, q_r[0], q_r[1], q_r[2], qd_r[0], qd_r[1], qd_r[2],
+                                      qdd_r[0], qdd_r[1], qdd_r[2], model)
+        flat = contact_vehicle_scalar(fy, fz, w, a, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, model)
+        k = sup.step_forces(comp[0], comp[1], flat[0], flat[1])
+        if k == 1.0 and sup.k_rate == 0.0 and sup.k_acc == 0.0 \
+                and state.q.tolist() == q_s and state.qd.tolist() == qd_s:
+            return command   # full authority, on the planner's reference: exactly its command
+        tq, tqd, tqdd = blend_target(k, sup.k_rate, sup.k_acc, q_s, qd_s, qdd_s)
+        wn = 2.0 * math.pi * self.SUPERVISOR_TRACK_HZ
+        q, qd = state.q.tolist(), state.qd.tolist()
+        return np.array([tqdd[i] + wn * wn * (tq[i] - q[i]) + 2.0 * wn * (tqd[i] - qd[i])
+                         for i in range(3)])
 
     def _ramp_command(self, state: PlanarMotion, out: np.ndarray) -> None:
         """Critically damped ramp to neutral (limited by the limiter downstream)."""
@@ -1210,6 +1274,9 @@ class Firmware:
             "limiter_clamped_steps": self.limiter.clamped_steps,
             "limiter_leg_interventions": self.limiter.leg_interventions,
             "planner_errors": self.planner_errors,
+            "supervisor_reduced_cycles": 0 if self.supervisor is None else self.supervisor.reduced_cycles,
+            "supervisor_releases": 0 if self.supervisor is None else self.supervisor.releases,
+            "supervisor_k_min_permille": 1000 if self.supervisor is None else int(1000 * self.supervisor.k_min),
             "cycle_exceptions": self.cycle_exceptions,
             "faults": self.faults,
             "receive_backlog_cycles": self.backlog_cycles,

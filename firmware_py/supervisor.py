@@ -1,0 +1,375 @@
+"""Do-no-harm supervisor (authority monitor): scale the planner's motion down where it predicts
+no benefit over the flat tray.
+
+Each control cycle the firmware predicts, with the object model's vehicle form and the
+estimator's vehicle motion, the object's required friction mu on
+
+(a) the tray as the planner commands it (the planner's own, unscaled reference, as the output
+    stage and the drives will realise it: :class:`TrayRealisation`), and
+(b) a flat tray held at home,
+
+and hands both to :class:`AuthoritySupervisor`. It tracks each over a sliding window (an
+exponential rms over ``window_s`` and a peak that decays over ``peak_window_s``) and sets the
+authority k in [0, 1]: when (a) is not clearly below (b) (ratio above ``harm_ratio``) k ramps to
+0 and the tray returns home; when (a) is clearly below (b) (ratio under ``help_ratio``) k ramps
+back to 1. Between the two ratios, and while both windows stay under ``mu_floor`` (the start of
+a run, standing still: neither tray matters), k keeps its course. The ramp is acceleration-
+limited both ways (``fall_s``, ``rise_s``: the time of a full 1 -> 0 / 0 -> 1 move), so k, k'
+are continuous and the blend itself adds only a small, bounded acceleration.
+
+The decision compares two fixed alternatives (full compensation against none), never the blend
+it produced, so there is no loop through k: the prediction (a) is of the planner's own reference,
+which does not depend on k.
+
+Blend (:func:`blend_target`): the planner keeps running on its own reference (the firmware keeps
+a shadow limiter for it), so its fed-back state and internal filters stay consistent whatever k
+is; the reference sent on to the limiter, kinematics and drives is k times the planner's
+(home = 0), with the velocity and acceleration of that product (k q)' = k q' + k' q,
+(k q)'' = k q'' + 2 k' q' + k'' q, tracked by the firmware's limiter with a stiff PD on the
+remaining difference. With k = 1 the blend is the planner's reference exactly.
+
+Pure algorithm: no I/O, floats only on the cycle path; any number of coordinates (the planar
+(y2, z2, theta2) and the 6-DOF pose alike).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+from .filters import highpass2, lowpass2
+from .trajectory import BandLimitedInverse
+
+__all__ = ["SupervisorParams", "AuthoritySupervisor", "TrayRealisation", "blend_target"]
+
+
+@dataclass(frozen=True)
+class SupervisorParams:
+    """The ``[firmware.supervisor]`` section (see the module docstring).
+
+    Attributes:
+        enabled: run the supervisor (False: the planner's reference goes on unscaled).
+        window_s: time constant [s] of the exponential rms of each predicted mu.
+        peak_window_s: time constant [s] over which each predicted peak decays.
+        peak_weight: weight of the peak ratio against the rms ratio (0: the rms ratio alone
+            decides; the predicted peaks are dominated by the estimate's noise at low levels).
+        mu_floor: windows below this mu are "neither matters": k keeps its course; also the
+            smallest flat-tray figure a ratio is taken against.
+        harm_ratio: compensated / flat (the larger of the rms and peak ratios) above which k
+            falls to 0.
+        help_ratio: ratio below which k rises to 1 (below harm_ratio: the hysteresis).
+        fall_s: time [s] of a full 1 -> 0 ramp (k follows it smoothly, see ``_move``).
+        rise_s: time [s] of a full 0 -> 1 ramp.
+        realise_drives: predict (a) on the tray as the output stage and the drives will move
+            it (False: on the reference itself, as if the drives followed it exactly).
+        warmup_s: after a reset (the start of tracking) the windows stay empty this long [s]:
+            the planner's start-up transient (its filters settling on the first input) is no
+            evidence either way.
+        fast_window_s: time constant [s] of the fast rms that catches onsets.
+        help_floor: the flat tray's fast rms mu above which an onset counts: when the
+            compensated fast rms is under help_ratio times the flat one, k rises at once ...
+        help_hold_s: ... and the slow windows cannot lower it for this long [s].
+        uncertain_hz: corner [Hz] above which the tray's own contribution to the force counts
+            as uncertain (:meth:`AuthoritySupervisor.step_forces`; 0: none).
+        uncertain_gain: how much of that uncertain part is charged to the compensated tray.
+    """
+
+    enabled: bool = False
+    window_s: float = 0.5
+    peak_window_s: float = 1.0
+    peak_weight: float = 0.0
+    mu_floor: float = 0.02
+    harm_ratio: float = 1.0
+    help_ratio: float = 0.8
+    fall_s: float = 0.8
+    rise_s: float = 0.3
+    realise_drives: bool = True
+    warmup_s: float = 0.3
+    fast_window_s: float = 0.05
+    help_floor: float = 0.05
+    help_hold_s: float = 0.5
+    uncertain_hz: float = 2.0
+    uncertain_gain: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ValueError(f"firmware.supervisor.enabled must be true or false, got {self.enabled!r}")
+        if not isinstance(self.realise_drives, bool):
+            raise ValueError(f"firmware.supervisor.realise_drives must be true or false, "
+                             f"got {self.realise_drives!r}")
+        for name in ("window_s", "peak_window_s", "fall_s", "rise_s", "harm_ratio", "help_ratio",
+                     "fast_window_s", "help_floor"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"firmware.supervisor.{name} must be a finite number > 0, got {value!r}")
+        for name in ("warmup_s", "help_hold_s", "uncertain_hz", "uncertain_gain", "peak_weight"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"firmware.supervisor.{name} must be a finite number >= 0, got {value!r}")
+        if isinstance(self.mu_floor, bool) or not isinstance(self.mu_floor, (int, float)) \
+                or not (math.isfinite(self.mu_floor) and self.mu_floor >= 0.0):
+            raise ValueError(f"firmware.supervisor.mu_floor must be a finite number >= 0, got {self.mu_floor!r}")
+        if self.help_ratio >= self.harm_ratio:
+            raise ValueError(f"firmware.supervisor.help_ratio ({self.help_ratio}) must be below "
+                             f"harm_ratio ({self.harm_ratio})")
+
+
+class AuthoritySupervisor:
+    """The authority k from the two predicted mu per cycle (see the module docstring).
+
+    :meth:`step` takes mu of the compensated and of the flat tray (non-finite values, e.g. a
+    predicted lift-off, count as a large mu: 10) and returns k; ``k_rate`` [1/s] and ``k_acc``
+    [1/s^2] are k's derivatives over the coming step (k moves with ``k_acc`` held over it).
+    """
+
+    MU_CAP = 10.0
+
+    def __init__(self, params: SupervisorParams, dt_s: float) -> None:
+        if not (math.isfinite(dt_s) and dt_s > 0.0):
+            raise ValueError(f"AuthoritySupervisor: dt_s must be > 0, got {dt_s!r}")
+        self.params = params
+        self.dt_s = float(dt_s)
+        self._alpha_rms = min(1.0, self.dt_s / params.window_s)
+        self._alpha_fast = min(1.0, self.dt_s / params.fast_window_s)
+        self._help_hold = int(round(params.help_hold_s / self.dt_s))
+        self._uncertain_hz = min(params.uncertain_hz, 0.45 / self.dt_s)
+        self._uncertain_gain = float(params.uncertain_gain)
+        self._peak_decay = math.exp(-self.dt_s / params.peak_window_s)
+        self._w_fall, self._w_rise = 4.0 / params.fall_s, 4.0 / params.rise_s
+        self.reset()
+
+    def reset(self) -> None:
+        """Start of tracking: full authority, empty windows."""
+        self.k = 1.0
+        self.k_rate = 0.0
+        self.k_acc = 0.0
+        self.target = 1.0
+        self._r = 1.0
+        self._w = self._w_fall
+        self.ms_comp = self.ms_flat = 0.0
+        self._uncertain = (highpass2(self._uncertain_hz, 1.0 / self.dt_s)
+                           if self.params.uncertain_hz > 0.0 and self._uncertain_gain > 0.0 else None)
+        self.uncertain = 0.0
+        self.fast_comp = self.fast_flat = 0.0
+        self._help_left = 0
+        self._warmup_left = int(round(self.params.warmup_s / self.dt_s))
+        self.peak_comp = self.peak_flat = 0.0
+        self.ratio = 1.0
+        self.k_min = 1.0
+        self.reduced_cycles = 0
+        self.releases = 0
+
+    @property
+    def rms_comp(self) -> float:
+        return math.sqrt(self.ms_comp)
+
+    @property
+    def rms_flat(self) -> float:
+        return math.sqrt(self.ms_flat)
+
+    def step_forces(self, f_t_comp: float, f_n_comp: float, f_t_flat: float, f_n_flat: float) -> float:
+        """One cycle from the predicted tangential and normal forces per unit mass [m/s^2] on the
+        compensated and the flat tray: the compensated mu is charged with the uncertain part of
+        what the tray adds (below), then :meth:`step`.
+
+        The tray's own contribution f_t_comp - f_t_flat above ``uncertain_hz`` (second-order
+        high-pass) is content the drives realise with a phase the firmware does not know well
+        (their bandwidth and damping vary, the lead and the inverse fade there): it is counted
+        as ``uncertain_gain`` times its magnitude against the compensated tray, so a benefit made
+        of fast cancellation must be large to count, a slow one (braking, ramps, the wave) hardly
+        pays anything."""
+        d = f_t_comp - f_t_flat
+        hp = self._uncertain(d) if self._uncertain is not None else 0.0
+        self.uncertain = hp
+        if not (f_n_comp > 0.0):
+            mu_c = math.inf
+        else:
+            mu_c = ((f_t_comp if f_t_comp >= 0.0 else -f_t_comp)
+                    + self._uncertain_gain * (hp if hp >= 0.0 else -hp)) / f_n_comp
+        mu_f = (f_t_flat if f_t_flat >= 0.0 else -f_t_flat) / f_n_flat if f_n_flat > 0.0 else math.inf
+        return self.step(mu_c, mu_f)
+
+    def step(self, mu_comp: float, mu_flat: float) -> float:
+        """One cycle: update the windows with the two predictions, then move k (returned)."""
+        p = self.params
+        if self._warmup_left > 0:
+            self._warmup_left -= 1
+            return self.k
+        cap = self.MU_CAP
+        a = mu_comp if mu_comp < cap else cap   # nan compares False: capped too
+        b = mu_flat if mu_flat < cap else cap
+        if not a >= 0.0:
+            a = cap
+        if not b >= 0.0:
+            b = cap
+        alpha = self._alpha_rms
+        self.ms_comp += alpha * (a * a - self.ms_comp)
+        self.ms_flat += alpha * (b * b - self.ms_flat)
+        d = self._peak_decay
+        pc, pf = self.peak_comp * d, self.peak_flat * d
+        self.peak_comp = a if a > pc else pc
+        self.peak_flat = b if b > pf else pf
+        alpha = self._alpha_fast
+        self.fast_comp += alpha * (a * a - self.fast_comp)
+        self.fast_flat += alpha * (b * b - self.fast_flat)
+        floor = p.mu_floor
+        if self._help_left > 0:
+            self._help_left -= 1
+        rc, rf = math.sqrt(self.ms_comp), math.sqrt(self.ms_flat)
+        if rc > floor or rf > floor:
+            r = rc / (rf if rf > floor else floor)
+            if p.peak_weight > 0.0:
+                r_peak = p.peak_weight * self.peak_comp / (self.peak_flat if self.peak_flat > floor else floor)
+                r = r if r > r_peak else r_peak
+            self.ratio = r
+            if r > p.harm_ratio and self._help_left == 0:
+                if self.target != 0.0:
+                    self.releases += 1
+                self.target = 0.0
+            elif r < p.help_ratio:
+                self.target = 1.0
+        # an onset (braking, a ramp): the flat tray's force rises fast and the compensated one
+        # stays clearly below it -- full authority at once, held for help_hold_s
+        ff = self.fast_flat
+        if ff > p.help_floor * p.help_floor and self.fast_comp < p.help_ratio * p.help_ratio * ff:
+            self.target = 1.0
+            self._help_left = self._help_hold
+        self._move()
+        if self.k < 1.0:
+            self.reduced_cycles += 1
+            if self.k < self.k_min:
+                self.k_min = self.k
+        return self.k
+
+    def _move(self) -> None:
+        """k towards the target: a ramp r moves to the target at 1 / fall_s (or 1 / rise_s) and k
+        follows r through a critically damped second-order filter (w = 4 / ramp time): k, its
+        rate and its acceleration are continuous, its jerk is bounded (w^2 / ramp time), and k
+        does not overshoot [0, 1]."""
+        dt = self.dt_s
+        r, t = self._r, self.target
+        if r != t:
+            step = dt / (self.params.fall_s if t < r else self.params.rise_s)
+            r = t if abs(t - r) <= step else r + (step if t > r else -step)
+            self._r = r
+            self._w = self._w_fall if t < self.k else self._w_rise
+        k, v, w = self.k, self.k_rate, self._w
+        e = r - k
+        if e == 0.0 and v == 0.0:
+            self.k_acc = 0.0
+            return
+        if abs(e) < 1e-9 and abs(v) < 1e-7:   # settled: land exactly
+            self.k, self.k_rate, self.k_acc = r, 0.0, 0.0
+            return
+        a = w * w * e - 2.0 * w * v
+        self.k_acc = a
+        k_next = k + v * dt + 0.5 * a * dt * dt
+        self.k = 0.0 if k_next < 0.0 else 1.0 if k_next > 1.0 else k_next
+        self.k_rate = v + a * dt
+
+    def diagnostics(self) -> dict:
+        return {"supervisor_k_min": self.k_min, "supervisor_reduced_cycles": self.reduced_cycles,
+                "supervisor_releases": self.releases}
+
+
+def blend_target(k: float, k_rate: float, k_acc: float, q, qd, qdd) -> tuple[list, list, list]:
+    """The scaled reference (k q, (k q)', (k q)'') towards home 0, from the planner's (q, qd,
+    qdd) (sequences of floats, any length) and k's rate [1/s] and acceleration [1/s^2]."""
+    tq = [k * x for x in q]
+    tqd = [k * v + k_rate * x for x, v in zip(q, qd)]
+    tqdd = [k * a + 2.0 * k_rate * v + k_acc * x for x, v, a in zip(q, qd, qdd)]
+    return tq, tqd, tqdd
+
+
+class TrayRealisation:
+    """The tray as the output stage and the drives will move it, in pose coordinates (a
+    linearised copy of what the firmware does to each leg, applied to each pose coordinate).
+
+    Per coordinate: the acceleration low-pass of the output stage (``lead_acceleration_hz``),
+    the lag inverse + lead faded above ``band_hz`` with the gate weight g the firmware's output
+    gate uses this cycle (:class:`firmware_py.trajectory.BandLimitedInverse`, the same class),
+    the pipeline delay the lead covers (``delay_s``), then the reference drive's second-order
+    lag (``drive_hz``, ``damping``; exact zero-order-hold discretisation). Returns the predicted
+    pose, velocity and acceleration. Below the drives' bandwidth it is the reference itself (the
+    inverse and the lead cancel the lag and the delay); above it, what the faded inverse and the
+    drives make of the fast content: the part of the planner's motion the tray does not realise.
+    The legs' kinematics are linearised away (fine for the small poses of the tray).
+    """
+
+    def __init__(self, n: int, rate_hz: float, band_hz: float, passthrough: float, k_v_s: float,
+                 k_a_s2: float, drive_hz: float, damping: float, delay_s: float,
+                 acceleration_hz: float = 0.0) -> None:
+        if not (isinstance(n, int) and n >= 1):
+            raise ValueError(f"TrayRealisation: n must be an integer >= 1, got {n!r}")
+        for name, value in (("rate_hz", rate_hz), ("drive_hz", drive_hz), ("damping", damping)):
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"TrayRealisation: {name} must be > 0, got {value!r}")
+        if not (math.isfinite(delay_s) and 0.0 <= delay_s <= 0.5):
+            raise ValueError(f"TrayRealisation: delay_s must lie in [0, 0.5] s, got {delay_s!r}")
+        self.n = n
+        self.dt_s = 1.0 / rate_hz
+        self.k_v_s, self.k_a_s2 = float(k_v_s), float(k_a_s2)
+        self.band = BandLimitedInverse(band_hz, rate_hz, passthrough, 0.0, n_legs=n)
+        self._acc_filters = ([lowpass2(min(acceleration_hz, 0.45 * rate_hz), rate_hz) for _ in range(n)]
+                             if acceleration_hz > 0.0 else None)
+        self.delay_steps = int(round(delay_s * rate_hz))
+        w = 2.0 * math.pi * drive_hz
+        self._w2, self._2zw = w * w, 2.0 * damping * w
+        a_mat = np.array([[0.0, 1.0], [-w * w, -2.0 * damping * w]])
+        phi = expm(a_mat * self.dt_s)
+        gamma = np.linalg.solve(a_mat, (phi - np.eye(2)) @ np.array([0.0, w * w]))
+        self._phi = [float(v) for v in phi.ravel()]
+        self._gamma = [float(v) for v in gamma]
+        self.reset()
+
+    def reset(self, q0=None) -> None:
+        """At rest at ``q0`` (None: home)."""
+        q0 = [0.0] * self.n if q0 is None else [float(v) for v in q0]
+        self.band.reset()
+        self._primed = False
+        self._q0 = q0
+        self._x = list(q0)
+        self._v = [0.0] * self.n
+        self._ring = [list(q0) for _ in range(self.delay_steps + 1)]
+        self._j = 0
+
+    def step(self, q, qd, qdd, gate: float = 0.0) -> tuple[list, list, list]:
+        """The realised (pose, velocity, acceleration) this cycle for the reference (q, qd, qdd)
+        (sequences of n floats); ``gate``: the output gate's weight (1: unfaded inverse)."""
+        n = self.n
+        filters = self._acc_filters
+        if not self._primed:
+            if filters is not None:
+                for f, a in zip(filters, qdd):
+                    f.reset(a)
+            self._primed = True
+        kv, ka = self.k_v_s, self.k_a_s2
+        band = self.band
+        u = [0.0] * n
+        for i in range(n):
+            a = qdd[i] if filters is None else filters[i](qdd[i])
+            faded, _ = band.step(i, q[i], qd[i], a, kv, ka)
+            if gate > 0.0:
+                faded += gate * (q[i] + kv * qd[i] + ka * a - faded)
+            u[i] = faded
+        ring = self._ring
+        ring[self._j] = u
+        self._j = (self._j + 1) % len(ring)
+        u_d = ring[self._j]   # the oldest: delay_steps cycles ago
+        p00, p01, p10, p11 = self._phi
+        g0, g1 = self._gamma
+        w2, zw = self._w2, self._2zw
+        xs, vs = self._x, self._v
+        acc = [0.0] * n
+        pos = list(xs)
+        vel = list(vs)
+        for i in range(n):
+            x, v, ui = xs[i], vs[i], u_d[i]
+            acc[i] = w2 * (ui - x) - zw * v
+            xs[i] = p00 * x + p01 * v + g0 * ui
+            vs[i] = p10 * x + p11 * v + g1 * ui
+        return pos, vel, acc
