@@ -80,7 +80,7 @@ class SupervisorParams:
     window_s: float = 0.5
     peak_window_s: float = 1.0
     peak_weight: float = 0.0
-    mu_floor: float = 0.02
+    mu_floor: float = 0.025
     harm_ratio: float = 1.0
     help_ratio: float = 0.8
     fall_s: float = 0.8
@@ -249,27 +249,28 @@ class AuthoritySupervisor:
         """k towards the target: a ramp r moves to the target at 1 / fall_s (or 1 / rise_s) and k
         follows r through a critically damped second-order filter (w = 4 / ramp time): k, its
         rate and its acceleration are continuous, its jerk is bounded (w^2 / ramp time), and k
-        does not overshoot [0, 1]."""
+        does not overshoot [0, 1]. First k moves over the step just ended with the acceleration
+        announced for it; then the acceleration of the coming step is set, so ``k``, ``k_rate``
+        and ``k_acc`` describe the step ahead: k(t + s) = k + k_rate s + k_acc s^2 / 2."""
         dt = self.dt_s
+        k, v, a = self.k, self.k_rate, self.k_acc
+        if a != 0.0 or v != 0.0:
+            k = k + v * dt + 0.5 * a * dt * dt
+            v = v + a * dt
+            if k <= 0.0 or k >= 1.0:
+                k, v = (0.0 if k <= 0.0 else 1.0), 0.0
         r, t = self._r, self.target
         if r != t:
             step = dt / (self.params.fall_s if t < r else self.params.rise_s)
             r = t if abs(t - r) <= step else r + (step if t > r else -step)
             self._r = r
-            self._w = self._w_fall if t < self.k else self._w_rise
-        k, v, w = self.k, self.k_rate, self._w
+            self._w = self._w_fall if t < k else self._w_rise
+        w = self._w
         e = r - k
-        if e == 0.0 and v == 0.0:
-            self.k_acc = 0.0
-            return
         if abs(e) < 1e-9 and abs(v) < 1e-7:   # settled: land exactly
             self.k, self.k_rate, self.k_acc = r, 0.0, 0.0
             return
-        a = w * w * e - 2.0 * w * v
-        self.k_acc = a
-        k_next = k + v * dt + 0.5 * a * dt * dt
-        self.k = 0.0 if k_next < 0.0 else 1.0 if k_next > 1.0 else k_next
-        self.k_rate = v + a * dt
+        self.k, self.k_rate, self.k_acc = k, v, w * w * e - 2.0 * w * v
 
     def diagnostics(self) -> dict:
         return {"supervisor_k_min": self.k_min, "supervisor_reduced_cycles": self.reduced_cycles,

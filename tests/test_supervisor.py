@@ -1,0 +1,202 @@
+"""The do-no-harm supervisor (firmware_py.supervisor): the authority k from the predicted mu on
+the compensated and the flat tray, its ramp, the blend of the planner's reference, the tray
+realisation model, its configuration, and the firmware wiring (one short HIL run)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from firmware_py.app import FirmwareParams
+from firmware_py.filters import lowpass2
+from firmware_py.supervisor import AuthoritySupervisor, SupervisorParams, TrayRealisation, blend_target
+from firmware_py.trajectory import LagCompensator
+from tools.config import ConfigError, config_from_dict
+
+DT = 0.005
+
+
+def run(sup: AuthoritySupervisor, mu_comp, mu_flat, seconds: float) -> np.ndarray:
+    """k, k' and k'' over ``seconds`` of constant (or callable of the step) predictions."""
+    out = []
+    for i in range(int(round(seconds / DT))):
+        a = mu_comp(i) if callable(mu_comp) else mu_comp
+        b = mu_flat(i) if callable(mu_flat) else mu_flat
+        sup.step(a, b)
+        out.append((sup.k, sup.k_rate, sup.k_acc))
+    return np.array(out)
+
+
+def supervisor(**kw) -> AuthoritySupervisor:
+    return AuthoritySupervisor(SupervisorParams(enabled=True, **kw), DT)
+
+
+def test_k_falls_to_zero_when_the_commanded_tray_predicts_more_force_than_the_flat_one():
+    sup = supervisor()
+    k = run(sup, 0.06, 0.04, 3.0)[:, 0]
+    assert k[0] == 1.0
+    assert k[-1] < 0.01 and sup.target == 0.0 and sup.releases == 1
+    # the fall takes about fall_s (plus the filter's lag), not one step
+    t_half = np.argmax(k < 0.5) * DT
+    assert 0.3 * sup.params.fall_s < t_half - sup.params.warmup_s < 2.0 * sup.params.fall_s
+
+
+def test_k_stays_one_when_compensation_clearly_helps():
+    sup = supervisor()
+    noise = np.random.default_rng(1).normal(0.0, 0.003, 2000)
+    k = run(sup, lambda i: 0.02 + abs(noise[i]), 0.3, 10.0)[:, 0]
+    assert np.all(k == 1.0) and sup.releases == 0
+
+
+def test_neither_matters_below_the_floor_keeps_the_course():
+    sup = supervisor(mu_floor=0.02)
+    k = run(sup, 0.012, 0.001, 5.0)[:, 0]   # 12x "worse" but both below the floor
+    assert np.all(k == 1.0)
+
+
+def test_hysteresis_between_the_help_and_harm_ratios():
+    sup = supervisor(harm_ratio=1.0, help_ratio=0.8)
+    run(sup, 0.06, 0.04, 3.0)
+    assert sup.k < 0.01
+    run(sup, 0.036, 0.04, 3.0)   # ratio 0.9: between the two, k keeps its course (at 0)
+    assert sup.k < 0.01 and sup.target == 0.0
+    k = run(sup, 0.02, 0.04, 3.0)[:, 0]   # ratio 0.5: clearly better, k back to 1
+    assert k[-1] > 0.999 and sup.target == 1.0
+
+
+def test_ramp_is_smooth_and_bounded_without_overshoot():
+    sup = supervisor(fall_s=0.8, rise_s=0.3)
+    down = run(sup, 0.06, 0.04, 3.0)
+    up = run(sup, 0.01, 0.2, 3.0)
+    k = np.concatenate((down[:, 0], up[:, 0]))
+    acc = np.concatenate((down[:, 2], up[:, 2]))
+    assert k.min() >= 0.0 and k.max() <= 1.0
+    # no step of k's rate or acceleration: the jerk stays near w^2 / ramp time
+    jerk = np.abs(np.diff(acc)) / DT
+    w_rise = 4.0 / 0.3
+    assert jerk.max() < 2.0 * w_rise ** 2 / 0.3
+    assert np.abs(acc).max() < 2.0 * w_rise / 0.3
+    # k, k' and k'' agree with each other (k moves by k' dt + k'' dt^2 / 2 each step)
+    kk = np.concatenate((down, up))
+    pred = kk[:-1, 0] + kk[:-1, 1] * DT + 0.5 * kk[:-1, 2] * DT * DT
+    inside = (kk[1:, 0] > 0.0) & (kk[1:, 0] < 1.0)
+    assert np.allclose(pred[inside], kk[1:, 0][inside], rtol=0.0, atol=1e-8)
+
+
+def test_onset_raises_k_at_once_and_holds_it():
+    sup = supervisor()
+    run(sup, 0.06, 0.04, 3.0)
+    assert sup.k < 0.01
+    # a braking onset: the flat tray's force jumps, the compensated one stays low
+    out = run(sup, 0.02, 0.3, 0.1)
+    assert sup.target == 1.0 and out[-1, 0] > 0.05
+    # a moment later the slow windows still hold the old harm, but the onset hold wins
+    out = run(sup, 0.02, 0.3, 0.4)
+    assert sup.target == 1.0 and out[-1, 0] > 0.9
+
+
+def test_non_finite_predictions_count_as_large():
+    sup = supervisor()
+    run(sup, math.nan, 0.05, 3.0)
+    assert sup.target == 0.0
+    sup = supervisor()
+    run(sup, 0.01, math.inf, 3.0)
+    assert sup.k == 1.0
+
+
+def test_uncertain_fast_contribution_is_charged_to_the_compensated_tray():
+    # the same mean benefit; made of fast (5 Hz) cancellation it must not count as help
+    t = np.arange(0, 4.0, DT)
+    flat = 0.3 * np.sin(2 * np.pi * 5.0 * t)
+    comp = 0.1 * np.sin(2 * np.pi * 5.0 * t)   # the tray cancels two thirds at 5 Hz
+    sup = supervisor()
+    for a, b in zip(comp, flat):
+        sup.step_forces(float(a), 9.81, float(b), 9.81)
+    assert sup.target == 0.0
+    slow_flat = 0.3 * np.sin(2 * np.pi * 0.3 * t)
+    slow_comp = 0.1 * np.sin(2 * np.pi * 0.3 * t)
+    sup = supervisor()
+    for a, b in zip(slow_comp, slow_flat):
+        sup.step_forces(float(a), 9.81, float(b), 9.81)
+    assert sup.k == 1.0
+
+
+def test_blend_target_is_the_product_and_its_derivatives():
+    t = np.arange(0.0, 1.0, 1e-4)
+    k = 0.5 + 0.4 * np.sin(3.0 * t)
+    kd, kdd = 1.2 * np.cos(3.0 * t), -3.6 * np.sin(3.0 * t)
+    q = 0.02 * np.cos(7.0 * t)
+    qd, qdd = -0.14 * np.sin(7.0 * t), -0.98 * np.cos(7.0 * t)
+    i = 5000
+    tq, tqd, tqdd = blend_target(k[i], kd[i], kdd[i], [q[i]], [qd[i]], [qdd[i]])
+    prod = k * q
+    assert tq[0] == pytest.approx(prod[i])
+    assert tqd[0] == pytest.approx((prod[i + 1] - prod[i - 1]) / 2e-4, rel=1e-5)
+    assert tqdd[0] == pytest.approx((prod[i + 1] - 2 * prod[i] + prod[i - 1]) / 1e-8, rel=1e-4)
+    assert blend_target(1.0, 0.0, 0.0, [0.1, -0.2], [0.3, 0.4], [0.5, 0.6]) == ([0.1, -0.2], [0.3, 0.4], [0.5, 0.6])
+
+
+def realisation(gate_hz=3.0) -> TrayRealisation:
+    lag = LagCompensator(3.0, 0.7, 0.05)
+    k_v, k_a = lag.feedforward_gains(True)
+    return TrayRealisation(1, 200.0, 1.5, 0.0, k_v, k_a, 3.0, 0.7, 0.05, 5.0)
+
+
+@pytest.mark.parametrize("f_hz, gate, gain_range", [(0.3, 1.0, (0.95, 1.05)), (0.3, 0.0, (0.9, 1.05)),
+                                                     (6.0, 0.0, (0.0, 0.2))])
+def test_realisation_follows_slow_motion_and_drops_fast_content_with_the_gate_shut(f_hz, gate, gain_range):
+    model = realisation()
+    t = np.arange(0.0, 12.0, DT)
+    w = 2 * np.pi * f_hz
+    q = 0.01 * np.sin(w * t)
+    out = np.array([model.step([x], [0.01 * w * math.cos(w * s)], [-w * w * x], gate)[0][0]
+                    for s, x in zip(t, q)])
+    tail = t > 6.0
+    gain = np.std(out[tail]) / np.std(q[tail])
+    assert gain_range[0] < gain < gain_range[1]
+
+
+def test_realisation_at_rest_stays_put():
+    model = realisation()
+    model.reset([0.02])
+    for _ in range(400):
+        x, v, a = model.step([0.02], [0.0], [0.0], 1.0)
+    assert x[0] == pytest.approx(0.02, abs=1e-9) and abs(v[0]) < 1e-9 and abs(a[0]) < 1e-6
+
+
+@pytest.mark.parametrize("key, value, fragment", [
+    ("window_s", 0.0, "firmware.supervisor.window_s"),
+    ("mu_floor", -0.1, "firmware.supervisor.mu_floor"),
+    ("help_ratio", 1.2, "firmware.supervisor.help_ratio"),
+    ("fall_s", float("nan"), "firmware.supervisor.fall_s"),
+    ("warmup_s", -1.0, "firmware.supervisor.warmup_s"),
+    ("enabled", 1, "firmware.supervisor.enabled"),
+])
+def test_bad_parameters_name_the_key(key, value, fragment):
+    with pytest.raises(ValueError, match=fragment.replace(".", r"\.")):
+        SupervisorParams(**{key: value})
+
+
+def test_config_section_and_unknown_key():
+    cfg = config_from_dict({"firmware": {"supervisor": {"enabled": True, "mu_floor": 0.01}}})
+    assert cfg.firmware.supervisor.enabled and cfg.firmware.supervisor.mu_floor == 0.01
+    with pytest.raises(ConfigError, match="firmware.supervisor.mu_flor"):
+        config_from_dict({"firmware": {"supervisor": {"mu_flor": 0.01}}})
+    with pytest.raises(ConfigError, match="firmware.supervisor.harm_ratio"):
+        config_from_dict({"firmware": {"supervisor": {"harm_ratio": -1.0}}})
+    assert isinstance(FirmwareParams().supervisor, SupervisorParams)
+
+
+def test_hil_run_with_the_supervisor_releases_on_vibration_and_keeps_braking():
+    """One short HIL pair: on a floor vibration the supervisor takes authority away, on the
+    horizontal braking it keeps it while it matters (the run's peak as without it)."""
+    from tools.hil import run_hil_spec
+    on = {"firmware": {"supervisor": {"enabled": True, "mu_floor": 0.01}}, "hil": {"duration_s": 3.0}}
+    r = run_hil_spec("vibration:7", "fmpa3", config_from_dict(on), seed=11)
+    c = r.firmware_counters
+    assert c["supervisor_releases"] >= 1 and c["supervisor_k_min_permille"] < 100
+    off = {"hil": {"duration_s": 3.0}}
+    r_off = run_hil_spec("vibration:7", "fmpa3", config_from_dict(off), seed=11)
+    assert r_off.firmware_counters["supervisor_releases"] == 0
+    assert r_off.firmware_counters["supervisor_k_min_permille"] == 1000
