@@ -8,14 +8,16 @@ estimator's vehicle motion, the object's required friction mu on
     stage and the drives will realise it: :class:`TrayRealisation`), and
 (b) a flat tray held at home,
 
-and hands both to :class:`AuthoritySupervisor`. It tracks each over a sliding window (an
-exponential rms over ``window_s`` and a peak that decays over ``peak_window_s``) and sets the
-authority k in [0, 1]: when (a) is not clearly below (b) (ratio above ``harm_ratio``) k ramps to
-0 and the tray returns home; when (a) is clearly below (b) (ratio under ``help_ratio``) k ramps
-back to 1. Between the two ratios, and while both windows stay under ``mu_floor`` (the start of
-a run, standing still: neither tray matters), k keeps its course. The ramp is acceleration-
-limited both ways (``fall_s``, ``rise_s``: the time of a full 1 -> 0 / 0 -> 1 move), so k, k'
-are continuous and the blend itself adds only a small, bounded acceleration.
+and hands both to :class:`AuthoritySupervisor` (:meth:`~AuthoritySupervisor.step_forces`: the
+tray's own contribution above ``uncertain_hz``, whose phase through the drives is uncertain, is
+charged to (a)). It tracks each over a sliding window (an exponential rms over ``window_s``) and
+sets the authority k in [0, 1]: when (a) is not clearly below (b) (ratio above ``harm_ratio``) k
+ramps to 0 and the tray returns home; when (a) is clearly below (b) (ratio under ``help_ratio``,
+or at an onset on a fast window) k ramps back to 1. Between the two ratios, and while both
+windows stay under ``mu_floor`` (the start of a run, standing still: neither tray matters), k
+keeps its course. The ramp (``fall_s``, ``rise_s``: the time of a full 1 -> 0 / 0 -> 1 move) is
+smoothed by a critically damped filter, so k, k' and k'' are continuous and the blend itself
+adds only a small, bounded acceleration.
 
 The decision compares two fixed alternatives (full compensation against none), never the blend
 it produced, so there is no loop through k: the prediction (a) is of the planner's own reference,
@@ -140,10 +142,13 @@ class AuthoritySupervisor:
         self._uncertain_gain = float(params.uncertain_gain)
         self._peak_decay = math.exp(-self.dt_s / params.peak_window_s)
         self._w_fall, self._w_rise = 4.0 / params.fall_s, 4.0 / params.rise_s
+        self.k_min = 1.0           # over the supervisor's life (diagnostics)
+        self.reduced_cycles = 0
+        self.releases = 0
         self.reset()
 
     def reset(self) -> None:
-        """Start of tracking: full authority, empty windows."""
+        """Start of tracking: full authority, empty windows (the diagnostics counters stay)."""
         self.k = 1.0
         self.k_rate = 0.0
         self.k_acc = 0.0
@@ -159,9 +164,6 @@ class AuthoritySupervisor:
         self._warmup_left = int(round(self.params.warmup_s / self.dt_s))
         self.peak_comp = self.peak_flat = 0.0
         self.ratio = 1.0
-        self.k_min = 1.0
-        self.reduced_cycles = 0
-        self.releases = 0
 
     @property
     def rms_comp(self) -> float:
