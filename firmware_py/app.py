@@ -584,7 +584,7 @@ class Firmware:
         self.supervisor = None
         self.shadow_limiter = None
         self.realisation = None
-        if sp.enabled and not self.is_3d:
+        if sp.enabled and not self.is_3d and p.planner in sp.planners:
             self.supervisor = AuthoritySupervisor(sp, self.dt_s)
             self.shadow_limiter = ScalarPlatformLimiter(cfg.limits, self.limiter.leg_checker,
                                                         translates=self.planner.translates)

@@ -53,6 +53,9 @@ class SupervisorParams:
 
     Attributes:
         enabled: run the supervisor (False: the planner's reference goes on unscaled).
+        planners: the planar planners it supervises (others run unscaled). Measured on the
+            robustness campaign for fmpa3; on washout it lowered the floors' ratios too, but
+            cost its braking and ramps (accel median 0.67 -> 0.75, ramp worst 0.31 -> 1.01).
         window_s: time constant [s] of the exponential rms of each predicted mu.
         peak_window_s: time constant [s] over which each predicted peak decays.
         peak_weight: weight of the peak ratio against the rms ratio (0: the rms ratio alone
@@ -78,11 +81,12 @@ class SupervisorParams:
         uncertain_gain: how much of that uncertain part is charged to the compensated tray.
     """
 
-    enabled: bool = False
+    enabled: bool = True
+    planners: tuple[str, ...] = ("fmpa3",)
     window_s: float = 0.5
     peak_window_s: float = 1.0
     peak_weight: float = 0.0
-    mu_floor: float = 0.025
+    mu_floor: float = 0.03
     harm_ratio: float = 1.0
     help_ratio: float = 0.8
     fall_s: float = 0.8
@@ -98,6 +102,10 @@ class SupervisorParams:
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
             raise ValueError(f"firmware.supervisor.enabled must be true or false, got {self.enabled!r}")
+        from .planners import PLANNER_NAMES
+        if isinstance(self.planners, str) or not all(name in PLANNER_NAMES for name in self.planners):
+            raise ValueError(f"firmware.supervisor.planners must be a list of planar planner names "
+                             f"({', '.join(PLANNER_NAMES)}), got {self.planners!r}")
         if not isinstance(self.realise_drives, bool):
             raise ValueError(f"firmware.supervisor.realise_drives must be true or false, "
                              f"got {self.realise_drives!r}")

@@ -3,9 +3,11 @@ families, in the HIL (the same path as ``aac hil``), nominal hardware.
 
 Seeds 300 (scenario) and 5 (sensor noise) were not used to tune anything. What holds today is
 asserted with a margin (a regression back to the chasing planner of before the quiet gate and the
-adaptive estimator gate gave 1.24x on rough:300, 2.30x on vibration:300 and 1.45x on sill:300);
-the issue's bound itself, never worse than the flat tray, is not met on the floors (measured
-1.05x, 1.06x, 1.02x: docs/PLANNERS.md) and stands as a strict xfail.
+adaptive estimator gate gave 1.24x on rough:300, 2.30x on vibration:300 and 1.45x on sill:300;
+without the do-no-harm supervisor, ``[firmware.supervisor]``, the floors were 1.05x, 1.06x and
+1.02x); the issue's bound itself, never worse than the flat tray, is not met on the floors
+(measured with the supervisor 1.009x, 1.000x, 1.002x: docs/SUPERVISOR.md) and stands as a strict
+xfail.
 """
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ def ratios():
 
 @pytest.mark.parametrize("scenario", FLOORS)
 def test_floors_no_longer_made_much_worse(ratios, scenario):
-    assert ratios[scenario] <= 1.15, ratios
+    assert ratios[scenario] <= 1.05, ratios
 
 
 @pytest.mark.parametrize("scenario", MANOEUVRES)
@@ -40,7 +42,7 @@ def test_braking_and_ramps_within_0_3_of_the_flat_tray(ratios, scenario):
     assert ratios[scenario] <= 0.3, ratios
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9 open: 1.02-1.06x of the flat tray on rough, "
-                                       "vibration and sill (docs/PLANNERS.md, 'Do no harm on floors')")
+@pytest.mark.xfail(strict=True, reason="issue 9 open: 1.000-1.009x of the flat tray on rough, "
+                                       "vibration and sill (docs/SUPERVISOR.md, 'What it does not do')")
 def test_floors_never_worse_than_the_flat_tray(ratios):
     assert max(ratios[s] for s in FLOORS) <= 1.0, ratios

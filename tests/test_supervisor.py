@@ -172,6 +172,7 @@ def test_realisation_at_rest_stays_put():
     ("fall_s", float("nan"), "firmware.supervisor.fall_s"),
     ("warmup_s", -1.0, "firmware.supervisor.warmup_s"),
     ("enabled", 1, "firmware.supervisor.enabled"),
+    ("planners", ("fmpa3d",), "firmware.supervisor.planners"),
 ])
 def test_bad_parameters_name_the_key(key, value, fragment):
     with pytest.raises(ValueError, match=fragment.replace(".", r"\.")):
@@ -186,17 +187,18 @@ def test_config_section_and_unknown_key():
     with pytest.raises(ConfigError, match="firmware.supervisor.harm_ratio"):
         config_from_dict({"firmware": {"supervisor": {"harm_ratio": -1.0}}})
     assert isinstance(FirmwareParams().supervisor, SupervisorParams)
+    assert FirmwareParams().supervisor.enabled and FirmwareParams().supervisor.planners == ("fmpa3",)
 
 
-def test_hil_run_with_the_supervisor_releases_on_vibration_and_keeps_braking():
-    """One short HIL pair: on a floor vibration the supervisor takes authority away, on the
-    horizontal braking it keeps it while it matters (the run's peak as without it)."""
+def test_hil_run_with_the_supervisor_releases_on_vibration():
+    """Short HIL runs (3 s) through the firmware's wiring: on a floor vibration the supervisor
+    takes the authority away; switched off, it never acts."""
     from tools.hil import run_hil_spec
     on = {"firmware": {"supervisor": {"enabled": True, "mu_floor": 0.01}}, "hil": {"duration_s": 3.0}}
     r = run_hil_spec("vibration:7", "fmpa3", config_from_dict(on), seed=11)
     c = r.firmware_counters
     assert c["supervisor_releases"] >= 1 and c["supervisor_k_min_permille"] < 100
-    off = {"hil": {"duration_s": 3.0}}
+    off = {"firmware": {"supervisor": {"enabled": False}}, "hil": {"duration_s": 3.0}}
     r_off = run_hil_spec("vibration:7", "fmpa3", config_from_dict(off), seed=11)
     assert r_off.firmware_counters["supervisor_releases"] == 0
     assert r_off.firmware_counters["supervisor_k_min_permille"] == 1000
