@@ -14,7 +14,10 @@ of each stage recorded in microseconds (:meth:`Firmware.stage_times`):
   measured latency, the reading's age and the look-ahead: drive transport delay + half a
   cycle), carried from the IMU to the base centre (rigid-body lever arm);
 - ``plan``: VehicleInput (force, force rate, pitch rate, alpha1, alpha1 rate) -> planner.step
-  with the fed-back reference state -> PlatformLimiter (tilt, stroke, rates, every leg);
+  with the fed-back reference state -> PlatformLimiter (tilt, stroke, rates, every leg); with the
+  do-no-harm supervisor (planar, ``[firmware.supervisor]``, :mod:`firmware_py.supervisor`) the
+  planner steps its own shadow limiter and the limiter tracks k times that reference
+  (:meth:`Firmware._supervise`);
 - ``kinematics``: reference pose/velocity/acceleration -> leg lengths (IK), leg velocities
   (J qd) and accelerations (J qdd + second-order term), then the inverse of the drives'
   second-order lag (``LagCompensator``);
