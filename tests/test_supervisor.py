@@ -202,3 +202,56 @@ def test_hil_run_with_the_supervisor_releases_on_vibration():
     r_off = run_hil_spec("vibration:7", "fmpa3", config_from_dict(off), seed=11)
     assert r_off.firmware_counters["supervisor_releases"] == 0
     assert r_off.firmware_counters["supervisor_k_min_permille"] == 1000
+
+
+def _hil_with_firmware(scenario: str, table: dict, seed: int, record):
+    """A HIL run keeping a handle on the firmware; ``record(firmware)`` after each world step."""
+    from hil.harness import default_firmware_factory, run_hil
+    from tools.hil import load_hil_scenario
+    config = config_from_dict(table)
+    held = {}
+
+    def factory(cfg, planner, bus, clock):
+        held["fw"] = default_firmware_factory(cfg, planner, bus, clock)
+        return held["fw"]
+
+    result = run_hil(load_hil_scenario(scenario, config, "fmpa3"), "fmpa3", config, seed=seed,
+                     firmware_factory=factory, on_step=lambda world, step, t: record(held["fw"]))
+    return result, held["fw"]
+
+
+def test_full_authority_is_bit_identical_to_no_supervisor():
+    """k held at 1 (a floor nothing reaches): the legs get exactly the commands of the firmware
+    without the supervisor (the shadow reference and the limiter's stay equal)."""
+    base = {"hil": {"duration_s": 2.0}}
+    off, _ = _hil_with_firmware("vibration:7", {**base, "firmware": {"supervisor": {"enabled": False}}},
+                                11, lambda fw: None)
+    on, fw = _hil_with_firmware("vibration:7", {**base, "firmware": {"supervisor": {"mu_floor": 5.0}}},
+                                11, lambda fw: None)
+    assert fw.supervisor is not None and fw.supervisor.k_min == 1.0
+    assert np.array_equal(on.cmd_legs_m, off.cmd_legs_m)
+
+
+def test_the_planner_runs_on_its_own_reference_whatever_k_is():
+    """With the authority taken away, the planner's (shadow) reference is the reference it
+    produces without the supervisor: the estimator sees only the vehicle, so the planner's
+    inputs are the same, and its fed-back state is its own."""
+    base = {"hil": {"duration_s": 2.5}}
+    plain, shadow, sent = [], [], []
+
+    def rec_plain(fw):
+        if fw.mode == "track":
+            plain.append(fw.limiter.state.q.copy())
+
+    def rec_shadow(fw):
+        if fw.mode == "track":   # (not in the final stop ramp, where no planner runs)
+            shadow.append(fw.shadow_limiter.state.q.copy())
+            sent.append(fw.limiter.state.q.copy())
+
+    _hil_with_firmware("vibration:7", {**base, "firmware": {"supervisor": {"enabled": False}}}, 11, rec_plain)
+    _, fw = _hil_with_firmware("vibration:7", {**base, "firmware": {"supervisor": {"mu_floor": 0.01}}},
+                               11, rec_shadow)
+    assert fw.supervisor.k_min < 0.05   # the authority was taken away ...
+    plain, shadow, sent = np.array(plain), np.array(shadow), np.array(sent)
+    assert np.max(np.abs(sent[-50:, 2])) < 0.2 * np.max(np.abs(shadow[-50:, 2]))   # ... the tray went home
+    assert len(plain) > 300 and np.array_equal(plain, shadow)   # ... and the planner never noticed
