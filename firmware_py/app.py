@@ -15,7 +15,7 @@ of each stage recorded in microseconds (:meth:`Firmware.stage_times`):
   cycle), carried from the IMU to the base centre (rigid-body lever arm);
 - ``plan``: VehicleInput (force, force rate, pitch rate, alpha1, alpha1 rate) -> planner.step
   with the fed-back reference state -> PlatformLimiter (tilt, stroke, rates, every leg); with the
-  do-no-harm supervisor (planar, ``[firmware.supervisor]``, :mod:`firmware_py.supervisor`) the
+  do-no-harm supervisor (planar and 6-DOF, ``[firmware.supervisor]``, :mod:`firmware_py.supervisor`) the
   planner steps its own shadow limiter and the limiter tracks k times that reference
   (:meth:`Firmware._supervise`);
 - ``kinematics``: reference pose/velocity/acceleration -> leg lengths (IK), leg velocities
@@ -69,7 +69,7 @@ from .kinematics import (ForwardKinematicsError, GeometryParams, LegKinematics6,
 from .lifecycle import LegSafeStop, Lifecycle, LifecycleError
 from .model import ObjectParams, PlanarMotion, contact_vehicle_scalar
 from .model3d import (Motion6, Object3DParams, base_specific_force3_rate_scalar, base_specific_force3_scalar,
-                      contact_vehicle3_scalar_fn)
+                      contact_outputs3_scalar_fn, contact_vehicle3_scalar_fn)
 from .planners import PlannerParams, VehicleInput, make_planner
 from .planners3d import Fmpa3DParams, Mpc3DParams, VehicleInput3D, make_planner3d
 from .platform import PlanarLegChecker, PlatformLimits, ScalarPlatformLimiter
@@ -286,7 +286,7 @@ class FirmwareParams:
     """IMU offsets: bring-up calibration at standstill and ZUPT (firmware_py.imu_bias)."""
     supervisor: SupervisorParams = field(default_factory=SupervisorParams)
     """The ``[firmware.supervisor]`` section: the do-no-harm authority monitor
-    (firmware_py.supervisor, docs/SUPERVISOR.md; planar firmware)."""
+    (firmware_py.supervisor, docs/SUPERVISOR.md; planar and 6-DOF firmware)."""
 
     def __post_init__(self) -> None:
         positive = ("rate_hz", "imu_max_age_s", "imu_hold_s", "heartbeat_timeout_s",
@@ -624,20 +624,24 @@ class Firmware:
         self._a_prev = [None] * 6
         self._k_v = self._k_v_legs[0]   # (kept for readers of the common gains)
         self._k_a = self._k_a_legs[0]
-        # do-no-harm supervisor (planar): the planner runs on its own reference (the shadow
-        # limiter); the limiter below tracks k times it (firmware_py.supervisor)
+        # do-no-harm supervisor: the planner runs on its own reference (the shadow limiter,
+        # 3 or 6 coordinates); the limiter below tracks k times it (firmware_py.supervisor)
         sp = p.supervisor
         self.supervisor = None
         self.shadow_limiter = None
         self.realisation = None
-        if sp.enabled and not self.is_3d and p.planner in sp.planners:
+        if sp.supervises(p.planner):
             self.supervisor = AuthoritySupervisor(sp, self.dt_s)
-            self.shadow_limiter = ScalarPlatformLimiter(cfg.limits, self.limiter.leg_checker,
-                                                        translates=self.planner.translates)
+            if self.is_3d:
+                self.shadow_limiter = ScalarPlatform3DLimiter(limits3d, self.limiter.leg_checker)
+                self._contact3_forces = contact_outputs3_scalar_fn(self.model3d)
+            else:
+                self.shadow_limiter = ScalarPlatformLimiter(cfg.limits, self.limiter.leg_checker,
+                                                            translates=self.planner.translates)
             if sp.realise_drives:
                 drive = ref[:2] if ref else models[0][:2]
                 self.realisation = TrayRealisation(
-                    3, p.rate_hz, p.output_band_hz, p.output_band_passthrough, self._k_v, self._k_a,
+                    self._qdd.shape[0], p.rate_hz, p.output_band_hz, p.output_band_passthrough, self._k_v, self._k_a,
                     drive[0], drive[1], p.output_lead_s + (ref[2] if ref else models[0][2]),
                     p.lead_acceleration_hz)
         self._sup_gate = 1.0
@@ -1102,7 +1106,8 @@ class Firmware:
                 for jerk_filter in self._jerk_filters or ():
                     jerk_filter.reset(0.0)
                 if self.supervisor is not None:   # the planner's reference starts where the tray is
-                    self.supervisor.reset()
+                    sup_p = p.supervisor
+                    self.supervisor.reset(sup_p.start_authority_3d if self.is_3d else sup_p.start_authority)
                     self.shadow_limiter.reset(state)
                     if self.realisation is not None:
                         self.realisation.reset(state.q.tolist())
@@ -1113,7 +1118,8 @@ class Firmware:
             if self.is_3d:
                 u3 = VehicleInput3D(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2,
                                     np.array(self._last_f_base_rate), e.alpha1_rate_rad_s3)
-                command = self.planner.step(u3, state)
+                command = self.planner.step(u3, state if self.supervisor is None
+                                            else self.shadow_limiter.state)
                 finite = np.shape(command) == (6,) and bool(np.all(np.isfinite(command)))
             else:
                 u = VehicleInput(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2,
@@ -1204,11 +1210,12 @@ class Firmware:
     """Bandwidth [Hz] of the PD with which the limiter's reference tracks k times the planner's
     (the remainder the product's exact derivatives leave: integration, clamping)."""
 
-    def _supervise(self, command: np.ndarray, state: PlanarMotion, e: Any) -> np.ndarray:
-        """The do-no-harm supervisor's cycle (planar): the planner's command moves its own
-        reference (the shadow limiter); mu on that reference as the drives will realise it and
-        on the flat tray set the authority k; returns the acceleration that makes the limiter's
-        reference follow k times the planner's."""
+    def _supervise(self, command: np.ndarray, state: PlanarMotion | Motion6, e: Any) -> np.ndarray:
+        """The do-no-harm supervisor's cycle (planar or 6-DOF): the planner's command moves its
+        own reference (the shadow limiter); mu on that reference as the drives will realise it
+        and on the flat tray (the planar vehicle form, or the 3-D one's |f_t| / f_n) set the
+        authority k; returns the acceleration that makes the limiter's reference follow k times
+        the planner's."""
         dt = self.dt_s
         planned = self.shadow_limiter.step(command, dt)   # (q, qd at t; qdd over [t, t + dt))
         q_s, qd_s, qdd_s = planned.q.tolist(), planned.qd.tolist(), planned.qdd.tolist()
@@ -1219,13 +1226,21 @@ class Firmware:
             q_r, qd_r, qdd_r = self.realisation.step(q_s, qd_s, qdd_s, self._sup_gate)
         else:
             q_r, qd_r, qdd_r = q_s, qd_s, qdd_s
-        fy, fz = self._last_f_base
-        w, a = float(e.omega1_rad_s), float(e.alpha1_rad_s2)
-        model = self.model
-        comp = contact_vehicle_scalar(fy, fz, w, a, q_r[0], q_r[1], q_r[2], qd_r[0], qd_r[1], qd_r[2],
-                                      qdd_r[0], qdd_r[1], qdd_r[2], model)
-        flat = contact_vehicle_scalar(fy, fz, w, a, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, model)
-        k = sup.step_forces(comp[0], comp[1], flat[0], flat[1])
+        if self.is_3d:
+            f_base, w3, a3 = self._last_f_base, e.omega1_rad_s.tolist(), e.alpha1_rad_s2.tolist()
+            forces = self._contact3_forces
+            comp = forces(f_base, w3, a3, q_r, qd_r, qdd_r)
+            zeros = (0.0,) * 6
+            flat = forces(f_base, w3, a3, zeros, zeros, zeros)
+            k = sup.step_forces3(comp[0], comp[1], comp[2], flat[0], flat[1], flat[2])
+        else:
+            fy, fz = self._last_f_base
+            w, a = float(e.omega1_rad_s), float(e.alpha1_rad_s2)
+            model = self.model
+            comp = contact_vehicle_scalar(fy, fz, w, a, q_r[0], q_r[1], q_r[2], qd_r[0], qd_r[1], qd_r[2],
+                                          qdd_r[0], qdd_r[1], qdd_r[2], model)
+            flat = contact_vehicle_scalar(fy, fz, w, a, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, model)
+            k = sup.step_forces(comp[0], comp[1], flat[0], flat[1])
         if k == 1.0 and sup.k_rate == 0.0 and sup.k_acc == 0.0 \
                 and state.q.tolist() == q_s and state.qd.tolist() == qd_s:
             return command   # full authority, on the planner's reference: exactly its command
@@ -1233,7 +1248,7 @@ class Firmware:
         wn = 2.0 * math.pi * self.SUPERVISOR_TRACK_HZ
         q, qd = state.q.tolist(), state.qd.tolist()
         return np.array([tqdd[i] + wn * wn * (tq[i] - q[i]) + 2.0 * wn * (tqd[i] - qd[i])
-                         for i in range(3)])
+                         for i in range(len(q))])
 
     def _ramp_command(self, state: PlanarMotion, out: np.ndarray) -> None:
         """Critically damped ramp to neutral (limited by the limiter downstream)."""

@@ -53,9 +53,11 @@ class SupervisorParams:
 
     Attributes:
         enabled: run the supervisor (False: the planner's reference goes on unscaled).
-        planners: the planar planners it supervises (others run unscaled). Measured on the
-            robustness campaign for fmpa3; on washout it lowered the floors' ratios too, but
-            cost its braking and ramps (accel median 0.67 -> 0.75, ramp worst 0.31 -> 1.01).
+        planners: the planners it supervises (others run unscaled): planar names, or 6-DOF
+            ones; on the 6-DOF firmware a planar name stands for its 3-D form (``fmpa3``
+            supervises ``fmpa3d``: :meth:`supervises`). Measured on the robustness campaign for
+            fmpa3; on washout it lowered the floors' ratios too, but cost its braking and ramps
+            (accel median 0.67 -> 0.75, ramp worst 0.31 -> 1.01).
         window_s: time constant [s] of the exponential rms of each predicted mu.
         peak_window_s: time constant [s] over which each predicted peak decays.
         peak_weight: weight of the peak ratio against the rms ratio (0: the rms ratio alone
@@ -79,6 +81,15 @@ class SupervisorParams:
         uncertain_hz: corner [Hz] above which the tray's own contribution to the force counts
             as uncertain (:meth:`AuthoritySupervisor.step_forces`; 0: none).
         uncertain_gain: how much of that uncertain part is charged to the compensated tray.
+        start_authority: k when tracking (re)starts on the planar firmware (1: full authority
+            until the windows show harm).
+        start_authority_3d: k when tracking (re)starts on the 6-DOF firmware. Below 1 it is a
+            soft start: k rises to full authority over ``start_rise_s`` (unless the windows
+            lower it first): the 6-DOF planner's first motion is a static tilt made of the
+            estimate's bias, harm when an event (a sill) comes before the windows show anything.
+        start_rise_s: time [s] of the soft start's full 0 -> 1 ramp (k follows it through the
+            same critically damped filter, w = 4 / start_rise_s: k stays near its start value
+            over the first tenth of it).
     """
 
     enabled: bool = True
@@ -98,19 +109,24 @@ class SupervisorParams:
     help_hold_s: float = 0.5
     uncertain_hz: float = 2.0
     uncertain_gain: float = 2.0
+    start_authority: float = 1.0
+    start_authority_3d: float = 0.0
+    start_rise_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
             raise ValueError(f"firmware.supervisor.enabled must be true or false, got {self.enabled!r}")
         from .planners import PLANNER_NAMES
-        if isinstance(self.planners, str) or not all(name in PLANNER_NAMES for name in self.planners):
-            raise ValueError(f"firmware.supervisor.planners must be a list of planar planner names "
-                             f"({', '.join(PLANNER_NAMES)}), got {self.planners!r}")
+        from .planners3d import PLANNER3D_NAMES
+        known = PLANNER_NAMES + tuple(n for n in PLANNER3D_NAMES if n not in PLANNER_NAMES)
+        if isinstance(self.planners, str) or not all(name in known for name in self.planners):
+            raise ValueError(f"firmware.supervisor.planners must be a list of planner names "
+                             f"({', '.join(known)}), got {self.planners!r}")
         if not isinstance(self.realise_drives, bool):
             raise ValueError(f"firmware.supervisor.realise_drives must be true or false, "
                              f"got {self.realise_drives!r}")
         for name in ("window_s", "peak_window_s", "fall_s", "rise_s", "harm_ratio", "help_ratio",
-                     "fast_window_s", "help_floor"):
+                     "fast_window_s", "help_floor", "start_rise_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not (math.isfinite(value) and value > 0.0):
@@ -120,12 +136,30 @@ class SupervisorParams:
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"firmware.supervisor.{name} must be a finite number >= 0, got {value!r}")
+        for name in ("start_authority", "start_authority_3d"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not (math.isfinite(value) and 0.0 <= value <= 1.0):
+                raise ValueError(f"firmware.supervisor.{name} must be a number in [0, 1], got {value!r}")
         if isinstance(self.mu_floor, bool) or not isinstance(self.mu_floor, (int, float)) \
                 or not (math.isfinite(self.mu_floor) and self.mu_floor >= 0.0):
             raise ValueError(f"firmware.supervisor.mu_floor must be a finite number >= 0, got {self.mu_floor!r}")
         if self.help_ratio >= self.harm_ratio:
             raise ValueError(f"firmware.supervisor.help_ratio ({self.help_ratio}) must be below "
                              f"harm_ratio ({self.harm_ratio})")
+
+
+    def supervises(self, planner: str) -> bool:
+        """Whether the firmware running ``planner`` (its configured name: planar, or 6-DOF with
+        ``motion = "3d"``) is supervised: the name is listed, or it is the 6-DOF form of a
+        listed one (:data:`firmware_py.planners3d.PLANNER3D_OF`: ``fmpa3`` covers ``fmpa3d``,
+        ``mpc`` ``mpc3d``). False when not ``enabled``."""
+        if not self.enabled:
+            return False
+        if planner in self.planners:
+            return True
+        from .planners3d import PLANNER3D_NAMES, PLANNER3D_OF
+        return planner in PLANNER3D_NAMES and any(PLANNER3D_OF.get(n) == planner for n in self.planners)
 
 
 class AuthoritySupervisor:
@@ -150,22 +184,30 @@ class AuthoritySupervisor:
         self._uncertain_gain = float(params.uncertain_gain)
         self._peak_decay = math.exp(-self.dt_s / params.peak_window_s)
         self._w_fall, self._w_rise = 4.0 / params.fall_s, 4.0 / params.rise_s
+        self._w_start = 4.0 / params.start_rise_s
         self.k_min = 1.0           # over the supervisor's life (diagnostics)
         self.reduced_cycles = 0
         self.releases = 0
         self.reset()
 
-    def reset(self) -> None:
-        """Start of tracking: full authority, empty windows (the diagnostics counters stay)."""
-        self.k = 1.0
+    def reset(self, k0: float = 1.0) -> None:
+        """Start of tracking: authority ``k0`` (at rest there; below 1 the soft start towards
+        full authority over ``start_rise_s``), empty windows (the diagnostics counters stay)."""
+        if not (0.0 <= k0 <= 1.0):
+            raise ValueError(f"AuthoritySupervisor.reset: k0 must lie in [0, 1], got {k0!r}")
+        self.k = float(k0)
         self.k_rate = 0.0
         self.k_acc = 0.0
         self.target = 1.0
-        self._r = 1.0
-        self._w = self._w_fall
+        self._r = float(k0)
+        self._soft = k0 < 1.0   # the soft start: until the ramp first reaches 1 or falls
+        self._w = self._w_start if self._soft else self._w_fall
         self.ms_comp = self.ms_flat = 0.0
         self._uncertain = (highpass2(self._uncertain_hz, 1.0 / self.dt_s)
                            if self.params.uncertain_hz > 0.0 and self._uncertain_gain > 0.0 else None)
+        # the second tangential axis of the tray plane (step_forces3)
+        self._uncertain_y = (highpass2(self._uncertain_hz, 1.0 / self.dt_s)
+                             if self._uncertain is not None else None)
         self.uncertain = 0.0
         self.fast_comp = self.fast_flat = 0.0
         self._help_left = 0
@@ -201,6 +243,28 @@ class AuthoritySupervisor:
             mu_c = ((f_t_comp if f_t_comp >= 0.0 else -f_t_comp)
                     + self._uncertain_gain * (hp if hp >= 0.0 else -hp)) / f_n_comp
         mu_f = (f_t_flat if f_t_flat >= 0.0 else -f_t_flat) / f_n_flat if f_n_flat > 0.0 else math.inf
+        return self.step(mu_c, mu_f)
+
+    def step_forces3(self, f_tx_comp: float, f_ty_comp: float, f_n_comp: float,
+                     f_tx_flat: float, f_ty_flat: float, f_n_flat: float) -> float:
+        """:meth:`step_forces` with the tangential force a vector in the tray plane (the 6-DOF
+        firmware; tray axes x, y [m/s^2] per unit mass): mu = |f_t| / f_n, and the uncertain
+        part is the high-pass of each component of the tray's contribution, charged by its
+        magnitude. With f_ty = 0 on both trays it is :meth:`step_forces` on f_tx (to rounding)."""
+        if self._uncertain is not None:
+            hx = self._uncertain(f_tx_comp - f_tx_flat)
+            hy = self._uncertain_y(f_ty_comp - f_ty_flat)
+            hp = math.sqrt(hx * hx + hy * hy)
+        else:
+            hp = 0.0
+        self.uncertain = hp
+        if not (f_n_comp > 0.0):
+            mu_c = math.inf
+        else:
+            mu_c = (math.sqrt(f_tx_comp * f_tx_comp + f_ty_comp * f_ty_comp)
+                    + self._uncertain_gain * hp) / f_n_comp
+        mu_f = math.sqrt(f_tx_flat * f_tx_flat + f_ty_flat * f_ty_flat) / f_n_flat if f_n_flat > 0.0 \
+            else math.inf
         return self.step(mu_c, mu_f)
 
     def step(self, mu_comp: float, mu_flat: float) -> float:
@@ -270,11 +334,14 @@ class AuthoritySupervisor:
             if k <= 0.0 or k >= 1.0:
                 k, v = (0.0 if k <= 0.0 else 1.0), 0.0
         r, t = self._r, self.target
+        if self._soft and (t < r or r >= 1.0):
+            self._soft = False
         if r != t:
-            step = dt / (self.params.fall_s if t < r else self.params.rise_s)
+            step = dt / (self.params.fall_s if t < r else
+                         self.params.start_rise_s if self._soft else self.params.rise_s)
             r = t if abs(t - r) <= step else r + (step if t > r else -step)
             self._r = r
-            self._w = self._w_fall if t < k else self._w_rise
+            self._w = self._w_fall if t < k else self._w_start if self._soft else self._w_rise
         w = self._w
         e = r - k
         if abs(e) < 1e-9 and abs(v) < 1e-7:   # settled: land exactly

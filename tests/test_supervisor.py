@@ -42,6 +42,28 @@ def test_k_falls_to_zero_when_the_commanded_tray_predicts_more_force_than_the_fl
     assert 0.3 * sup.params.fall_s < t_half - sup.params.warmup_s < 2.0 * sup.params.fall_s
 
 
+def test_soft_start_rises_slowly_and_smoothly_unless_the_windows_show_harm():
+    """reset(0): k stays near 0 over the first tenth of start_rise_s, reaches full authority in
+    about start_rise_s, continuous with bounded k'' and no overshoot; the windows' harm (above
+    the floor) during the rise takes it back to 0 at the fall rate."""
+    sup = supervisor(start_rise_s=1.0)
+    sup.reset(0.0)
+    out = run(sup, 0.0, 0.0, 4.0)    # neither matters: the soft start runs its course
+    k = out[:, 0]
+    w = int(sup.params.warmup_s / DT)    # (k is held through the warm-up)
+    assert np.all(k[:w] == 0.0) and k[w + int(0.1 / DT)] < 0.02
+    assert 0.2 < k[w + int(1.0 / DT)] < 0.8 and k[w + int(2.0 / DT)] > 0.95 and k[-1] > 0.995
+    assert np.all(np.diff(k) >= -1e-12) and np.max(k) <= 1.0
+    assert np.max(np.abs(np.diff(out[:, 1]))) / DT < 30.0       # k'' bounded (w^2 / ramp ~ 16)
+    sup.reset(0.0)
+    k = run(sup, 0.06, 0.04, 3.0)[:, 0]   # harm: the rise turns into a fall
+    assert np.max(k) < 0.3 and k[-1] < 0.01
+    sup.reset(1.0)   # the planar default: full authority at once, no soft start
+    assert sup.k == 1.0 and run(sup, 0.0, 0.0, 0.5)[-1, 0] == 1.0
+    with pytest.raises(ValueError, match="k0"):
+        sup.reset(1.5)
+
+
 def test_k_stays_one_when_compensation_clearly_helps():
     sup = supervisor()
     noise = np.random.default_rng(1).normal(0.0, 0.003, 2000)
@@ -172,11 +194,76 @@ def test_realisation_at_rest_stays_put():
     ("fall_s", float("nan"), "firmware.supervisor.fall_s"),
     ("warmup_s", -1.0, "firmware.supervisor.warmup_s"),
     ("enabled", 1, "firmware.supervisor.enabled"),
-    ("planners", ("fmpa3d",), "firmware.supervisor.planners"),
+    ("planners", ("fmpa4",), "firmware.supervisor.planners"),
+    ("planners", "fmpa3", "firmware.supervisor.planners"),
+    ("start_authority_3d", 1.5, "firmware.supervisor.start_authority_3d"),
+    ("start_rise_s", 0.0, "firmware.supervisor.start_rise_s"),
 ])
 def test_bad_parameters_name_the_key(key, value, fragment):
     with pytest.raises(ValueError, match=fragment.replace(".", r"\.")):
         SupervisorParams(**{key: value})
+
+
+def test_one_rule_maps_planar_names_to_their_6dof_forms():
+    """``planners`` lists planar or 6-DOF names; a planar name covers its 3-D form (fmpa3 ->
+    fmpa3d), a 6-DOF name only itself; nothing is supervised when disabled."""
+    p = SupervisorParams()
+    assert p.supervises("fmpa3") and p.supervises("fmpa3d")
+    assert not p.supervises("washout") and not p.supervises("mpc3d")
+    only3d = SupervisorParams(planners=("fmpa3d",))
+    assert only3d.supervises("fmpa3d") and not only3d.supervises("fmpa3")
+    assert SupervisorParams(planners=("mpc",)).supervises("mpc3d")
+    assert not SupervisorParams(enabled=False).supervises("fmpa3d")
+
+
+def test_step_forces3_is_step_forces_in_the_tray_plane():
+    """The 6-DOF charge: with the tangential force on one axis it is the planar one; rotated in
+    the tray plane it is unchanged (a magnitude, not a component)."""
+    rng = np.random.default_rng(3)
+    n = 1500
+    t = np.arange(n) * 0.005
+    ft_c = 0.6 * np.sin(2 * np.pi * 4.0 * t) + 0.3 + 0.05 * rng.standard_normal(n)
+    ft_f = 0.5 * np.sin(2 * np.pi * 0.7 * t) + 0.4
+    planar, axis, turned = supervisor(), supervisor(), supervisor()
+    c, s = math.cos(0.7), math.sin(0.7)
+    for a, b in zip(ft_c, ft_f):
+        k0 = planar.step_forces(a, 9.81, b, 9.81)
+        k1 = axis.step_forces3(a, 0.0, 9.81, b, 0.0, 9.81)
+        k2 = turned.step_forces3(c * a, s * a, 9.81, c * b, s * b, 9.81)
+        assert k1 == pytest.approx(k0, abs=1e-12) and k2 == pytest.approx(k0, abs=1e-9)
+        assert abs(axis.uncertain) == pytest.approx(abs(planar.uncertain), abs=1e-12)
+    assert planar.k_min < 1.0   # the case exercised the decision
+
+
+def test_k_falls_when_the_3d_model_predicts_more_force_on_the_commanded_tray():
+    """The 3-D object model's vehicle form at standstill: a tray held tilted (the static tilt of
+    an IMU bias) predicts |f_t| / f_n of about the tilt on the object, the flat tray none, so k
+    falls; the same tilt against a steady lateral force it cancels keeps k at 1."""
+    from firmware_py.model3d import Object3DParams, contact_outputs3_scalar_fn
+    forces = contact_outputs3_scalar_fn(Object3DParams())
+    zeros = (0.0,) * 6
+    g = 9.81
+    tilted = (0.0, 0.0, 0.0, 0.08, 0.0, 0.0)   # roll 0.08 rad (coordinates x, y, z, rx, ry, rz)
+
+    def k_after(f_base, q, seconds=3.0):
+        sup = supervisor()
+        for _ in range(int(seconds / 0.005)):
+            c = forces(f_base, (0.0,) * 3, (0.0,) * 3, q, zeros, zeros)
+            f = forces(f_base, (0.0,) * 3, (0.0,) * 3, zeros, zeros, zeros)
+            sup.step_forces3(c[0], c[1], c[2], f[0], f[1], f[2])
+        return sup, c, f
+
+    sup, c, f = k_after((0.0, 0.0, g), tilted)
+    assert math.hypot(c[0], c[1]) / c[2] == pytest.approx(0.08, rel=0.05) and math.hypot(f[0], f[1]) < 1e-12
+    assert sup.k < 0.01 and sup.releases == 1
+    # a lateral specific force the roll leans into: the tilted tray helps
+    for f_y in (g * math.tan(0.08), -g * math.tan(0.08)):
+        sup, c, f = k_after((0.0, f_y, g), tilted)
+        if math.hypot(c[0], c[1]) < 0.5 * math.hypot(f[0], f[1]):
+            assert sup.k == 1.0 and sup.releases == 0
+            break
+    else:
+        raise AssertionError("neither sign of the lateral force is cancelled by the roll")
 
 
 def test_config_section_and_unknown_key():
@@ -255,3 +342,20 @@ def test_the_planner_runs_on_its_own_reference_whatever_k_is():
     plain, shadow, sent = np.array(plain), np.array(shadow), np.array(sent)
     assert np.max(np.abs(sent[-50:, 2])) < 0.2 * np.max(np.abs(shadow[-50:, 2]))   # ... the tray went home
     assert len(plain) > 300 and np.array_equal(plain, shadow)   # ... and the planner never noticed
+
+
+def test_6dof_full_authority_is_bit_identical_to_no_supervisor():
+    """The 6-DOF firmware (a 3-D scenario: fmpa3 runs as fmpa3d): with k held at 1 the legs get
+    exactly the commands of the firmware without the supervisor; its shadow is a 6-coordinate
+    limiter."""
+    from firmware_py.platform3d import ScalarPlatform3DLimiter
+    base = {"hil": {"duration_s": 1.5}}
+    off, fw_off = _hil_with_firmware("turn", {**base, "firmware": {"supervisor": {"enabled": False}}},
+                                     7, lambda fw: None)
+    on, fw = _hil_with_firmware("turn", {**base, "firmware": {"supervisor": {"mu_floor": 5.0, "help_floor": 5.0,
+                                                                         "start_authority_3d": 1.0}}},
+                                7, lambda fw: None)
+    assert fw_off.supervisor is None and fw.is_3d
+    assert isinstance(fw.shadow_limiter, ScalarPlatform3DLimiter) and fw.supervisor.k_min == 1.0
+    assert fw.realisation is not None and fw.realisation.n == 6
+    assert np.array_equal(on.cmd_legs_m, off.cmd_legs_m)
