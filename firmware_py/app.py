@@ -1106,8 +1106,7 @@ class Firmware:
                 for jerk_filter in self._jerk_filters or ():
                     jerk_filter.reset(0.0)
                 if self.supervisor is not None:   # the planner's reference starts where the tray is
-                    sup_p = p.supervisor
-                    self.supervisor.reset(sup_p.start_authority_3d if self.is_3d else sup_p.start_authority)
+                    self.supervisor.reset(p.supervisor.start_authority)
                     self.shadow_limiter.reset(state)
                     if self.realisation is not None:
                         self.realisation.reset(state.q.tolist())

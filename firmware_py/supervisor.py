@@ -53,9 +53,10 @@ class SupervisorParams:
 
     Attributes:
         enabled: run the supervisor (False: the planner's reference goes on unscaled).
-        planners: the planners it supervises (others run unscaled): planar names, or 6-DOF
-            ones; on the 6-DOF firmware a planar name stands for its 3-D form (``fmpa3``
-            supervises ``fmpa3d``: :meth:`supervises`). Measured on the robustness campaign for
+        planners: the planners it supervises (others run unscaled), by the name the firmware
+            runs: planar names, or 6-DOF ones (``fmpa3d``: on the 3-D scenarios ``fmpa3`` runs
+            as ``fmpa3d``, not supervised by default: :meth:`supervises`, docs/SUPERVISOR.md).
+            Measured on the robustness campaign for
             fmpa3; on washout it lowered the floors' ratios too, but cost its braking and ramps
             (accel median 0.67 -> 0.75, ramp worst 0.31 -> 1.01).
         window_s: time constant [s] of the exponential rms of each predicted mu.
@@ -81,15 +82,15 @@ class SupervisorParams:
         uncertain_hz: corner [Hz] above which the tray's own contribution to the force counts
             as uncertain (:meth:`AuthoritySupervisor.step_forces`; 0: none).
         uncertain_gain: how much of that uncertain part is charged to the compensated tray.
-        start_authority: k when tracking (re)starts on the planar firmware (1: full authority
-            until the windows show harm).
-        start_authority_3d: k when tracking (re)starts on the 6-DOF firmware. Below 1 it is a
-            soft start: k rises to full authority over ``start_rise_s`` (unless the windows
-            lower it first): the 6-DOF planner's first motion is a static tilt made of the
-            estimate's bias, harm when an event (a sill) comes before the windows show anything.
+        start_authority: k when tracking (re)starts (1: full authority until the windows show
+            harm). Below 1 it is a soft start: k rises to full authority over ``start_rise_s``
+            (unless the windows lower it first; at ``rise_s`` once an onset or the windows show
+            a benefit). On the 6-DOF firmware the planner's first motion is a static tilt made
+            of the estimate's bias, harm when an event (a sill) comes before the windows show
+            anything: 0 lowers the sills' harm there but costs the lane change (docs/SUPERVISOR.md).
         start_rise_s: time [s] of the soft start's full 0 -> 1 ramp (k follows it through the
             same critically damped filter, w = 4 / start_rise_s: k stays near its start value
-            over the first tenth of it).
+            over the first tenth of it; k is held through ``warmup_s`` first).
     """
 
     enabled: bool = True
@@ -110,7 +111,6 @@ class SupervisorParams:
     uncertain_hz: float = 2.0
     uncertain_gain: float = 2.0
     start_authority: float = 1.0
-    start_authority_3d: float = 0.0
     start_rise_s: float = 1.0
 
     def __post_init__(self) -> None:
@@ -136,11 +136,10 @@ class SupervisorParams:
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"firmware.supervisor.{name} must be a finite number >= 0, got {value!r}")
-        for name in ("start_authority", "start_authority_3d"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not (math.isfinite(value) and 0.0 <= value <= 1.0):
-                raise ValueError(f"firmware.supervisor.{name} must be a number in [0, 1], got {value!r}")
+        value = self.start_authority
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not (math.isfinite(value) and 0.0 <= value <= 1.0):
+            raise ValueError(f"firmware.supervisor.start_authority must be a number in [0, 1], got {value!r}")
         if isinstance(self.mu_floor, bool) or not isinstance(self.mu_floor, (int, float)) \
                 or not (math.isfinite(self.mu_floor) and self.mu_floor >= 0.0):
             raise ValueError(f"firmware.supervisor.mu_floor must be a finite number >= 0, got {self.mu_floor!r}")
@@ -150,16 +149,11 @@ class SupervisorParams:
 
 
     def supervises(self, planner: str) -> bool:
-        """Whether the firmware running ``planner`` (its configured name: planar, or 6-DOF with
-        ``motion = "3d"``) is supervised: the name is listed, or it is the 6-DOF form of a
-        listed one (:data:`firmware_py.planners3d.PLANNER3D_OF`: ``fmpa3`` covers ``fmpa3d``,
-        ``mpc`` ``mpc3d``). False when not ``enabled``."""
-        if not self.enabled:
-            return False
-        if planner in self.planners:
-            return True
-        from .planners3d import PLANNER3D_NAMES, PLANNER3D_OF
-        return planner in PLANNER3D_NAMES and any(PLANNER3D_OF.get(n) == planner for n in self.planners)
+        """Whether the firmware running ``planner`` (the name the firmware runs: planar, or
+        6-DOF with ``motion = "3d"``, e.g. ``fmpa3d`` for a 3-D scenario's ``fmpa3``) is
+        supervised: the name is listed (``fmpa3`` does not cover ``fmpa3d``: the 6-DOF path is
+        opted into by name). False when not ``enabled``."""
+        return self.enabled and planner in self.planners
 
 
 class AuthoritySupervisor:
@@ -306,12 +300,14 @@ class AuthoritySupervisor:
                 self.target = 0.0
             elif r < p.help_ratio:
                 self.target = 1.0
+                self._soft = False   # evidence of a benefit: the normal rise
         # an onset (braking, a ramp): the flat tray's force rises fast and the compensated one
         # stays clearly below it -- full authority at once, held for help_hold_s
         ff = self.fast_flat
         if ff > p.help_floor * p.help_floor and self.fast_comp < p.help_ratio * p.help_ratio * ff:
             self.target = 1.0
             self._help_left = self._help_hold
+            self._soft = False
         self._move()
         if self.k < 1.0:
             self.reduced_cycles += 1

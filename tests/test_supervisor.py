@@ -196,7 +196,7 @@ def test_realisation_at_rest_stays_put():
     ("enabled", 1, "firmware.supervisor.enabled"),
     ("planners", ("fmpa4",), "firmware.supervisor.planners"),
     ("planners", "fmpa3", "firmware.supervisor.planners"),
-    ("start_authority_3d", 1.5, "firmware.supervisor.start_authority_3d"),
+    ("start_authority", 1.5, "firmware.supervisor.start_authority"),
     ("start_rise_s", 0.0, "firmware.supervisor.start_rise_s"),
 ])
 def test_bad_parameters_name_the_key(key, value, fragment):
@@ -204,16 +204,15 @@ def test_bad_parameters_name_the_key(key, value, fragment):
         SupervisorParams(**{key: value})
 
 
-def test_one_rule_maps_planar_names_to_their_6dof_forms():
-    """``planners`` lists planar or 6-DOF names; a planar name covers its 3-D form (fmpa3 ->
-    fmpa3d), a 6-DOF name only itself; nothing is supervised when disabled."""
+def test_planners_are_named_as_the_firmware_runs_them():
+    """``planners`` lists planar or 6-DOF names, each covering exactly itself: the default
+    supervises the planar fmpa3, not the 6-DOF fmpa3d (what fmpa3 runs as on 3-D scenarios),
+    which is opted into by name; nothing is supervised when disabled."""
     p = SupervisorParams()
-    assert p.supervises("fmpa3") and p.supervises("fmpa3d")
-    assert not p.supervises("washout") and not p.supervises("mpc3d")
-    only3d = SupervisorParams(planners=("fmpa3d",))
-    assert only3d.supervises("fmpa3d") and not only3d.supervises("fmpa3")
-    assert SupervisorParams(planners=("mpc",)).supervises("mpc3d")
-    assert not SupervisorParams(enabled=False).supervises("fmpa3d")
+    assert p.supervises("fmpa3") and not p.supervises("fmpa3d") and not p.supervises("washout")
+    both = SupervisorParams(planners=("fmpa3", "fmpa3d"))
+    assert both.supervises("fmpa3") and both.supervises("fmpa3d") and not both.supervises("mpc3d")
+    assert not SupervisorParams(enabled=False, planners=("fmpa3d",)).supervises("fmpa3d")
 
 
 def test_step_forces3_is_step_forces_in_the_tray_plane():
@@ -350,12 +349,32 @@ def test_6dof_full_authority_is_bit_identical_to_no_supervisor():
     limiter."""
     from firmware_py.platform3d import ScalarPlatform3DLimiter
     base = {"hil": {"duration_s": 1.5}}
-    off, fw_off = _hil_with_firmware("turn", {**base, "firmware": {"supervisor": {"enabled": False}}},
-                                     7, lambda fw: None)
-    on, fw = _hil_with_firmware("turn", {**base, "firmware": {"supervisor": {"mu_floor": 5.0, "help_floor": 5.0,
-                                                                         "start_authority_3d": 1.0}}},
-                                7, lambda fw: None)
+    off, fw_off = _hil_with_firmware("turn", base, 7, lambda fw: None)   # the default: unsupervised
+    on, fw = _hil_with_firmware("turn", {**base, "firmware": {"supervisor": {
+        "planners": ["fmpa3d"], "mu_floor": 5.0, "help_floor": 5.0}}}, 7, lambda fw: None)
     assert fw_off.supervisor is None and fw.is_3d
     assert isinstance(fw.shadow_limiter, ScalarPlatform3DLimiter) and fw.supervisor.k_min == 1.0
     assert fw.realisation is not None and fw.realisation.n == 6
     assert np.array_equal(on.cmd_legs_m, off.cmd_legs_m)
+
+
+def test_6dof_standing_tilt_takes_the_authority_away_and_the_turn_gives_it_back():
+    """The 6-DOF firmware before the turn: the planner's static tilt (the estimate's bias) and
+    jitter predict more force than the flat tray; with a floor under that level k falls and the
+    tray goes home (the planner's shadow reference keeps its tilt); the turn's onset, where the
+    commanded tray clearly helps, gives the authority back."""
+    rows = []
+
+    def rec(fw):
+        if fw.mode == "track":
+            rows.append((fw.supervisor.k, *fw.limiter.state.q[3:5], *fw.shadow_limiter.state.q[3:5]))
+
+    _, fw = _hil_with_firmware("turn", {"hil": {"duration_s": 2.0}, "firmware": {"supervisor": {
+        "planners": ["fmpa3d"], "mu_floor": 0.005}}}, 7, rec)
+    a = np.array(rows)
+    assert fw.supervisor.releases >= 1 and fw.supervisor.k_min < 0.2
+    low = a[:, 0] < 0.25
+    assert low.sum() > 10
+    sent, shadow = np.hypot(a[low, 1], a[low, 2]), np.hypot(a[low, 3], a[low, 4])
+    assert np.max(sent) < 0.5 * np.max(shadow) and np.max(shadow) > 2e-4
+    assert a[-1, 0] > 0.99 and np.max(np.hypot(a[-20:, 1], a[-20:, 2])) > 0.1   # in the turn, tilted
