@@ -384,6 +384,12 @@ class MpcPlanner(Planner):
     REFRESH_TOL: ClassVar[tuple[float, ...]] = (0.2, 0.2, 0.05, 0.5)
     #: the pose change per axis after which the legs are linearised again
     LEG_TOL: ClassVar[tuple[float, ...]] = (0.002, 0.002, 0.01)
+    #: spread a refresh over two steps (the compute's tail): the step that finds the
+    #: linearisation point moved linearises the object's rows (:meth:`_object_rows`) and solves
+    #: with the matrices OSQP holds; the next step installs the rows and refactorises (a leg
+    #: refresh due on the first step waits for the second: one refactorisation). The rows are
+    #: then one step older when used, as they are on every step between refreshes.
+    SPREAD_REFRESH: ClassVar[bool] = False
 
     def __init__(self, params: MpcParams = MpcParams(), model: ObjectParams = ObjectParams(),
                  cost: CostParams = CostParams(), limits: PlatformLimits = PlatformLimits(),
@@ -447,6 +453,7 @@ class MpcPlanner(Planner):
         self._lin = None        # (tilt knots, predicted vehicle channels) of the last matrix refresh
         self._leg_lin = None    # pose of the last leg Jacobian
         self._steps_since_refresh = 0
+        self._A_out_pending = None   # rows of a spread refresh, installed next step
         self._refresh_tol = np.array(self.REFRESH_TOL)
         self._leg_tol = np.array(self.LEG_TOL)
 
@@ -553,6 +560,7 @@ class MpcPlanner(Planner):
         self._P_mask_T = self.P_mask.T.copy()
         # the object's outputs' rows (n_out, kf, nu), rebuilt on a refresh
         self.A_out = np.zeros((self.N_OUT, nb, nu))
+        self._G_u = np.stack((self.Fq_u, self.Fqd_u, self.Fqdd_u))     # (3, kf, nb)
 
     # ------------------------------------------------------------------ per step
     def _predict_vehicle(self, u: VehicleInput):
@@ -644,9 +652,23 @@ class MpcPlanner(Planner):
         nom_q = free_q + self.Fq_u @ U_nom.T
         nom_qd = self.Fqd_x @ X.T + self.Fqd_u @ U_nom.T
         nom_qdd = self.Fqdd_x @ X.T + self.Fqdd_u @ U_nom.T
-        refresh = self._needs_refresh(nom_q[:, self.TILT_COLS], veh)
-        vals, jac = self._contact(veh, nom_q, nom_qd, nom_qdd, jacobian=refresh)
-        if refresh:
+        pending = self._A_out_pending
+        if pending is not None:
+            # the second half of a spread refresh: install the rows linearised last step
+            self.A_out, self._A_out_pending = pending, None
+            refresh, linearise = True, False
+        else:
+            refresh = linearise = self._needs_refresh(nom_q[:, self.TILT_COLS], veh)
+        vals, jac = self._contact(veh, nom_q, nom_qd, nom_qdd, jacobian=linearise)
+        if linearise and self.SPREAD_REFRESH:
+            A_new = self._object_rows(jac)
+            if self._solver is not None:
+                # this step keeps the matrices OSQP holds (its rows, its bounds' constant parts);
+                # the next one installs the new rows and refactorises
+                self._A_out_pending, refresh = A_new, False
+            else:
+                self.A_out = A_new
+        elif linearise:
             # out(U) = vals + sum_v jac_v G_v (U - U_nom): the rows A_out (N_OUT, kf, nu)
             for i in range(na):
                 self.A_out[:, :, i * nb:(i + 1) * nb] = (
@@ -692,7 +714,8 @@ class MpcPlanner(Planner):
         self._extra_bounds(S_free_q, S_free_qd)
         # legs, linearised about the current pose: l = l0 + J (q - q0), l' = J qd
         q0 = self._axes_of(state.q)
-        leg_refresh = self._leg_lin is None or bool((np.abs(q0 - self._leg_lin) > self._leg_tol).any())
+        leg_refresh = self._leg_lin is None or (self._A_out_pending is None and bool(
+            (np.abs(q0 - self._leg_lin) > self._leg_tol).any()))
         if leg_refresh:
             self._legs_linearise(q0)
         li = self.leg_idx
@@ -708,6 +731,12 @@ class MpcPlanner(Planner):
         command = self._solve(refresh or leg_refresh, state, p_changed=refresh)
         self.solve_us.append((time.perf_counter() - t0) * 1e6)
         return command
+
+    def _object_rows(self, jac: np.ndarray) -> np.ndarray:
+        """The rows A_out (N_OUT, kf, nu) of the object's outputs from their Jacobian (N_OUT,
+        kf, 3, na) (:meth:`_contact`), as a new array: out(U) = vals + A_out (U - U_nom)."""
+        out = np.einsum("okva,vkb->okab", jac, self._G_u, optimize=False)
+        return out.reshape(self.N_OUT, self.nb, self.n_u)
 
     def _extra_bounds(self, S_free_q: np.ndarray, S_free_qd: np.ndarray) -> None:
         """Bounds of :meth:`_extra_rows` for the free response (q, qd) at the state knots (ks, na)."""
@@ -807,6 +836,7 @@ class MpcPlanner(Planner):
         self.u_prev = cmd
         self._solver = None    # set up afresh next step
         self._lin = None
+        self._A_out_pending = None
         return cmd
 
     def diagnostics(self) -> dict:

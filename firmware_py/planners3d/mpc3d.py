@@ -98,6 +98,46 @@ class Mpc3DParams(MpcParams):
                          self.quiet_attack_s, self.quiet_release_s)
 
 
+def _jacobian_columns(step: float):
+    """The perturbations of :func:`contact_linear3`'s Jacobian: offsets (3, 6, n) of (q, qd,
+    qdd) per coordinate for n evaluations (column 0 unperturbed), and per (derivative, axis)
+    of :data:`AXES3D` (15, derivative-major) the columns (plus, minus) and 1 / their distance.
+
+    The outputs are linear in every axis's qdd, in the translations' q and qd, and quadratic in
+    the tilt rates (the vehicle form is a polynomial of degree 2 in the rates, of degree 1 in the
+    accelerations, and the translations only shift the base point): a forward difference of the
+    linear ones and a central one of the quadratic ones are exact for any step, so they take the
+    step :data:`_EXACT_STEP` (1: no cancellation); only the tilt angles (sin, cos) need the
+    small central ``step``. 20 evaluations instead of central differences' 31."""
+    plans = []                                   # (derivative, axis, central, step)
+    for v in range(3):
+        for ax in range(5):
+            if ax < 3 or v == 2:
+                plans.append((v, ax, False, _EXACT_STEP))
+            else:
+                plans.append((v, ax, True, _EXACT_STEP if v == 1 else step))
+    n = 1 + sum(2 if central else 1 for _, _, central, _ in plans)
+    offsets = np.zeros((3, 6, n))
+    plus, minus, inv = np.zeros(15, int), np.zeros(15, int), np.zeros(15)
+    j = 1
+    for i, (v, ax, central, h) in enumerate(plans):
+        offsets[v, ax, j] = h
+        plus[i] = j
+        if central:
+            offsets[v, ax, j + 1] = -h
+            minus[i], inv[i] = j + 1, 0.5 / h
+            j += 2
+        else:
+            minus[i], inv[i] = 0, 1.0 / h
+            j += 1
+    return offsets, plus, minus, inv
+
+
+#: the step of the differences that are exact (linear and quadratic dependences)
+_EXACT_STEP = 1.0
+_COLUMNS: dict = {}
+
+
 def contact_linear3(p: Object3DParams, veh: np.ndarray, q, qd, qdd, yaw_rad: float = 0.0,
                     jacobian: bool = True, step: float = 1e-5):
     """The object's outputs (f_tx, f_ty, f_n, m_x, m_y) at knots and their Jacobian with respect
@@ -106,8 +146,9 @@ def contact_linear3(p: Object3DParams, veh: np.ndarray, q, qd, qdd, yaw_rad: flo
     ``veh`` (9, k): the vehicle's specific force at the base centre, omega1, alpha1 (vehicle
     axes); q, qd, qdd (k, 5) in :data:`AXES3D` order (rz2 = ``yaw_rad``, its rates 0). Returns
     (values (5, k), jac (5, k, 3, 5)) with jac[o, k, v, a] = d out_o / d (v-th derivative of
-    axis a), by central differences of ``step`` (the outputs are linear in qdd, quadratic in qd:
-    exact there up to rounding; O(step^2) in q); jac is None with ``jacobian=False``.
+    axis a), by differences in one vectorised call (:func:`_jacobian_columns`): exact up to
+    rounding but for the tilt angles' columns, central differences of ``step`` there (O(step^2));
+    jac is None with ``jacobian=False``.
     """
     k = q.shape[0]
     f, w, a = veh[0:3], veh[3:6], veh[6:9]
@@ -120,20 +161,15 @@ def contact_linear3(p: Object3DParams, veh: np.ndarray, q, qd, qdd, yaw_rad: flo
         vt, mt = veh.T.tolist(), motion.transpose(2, 0, 1).tolist()
         out = [core(v[0:3], v[3:6], v[6:9], m[0], m[1], m[2])[:5] for v, m in zip(vt, mt)]
         return np.array(out).T, None
+    cols = _COLUMNS.get(step)
+    if cols is None:
+        cols = _COLUMNS[step] = _jacobian_columns(step)
+    offsets, plus, minus, inv = cols
+    n = offsets.shape[2]
+    pert = motion[:, :, None, :] + offsets[:, :, :, None]             # (3, 6, n, k)
     fn = contact_outputs3_fn(p)
-    n = 1 + 2 * 15
-    pert = np.broadcast_to(motion[:, :, None, :], (3, 6, n, k)).copy()
-    j = 1
-    for v in range(3):
-        for ax in range(5):
-            pert[v, ax, j] += step
-            pert[v, ax, j + 1] -= step
-            j += 2
-    fb = np.broadcast_to(f[:, None, :], (3, n, k))
-    wb = np.broadcast_to(w[:, None, :], (3, n, k))
-    ab = np.broadcast_to(a[:, None, :], (3, n, k))
-    out = np.stack(fn(fb, wb, ab, pert[0], pert[1], pert[2])[:5])     # (5, n, k)
-    d = (out[:, 1::2] - out[:, 2::2]) / (2.0 * step)                  # (5, 15, k)
+    out = np.array(fn(f[:, None, :], w[:, None, :], a[:, None, :], pert[0], pert[1], pert[2])[:5])  # (5, n, k)
+    d = (out[:, plus] - out[:, minus]) * inv[None, :, None]            # (5, 15, k)
     jac = d.reshape(5, 3, 5, k).transpose(0, 3, 1, 2)                 # (5, k, 3, 5)
     return out[:, 0], np.ascontiguousarray(jac)
 
@@ -150,6 +186,7 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
     REFRESH_TOL = (0.2, 0.2, 0.2, 0.05, 0.05, 0.05, 0.5, 0.5, 0.5)
     LEG_TOL = (0.002, 0.002, 0.002, 0.01, 0.01)
     LEG_COLS = slice(0, 5)
+    SPREAD_REFRESH = True
 
     def __init__(self, params: Mpc3DParams = Mpc3DParams(), model: Object3DParams = Object3DParams(),
                  limits: Platform3DLimits = Platform3DLimits(), geometry=None, leg_rate_max_m_s: float = 0.5):
@@ -200,8 +237,23 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
         self.A_mask[:, :nu] &= ~future
         self._A_mask_T = self.A_mask.T.copy()
         self._future = future
-        r0, r1 = rows["fric_0"].start, rows[f"fric_{len(self._faces) - 1}"].stop
+        nf = len(self._faces)
+        r0, r1 = rows["fric_0"].start, rows[f"fric_{nf - 1}"].stop
         self._fric_rows = slice(r0, r1)
+        self._lower_rows = slice(rows["f_n"].start, rows["tip_y_neg"].stop)
+        self._obj_rows = slice(r0, rows["tip_y_neg"].stop)
+        assert r1 == rows["f_n"].start and self._obj_rows.stop - r0 == (nf + 5) * nb, "object rows not contiguous"
+        # the object rows over the outputs (f_tx, f_ty, f_n, m_x, m_y): the friction faces
+        # n_j . f_t - m cos(pi / nf) f_n (<= 0), then f_n and the four edges (>= their minima)
+        p, by, bx = self.params, self.model.b_y, self.model.b_x
+        m = p.friction_share * self.model.mu_s * math.cos(math.pi / nf)
+        comb = np.zeros((nf + 5, self.N_OUT))
+        comb[:nf, 0], comb[:nf, 1], comb[:nf, 2] = self._faces[:, 0], self._faces[:, 1], -m
+        comb[nf:, 2] = (1.0, 0.5, 0.5, 0.5, 0.5)
+        comb[nf + 1:nf + 3, 3] = (-1.0 / by, 1.0 / by)
+        comb[nf + 3:nf + 5, 4] = (-1.0 / bx, 1.0 / bx)
+        self._obj_comb = comb
+        self._obj_lower = np.array([p.f_n_min_m_s2] + [p.n_min_min_m_s2] * 4)
 
     def _extra_rows(self):
         """The tilt pair's diagonal faces of the octagons circumscribing the cone's norm limits:
@@ -292,29 +344,16 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
 
     def _object_bounds(self, c: np.ndarray, refresh: bool) -> None:
         """Friction polygon n_j . f_t <= m cos(pi / nf) f_n (inscribed in the share of the cone),
-        f_n >= f_n_min, the four edges f_n / 2 -+ m_x / b_y, f_n / 2 -+ m_y / b_x >= n_min_min."""
-        p, A, l, ub, rows = self.params, self.A, self.l, self.u, self.rows
+        f_n >= f_n_min, the four edges f_n / 2 -+ m_x / b_y, f_n / 2 -+ m_y / b_x >= n_min_min:
+        every object row is a fixed combination (:attr:`_obj_comb`) of the five outputs, so the
+        bounds (and, on a refresh, the rows) are one product with the outputs' parts."""
         nf = len(self._faces)
-        m = p.friction_share * self.model.mu_s * math.cos(math.pi / nf)
-        by, bx = self.model.b_y, self.model.b_x
-        c_tx, c_ty, c_fn, c_mx, c_my = c
-        faces = self._faces
-        ub[self._fric_rows] = -(faces[:, :1] * c_tx + faces[:, 1:] * c_ty - m * c_fn).reshape(-1)
-        l[rows["f_n"]] = p.f_n_min_m_s2 - c_fn
-        l[rows["tip_x_pos"]] = p.n_min_min_m_s2 - (0.5 * c_fn - c_mx / by)
-        l[rows["tip_x_neg"]] = p.n_min_min_m_s2 - (0.5 * c_fn + c_mx / by)
-        l[rows["tip_y_pos"]] = p.n_min_min_m_s2 - (0.5 * c_fn - c_my / bx)
-        l[rows["tip_y_neg"]] = p.n_min_min_m_s2 - (0.5 * c_fn + c_my / bx)
+        comb_c = self._obj_comb @ c                                  # (nf + 5, kf)
+        self.u[self._fric_rows] = -comb_c[:nf].reshape(-1)
+        self.l[self._lower_rows] = (self._obj_lower[:, None] - comb_c[nf:]).reshape(-1)
         if refresh:
             nu = self.n_u
-            A_tx, A_ty, A_fn, A_mx, A_my = self.A_out
-            A[self._fric_rows, :nu] = (faces[:, 0, None, None] * A_tx + faces[:, 1, None, None] * A_ty
-                                       - m * A_fn).reshape(-1, nu)
-            A[rows["f_n"], :nu] = A_fn
-            A[rows["tip_x_pos"], :nu] = 0.5 * A_fn - A_mx / by
-            A[rows["tip_x_neg"], :nu] = 0.5 * A_fn + A_mx / by
-            A[rows["tip_y_pos"], :nu] = 0.5 * A_fn - A_my / bx
-            A[rows["tip_y_neg"], :nu] = 0.5 * A_fn + A_my / bx
+            self.A[self._obj_rows, :nu] = (self._obj_comb @ self.A_out.reshape(self.N_OUT, -1)).reshape(-1, nu)
 
     def diagnostics(self) -> dict:
         return {**super().diagnostics(), "quiet_gate_open_min": self.open_min}
