@@ -250,3 +250,69 @@ def test_hil_turn_entry_runs_mpc_as_mpc3d_in_the_6dof_firmware():
     assert result.planner_name == "mpc3d"
     assert result.firmware_counters["faults"] == 0 and result.firmware_counters["planner_errors"] == 0
     assert result.metrics["mu_peak"] < 0.1
+
+
+def test_object_rows_predict_the_outputs_change_with_the_plan():
+    """The object's rows (the Jacobian through the blocked model's maps, _object_rows) predict
+    how the outputs at the force knots move when the plan's blocks move: out(U + dU) - out(U)
+    = A_out dU to first order (the outputs' curvature in the tilt angles only)."""
+    planner = Mpc3DPlanner(Mpc3DParams(quiet_gate_hz=0.0))
+    limiter = Platform3DLimiter(planner.limits, LegChecker3D(planner.geometry, 0.5, planner.limits.leg_margin_m))
+    planner.reset(DT)
+    limiter.reset()
+    for u in _violent_inputs(60, seed=2):
+        veh_input = u
+        limiter.step(planner.step(u, limiter.state), DT)
+    veh, _ = planner._predict_vehicle(veh_input)
+    X = planner.x_axes
+
+    def outputs(U, jacobian=False):
+        knots = [F_x @ X.T + F_u @ U.T for F_x, F_u in ((planner.Fq_x, planner.Fq_u), (planner.Fqd_x, planner.Fqd_u),
+                                                        (planner.Fqdd_x, planner.Fqdd_u))]
+        return contact_linear3(planner.model, veh, *knots, planner._yaw, jacobian=jacobian)
+
+    U = planner.U.copy()
+    vals, jac = outputs(U, jacobian=True)
+    rows = planner._object_rows(jac)
+    assert rows.shape == (5, planner.nb, planner.n_u)
+    rng = np.random.default_rng(5)
+    for scale in (1e-3, 1e-2):
+        dU = scale * rng.normal(size=U.shape) * planner._qdd_max[:, None]
+        moved = outputs(U + dU)[0] - vals
+        np.testing.assert_allclose(rows @ dU.reshape(-1), moved, rtol=2e-2, atol=1e-6 + 1e-3 * np.abs(moved).max())
+
+
+def test_mpc3d_spreads_a_refresh_over_two_steps():
+    """SPREAD_REFRESH: the step that linearises the object (its Jacobian) does not refactorise
+    OSQP; the next step installs those very rows and refactorises (P and A); a leg refresh due on
+    the linearising step waits for the next. The planar MPC does both in one step."""
+    assert Mpc3DPlanner.SPREAD_REFRESH and not MpcPlanner.SPREAD_REFRESH
+    planner = Mpc3DPlanner(Mpc3DParams(quiet_gate_hz=0.0))
+    limiter = Platform3DLimiter(planner.limits, LegChecker3D(planner.geometry, 0.5, planner.limits.leg_margin_m))
+    planner.reset(DT)
+    limiter.reset()
+    log = []
+    contact, solve = planner._contact, planner._solve
+
+    def spy_contact(veh, q, qd, qdd, jacobian):
+        log[-1]["linearised"] = jacobian
+        return contact(veh, q, qd, qdd, jacobian)
+
+    def spy_solve(matrices_changed, state, p_changed=True):
+        log[-1].update(matrices=matrices_changed, p=p_changed, A_out=planner.A_out)
+        return solve(matrices_changed, state, p_changed)
+
+    planner._contact, planner._solve = spy_contact, spy_solve
+    for u in _violent_inputs(300, seed=3):
+        log.append({"fallbacks": planner.fallbacks, "pending": None})
+        limiter.step(planner.step(u, limiter.state), DT)
+        log[-1]["pending"] = planner._A_out_pending
+    assert planner.fallbacks == 0
+    linearising = [k for k, e in enumerate(log[:-1]) if e["linearised"] and k > 0]
+    assert len(linearising) >= 20, len(linearising)             # the input keeps moving the point
+    for k in linearising:
+        assert not log[k]["matrices"], k                        # no refactorisation on that step
+        assert log[k]["pending"] is not None
+        nxt = log[k + 1]
+        assert not nxt["linearised"] and nxt["matrices"] and nxt["p"], k
+        assert nxt["A_out"] is log[k]["pending"]                # the rows linearised the step before
