@@ -12,7 +12,9 @@ The formulation is the planar one with more blocks (docs/PLANNERS.md, "mpc3d"):
   omega_x, alpha_x; the drives' lag and delay are in the per-axis model when configured;
 - the object's outputs at the force knots (f_tx, f_ty, f_n, m_x, m_y: the vehicle form of
   :mod:`firmware_py.model3d`, :func:`~firmware_py.model3d.contact_outputs3_fn`) linearised about
-  the previous plan by central differences over the knots in one vectorised call;
+  the previous plan by differences over the knots in one vectorised call (exact where the
+  outputs are linear or quadratic, :func:`contact_linear3`); a refresh of that linearisation is
+  spread over two steps (``MpcPlanner.SPREAD_REFRESH``: linearise, then refactorise);
 - cost: (f_tx^2 + f_ty^2) / g^2 integrated, jerk, return to centre (the tilt pair to
   :func:`.base.tilt_towards` of the low-passed force), rates, terminal rate, slack;
 - hard rows: acceleration box, the stroke box, the tilt cone as the octagon circumscribing it
@@ -270,18 +272,27 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
                 mask[rows, ry] = True
                 A[rows, rx] = m_u
                 A[rows, ry] = sign * m_u
+        rq, rqd = self.rows["tilt_diag"], self.rows["tiltd_diag"]
+        assert rq.stop == rqd.start
+        self._diag_rows = slice(rq.start, rqd.stop)
+        self._diag_lim = np.repeat([math.sqrt(2.0) * self._q_max[3], math.sqrt(2.0) * self._qd_max[3]], 2 * nb)
+        self._both = np.empty(4 * nb)
         # the acceleration's octagon at the box's share of the limit (fixed bounds)
         lim = math.sqrt(2.0) * PlatformLimiter.BRAKE_SHARE * self._qdd_max[3]
         u[self.rows["tiltdd_diag"]] = lim
         l[self.rows["tiltdd_diag"]] = -lim
 
     def _extra_bounds(self, S_free_q: np.ndarray, S_free_qd: np.ndarray) -> None:
-        for name, free, limit in (("tilt_diag", S_free_q, self._q_max[3]), ("tiltd_diag", S_free_qd, self._qd_max[3])):
-            lim = math.sqrt(2.0) * limit
-            both = np.concatenate((free[:, 3] + free[:, 4], free[:, 3] - free[:, 4]))
-            r = self.rows[name]
-            self.u[r] = lim - both
-            self.l[r] = -lim - both
+        # rows tilt_diag then tiltd_diag (adjacent): rx + ry, rx - ry of the free tilt, tilt rate
+        nb = self.nb
+        both = self._both
+        np.add(S_free_q[:, 3], S_free_q[:, 4], out=both[:nb])
+        np.subtract(S_free_q[:, 3], S_free_q[:, 4], out=both[nb:2 * nb])
+        np.add(S_free_qd[:, 3], S_free_qd[:, 4], out=both[2 * nb:3 * nb])
+        np.subtract(S_free_qd[:, 3], S_free_qd[:, 4], out=both[3 * nb:])
+        r = self._diag_rows
+        np.subtract(self._diag_lim, both, out=self.u[r])
+        np.subtract(-self._diag_lim, both, out=self.l[r])
 
     def _reset_input(self) -> None:
         p, dt = self.params, self.dt_s
@@ -305,20 +316,22 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
         self.open_min = 1.0
 
     def _predict_vehicle(self, u: VehicleInput3D):
-        """Low band of (f, omega1, alpha1) extrapolated at the force knots (9, kf)."""
+        """Low band of (f, omega1, alpha1) extrapolated at the force knots (9, kf). The filters
+        run on Python floats (numpy's scalars cost a few times more per operation; the same
+        IEEE arithmetic)."""
         x = np.concatenate((np.asarray(u.f_vehicle, float), np.asarray(u.omega1_rad_s, float),
-                            np.asarray(u.alpha1_rad_s2, float)))
+                            np.asarray(u.alpha1_rad_s2, float))).tolist()
         if self.gate is not None:
             # do no harm (fmpa3d's quiet gate): a sustained fast band in f_z and in the
             # rotation's push at the object blends the input to its quiet low band
             if self._low_prev is None:
                 for filt, x0 in zip(self.quiet, x):
                     filt.reset(x0)
-            quiet = np.array([filt(v) for filt, v in zip(self.quiet, x)])
+            quiet = [filt(v) for filt, v in zip(self.quiet, x)]
             w = self.gate.step(x[2], self._lever_m * x[6], self._lever_m * x[7])
             self.open_min = min(self.open_min, w)
             if w < 1.0:
-                x = quiet + w * (x - quiet)
+                x = [qv + w * (xv - qv) for qv, xv in zip(quiet, x)]
         if self._low_prev is None:
             for filt, x0 in zip(self.lowpass, x):
                 filt.reset(x0)
@@ -326,14 +339,16 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
                 filt.reset(x0)
         target = [filt(v) for filt, v in zip(self.target_lowpass, x[:3])]
         self.tilt_target = np.array(tilt_towards(*target, self.limits.tilt_max_rad))
-        low = np.array([filt(v) for filt, v in zip(self.lowpass, x)])
+        low_l = [filt(v) for filt, v in zip(self.lowpass, x)]
+        low = np.array(low_l)
         if self._low_prev is None:
             for filt in self.rate_lowpass:
                 filt.reset(0.0)
             rate = np.zeros(9)
         else:
-            rate = np.array([filt(v) for filt, v in zip(self.rate_lowpass, (low - self._low_prev) / self.dt_s)])
-        self._low_prev = low
+            dt = self.dt_s
+            rate = np.array([filt((v - v0) / dt) for filt, v, v0 in zip(self.rate_lowpass, low_l, self._low_prev_l)])
+        self._low_prev, self._low_prev_l = low, low_l
         pred = low[:, None] + rate[:, None] * self._ramp_force
         # the body rates integrate the body accelerations' low band (held)
         pred[3:6] = (low[3:6] + rate[3:6] * self.lowpass_lead_s[3:6])[:, None] + low[6:9, None] * self.tau_force
