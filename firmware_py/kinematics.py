@@ -38,6 +38,7 @@ __all__ = [
     "forward_kinematics_batch",
     "forward_kinematics_with_ik",
     "in_workspace",
+    "lengths_and_jacobian",
     "inverse_kinematics",
     "jacobian",
     "leg_margins",
@@ -421,6 +422,13 @@ def jacobian(geom: StewartGeometry, pose6) -> np.ndarray:
     Rows: legs; columns: x, y, z (m/m), rx, ry, rz (m/rad). ``leg_rates = J @ pose6_rates``.
     """
     return _ik_jac(geom, _as_pose(pose6))[2]
+
+
+def lengths_and_jacobian(geom: StewartGeometry, pose6) -> tuple[np.ndarray, np.ndarray]:
+    """(:func:`inverse_kinematics`, :func:`jacobian`) at pose6 from one evaluation: leg lengths
+    (..., 6) [m] and d(lengths)/d(pose6) (..., 6, 6) (a planner's linearisation of its legs)."""
+    lengths, _, jac, _, _ = _ik_jac(geom, _as_pose(pose6))
+    return lengths, jac
 
 
 def leg_second_order_term(geom: StewartGeometry, pose6, pose6_rates, _ik=None) -> np.ndarray:

@@ -19,6 +19,7 @@ from firmware_py.kinematics import (
     inverse_kinematics,
     jacobian,
     leg_margins,
+    lengths_and_jacobian,
     leg_second_order_term,
     leg_vectors,
     neutral_pose,
@@ -328,6 +329,20 @@ def fd_jacobian(pose, eps=1e-6):
 def test_jacobian_matches_central_differences(offset):
     pose = pose_from_offset(offset)
     np.testing.assert_allclose(jacobian(GEOM, pose), fd_jacobian(pose), atol=1e-8)
+
+
+@det
+@given(offset6)
+def test_lengths_and_jacobian_are_inverse_kinematics_and_jacobian(offset):
+    """One pose (the single-pose fast path) and a batch (the array path)."""
+    pose = pose_from_offset(offset)
+    lengths, jac = lengths_and_jacobian(GEOM, pose)
+    np.testing.assert_allclose(lengths, inverse_kinematics(GEOM, pose), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(jac, fd_jacobian(pose), atol=1e-8)
+    batch = np.stack((pose, neutral_pose(GEOM)))
+    lengths_b, jac_b = lengths_and_jacobian(GEOM, batch)
+    np.testing.assert_allclose(lengths_b, inverse_kinematics(GEOM, batch), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(jac_b, jacobian(GEOM, batch), rtol=0, atol=1e-14)
 
 
 def trajectory(t):

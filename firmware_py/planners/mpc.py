@@ -757,10 +757,8 @@ class MpcPlanner(Planner):
         return False
 
     def _legs_linearise(self, q0: np.ndarray) -> None:
-        pose = self._pose6(q0)
-        jac6 = self.kin.jacobian(self.geometry, pose)
+        self._l0, jac6 = self.kin.lengths_and_jacobian(self.geometry, self._pose6(q0))
         self._J = J = np.ascontiguousarray(jac6[:, self.LEG_COLS])  # (6, na): planar y, z, rx
-        self._l0 = self.kin.inverse_kinematics(self.geometry, pose)
         self._leg_lin = q0.copy()
         nb, kl = self.nb, self.leg_idx.size
         Sq_u, Sqd_u = self.Sq_u[self.leg_idx], self.Sqd_u[self.leg_idx]
