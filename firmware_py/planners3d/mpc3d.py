@@ -189,6 +189,11 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
     LEG_TOL = (0.002, 0.002, 0.002, 0.01, 0.01)
     LEG_COLS = slice(0, 5)
     SPREAD_REFRESH = True
+    #: OSQP's Ruiz equilibration at 2 passes instead of its default 10: a matrix update redoes
+    #: the scaling (a refresh's update_data_mat 117 -> 55 us), and on this problem the solves
+    #: also converge in fewer iterations (ideal turn: 13.1 -> 9.7 on average, capped at max_iter
+    #: 59 -> 19 of 710; 3 passes converge like 10, 0-1 passes take twice the iterations)
+    OSQP_SETTINGS = {**MpcPlanner.OSQP_SETTINGS, "scaling": 2}
 
     def __init__(self, params: Mpc3DParams = Mpc3DParams(), model: Object3DParams = Object3DParams(),
                  limits: Platform3DLimits = Platform3DLimits(), geometry=None, leg_rate_max_m_s: float = 0.5):
