@@ -190,10 +190,17 @@ def test_violent_input_keeps_the_limits_and_the_plans_within_them():
 
 
 def test_short_ideal_turn_is_well_under_the_flat_tray():
-    """Ideal 3-D turn (3.5 s): measured 0.042 (docs/PLANNERS.md) against 0.306 unactuated."""
+    """Ideal 3-D turn (3.5 s): measured 0.041 (docs/PLANNERS.md) against 0.306 unactuated. The
+    solves converge (OSQP's scaling at 2 passes: 9.7 iterations on average, 19 of 710 capped;
+    with its default 10 passes 13.1 and 59)."""
     s = Simulation3DSettings()
     scenario = load_scenario3d("turn")
-    r = run_simulation3d(scenario, planner3d_from_config("mpc3d", Config(), s), s)
+    planner = planner3d_from_config("mpc3d", Config(), s)
+    r = run_simulation3d(scenario, planner, s)
+    d = planner.diagnostics()
+    assert d["mpc_fallbacks"] == 0
+    assert d["mpc_inaccurate"] <= 0.05 * d["mpc_solves"], d
+    assert d["mpc_iterations_mean"] <= 11.5, d
     flat = run_simulation3d(scenario, make_planner3d("unactuated"), s)
     assert r.metrics["mu_peak"] <= 0.06, r.metrics["mu_peak"]
     assert r.metrics["mu_peak"] <= 0.25 * flat.metrics["mu_peak"]
