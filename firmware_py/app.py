@@ -76,7 +76,8 @@ from .platform import PlanarLegChecker, PlatformLimits, ScalarPlatformLimiter
 from .platform3d import Platform3DLimits, ScalarLegChecker3D, ScalarPlatform3DLimiter
 from .filters import lowpass2
 from .identification import DrivePredictor
-from .supervisor import AuthoritySupervisor, SupervisorParams, TrayRealisation, blend_target
+from .supervisor import (AuthoritySupervisor, BandSplit, SupervisorParams, TrayRealisation, blend_target,
+                         fast_band_params)
 from .trajectory import (BandLimitedInverse, DriveEqualizer, LagCompensator, LeadAdapter, LegLimits,
                          SetpointGenerator)
 
@@ -628,10 +629,15 @@ class Firmware:
         # limiter); the limiter below tracks k times it (firmware_py.supervisor)
         sp = p.supervisor
         self.supervisor = None
+        self.fast_supervisor = None
+        self.band_split = None
         self.shadow_limiter = None
         self.realisation = None
         if sp.enabled and not self.is_3d and p.planner in sp.planners:
             self.supervisor = AuthoritySupervisor(sp, self.dt_s)
+            if sp.split_hz > 0.0:   # authority per band: the fast band's own supervisor
+                self.fast_supervisor = AuthoritySupervisor(fast_band_params(sp), self.dt_s)
+                self.band_split = BandSplit(3, sp.split_hz, p.rate_hz)
             self.shadow_limiter = ScalarPlatformLimiter(cfg.limits, self.limiter.leg_checker,
                                                         translates=self.planner.translates)
             if sp.realise_drives:
@@ -1104,6 +1110,9 @@ class Firmware:
                 if self.supervisor is not None:   # the planner's reference starts where the tray is
                     self.supervisor.reset()
                     self.shadow_limiter.reset(state)
+                    if self.band_split is not None:
+                        self.fast_supervisor.reset()
+                        self.band_split.reset(state.q.tolist())
                     if self.realisation is not None:
                         self.realisation.reset(state.q.tolist())
                 self._was_tracking = True
@@ -1212,8 +1221,9 @@ class Firmware:
         dt = self.dt_s
         planned = self.shadow_limiter.step(command, dt)   # (q, qd at t; qdd over [t, t + dt))
         q_s, qd_s, qdd_s = planned.q.tolist(), planned.qd.tolist(), planned.qdd.tolist()
-        sup = self.supervisor
-        if sup.k >= 0.999:   # the output gate as it is while the planner's motion goes out whole
+        sup, fast = self.supervisor, self.fast_supervisor
+        if sup.k >= 0.999 and (fast is None or fast.k >= 0.999):
+            # the output gate as it is while the planner's motion goes out whole
             self._sup_gate = self.band_inverse.gate[-1]
         if self.realisation is not None:
             q_r, qd_r, qdd_r = self.realisation.step(q_s, qd_s, qdd_s, self._sup_gate)
@@ -1226,10 +1236,29 @@ class Firmware:
                                       qdd_r[0], qdd_r[1], qdd_r[2], model)
         flat = contact_vehicle_scalar(fy, fz, w, a, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, model)
         k = sup.step_forces(comp[0], comp[1], flat[0], flat[1])
-        if k == 1.0 and sup.k_rate == 0.0 and sup.k_acc == 0.0 \
-                and state.q.tolist() == q_s and state.qd.tolist() == qd_s:
+        if fast is None:
+            full = k == 1.0 and sup.k_rate == 0.0 and sup.k_acc == 0.0
+        else:   # authority per band: k on the slow band, the fast supervisor's on the rest
+            k_f = fast.step_forces(comp[0], comp[1], flat[0], flat[1])
+            x, xd, xdd = self.band_split.step(q_s)
+            full = k == 1.0 and sup.k_rate == 0.0 and sup.k_acc == 0.0 \
+                and k_f == 1.0 and fast.k_rate == 0.0 and fast.k_acc == 0.0
+        if full and state.q.tolist() == q_s and state.qd.tolist() == qd_s:
             return command   # full authority, on the planner's reference: exactly its command
-        tq, tqd, tqdd = blend_target(k, sup.k_rate, sup.k_acc, q_s, qd_s, qdd_s)
+        if fast is None:
+            tq, tqd, tqdd = blend_target(k, sup.k_rate, sup.k_acc, q_s, qd_s, qdd_s)
+        else:
+            sq, sqd, sqdd = blend_target(k, sup.k_rate, sup.k_acc, x, xd, xdd)
+            # the fast band never has more authority than the slow one: k k_f and its derivatives
+            k_e = k * k_f
+            ke_rate = sup.k_rate * k_f + k * fast.k_rate
+            ke_acc = sup.k_acc * k_f + 2.0 * sup.k_rate * fast.k_rate + k * fast.k_acc
+            fq, fqd, fqdd = blend_target(k_e, ke_rate, ke_acc,
+                                         [a - b for a, b in zip(q_s, x)], [a - b for a, b in zip(qd_s, xd)],
+                                         [a - b for a, b in zip(qdd_s, xdd)])
+            tq = [a + b for a, b in zip(sq, fq)]
+            tqd = [a + b for a, b in zip(sqd, fqd)]
+            tqdd = [a + b for a, b in zip(sqdd, fqdd)]
         wn = 2.0 * math.pi * self.SUPERVISOR_TRACK_HZ
         q, qd = state.q.tolist(), state.qd.tolist()
         return np.array([tqdd[i] + wn * wn * (tq[i] - q[i]) + 2.0 * wn * (tqd[i] - qd[i])

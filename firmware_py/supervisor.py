@@ -44,7 +44,7 @@ from scipy.linalg import expm
 from .filters import highpass2, lowpass2
 from .trajectory import BandLimitedInverse
 
-__all__ = ["SupervisorParams", "AuthoritySupervisor", "TrayRealisation", "blend_target"]
+__all__ = ["SupervisorParams", "AuthoritySupervisor", "TrayRealisation", "BandSplit", "blend_target"]
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,10 @@ class SupervisorParams:
             decides; the predicted peaks are dominated by the estimate's noise at low levels).
         mu_floor: windows below this mu are "neither matters": k keeps its course; also the
             smallest flat-tray figure a ratio is taken against.
+        flat_floor: while the flat tray's rms stays below this mu, k keeps its course whatever
+            the compensated one predicts (0: no such condition). The fast band supervisor's
+            (``fast_flat_floor``): a quiet standstill, where the estimate's noise is all the
+            flat tray would feel, is no evidence to take the fast band away before an onset.
         harm_ratio: compensated / flat (the larger of the rms and peak ratios) above which k
             falls to 0.
         help_ratio: ratio below which k rises to 1 (below harm_ratio: the hysteresis).
@@ -76,9 +80,26 @@ class SupervisorParams:
         help_floor: the flat tray's fast rms mu above which an onset counts: when the
             compensated fast rms is under help_ratio times the flat one, k rises at once ...
         help_hold_s: ... and the slow windows cannot lower it for this long [s].
+        onset_compare: the onset test needs the compensated fast rms under help_ratio times the
+            flat one (False: the flat tray's onset alone restores the authority; the fast band
+            supervisor's setting, where the uncertainty charge on the onset's own fast tilt would
+            otherwise hold the fast band back through a braking onset).
         uncertain_hz: corner [Hz] above which the tray's own contribution to the force counts
             as uncertain (:meth:`AuthoritySupervisor.step_forces`; 0: none).
         uncertain_gain: how much of that uncertain part is charged to the compensated tray.
+        split_hz: authority per band (0: one k for the whole reference). The planner's reference
+            is split by a complementary pair (:class:`BandSplit`: a critically damped
+            second-order low-pass at ``split_hz`` [Hz] and the rest); the slow band (braking,
+            ramps, slow floor waves) keeps the authority k decided as above, the fast band gets
+            its own, ``k_fast``, decided by a second supervisor on the same predictions with
+            ``fast_mu_floor`` as its floor: the fast band can be taken away at levels where
+            taking the whole motion away would cost the next onset.
+        fast_mu_floor: the fast band supervisor's floor (``mu_floor``'s meaning) [-].
+        fast_rise_s, fast_help_floor: the fast band supervisor's ``rise_s`` [s] and
+            ``help_floor`` [-] (0: the same as the slow band's).
+        fast_flat_floor: the fast band supervisor's ``flat_floor`` [-].
+        fast_band_window_s, fast_band_fall_s: the fast band supervisor's ``window_s`` and
+            ``fall_s`` [s] (0: the same as the slow band's).
     """
 
     enabled: bool = True
@@ -87,6 +108,7 @@ class SupervisorParams:
     peak_window_s: float = 1.0
     peak_weight: float = 0.0
     mu_floor: float = 0.03
+    flat_floor: float = 0.0
     harm_ratio: float = 1.0
     help_ratio: float = 0.8
     fall_s: float = 0.8
@@ -96,8 +118,16 @@ class SupervisorParams:
     fast_window_s: float = 0.05
     help_floor: float = 0.05
     help_hold_s: float = 0.5
+    onset_compare: bool = True
     uncertain_hz: float = 2.0
     uncertain_gain: float = 2.0
+    split_hz: float = 0.0
+    fast_mu_floor: float = 0.022
+    fast_rise_s: float = 0.0
+    fast_help_floor: float = 0.03
+    fast_flat_floor: float = 0.0
+    fast_band_window_s: float = 0.0
+    fast_band_fall_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
@@ -106,6 +136,9 @@ class SupervisorParams:
         if isinstance(self.planners, str) or not all(name in PLANNER_NAMES for name in self.planners):
             raise ValueError(f"firmware.supervisor.planners must be a list of planar planner names "
                              f"({', '.join(PLANNER_NAMES)}), got {self.planners!r}")
+        if not isinstance(self.onset_compare, bool):
+            raise ValueError(f"firmware.supervisor.onset_compare must be true or false, "
+                             f"got {self.onset_compare!r}")
         if not isinstance(self.realise_drives, bool):
             raise ValueError(f"firmware.supervisor.realise_drives must be true or false, "
                              f"got {self.realise_drives!r}")
@@ -115,7 +148,9 @@ class SupervisorParams:
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"firmware.supervisor.{name} must be a finite number > 0, got {value!r}")
-        for name in ("warmup_s", "help_hold_s", "uncertain_hz", "uncertain_gain", "peak_weight"):
+        for name in ("warmup_s", "help_hold_s", "uncertain_hz", "uncertain_gain", "peak_weight",
+                     "split_hz", "fast_mu_floor", "fast_rise_s", "fast_help_floor",
+                     "flat_floor", "fast_flat_floor", "fast_band_window_s", "fast_band_fall_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not (math.isfinite(value) and value >= 0.0):
@@ -126,6 +161,18 @@ class SupervisorParams:
         if self.help_ratio >= self.harm_ratio:
             raise ValueError(f"firmware.supervisor.help_ratio ({self.help_ratio}) must be below "
                              f"harm_ratio ({self.harm_ratio})")
+
+
+def fast_band_params(params: SupervisorParams) -> SupervisorParams:
+    """The fast band supervisor's parameters (``split_hz`` > 0): the slow band's with the
+    ``fast_*`` keys in place of their counterparts."""
+    import dataclasses
+    return dataclasses.replace(params, mu_floor=params.fast_mu_floor, flat_floor=params.fast_flat_floor,
+                               onset_compare=False,
+                               window_s=params.fast_band_window_s or params.window_s,
+                               fall_s=params.fast_band_fall_s or params.fall_s,
+                               rise_s=params.fast_rise_s or params.rise_s,
+                               help_floor=params.fast_help_floor or params.help_floor)
 
 
 class AuthoritySupervisor:
@@ -230,7 +277,7 @@ class AuthoritySupervisor:
         if self._help_left > 0:
             self._help_left -= 1
         rc, rf = math.sqrt(self.ms_comp), math.sqrt(self.ms_flat)
-        if rc > floor or rf > floor:
+        if (rc > floor or rf > floor) and rf > p.flat_floor:
             r = rc / (rf if rf > floor else floor)
             if p.peak_weight > 0.0:
                 r_peak = p.peak_weight * self.peak_comp / (self.peak_flat if self.peak_flat > floor else floor)
@@ -245,7 +292,8 @@ class AuthoritySupervisor:
         # an onset (braking, a ramp): the flat tray's force rises fast and the compensated one
         # stays clearly below it -- full authority at once, held for help_hold_s
         ff = self.fast_flat
-        if ff > p.help_floor * p.help_floor and self.fast_comp < p.help_ratio * p.help_ratio * ff:
+        if ff > p.help_floor * p.help_floor and (not p.onset_compare
+                                                  or self.fast_comp < p.help_ratio * p.help_ratio * ff):
             self.target = 1.0
             self._help_left = self._help_hold
         self._move()
@@ -294,6 +342,51 @@ def blend_target(k: float, k_rate: float, k_acc: float, q, qd, qdd) -> tuple[lis
     tqd = [k * v + k_rate * x for x, v in zip(q, qd)]
     tqdd = [k * a + 2.0 * k_rate * v + k_acc * x for x, v, a in zip(q, qd, qdd)]
     return tq, tqd, tqdd
+
+
+class BandSplit:
+    """Complementary band split of a reference (any number of coordinates) with exact
+    derivatives: the slow band x is a critically damped second-order low-pass at ``split_hz``
+    driven by q (x'' = w^2 (q - x) - 2 w x', exact zero-order-hold discretisation), the fast band
+    is q - x. :meth:`step` returns the slow band's (x, x', x'') at this cycle (x'' from the
+    state and this cycle's q) and then advances the state with q held over the step; the fast
+    band's derivatives are (q' - x', q'' - x''). Slow + fast is the reference, so equal
+    authorities on both reproduce k q exactly (up to rounding)."""
+
+    def __init__(self, n: int, split_hz: float, rate_hz: float) -> None:
+        if not (isinstance(n, int) and n >= 1):
+            raise ValueError(f"BandSplit: n must be an integer >= 1, got {n!r}")
+        for name, value in (("split_hz", split_hz), ("rate_hz", rate_hz)):
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"BandSplit: {name} must be > 0, got {value!r}")
+        self.n = n
+        w = 2.0 * math.pi * split_hz
+        self._w2, self._2w = w * w, 2.0 * w
+        a_mat = np.array([[0.0, 1.0], [-w * w, -2.0 * w]])
+        phi = expm(a_mat / rate_hz)
+        gamma = np.linalg.solve(a_mat, (phi - np.eye(2)) @ np.array([0.0, w * w]))
+        self._phi = [float(v) for v in phi.ravel()]
+        self._gamma = [float(v) for v in gamma]
+        self.reset()
+
+    def reset(self, q0=None) -> None:
+        """The slow band at rest at ``q0`` (None: 0): the fast band starts empty."""
+        self._x = [0.0] * self.n if q0 is None else [float(v) for v in q0]
+        self._v = [0.0] * self.n
+
+    def step(self, q) -> tuple[list, list, list]:
+        p00, p01, p10, p11 = self._phi
+        g0, g1 = self._gamma
+        w2, w2x = self._w2, self._2w
+        xs, vs = self._x, self._v
+        pos, vel = list(xs), list(vs)
+        acc = [0.0] * self.n
+        for i in range(self.n):
+            x, v, u = xs[i], vs[i], q[i]
+            acc[i] = w2 * (u - x) - w2x * v
+            xs[i] = p00 * x + p01 * v + g0 * u
+            vs[i] = p10 * x + p11 * v + g1 * u
+        return pos, vel, acc
 
 
 class TrayRealisation:

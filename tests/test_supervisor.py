@@ -10,7 +10,8 @@ import pytest
 
 from firmware_py.app import FirmwareParams
 from firmware_py.filters import lowpass2
-from firmware_py.supervisor import AuthoritySupervisor, SupervisorParams, TrayRealisation, blend_target
+from firmware_py.supervisor import (AuthoritySupervisor, BandSplit, SupervisorParams, TrayRealisation, blend_target,
+                                   fast_band_params)
 from firmware_py.trajectory import LagCompensator
 from tools.config import ConfigError, config_from_dict
 
@@ -173,6 +174,10 @@ def test_realisation_at_rest_stays_put():
     ("warmup_s", -1.0, "firmware.supervisor.warmup_s"),
     ("enabled", 1, "firmware.supervisor.enabled"),
     ("planners", ("fmpa3d",), "firmware.supervisor.planners"),
+    ("split_hz", -1.0, "firmware.supervisor.split_hz"),
+    ("fast_mu_floor", float("inf"), "firmware.supervisor.fast_mu_floor"),
+    ("flat_floor", -0.01, "firmware.supervisor.flat_floor"),
+    ("onset_compare", 0, "firmware.supervisor.onset_compare"),
 ])
 def test_bad_parameters_name_the_key(key, value, fragment):
     with pytest.raises(ValueError, match=fragment.replace(".", r"\.")):
@@ -221,14 +226,16 @@ def _hil_with_firmware(scenario: str, table: dict, seed: int, record):
 
 
 def test_full_authority_is_bit_identical_to_no_supervisor():
-    """k held at 1 (a floor nothing reaches): the legs get exactly the commands of the firmware
-    without the supervisor (the shadow reference and the limiter's stay equal)."""
+    """k held at 1 (a floor nothing reaches), with the authority per band on: the legs get
+    exactly the commands of the firmware without the supervisor (the shadow reference and the
+    limiter's stay equal)."""
     base = {"hil": {"duration_s": 2.0}}
     off, _ = _hil_with_firmware("vibration:7", {**base, "firmware": {"supervisor": {"enabled": False}}},
                                 11, lambda fw: None)
-    on, fw = _hil_with_firmware("vibration:7", {**base, "firmware": {"supervisor": {"mu_floor": 5.0}}},
-                                11, lambda fw: None)
+    on, fw = _hil_with_firmware("vibration:7", {**base, "firmware": {"supervisor": {
+        "mu_floor": 5.0, "split_hz": 2.0, "fast_mu_floor": 5.0}}}, 11, lambda fw: None)
     assert fw.supervisor is not None and fw.supervisor.k_min == 1.0
+    assert fw.fast_supervisor is not None and fw.fast_supervisor.k_min == 1.0
     assert np.array_equal(on.cmd_legs_m, off.cmd_legs_m)
 
 
@@ -255,3 +262,88 @@ def test_the_planner_runs_on_its_own_reference_whatever_k_is():
     plain, shadow, sent = np.array(plain), np.array(shadow), np.array(sent)
     assert np.max(np.abs(sent[-50:, 2])) < 0.2 * np.max(np.abs(shadow[-50:, 2]))   # ... the tray went home
     assert len(plain) > 300 and np.array_equal(plain, shadow)   # ... and the planner never noticed
+
+
+# ---------------------------------------------------------------- authority per band
+
+
+def test_band_split_is_complementary_and_its_derivatives_are_consistent():
+    """Slow + fast is the reference; the slow band's (x, x', x'') are one trajectory: x' is the
+    derivative of x and x'' that of x' (within the discretisation)."""
+    split = BandSplit(2, 2.0, 1.0 / DT)
+    split.reset([0.0, 0.0])
+    t = np.arange(0, 4.0, DT)
+    q = np.stack([0.02 * np.sin(2 * np.pi * 0.5 * t) + 0.003 * np.sin(2 * np.pi * 6.0 * t),
+                  np.where(t > 1.0, 0.1, 0.0)], axis=1)
+    out = np.array([np.array(split.step(row.tolist())) for row in q])   # (n, 3 [x, x', x''], 2)
+    x, xd, xdd = out[:, 0], out[:, 1], out[:, 2]
+    # one step ahead with (x, x', x''): the next state, to the discretisation's third order
+    assert np.max(np.abs(x[1:] - (x[:-1] + xd[:-1] * DT + 0.5 * xdd[:-1] * DT * DT))) < 1e-5
+    assert np.max(np.abs(xd[1:] - (xd[:-1] + xdd[:-1] * DT))) < 0.02 * np.max(np.abs(xd))
+    assert abs(x[-1, 1] - 0.1) < 1e-4   # a step settles in the slow band ...
+    fast = q - x
+    assert abs(fast[-1, 1]) < 1e-4      # ... and leaves the fast band
+    # 0.5 Hz passes (within the lag), 6 Hz is attenuated by about (2 / 6)^2 in the slow band
+    late = t > 2.0
+    slow_6 = x[late, 0] - 0.02 * np.sin(2 * np.pi * 0.5 * (t[late] - 0.16))
+    assert np.max(np.abs(slow_6)) < 0.6 * 0.003 + 0.002
+    assert np.max(np.abs(fast[late, 0])) > 0.5 * 0.003
+
+
+def test_band_split_bad_arguments():
+    with pytest.raises(ValueError, match="split_hz"):
+        BandSplit(3, 0.0, 200.0)
+    with pytest.raises(ValueError, match="n must be"):
+        BandSplit(0, 2.0, 200.0)
+
+
+def test_fast_band_parameters_take_the_fast_keys():
+    p = SupervisorParams(mu_floor=0.03, fast_mu_floor=0.02, rise_s=0.3, fast_rise_s=0.5,
+                         help_floor=0.05, fast_help_floor=0.03, flat_floor=0.0, fast_flat_floor=0.004,
+                         window_s=0.5, fast_band_window_s=0.2, fall_s=0.8)
+    f = fast_band_params(p)
+    assert (f.mu_floor, f.rise_s, f.help_floor, f.flat_floor, f.window_s, f.fall_s) == \
+        (0.02, 0.5, 0.03, 0.004, 0.2, 0.8)
+    assert f.onset_compare is False and p.onset_compare is True
+    assert fast_band_params(SupervisorParams(fast_rise_s=0.0)).rise_s == SupervisorParams().rise_s
+
+
+def test_flat_floor_keeps_the_course_while_the_flat_tray_is_quiet():
+    """A quiet standstill (the flat tray's rms under flat_floor) is no evidence: k stays 1 even
+    though the compensated prediction is above the floor; once the flat tray is above it, the
+    same ratio takes the authority away."""
+    sup = supervisor(mu_floor=0.01, flat_floor=0.006)
+    assert run(sup, 0.02, 0.004, 2.0)[-1, 0] == 1.0
+    assert run(sup, 0.02, 0.008, 3.0)[-1, 0] < 0.01
+
+
+def test_onset_without_the_comparison_raises_k_on_the_flat_tray_alone():
+    """The fast band supervisor's onset test (onset_compare = False): a flat-tray onset restores
+    the authority even while the (charged) compensated prediction is not below it."""
+    for compare, expect_high in ((True, False), (False, True)):
+        sup = supervisor(onset_compare=compare)
+        run(sup, 0.06, 0.04, 3.0)            # authority taken away
+        k = run(sup, 0.2, 0.15, 0.6)[:, 0]   # an onset, the compensated prediction above the flat
+        assert (k[-1] > 0.9) == expect_high, (compare, k[-1])
+
+
+def test_the_fast_band_goes_home_while_the_slow_band_stays():
+    """HIL (vibration, standing vehicle): with the fast band's floor low and the slow band's out
+    of reach, the fast band's authority is taken away and the slow band's is not; the tray's
+    motion above the split is then much smaller than the planner's (shadow) reference's."""
+    base = {"hil": {"duration_s": 2.5}}
+    shadow, sent, k_fast = [], [], []
+
+    def rec(fw):
+        if fw.mode == "track":
+            shadow.append(fw.shadow_limiter.state.q.copy())
+            sent.append(fw.limiter.state.q.copy())
+            k_fast.append(fw.fast_supervisor.k)
+
+    _, fw = _hil_with_firmware("vibration:7", {**base, "firmware": {"supervisor": {
+        "mu_floor": 5.0, "split_hz": 2.0, "fast_mu_floor": 0.005, "fast_band_fall_s": 0.3}}}, 11, rec)
+    assert fw.supervisor.k_min == 1.0 and fw.fast_supervisor.k_min < 0.05
+    gone = np.array(k_fast) < 0.05
+    shadow, sent = np.array(shadow)[gone, 2], np.array(sent)[gone, 2]
+    hp = lambda v: v - np.convolve(v, np.ones(25) / 25, mode="same")   # crude: above ~8 Hz / 2
+    assert np.std(hp(sent)[15:-15]) < 0.3 * np.std(hp(shadow)[15:-15])
