@@ -30,6 +30,12 @@ is; the reference sent on to the limiter, kinematics and drives is k times the p
 (k q)'' = k q'' + 2 k' q' + k'' q, tracked by the firmware's limiter with a stiff PD on the
 remaining difference. With k = 1 the blend is the planner's reference exactly.
 
+Authority per band (``split_hz`` > 0, opt-in): :class:`BandSplit` splits the planner's reference
+into a slow band (a critically damped low-pass) and the rest; the slow band gets k as above, the
+fast band k times the authority of a second supervisor with a lower floor
+(:func:`fast_band_params`), so the planner's fast response can be taken away at levels where
+taking the whole motion away would cost the next start (docs/SUPERVISOR.md).
+
 Pure algorithm: no I/O, floats only on the cycle path; any number of coordinates (the planar
 (y2, z2, theta2) and the 6-DOF pose alike).
 """
@@ -124,7 +130,7 @@ class SupervisorParams:
     split_hz: float = 0.0
     fast_mu_floor: float = 0.022
     fast_rise_s: float = 0.0
-    fast_help_floor: float = 0.03
+    fast_help_floor: float = 0.02
     fast_flat_floor: float = 0.0
     fast_band_window_s: float = 0.0
     fast_band_fall_s: float = 0.0
@@ -277,7 +283,7 @@ class AuthoritySupervisor:
         if self._help_left > 0:
             self._help_left -= 1
         rc, rf = math.sqrt(self.ms_comp), math.sqrt(self.ms_flat)
-        if (rc > floor or rf > floor) and rf > p.flat_floor:
+        if (rc > floor or rf > floor) and rf >= p.flat_floor:
             r = rc / (rf if rf > floor else floor)
             if p.peak_weight > 0.0:
                 r_peak = p.peak_weight * self.peak_comp / (self.peak_flat if self.peak_flat > floor else floor)
