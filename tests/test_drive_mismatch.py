@@ -49,15 +49,11 @@ def expected_shift_s(bandwidth, damping, delay, model=(3.0, 0.7, 0.004)):
     return lag(bandwidth, damping, delay) - lag(*model)
 
 
-GAP = ("issue 9 item 4 not met at this corner on this seed: a 4 Hz / 0.5 drive passes about twice "
-       "the setpoints' fast content a 3 Hz / 0.7 drive does, and the tracking correction learns "
-       "only a time shift (0.081 measured; 0.056 on seed 100; identified and equalised: 0.037)")
-
-
 @pytest.mark.parametrize("scenario, drive, seed", [
     ("wave", (2.2, 0.9, 0.012), 32),         # slower, more damped and delayed: legs trail
-    pytest.param("horizontal", (4.0, 0.5, 0.0), 31,   # faster, less damped: the onset over-drives it
-                 marks=pytest.mark.xfail(reason=GAP, strict=False)),
+    # faster, less damped: the onset over-drives it (0.081 before the supervisor's authority per
+    # band, which takes the fast response away where it predicts harm: 0.058 now, a thin margin)
+    ("horizontal", (4.0, 0.5, 0.0), 31),
 ])
 def test_without_identification_mismatched_drives_stay_within_0_06(scenario, drive, seed):
     mu, lead = hil_run(drive_config(*drive), scenario, seed)
