@@ -648,8 +648,8 @@ class Firmware:
                 drive = ref[:2] if ref else models[0][:2]
                 self.realisation = TrayRealisation(
                     self._qdd.shape[0], p.rate_hz, p.output_band_hz, p.output_band_passthrough, self._k_v, self._k_a,
-                    drive[0], drive[1], p.output_lead_s + (ref[2] if ref else models[0][2]),
-                    p.lead_acceleration_hz)
+                    drive[0], drive[1], lead_s + (ref[2] if ref else models[0][2]),
+                    acc_hz)   # the output stage of the form that runs (output_lead_terms)
         self._sup_gate = 1.0
         self._wn_stop = 2.0 * math.pi * p.stop_ramp_hz
         # timing ring: rows = STAGES + total, microseconds
