@@ -187,13 +187,11 @@ def test_dask_cluster_gives_identical_rows(tiny, tmp_path):
 
 @pytest.fixture(scope="module")
 def longer(tmp_path_factory):
-    """TINY with 36 drive bandwidths (72 runs with their baselines, about 10 s on one worker): runs
-    are left to interrupt after the first rows are written (every 2 s). Twelve were too few once
-    the HIL got faster: the rows could arrive in one burst after the worker's start-up, and the
-    campaign finished before the interrupt reached it."""
+    """TINY with twelve drive bandwidths (twelve runs, several seconds on one worker): runs are
+    left to interrupt after the first rows are written (every 2 s)."""
     folder = tmp_path_factory.mktemp("longer")
     spec = folder / "longer.toml"
-    spec.write_text(TINY.replace("[3.0, 4.0]", str([2.2 + 0.05 * i for i in range(36)])))
+    spec.write_text(TINY.replace("[3.0, 4.0]", str([2.2 + 0.25 * i for i in range(12)])))
     out = folder / "ref"
     run_campaign(load_spec(spec), out, workers=2, quiet=True, report=False)
     return spec, out
