@@ -201,7 +201,11 @@ def test_interrupted_campaign_resumes_to_the_same_rows(longer, tmp_path):
     spec, ref = longer
     out = tmp_path / "run"
     cmd = [str(BIN / "aac"), "campaign", str(spec), "--out", str(out), "--workers", "1", "--quiet"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # Ctrl-C's default disposition in the child: a test run started in the background of a shell
+    # without job control (nohup, `make test &` in a script) inherits SIGINT ignored, and Python
+    # then installs no KeyboardInterrupt handler: the campaign would run to its end
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while not (out / "runs.parquet").exists():
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
