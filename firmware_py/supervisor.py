@@ -50,7 +50,8 @@ from scipy.linalg import expm
 from .filters import highpass2, lowpass2
 from .trajectory import BandLimitedInverse
 
-__all__ = ["SupervisorParams", "AuthoritySupervisor", "TrayRealisation", "BandSplit", "blend_target"]
+__all__ = ["SupervisorParams", "AuthoritySupervisor", "TrayRealisation", "SecondOrderLag", "BandSplit",
+           "blend_target"]
 
 
 @dataclass(frozen=True)
@@ -413,49 +414,61 @@ def blend_target(k: float, k_rate: float, k_acc: float, q, qd, qdd) -> tuple[lis
     return tq, tqd, tqdd
 
 
-class BandSplit:
-    """Complementary band split of a reference (any number of coordinates) with exact
-    derivatives: the slow band x is a critically damped second-order low-pass at ``split_hz``
-    driven by q (x'' = w^2 (q - x) - 2 w x', exact zero-order-hold discretisation), the fast band
-    is q - x. :meth:`step` returns the slow band's (x, x', x'') at this cycle (x'' from the
-    state and this cycle's q) and then advances the state with q held over the step; the fast
-    band's derivatives are (q' - x', q'' - x''). Slow + fast is the reference, so equal
-    authorities on both reproduce k q exactly (up to rounding)."""
+class SecondOrderLag:
+    """n independent copies of x'' = w^2 (u - x) - 2 zeta w x' (``f_hz``, ``damping``), exact
+    zero-order-hold discretisation at ``rate_hz``. :meth:`step` returns (x, x', x'') at this
+    cycle (x'' from the state and this cycle's u) and then advances the state with u held over
+    the step."""
 
-    def __init__(self, n: int, split_hz: float, rate_hz: float) -> None:
+    def __init__(self, n: int, f_hz: float, damping: float, rate_hz: float, name: str = "SecondOrderLag") -> None:
         if not (isinstance(n, int) and n >= 1):
-            raise ValueError(f"BandSplit: n must be an integer >= 1, got {n!r}")
-        for name, value in (("split_hz", split_hz), ("rate_hz", rate_hz)):
+            raise ValueError(f"{name}: n must be an integer >= 1, got {n!r}")
+        for key, value in (("f_hz", f_hz), ("damping", damping), ("rate_hz", rate_hz)):
             if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"BandSplit: {name} must be > 0, got {value!r}")
+                raise ValueError(f"{name}: {key} must be > 0, got {value!r}")
         self.n = n
-        w = 2.0 * math.pi * split_hz
-        self._w2, self._2w = w * w, 2.0 * w
-        a_mat = np.array([[0.0, 1.0], [-w * w, -2.0 * w]])
+        w = 2.0 * math.pi * f_hz
+        self._w2, self._2zw = w * w, 2.0 * damping * w
+        a_mat = np.array([[0.0, 1.0], [-w * w, -2.0 * damping * w]])
         phi = expm(a_mat / rate_hz)
         gamma = np.linalg.solve(a_mat, (phi - np.eye(2)) @ np.array([0.0, w * w]))
         self._phi = [float(v) for v in phi.ravel()]
         self._gamma = [float(v) for v in gamma]
         self.reset()
 
-    def reset(self, q0=None) -> None:
-        """The slow band at rest at ``q0`` (None: 0): the fast band starts empty."""
-        self._x = [0.0] * self.n if q0 is None else [float(v) for v in q0]
+    def reset(self, x0=None) -> None:
+        """At rest at ``x0`` (None: 0)."""
+        self._x = [0.0] * self.n if x0 is None else [float(v) for v in x0]
         self._v = [0.0] * self.n
 
-    def step(self, q) -> tuple[list, list, list]:
+    def step(self, u) -> tuple[list, list, list]:
         p00, p01, p10, p11 = self._phi
         g0, g1 = self._gamma
-        w2, w2x = self._w2, self._2w
+        w2, zw = self._w2, self._2zw
         xs, vs = self._x, self._v
         pos, vel = list(xs), list(vs)
         acc = [0.0] * self.n
         for i in range(self.n):
-            x, v, u = xs[i], vs[i], q[i]
-            acc[i] = w2 * (u - x) - w2x * v
-            xs[i] = p00 * x + p01 * v + g0 * u
-            vs[i] = p10 * x + p11 * v + g1 * u
+            x, v, ui = xs[i], vs[i], u[i]
+            acc[i] = w2 * (ui - x) - zw * v
+            xs[i] = p00 * x + p01 * v + g0 * ui
+            vs[i] = p10 * x + p11 * v + g1 * ui
         return pos, vel, acc
+
+
+class BandSplit(SecondOrderLag):
+    """Complementary band split of a reference (any number of coordinates) with exact
+    derivatives: the slow band x is a critically damped second-order low-pass at ``split_hz``
+    driven by q (:class:`SecondOrderLag` with damping 1), the fast band is q - x. :meth:`step`
+    returns the slow band's (x, x', x'') at this cycle; the fast band's derivatives are
+    (q' - x', q'' - x''). Slow + fast is the reference, so equal authorities on both reproduce
+    k q exactly (up to rounding)."""
+
+    def __init__(self, n: int, split_hz: float, rate_hz: float) -> None:
+        for name, value in (("split_hz", split_hz), ("rate_hz", rate_hz)):
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"BandSplit: {name} must be > 0, got {value!r}")
+        super().__init__(n, split_hz, 1.0, rate_hz, name="BandSplit")
 
 
 class TrayRealisation:
@@ -490,13 +503,7 @@ class TrayRealisation:
         self._acc_filters = ([lowpass2(min(acceleration_hz, 0.45 * rate_hz), rate_hz) for _ in range(n)]
                              if acceleration_hz > 0.0 else None)
         self.delay_steps = int(round(delay_s * rate_hz))
-        w = 2.0 * math.pi * drive_hz
-        self._w2, self._2zw = w * w, 2.0 * damping * w
-        a_mat = np.array([[0.0, 1.0], [-w * w, -2.0 * damping * w]])
-        phi = expm(a_mat * self.dt_s)
-        gamma = np.linalg.solve(a_mat, (phi - np.eye(2)) @ np.array([0.0, w * w]))
-        self._phi = [float(v) for v in phi.ravel()]
-        self._gamma = [float(v) for v in gamma]
+        self._drive = SecondOrderLag(n, drive_hz, damping, rate_hz, name="TrayRealisation")
         self.reset()
 
     def reset(self, q0=None) -> None:
@@ -504,9 +511,7 @@ class TrayRealisation:
         q0 = [0.0] * self.n if q0 is None else [float(v) for v in q0]
         self.band.reset()
         self._primed = False
-        self._q0 = q0
-        self._x = list(q0)
-        self._v = [0.0] * self.n
+        self._drive.reset(q0)
         self._ring = [list(q0) for _ in range(self.delay_steps + 1)]
         self._j = 0
 
@@ -532,17 +537,4 @@ class TrayRealisation:
         ring = self._ring
         ring[self._j] = u
         self._j = (self._j + 1) % len(ring)
-        u_d = ring[self._j]   # the oldest: delay_steps cycles ago
-        p00, p01, p10, p11 = self._phi
-        g0, g1 = self._gamma
-        w2, zw = self._w2, self._2zw
-        xs, vs = self._x, self._v
-        acc = [0.0] * n
-        pos = list(xs)
-        vel = list(vs)
-        for i in range(n):
-            x, v, ui = xs[i], vs[i], u_d[i]
-            acc[i] = w2 * (ui - x) - zw * v
-            xs[i] = p00 * x + p01 * v + g0 * ui
-            vs[i] = p10 * x + p11 * v + g1 * ui
-        return pos, vel, acc
+        return self._drive.step(ring[self._j])   # the oldest: delay_steps cycles ago
