@@ -141,6 +141,49 @@ class SpectralGate:
         return self.weight
 
 
+class QuietInput:
+    """A planner's quiet gate on its input (do no harm; the 6-DOF planners fmpa3d and mpc3d): a
+    :class:`SpectralGate` on the given gate signals blends the input vector from itself (open,
+    weight 1) to its low band (``band_hz``, second-order low-passes; shut, weight 0). The
+    low-passes start at the first input (no start-up step). ``open`` is the last weight,
+    ``open_min`` the smallest so far. Units are the input's own; no I/O."""
+
+    __slots__ = ("_low", "gate", "open", "open_min", "_primed")
+
+    def __init__(self, n_inputs: int, band_hz: float, gate_hz: float, rms_lo_hi, attack_s: float,
+                 release_s: float, fs_hz: float, n_gate_channels: int) -> None:
+        self._low = [lowpass2(min(band_hz, 0.45 * fs_hz), fs_hz) for _ in range(n_inputs)]
+        self.gate = SpectralGate(min(gate_hz, 0.45 * fs_hz), fs_hz, *rms_lo_hi, attack_s=attack_s,
+                                 release_s=release_s, n_channels=n_gate_channels)
+        self.open = self.open_min = 1.0
+        self._primed = False
+
+    @classmethod
+    def from_params(cls, p, fs_hz: float, n_inputs: int, n_gate_channels: int) -> "QuietInput | None":
+        """From a planner section's ``quiet_*`` keys (checked by :func:`check_quiet_gate`); None
+        when ``quiet_gate_hz`` is 0 (off)."""
+        if not p.quiet_gate_hz > 0.0:
+            return None
+        return cls(n_inputs, p.quiet_band_hz, p.quiet_gate_hz, p.quiet_gate_m_s2, p.quiet_attack_s,
+                   p.quiet_release_s, fs_hz, n_gate_channels)
+
+    def step(self, x, *gate_signals: float):
+        """(weight, the input blended towards its low band) for one sample ``x`` (a sequence of
+        floats; returned unchanged while the gate is fully open)."""
+        low = self._low
+        if not self._primed:
+            for filt, x0 in zip(low, x):
+                filt.reset(x0)
+            self._primed = True
+        quiet = [filt(v) for filt, v in zip(low, x)]
+        w = self.open = self.gate.step(*gate_signals)
+        if w < self.open_min:
+            self.open_min = w
+        if w < 1.0:
+            x = [lo + w * (v - lo) for lo, v in zip(quiet, x)]
+        return w, x
+
+
 def check_quiet_gate(section: str, corner_hz: float, rms_m_s2, band_hz: float, attack_s: float,
                      release_s: float) -> None:
     """Validate a planner's quiet-gate keys (``quiet_gate_hz`` >= 0, 0: off; ``quiet_gate_m_s2`` =

@@ -159,3 +159,26 @@ def test_spectral_gate_reset_and_bad_parameters():
             SpectralGate(4.0, 200.0, **args)
     with pytest.raises(ValueError, match="corner"):
         SpectralGate(150.0, 200.0, 0.1, 0.2)
+
+
+def test_quiet_input_passes_the_input_while_open_and_blends_to_its_low_band_when_shut():
+    """QuietInput (the 6-DOF planners' quiet gate): a quiet gate signal leaves the input as it
+    is; a sustained 8 Hz band on the gate signal shuts the gate and the output is then the
+    input's 0.1 Hz low band (the step's fast part gone); off (quiet_gate_hz = 0) is None."""
+    from types import SimpleNamespace
+
+    from firmware_py.filters import QuietInput
+
+    fs = 200.0
+    keys = SimpleNamespace(quiet_gate_hz=4.0, quiet_gate_m_s2=(0.15, 0.3), quiet_band_hz=0.1,
+                           quiet_attack_s=0.05, quiet_release_s=1.0)
+    gate = QuietInput.from_params(keys, fs, 2, 1)
+    for k in range(200):
+        w, x = gate.step([1.0 + 0.01 * k, -2.0], 0.0)
+        assert w == 1.0 and x == [1.0 + 0.01 * k, -2.0]
+    t = np.arange(400) / fs
+    for tk in t:
+        w, x = gate.step([5.0, -2.0], 1.0 * math.sin(2 * math.pi * 8.0 * tk))
+    assert w == 0.0 and gate.open_min == 0.0
+    assert 1.0 < x[0] < 3.5 and x[1] == pytest.approx(-2.0)   # the low band of the 1 -> 5 step
+    assert QuietInput.from_params(SimpleNamespace(**{**vars(keys), "quiet_gate_hz": 0.0}), fs, 2, 1) is None

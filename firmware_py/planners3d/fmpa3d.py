@@ -74,7 +74,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..filters import SpectralGate, check_quiet_gate, lowpass2
+from ..filters import QuietInput, check_quiet_gate, lowpass2
 from ..model3d import Motion6, Object3DParams
 from ..planners.pendulum import PendulumParams
 from ..platform3d import Platform3DLimits
@@ -279,10 +279,7 @@ class Fmpa3DPlanner(Planner3D):
         self.residual = ([0.0] * 3, [0.0] * 3)  # the residual channel's reference position and rate
         self.cancel = [0.0] * 4  # the counter-rotation c (about x, y) and its rate c'
         self._phi = [0.0] * 4  # the vehicle's pitch and roll from its rates, and l' (the low-pass's rate)
-        self.quiet = [lowpass2(min(p.quiet_band_hz, 0.45 * fs), fs) for _ in range(9)]
-        self.gate = (SpectralGate(min(p.quiet_gate_hz, 0.45 * fs), fs, *p.quiet_gate_m_s2, attack_s=p.quiet_attack_s,
-                                  release_s=p.quiet_release_s, n_channels=3) if p.quiet_gate_hz > 0.0 else None)
-        self.open = self.open_min = 1.0
+        self.quiet = QuietInput.from_params(p, fs, 9, 3)   # on (f, omega1, alpha1); None: off
         self._first = True
 
     def step(self, u: VehicleInput3D, state: Motion6) -> np.ndarray:
@@ -296,21 +293,14 @@ class Fmpa3DPlanner(Planner3D):
             fdx, fdy, fdz = (float(v) for v in u.f_vehicle_rate)
             jx, jy, jz = (0.0, 0.0, 0.0) if u.alpha1_rate_rad_s3 is None else (
                 float(v) for v in u.alpha1_rate_rad_s3)
-        if self.gate is not None:
+        if self.quiet is not None:
             # do no harm (the planar 3DOF-FMPA's quiet gate, module docstring): a sustained band
             # above quiet_gate_hz in f_z and in the rotation's push at Q blends the input to its
             # low band and scales its rates
-            x9 = (fx, fy, fz, wx, wy, wz, ax, ay, az)
-            if self._first:
-                for filt, x0 in zip(self.quiet, x9):
-                    filt.reset(x0)
-            low9 = [filt(v) for filt, v in zip(self.quiet, x9)]
             lever = self._q_rest_z
-            w = self.open = self.gate.step(fz, lever * ax, lever * ay)
-            if w < self.open_min:
-                self.open_min = w
+            w, x9 = self.quiet.step((fx, fy, fz, wx, wy, wz, ax, ay, az), fz, lever * ax, lever * ay)
             if w < 1.0:
-                fx, fy, fz, wx, wy, wz, ax, ay, az = (lo + w * (v - lo) for lo, v in zip(low9, x9))
+                fx, fy, fz, wx, wy, wz, ax, ay, az = x9
                 if rates:
                     fdx, fdy, fdz, jx, jy, jz = w * fdx, w * fdy, w * fdz, w * jx, w * jy, w * jz
         q, qd = state.q.tolist(), state.qd.tolist()
@@ -462,4 +452,4 @@ class Fmpa3DPlanner(Planner3D):
                          a_x, a_y, -w_y * w_y * q[5] - 2.0 * w_y * qd[5]])
 
     def diagnostics(self) -> dict:
-        return {"quiet_gate_open_min": self.open_min}
+        return {"quiet_gate_open_min": 1.0 if self.quiet is None else self.quiet.open_min}

@@ -39,7 +39,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ..filters import SpectralGate, check_quiet_gate, lowpass1, lowpass2
+from ..filters import QuietInput, check_quiet_gate, lowpass1, lowpass2
 from ..model3d import Motion6, Object3DParams, contact_outputs3_fn, contact_outputs3_scalar_fn
 from ..planners.mpc import MpcParams, MpcPlanner
 from ..platform import PlatformLimiter
@@ -314,11 +314,8 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
         self._ramp_force = self.lowpass_lead_s[:, None] + T * (1.0 - np.exp(-self.tau_force / T))[None, :]
         self._low_prev = None
         self._yaw = 0.0
-        self.quiet = [lowpass2(min(p.quiet_band_hz, 0.45 * fs), fs) for _ in range(9)]
-        self.gate = (SpectralGate(min(p.quiet_gate_hz, 0.45 * fs), fs, *p.quiet_gate_m_s2, attack_s=p.quiet_attack_s,
-                                  release_s=p.quiet_release_s, n_channels=3) if p.quiet_gate_hz > 0.0 else None)
+        self.quiet = QuietInput.from_params(p, fs, 9, 3)   # fmpa3d's quiet gate; None: off
         self._lever_m = self.model.h0 + self.model.dz
-        self.open_min = 1.0
 
     def _predict_vehicle(self, u: VehicleInput3D):
         """Low band of (f, omega1, alpha1) extrapolated at the force knots (9, kf). The filters
@@ -326,17 +323,10 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
         IEEE arithmetic)."""
         x = np.concatenate((np.asarray(u.f_vehicle, float), np.asarray(u.omega1_rad_s, float),
                             np.asarray(u.alpha1_rad_s2, float))).tolist()
-        if self.gate is not None:
+        if self.quiet is not None:
             # do no harm (fmpa3d's quiet gate): a sustained fast band in f_z and in the
             # rotation's push at the object blends the input to its quiet low band
-            if self._low_prev is None:
-                for filt, x0 in zip(self.quiet, x):
-                    filt.reset(x0)
-            quiet = [filt(v) for filt, v in zip(self.quiet, x)]
-            w = self.gate.step(x[2], self._lever_m * x[6], self._lever_m * x[7])
-            self.open_min = min(self.open_min, w)
-            if w < 1.0:
-                x = [qv + w * (xv - qv) for qv, xv in zip(quiet, x)]
+            _, x = self.quiet.step(x, x[2], self._lever_m * x[6], self._lever_m * x[7])
         if self._low_prev is None:
             for filt, x0 in zip(self.lowpass, x):
                 filt.reset(x0)
@@ -376,7 +366,8 @@ class Mpc3DPlanner(MpcPlanner, Planner3D):
             self.A[self._obj_rows, :nu] = (self._obj_comb @ self.A_out.reshape(self.N_OUT, -1)).reshape(-1, nu)
 
     def diagnostics(self) -> dict:
-        return {**super().diagnostics(), "quiet_gate_open_min": self.open_min}
+        return {**super().diagnostics(),
+                "quiet_gate_open_min": 1.0 if self.quiet is None else self.quiet.open_min}
 
     # ------------------------------------------------------------------ the step
     def step(self, u: VehicleInput3D, state: Motion6) -> np.ndarray:
