@@ -24,7 +24,9 @@ first state, so the joint filter is exactly the three small ones; about 5 us per
 7x7 form on a filterpy ``KalmanFilter`` (``kf.x``, ``kf.P``): `kalman_predict` /
 `kalman_update` are filterpy's predict / update without its per-call bookkeeping, bit for bit
 the same products (checked against filterpy in the tests), and the scalar form is tested
-against it to rounding (both share the gate, re-initialisation and API code).
+against it to rounding (both share the gate, re-initialisation and API code). The 6-axis
+:class:`VehicleMotionEstimator3D` runs the same scalar per-channel filter (``_ChannelFilter``)
+on three force and three rate channels.
 
 Robustness:
 - time: the filter's own time only moves forward; a sample older than the filter's time
@@ -233,39 +235,123 @@ def adaptive_gate_variances(z, predicted, model_variances, excess: list, gate: f
     return variances
 
 
-class _FilterClock:
-    """What both filters keep of time and of their gate's history (the bookkeeping part of
-    ``reset``; the state itself is each filter's)."""
+# ---------------------------------------------------------------------------------------------
+# The one scalar filter both estimators run, channel by channel
+# ---------------------------------------------------------------------------------------------
+# Each channel is an independent block of the joint filter, measured in its first state, kept as
+# one list of floats and changed in place (the control loop's hot path: no arrays, no allocation):
+# - a force channel: [f, f', P00, P01, P11] (specific force [m/s^2], its rate [m/s^3], covariance);
+# - a rate channel: [omega, alpha, alpha', P00, P01, P02, P11, P12, P22] ([rad/s], [rad/s^2],
+#   [rad/s^3], covariance).
+# The F(h), Q(h) entries come from :meth:`_ChannelFilter._terms` (h the quantised dt [s]).
 
-    def _reset_clock(self, n_channels: int) -> None:
+def _predict_force(ch: list, h: float, q00: float, q01: float, q11: float) -> None:
+    """x = F x, P = F P F^T + Q with F = [[1, h], [0, 1]] on a force channel."""
+    f, fd, a, b, c = ch
+    b_new = b + h * c
+    ch[0] = f + h * fd
+    ch[2] = (a + h * b) + h * b_new + q00
+    ch[3] = b_new + q01
+    ch[4] = c + q11
+
+
+def _predict_rate(ch: list, h: float, hh: float, q00: float, q01: float, q02: float, q11: float,
+                  q12: float, q22: float) -> None:
+    """x = F x, P = F P F^T + Q with F = [[1, h, hh], [0, 1, h], [0, 0, 1]] (hh = h^2/2) on a
+    rate channel."""
+    w, al, ad, p00, p01, p02, p11, p12, p22 = ch
+    m00 = p00 + h * p01 + hh * p02
+    m01 = p01 + h * p11 + hh * p12
+    m02 = p02 + h * p12 + hh * p22
+    m11 = p11 + h * p12
+    m12 = p12 + h * p22
+    ch[:] = (w + h * al + hh * ad, al + h * ad, ad,
+             m00 + h * m01 + hh * m02 + q00, m01 + h * m02 + q01, m02 + q02,
+             m11 + h * m12 + q11, m12 + q12, p22 + q22)
+
+
+def _fuse_force(ch: list, z: float, r: float) -> None:
+    """Fuse measurement z of the channel's first state (noise variance r): the scalar update
+    P - P h h^T P / S, S = P00 + r (the measured state's row as P0j r / S, without the
+    cancellation of P0j - P00 P0j / S)."""
+    f, fd, a, b, c = ch
+    s = a + r
+    y = z - f
+    ch[0] = f + (a / s) * y
+    ch[1] = fd + (b / s) * y
+    ch[2] = a * r / s
+    ch[3] = b * r / s
+    ch[4] = c - b * b / s
+
+
+def _fuse_rate(ch: list, z: float, r: float) -> None:
+    """:func:`_fuse_force` on a rate channel."""
+    w, al, ad, p00, p01, p02, p11, p12, p22 = ch
+    s = p00 + r
+    y = z - w
+    ch[:] = (w + (p00 / s) * y, al + (p01 / s) * y, ad + (p02 / s) * y,
+             p00 * r / s, p01 * r / s, p02 * r / s,
+             p11 - p01 * p01 / s, p12 - p01 * p02 / s, p22 - p02 * p02 / s)
+
+
+def _extrapolate_force(ch: list, terms: tuple | None) -> tuple[float, float, float, float]:
+    """(f, f', var f, var f') of the force channel after h (``terms``: :meth:`_ChannelFilter._terms`
+    of h; None: h = 0), the channel untouched: F x and the diagonal of F P F^T + Q in closed form."""
+    f, fd, a, b, c = ch
+    if terms is None:
+        return f, fd, a, c
+    h = terms[0]
+    return f + h * fd, fd, a + h * (b + b) + h * h * c + terms[2], c + terms[4]
+
+
+def _extrapolate_rate(ch: list, terms: tuple | None) -> tuple[float, float, float, float, float, float]:
+    """(omega, alpha, alpha', their variances) of the rate channel after h: :func:`_extrapolate_force`'s
+    rate-channel form."""
+    w, al, ad, p00, p01, p02, p11, p12, p22 = ch
+    if terms is None:
+        return w, al, ad, p00, p11, p22
+    h, hh = terms[0], terms[1]
+    h2 = h * h
+    return (w + h * al + hh * ad, al + h * ad, ad,
+            (p00 + h * (p01 + p01) + 0.5 * h2 * (p02 + p02) + h2 * p11
+             + 0.5 * h2 * h * (p12 + p12) + 0.25 * h2 * h2 * p22 + terms[5]),
+            p11 + h * (p12 + p12) + h2 * p22 + terms[8], p22 + terms[10])
+
+
+class _ChannelFilter:
+    """What both estimators share: the independent channels (``n_force`` force channels, then
+    ``n_rate`` rate channels, in the order of the measurement z), the per-channel predict, NIS
+    gate, update and re-initialisation, the filter's time and its counters. A subclass parses its
+    own inputs and builds its own estimate."""
+
+    _NAME = "the filter"   # in messages
+
+    def __init__(self, params: EstimatorParams | None, n_force: int, n_rate: int) -> None:
+        self.params = (params or EstimatorParams()).validate()
+        p = self.params
+        self._n_force, self._n_rate = n_force, n_rate
+        self._r_f = p.accel_measurement_std_m_s2 ** 2
+        self._r_w = p.gyro_measurement_std_rad_s ** 2
+        self._r_channels = (self._r_f,) * n_force + (self._r_w,) * n_rate
+        self._gate = float(p.gate_nis_threshold)
+        # (h, h^2/2, Q's entries) per cache key: predict's, and estimate_at's (whose dt changes
+        # every cycle: a cache of its own, so it does not evict the steady-rate entry)
+        self._terms_cache: dict[int, tuple[float, ...]] = {}
+        self._extrapolation_terms_cache: dict[int, tuple[float, ...]] = {}
+        self.reset()
+
+    # ----------------------------------------------------------------- state
+    def reset(self) -> None:
+        """Forget everything; the next `update` initialises the filter."""
+        n = self._n_force + self._n_rate
         self._initialised = False
         self._t_filter = math.nan
         self._t_last_accepted = math.nan
-        self._excess_innovation_var = [0.0] * n_channels
+        self._excess_innovation_var = [0.0] * n
+        self._consecutive_rejections = [0] * n
         self.rejected_count = 0
         self.reinitialised_count = 0
         self.update_count = 0
-
-    def _init_state(self) -> None:
-        """Set up the state before the first sample's channels are initialised (a filter that
-        keeps it elsewhere overrides this)."""
-
-    def _step_clock(self, t: float, z) -> float | None:
-        """The first sample initialises every channel at its measurement z[i] and gives None;
-        later ones give dt = t - filter time >= 0 (ValueError for a sample before it)."""
-        if not self._initialised:
-            self._init_state()
-            for channel, value in enumerate(z):
-                self._initial_channel(channel, value)
-            self._initialised = True
-            self._t_filter = self._t_last_accepted = t
-            self.update_count += 1
-            return None
-        dt = t - self._t_filter
-        if dt < 0.0:
-            raise ValueError(
-                f"t_sample {t!r} is before the filter time {self._t_filter!r}: time went backwards")
-        return dt
 
     @property
     def is_initialised(self) -> bool:
@@ -281,46 +367,174 @@ class _FilterClock:
         """Time of the last sample that updated at least one channel [s]."""
         return self._t_last_accepted
 
-class VehicleMotionEstimator(_FilterClock):
+    # ------------------------------------------------------------ the model
+    def _terms(self, dt: float, cache: dict) -> tuple[float, ...]:
+        """(h, h^2/2, Qf00, Qf01, Qf11, Qw00, Qw01, Qw02, Qw11, Qw12, Qw22) for the quantised dt
+        h: F's and Q's non-zero entries (f: each force channel, w: each rate channel; the same
+        float products as the array form's :meth:`VehicleMotionEstimator._transition`), cached
+        in `cache` per key."""
+        key = round(dt / self.params.dt_resolution_s)
+        cached = cache.get(key)
+        if cached is not None:
+            return cached
+        h = key * self.params.dt_resolution_s
+        qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
+        h2, h3 = h * h, h * h * h
+        h4, h5 = h3 * h, h3 * h * h
+        cached = (h, h * h / 2.0, qa * (h3 / 3.0), qa * (h2 / 2.0), qa * h,
+                  qg * (h5 / 20.0), qg * (h4 / 8.0), qg * (h3 / 6.0), qg * (h3 / 3.0),
+                  qg * (h2 / 2.0), qg * h)
+        if len(cache) >= 64:
+            cache.clear()
+        cache[key] = cached
+        return cached
+
+    # ------------------------------------------ the numerical core (scalar form)
+    # An array form (FilterpyVehicleMotionEstimator) overrides these six (and the planar
+    # _shift_state).
+    def _init_state(self) -> None:
+        """Set up the channels before the first sample initialises them (the lists stay: every
+        later change is in place)."""
+        self._force = [[0.0] * 5 for _ in range(self._n_force)]
+        self._rate = [[0.0] * 9 for _ in range(self._n_rate)]
+        self._channels = self._force + self._rate
+        self._p00_at = (2,) * self._n_force + (3,) * self._n_rate   # where each channel keeps P00
+        # per channel: (its bit in a fuse mask, its index in z, its list, update, noise variance)
+        self._fusers = tuple((1 << i, i, ch, _fuse_force if i < self._n_force else _fuse_rate, r)
+                             for i, (ch, r) in enumerate(zip(self._channels, self._r_channels)))
+
+    def _predict(self, dt: float) -> None:
+        h, hh, qf00, qf01, qf11, q00, q01, q02, q11, q12, q22 = self._terms(dt, self._terms_cache)
+        for ch in self._force:
+            _predict_force(ch, h, qf00, qf01, qf11)
+        for ch in self._rate:
+            _predict_rate(ch, h, hh, q00, q01, q02, q11, q12, q22)
+
+    def _prior(self) -> tuple[list[float], list[float]]:
+        """(predicted measurement, its variance P00 + R) per channel."""
+        chans = self._channels
+        return ([ch[0] for ch in chans],
+                [ch[k] + r for ch, k, r in zip(chans, self._p00_at, self._r_channels)])
+
+    def _fuse(self, mask: int, z) -> None:
+        """Kalman update of the channels in `mask` (bit i: channel i) with z[i]."""
+        for bit, i, ch, fuse, r in self._fusers:
+            if mask & bit:
+                fuse(ch, z[i], r)
+
+    def _initial_channel(self, channel: int, z: float) -> None:
+        """(Re-)initialise one channel at measurement z."""
+        p = self.params
+        if channel < self._n_force:
+            self._force[channel][:] = (z, 0.0, self._r_f, 0.0, p.initial_f_rate_std_m_s3 ** 2)
+        else:
+            self._rate[channel - self._n_force][:] = (
+                z, 0.0, 0.0, self._r_w, 0.0, 0.0, p.initial_alpha_std_rad_s2 ** 2, 0.0,
+                p.initial_alpha_rate_std_rad_s3 ** 2)
+
+    def _extrapolate_channels(self, dt: float) -> tuple[list[tuple], list[tuple]]:
+        """Per force channel (f, f', var f, var f') and per rate channel (omega, alpha, alpha',
+        their variances) extrapolated by dt >= 0, the filter untouched."""
+        terms = self._terms(dt, self._extrapolation_terms_cache) if dt > 0.0 else None
+        return ([_extrapolate_force(ch, terms) for ch in self._force],
+                [_extrapolate_rate(ch, terms) for ch in self._rate])
+
+    # --------------------------------------------------------------- update
+    def _step(self, t: float, z) -> bool:
+        """Predict to t [s] and fuse the channels' measurements z (finite floats): the first
+        sample initialises every channel; later ones pass the per-channel NIS gate, and a
+        channel rejected ``max_consecutive_rejections`` times in a row is re-initialised at its
+        measurement. True when every channel passed. ValueError for t before the filter time."""
+        if not self._initialised:
+            self._init_state()
+            for channel, value in enumerate(z):
+                self._initial_channel(channel, value)
+            self._initialised = True
+            self._t_filter = self._t_last_accepted = t
+            self.update_count += 1
+            return True
+        dt = t - self._t_filter
+        if dt < 0.0:
+            raise ValueError(
+                f"t_sample {t!r} is before the filter time {self._t_filter!r}: time went backwards")
+        if dt > 0.0:
+            self._predict(dt)
+            self._t_filter = t
+        predicted, variances = self._prior()
+        gate = self._gate
+        if self.params.gate_adapt_s > 0.0:
+            variances = adaptive_gate_variances(z, predicted, variances, self._excess_innovation_var,
+                                                gate, min(1.0, dt / self.params.gate_adapt_s))
+        mask = 0
+        all_accepted = True
+        rejections = self._consecutive_rejections
+        for i in range(len(z)):
+            innovation = z[i] - predicted[i]
+            if innovation * innovation <= gate * variances[i]:
+                mask |= 1 << i
+                rejections[i] = 0
+                continue
+            all_accepted = False
+            self.rejected_count += 1
+            rejections[i] += 1
+            if rejections[i] >= self.params.max_consecutive_rejections:
+                self._initial_channel(i, z[i])
+                rejections[i] = 0
+                self.reinitialised_count += 1
+                self._t_last_accepted = t
+        if mask:
+            self._fuse(mask, z)
+            self._t_last_accepted = t
+        self.update_count += 1
+        return all_accepted
+
+    def _lookahead_dt(self, t) -> tuple[float, float]:
+        """(t, t - filter time) for estimate_at(t): ValueError for a non-finite t or one before
+        the filter time, RuntimeError before the first sample."""
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"t must be finite, got {t!r}")
+        self._require_initialised()
+        dt = t - self._t_filter
+        if dt < 0.0:
+            raise ValueError(f"estimate_at({t!r}) is before the filter time {self._t_filter!r}")
+        return t, dt
+
+    def _require_initialised(self) -> None:
+        if not self._initialised:
+            raise RuntimeError(f"{self._NAME} has no sample yet: call update() first")
+
+
+class VehicleMotionEstimator(_ChannelFilter):
     """Kalman filter over (f_y, f_y', f_z, f_z', omega1, alpha1, alpha1'); see module doc.
 
     This is the firmware's form: the three independent channels (f_y: 2 states, f_z: 2,
     omega1/alpha1/alpha1': 3) run as 2x2, 2x2 and 3x3 filters in plain floats (F, Q, H, R and so
     P are block-diagonal, each block measured in its first state, so the joint filter is exactly
-    the three small ones). :class:`FilterpyVehicleMotionEstimator` is the same filter on
-    filterpy's 7x7 arrays (the reference the tests compare this one with, to rounding). The
+    the three small ones; the per-channel filter is :class:`_ChannelFilter`'s, shared with
+    :class:`VehicleMotionEstimator3D`). :class:`FilterpyVehicleMotionEstimator` is the same filter
+    on filterpy's 7x7 arrays (the reference the tests compare this one with, to rounding). The
     state is read as arrays through :attr:`x` (7, 1) and :attr:`P` (7, 7), copies assembled
     on read.
     """
 
+    _NAME = "VehicleMotionEstimator"
+
     def __init__(self, params: EstimatorParams | None = None) -> None:
-        self.params = (params or EstimatorParams()).validate()
-        p = self.params
-        self._r_f = p.accel_measurement_std_m_s2 ** 2
-        self._r_w = p.gyro_measurement_std_rad_s ** 2
+        super().__init__(params, n_force=2, n_rate=1)
         self._r_diag = np.array([self._r_f, self._r_f, self._r_w])
-        self._gate = float(p.gate_nis_threshold)
         self._transition_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        # (F(h), h, diag(Q(h)) as floats) per cache key: the closed-form extrapolation of estimate_at
+        # (F(h), h, diag(Q(h)) as floats) per cache key: the array form's estimate_at
         self._extrapolation_cache: dict[int, tuple[np.ndarray, float, tuple[float, ...]]] = {}
-        # the scalar form's (h, h^2/2, Q's entries) per cache key: predict, and estimate_at's
-        self._terms_cache: dict[int, tuple[float, ...]] = {}
-        self._extrapolation_terms_cache: dict[int, tuple[float, ...]] = {}
-        self.reset()
 
     # ----------------------------------------------------------------- state
-    def reset(self) -> None:
-        """Forget everything; the next `update` initialises the filter."""
-        self._reset_clock(3)
-        self._consecutive_rejections = [0, 0, 0]
-
     @property
     def x(self) -> np.ndarray:
         """The state (7, 1), order of the module doc (a copy; zeros before the first sample)."""
         if not self._initialised:
             return np.zeros((_DIM_X, 1))
         (fy, fyd, *_), (fz, fzd, *_) = self._force
-        return np.array([[fy], [fyd], [fz], [fzd], *([v] for v in self._rate[:3])])
+        return np.array([[fy], [fyd], [fz], [fzd], *([v] for v in self._rate[0][:3])])
 
     @property
     def P(self) -> np.ndarray:  # noqa: N802 (the filter's conventional name)
@@ -330,14 +544,13 @@ class VehicleMotionEstimator(_FilterClock):
             return cov
         for s, (_, _, a, b, c) in ((0, self._force[0]), (2, self._force[1])):
             cov[s:s + 2, s:s + 2] = ((a, b), (b, c))
-        _, _, _, p00, p01, p02, p11, p12, p22 = self._rate
+        _, _, _, p00, p01, p02, p11, p12, p22 = self._rate[0]
         cov[4:7, 4:7] = ((p00, p01, p02), (p01, p11, p12), (p02, p12, p22))
         return cov
 
-    # ------------------------------------------------------------ the model
+    # ------------------------------------------------- the model (array form)
     def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """(F(dt), Q(dt)) as 7x7 arrays, cached per quantised dt (the array form's predict;
-        the 3-D filter takes its blocks)."""
+        """(F(dt), Q(dt)) as 7x7 arrays, cached per quantised dt (the array form's predict)."""
         key = round(dt / self.params.dt_resolution_s)
         cached = self._transition_cache.get(key)
         if cached is not None:
@@ -386,114 +599,11 @@ class VehicleMotionEstimator(_FilterClock):
         self._extrapolation_cache[key] = cached
         return cached
 
-    def _terms(self, dt: float, cache: dict) -> tuple[float, ...]:
-        """(h, h^2/2, Qf00, Qf01, Qf11, Qw00, Qw01, Qw02, Qw11, Qw12, Qw22) for the quantised dt
-        h: F's and Q's non-zero entries as the same float products as :meth:`_transition`'s
-        (f: each force block, w: the rate block), cached in `cache` per key."""
-        key = round(dt / self.params.dt_resolution_s)
-        cached = cache.get(key)
-        if cached is not None:
-            return cached
-        h = key * self.params.dt_resolution_s
-        qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
-        h2, h3 = h * h, h * h * h
-        h4, h5 = h3 * h, h3 * h * h
-        cached = (h, h * h / 2.0, qa * (h3 / 3.0), qa * (h2 / 2.0), qa * h,
-                  qg * (h5 / 20.0), qg * (h4 / 8.0), qg * (h3 / 6.0), qg * (h3 / 3.0),
-                  qg * (h2 / 2.0), qg * h)
-        if len(cache) >= 64:
-            cache.clear()
-        cache[key] = cached
-        return cached
-
-    # ------------------------------------------ the numerical core (scalar form)
-    # The filter's state, per channel as floats: each force channel (f, f', Paa, Pab, Pbb), the
-    # rate channel (omega1, alpha1, alpha1', P00, P01, P02, P11, P12, P22) (symmetric blocks).
-    def _init_state(self) -> None:
-        self._force = [[0.0] * 5, [0.0] * 5]
-        self._rate = [0.0] * 9
-
-    def _predict(self, dt: float) -> None:
-        """x = F x, P = F P F^T + Q per block (the products the 7x7 form reduces to)."""
-        h, hh, qf00, qf01, qf11, q00, q01, q02, q11, q12, q22 = self._terms(dt, self._terms_cache)
-        for ch in self._force:
-            f, fd, a, b, c = ch
-            b_new = b + h * c
-            ch[0] = f + h * fd
-            ch[2] = (a + h * b) + h * b_new + qf00
-            ch[3] = b_new + qf01
-            ch[4] = c + qf11
-        r = self._rate
-        w, al, ad, p00, p01, p02, p11, p12, p22 = r
-        m00 = p00 + h * p01 + hh * p02
-        m01 = p01 + h * p11 + hh * p12
-        m02 = p02 + h * p12 + hh * p22
-        m11 = p11 + h * p12
-        m12 = p12 + h * p22
-        r[:] = (w + h * al + hh * ad, al + h * ad, ad,
-                m00 + h * m01 + hh * m02 + q00, m01 + h * m02 + q01, m02 + q02,
-                m11 + h * m12 + q11, m12 + q12, p22 + q22)
-
-    def _prior(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        """(predicted measurement (f_y, f_z, omega1), its state variances P00 per channel)."""
-        fy, fz, r = self._force[0], self._force[1], self._rate
-        return (fy[0], fz[0], r[0]), (fy[2], fz[2], r[3])
-
-    def _fuse(self, mask: int, z: tuple[float, float, float]) -> None:
-        """Kalman update of the channels in `mask` (bit i: channel i) with z[i]: per channel the
-        scalar-measurement update P - P h h^T P / S (equal to the Joseph form; the measured
-        state's row as P0j R / S, without the cancellation)."""
-        r_f = self._r_f
-        for i in (0, 1):
-            if mask >> i & 1:
-                ch = self._force[i]
-                f, fd, a, b, c = ch
-                s = a + r_f
-                y = z[i] - f
-                ch[0] = f + (a / s) * y
-                ch[1] = fd + (b / s) * y
-                ch[2] = a * r_f / s
-                ch[3] = b * r_f / s
-                ch[4] = c - b * b / s
-        if mask & 4:
-            r_w = self._r_w
-            r = self._rate
-            w, al, ad, p00, p01, p02, p11, p12, p22 = r
-            s = p00 + r_w
-            y = z[2] - w
-            r[:] = (w + (p00 / s) * y, al + (p01 / s) * y, ad + (p02 / s) * y,
-                    p00 * r_w / s, p01 * r_w / s, p02 * r_w / s,
-                    p11 - p01 * p01 / s, p12 - p01 * p02 / s, p22 - p02 * p02 / s)
-
-    def _initial_channel(self, channel: int, z: float) -> None:
-        """(Re-)initialise one channel's block of x and P at measurement z."""
-        p = self.params
-        if channel < 2:
-            self._force[channel][:] = (z, 0.0, self._r_f, 0.0, p.initial_f_rate_std_m_s3 ** 2)
-        else:
-            self._rate[:] = (z, 0.0, 0.0, self._r_w, 0.0, 0.0, p.initial_alpha_std_rad_s2 ** 2,
-                             0.0, p.initial_alpha_rate_std_rad_s3 ** 2)
-
+    # --------------------------------- the scalar form's planar-only pieces
     def _shift_state(self, d_f_y: float, d_f_z: float, d_omega1: float) -> None:
         self._force[0][0] += d_f_y
         self._force[1][0] += d_f_z
-        self._rate[0] += d_omega1
-
-    def _extrapolate(self, dt: float) -> tuple[float, ...]:
-        """(fy, fy', fz, fz', omega1, alpha1, alpha1', diag P(7)) extrapolated by dt >= 0."""
-        fy, fyd, a0, b0, c0 = self._force[0]
-        fz, fzd, a1, b1, c1 = self._force[1]
-        w, al, ad, p00, p01, p02, p11, p12, p22 = self._rate
-        if not dt > 0.0:
-            return fy, fyd, fz, fzd, w, al, ad, a0, c0, a1, c1, p00, p11, p22
-        h, hh, qf00, _, qf11, q00, _, _, q11, _, q22 = self._terms(dt, self._extrapolation_terms_cache)
-        h2 = h * h
-        return (fy + h * fyd, fyd, fz + h * fzd, fzd, w + h * al + hh * ad, al + h * ad, ad,
-                a0 + h * (b0 + b0) + h2 * c0 + qf00, c0 + qf11,
-                a1 + h * (b1 + b1) + h2 * c1 + qf00, c1 + qf11,
-                (p00 + h * (p01 + p01) + 0.5 * h2 * (p02 + p02) + h2 * p11
-                 + 0.5 * h2 * h * (p12 + p12) + 0.25 * h2 * h2 * p22 + q00),
-                p11 + h * (p12 + p12) + h2 * p22 + q11, p22 + q22)
+        self._rate[0][0] += d_omega1
 
     # ---------------------------------------------------------------- inputs
     @staticmethod
@@ -525,42 +635,7 @@ class VehicleMotionEstimator(_FilterClock):
             raise ValueError(f"f_imu must be finite, got {f_imu!r}")
         if not math.isfinite(w):
             raise ValueError(f"omega1 must be finite, got {omega1!r}")
-        z = (fy, fz, w)
-        dt = self._step_clock(t, z)
-        if dt is None:
-            return True
-        if dt > 0.0:
-            self._predict(dt)
-            self._t_filter = t
-        # per-channel NIS gate
-        predicted, p_measured = self._prior()
-        r_f, r_w = self._r_f, self._r_w
-        variances = (p_measured[0] + r_f, p_measured[1] + r_f, p_measured[2] + r_w)
-        gate = self._gate
-        if self.params.gate_adapt_s > 0.0:
-            variances = adaptive_gate_variances(z, predicted, variances, self._excess_innovation_var,
-                                                gate, min(1.0, dt / self.params.gate_adapt_s))
-        mask = 0
-        all_accepted = True
-        for i in range(3):
-            innovation = z[i] - predicted[i]
-            if innovation * innovation <= gate * variances[i]:
-                mask |= 1 << i
-                self._consecutive_rejections[i] = 0
-                continue
-            all_accepted = False
-            self.rejected_count += 1
-            self._consecutive_rejections[i] += 1
-            if self._consecutive_rejections[i] >= self.params.max_consecutive_rejections:
-                self._initial_channel(i, z[i])
-                self._consecutive_rejections[i] = 0
-                self.reinitialised_count += 1
-                self._t_last_accepted = t
-        if mask:
-            self._fuse(mask, z)
-            self._t_last_accepted = t
-        self.update_count += 1
-        return all_accepted
+        return self._step(t, (fy, fz, w))
 
     def shift(self, d_f_y: float, d_f_z: float, d_omega1: float) -> None:
         """Add constant offsets to the measured channels' states (f_y, f_z [m/s^2], omega1
@@ -598,15 +673,8 @@ class VehicleMotionEstimator(_FilterClock):
         force channel) and [[1, h, h^2/2], [0, 1, h], [0, 0, 1]] (the rate channel), so each
         diagonal entry takes only its own block of P.
         """
-        t = float(t)
-        if not math.isfinite(t):
-            raise ValueError(f"t must be finite, got {t!r}")
-        if not self._initialised:
-            self._require_initialised()
-        dt = t - self._t_filter
-        if dt < 0.0:
-            raise ValueError(f"estimate_at({t!r}) is before the filter time {self._t_filter!r}")
-        fy, fyd, fz, fzd, w, a, ad, d0, d1, d2, d3, d4, d5, d6 = self._extrapolate(dt)
+        t, dt = self._lookahead_dt(t)
+        ((fy, fyd, d0, d1), (fz, fzd, d2, d3)), ((w, a, ad, d4, d5, d6),) = self._extrapolate_channels(dt)
         # one read-only array, three read-only views of it (one allocation instead of three)
         values = _readonly(np.array((fy, fz, fyd, fzd, math.sqrt(d0), math.sqrt(d2))))
         return VehicleMotionEstimate(
@@ -621,10 +689,6 @@ class VehicleMotionEstimator(_FilterClock):
             f_imu_std_vehicle=values[4:6],
             omega1_std_rad_s=math.sqrt(d4),
         )
-
-    def _require_initialised(self) -> None:
-        if not self._initialised:
-            raise RuntimeError("VehicleMotionEstimator has no sample yet: call update() first")
 
 
 class FilterpyVehicleMotionEstimator(VehicleMotionEstimator):
@@ -670,9 +734,9 @@ class FilterpyVehicleMotionEstimator(VehicleMotionEstimator):
         self.kf.x, self.kf.P = kalman_predict(self.kf.x, self.kf.P, f_dt, q_dt)
 
     def _prior(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        x, cov = self.kf.x, self.kf.P
+        x, cov, r_f = self.kf.x, self.kf.P, self._r_f
         return ((float(x[_FY, 0]), float(x[_FZ, 0]), float(x[_OMEGA, 0])),
-                (float(cov[_FY, _FY]), float(cov[_FZ, _FZ]), float(cov[_OMEGA, _OMEGA])))
+                (float(cov[_FY, _FY]) + r_f, float(cov[_FZ, _FZ]) + r_f, float(cov[_OMEGA, _OMEGA]) + self._r_w))
 
     def _fuse(self, mask: int, z: tuple[float, float, float]) -> None:
         kf = self.kf
@@ -706,25 +770,28 @@ class FilterpyVehicleMotionEstimator(VehicleMotionEstimator):
         x[_FZ, 0] += d_f_z
         x[_OMEGA, 0] += d_omega1
 
-    def _extrapolate(self, dt: float) -> tuple[float, ...]:
+    def _extrapolate_channels(self, dt: float) -> tuple[list[tuple], list[tuple]]:
         kf = self.kf
         cov = kf.P
         d0, d1, d2, d3, d4, d5, d6 = cov.diagonal().tolist()
         if not dt > 0.0:
-            return (*kf.x.ravel().tolist(), d0, d1, d2, d3, d4, d5, d6)
+            fy, fyd, fz, fzd, w, al, ad = kf.x.ravel().tolist()
+            return [(fy, fyd, d0, d1), (fz, fzd, d2, d3)], [(w, al, ad, d4, d5, d6)]
         f_dt, h, q = self._extrapolation(dt)
-        state = (f_dt @ kf.x).ravel().tolist()  # bit-identical to the filter's own predict
+        # bit-identical to the filter's own predict
+        fy, fyd, fz, fzd, w, al, ad = (f_dt @ kf.x).ravel().tolist()
         h2 = h * h
         p01 = float(cov[0, 1]) + float(cov[1, 0])
         p23 = float(cov[2, 3]) + float(cov[3, 2])
         p45 = float(cov[4, 5]) + float(cov[5, 4])
         p46 = float(cov[4, 6]) + float(cov[6, 4])
         p56 = float(cov[5, 6]) + float(cov[6, 5])
-        return (*state,
-                d0 + h * p01 + h2 * d1 + q[0], d1 + q[1], d2 + h * p23 + h2 * d3 + q[2], d3 + q[3],
-                (d4 + h * p45 + 0.5 * h2 * p46 + h2 * d5 + 0.5 * h2 * h * p56
-                 + 0.25 * h2 * h2 * d6 + q[4]),
-                d5 + h * p56 + h2 * d6 + q[5], d6 + q[6])
+        return ([(fy, fyd, d0 + h * p01 + h2 * d1 + q[0], d1 + q[1]),
+                 (fz, fzd, d2 + h * p23 + h2 * d3 + q[2], d3 + q[3])],
+                [(w, al, ad,
+                  (d4 + h * p45 + 0.5 * h2 * p46 + h2 * d5 + 0.5 * h2 * h * p56
+                   + 0.25 * h2 * h2 * d6 + q[4]),
+                  d5 + h * p56 + h2 * d6 + q[5], d6 + q[6])])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -747,82 +814,29 @@ class VehicleMotionEstimate3D:
     omega1_std_rad_s: np.ndarray     # 1-sigma of omega1_rad_s [rad/s]
 
 
-class VehicleMotionEstimator3D(_FilterClock):
+class VehicleMotionEstimator3D(_ChannelFilter):
     """The planar filter's model on all six IMU channels: per force axis (value, rate) driven by
     white d2f/dt2, per gyro axis (omega, alpha, alpha') driven by white alpha''; 15 states.
 
     The blocks are independent and each is measured in its first state, so the joint Kalman
-    filter is exactly six small filters; they run in plain floats (the control loop's budget:
-    ~4x faster than the stacked numpy form it replaced, benchmarks/bench_firmware3d.py). The
-    blocks' F(dt) and Q(dt) are the planar :class:`VehicleMotionEstimator`'s (its force block and
-    its rate block, the same products; one model), the measurement noise, NIS gate,
-    re-initialisation after ``max_consecutive_rejections``, ``shift`` and ``estimate_at`` behave
-    as there, per channel (the rate blocks' process noise is ``gyro_process_noise_psd_3d``; the
-    gate adapts as the planar one does, :func:`adaptive_gate_variances`: HIL seed 100, turn,
-    side-sill, lane-change, brake-in-turn, sill-left:102 the same to 1e-4 with and without,
-    turn:102 0.026 against 0.031). For motion in the vehicle's y-z plane and the same process noise the
-    (f_y, f_z, omega_x) channels follow the planar filter's equations (tested)."""
+    filter is exactly six small filters; they run in plain floats (the control loop's budget,
+    benchmarks/bench_firmware3d.py). The per-channel filter is the planar
+    :class:`VehicleMotionEstimator`'s own (:class:`_ChannelFilter`: the same F(dt), Q(dt),
+    measurement noise, NIS gate, re-initialisation after ``max_consecutive_rejections`` and
+    extrapolation; one model), with three force and three rate channels (the rate channels'
+    process noise is ``gyro_process_noise_psd_3d``; the gate adapts as the planar one does,
+    :func:`adaptive_gate_variances`: HIL seed 100, turn, side-sill, lane-change, brake-in-turn,
+    sill-left:102 the same to 1e-4 with and without, turn:102 0.026 against 0.031). For motion in
+    the vehicle's y-z plane and the same process noise the (f_y, f_z, omega_x) channels are the
+    planar filter's (tested)."""
+
+    _NAME = "VehicleMotionEstimator3D"
 
     def __init__(self, params: EstimatorParams | None = None) -> None:
         params = (params or EstimatorParams()).validate()
         if params.gyro_process_noise_psd_3d is not None:
             params = dataclasses.replace(params, gyro_process_noise_psd=params.gyro_process_noise_psd_3d)
-        self._model = VehicleMotionEstimator(params)   # the noise model
-        self.params = self._model.params
-        self._r = [self._model._r_f] * 3 + [self._model._r_w] * 3
-        self._gate = float(self.params.gate_nis_threshold)
-        self._cache: dict[int, tuple] = {}
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget everything; the next `update` initialises the filter."""
-        self._reset_clock(6)
-        self._xf = [[0.0, 0.0] for _ in range(3)]        # per force axis: (f, f')
-        self._pf = [[0.0] * 3 for _ in range(3)]         # its covariance (p00, p01, p11)
-        self._xw = [[0.0, 0.0, 0.0] for _ in range(3)]   # per gyro axis: (omega, alpha, alpha')
-        self._pw = [[0.0] * 6 for _ in range(3)]         # (p00, p01, p02, p11, p12, p22)
-        self._rejections = [0] * 6
-
-    def _blocks(self, dt: float):
-        """(h, Q_f, Q_w) for dt quantised to ``dt_resolution_s``: the step and the process noise
-        of a force block (q00, q01, q11) and of a rate block (q00, q01, q02, q11, q12, q22), the
-        planar filter's own terms (:meth:`VehicleMotionEstimator._terms`, cached here)."""
-        terms = self._model._terms(dt, self._cache)
-        return terms[0], terms[2:5], terms[5:]
-
-    @staticmethod
-    def _predict_f(x, p, h, q):
-        """A force block's (x, P) after h: F = [[1, h], [0, 1]], P <- F P F^T + Q."""
-        f, v = x
-        p00, p01, p11 = p
-        a01 = p01 + h * p11
-        return [f + h * v, v], [p00 + h * p01 + h * a01 + q[0], a01 + q[1], p11 + q[2]]
-
-    @staticmethod
-    def _predict_w(x, p, h, q):
-        """A rate block's (x, P) after h: F = [[1, h, h^2/2], [0, 1, h], [0, 0, 1]]."""
-        w, a, j = x
-        p00, p01, p02, p11, p12, p22 = p
-        c = h * h / 2.0
-        a00 = p00 + h * p01 + c * p02
-        a01 = p01 + h * p11 + c * p12
-        a02 = p02 + h * p12 + c * p22
-        a11 = p11 + h * p12
-        a12 = p12 + h * p22
-        return ([w + h * a + c * j, a + h * j, j],
-                [a00 + h * a01 + c * a02 + q[0], a01 + h * a02 + q[1], a02 + q[2],
-                 a11 + h * a12 + q[3], a12 + q[4], p22 + q[5]])
-
-    def _initial_channel(self, i: int, z: float) -> None:
-        p = self.params
-        if i < 3:
-            self._xf[i] = [z, 0.0]
-            self._pf[i] = [self._r[i], 0.0, p.initial_f_rate_std_m_s3 ** 2]
-        else:
-            j = i - 3
-            self._xw[j] = [z, 0.0, 0.0]
-            self._pw[j] = [self._r[i], 0.0, 0.0, p.initial_alpha_std_rad_s2 ** 2, 0.0,
-                           p.initial_alpha_rate_std_rad_s3 ** 2]
+        super().__init__(params, n_force=3, n_rate=3)
 
     @staticmethod
     def _vector(name: str, v) -> tuple[float, float, float]:
@@ -844,66 +858,7 @@ class VehicleMotionEstimator3D(_FilterClock):
         t = float(t_sample)
         if not math.isfinite(t):
             raise ValueError(f"t_sample must be finite, got {t!r}")
-        z = self._vector("f_imu", f_imu) + self._vector("omega1", omega1)
-        dt = self._step_clock(t, z)
-        if dt is None:
-            return True
-        xf, pf, xw, pw = self._xf, self._pf, self._xw, self._pw
-        if dt > 0.0:
-            h, qf, qw = self._blocks(dt)
-            for i in range(3):
-                xf[i], pf[i] = self._predict_f(xf[i], pf[i], h, qf)
-                xw[i], pw[i] = self._predict_w(xw[i], pw[i], h, qw)
-            self._t_filter = t
-        gate, r, rejections = self._gate, self._r, self._rejections
-        gate_s = None
-        if self.params.gate_adapt_s > 0.0:
-            gate_s = adaptive_gate_variances(
-                z, [b[0] for b in xf] + [b[0] for b in xw],
-                [pf[i][0] + r[i] for i in range(3)] + [pw[i][0] + r[i + 3] for i in range(3)],
-                self._excess_innovation_var, gate, min(1.0, dt / self.params.gate_adapt_s))
-        n_rejected = 0
-        any_accepted = False
-        for i in range(6):
-            if i < 3:
-                x, p = xf[i], pf[i]
-            else:
-                x, p = xw[i - 3], pw[i - 3]
-            s = p[0] + r[i]
-            y = z[i] - x[0]
-            if y * y > gate * (s if gate_s is None else gate_s[i]):
-                n_rejected += 1
-                rejections[i] += 1
-                continue
-            rejections[i] = 0
-            any_accepted = True
-            # the scalar-measurement update: K = P[:, 0] / s, x += K y, P -= K K^T s
-            if i < 3:
-                p00, p01, p11 = p
-                k0, k1 = p00 / s, p01 / s
-                x[0] += k0 * y
-                x[1] += k1 * y
-                p[0], p[1], p[2] = p00 - k0 * p00, p01 - k0 * p01, p11 - k1 * p01
-            else:
-                p00, p01, p02, p11, p12, p22 = p
-                k0, k1, k2 = p00 / s, p01 / s, p02 / s
-                x[0] += k0 * y
-                x[1] += k1 * y
-                x[2] += k2 * y
-                p[:] = (p00 - k0 * p00, p01 - k0 * p01, p02 - k0 * p02, p11 - k1 * p01, p12 - k1 * p02,
-                        p22 - k2 * p02)
-        if n_rejected:
-            self.rejected_count += n_rejected
-        if any_accepted:
-            self._t_last_accepted = t
-        for i in range(6):
-            if rejections[i] >= self.params.max_consecutive_rejections:
-                self._initial_channel(i, z[i])
-                rejections[i] = 0
-                self.reinitialised_count += 1
-                self._t_last_accepted = t
-        self.update_count += 1
-        return n_rejected == 0
+        return self._step(t, self._vector("f_imu", f_imu) + self._vector("omega1", omega1))
 
     def shift(self, d_f, d_omega) -> None:
         """Add constant offsets (3,) to the measured force [m/s^2] and rate [rad/s] states (see
@@ -911,34 +866,17 @@ class VehicleMotionEstimator3D(_FilterClock):
         d_f, d_omega = self._vector("d_f", d_f), self._vector("d_omega", d_omega)
         if self._initialised:
             for i in range(3):
-                self._xf[i][0] += d_f[i]
-                self._xw[i][0] += d_omega[i]
+                self._force[i][0] += d_f[i]
+                self._rate[i][0] += d_omega[i]
 
     def estimate_at(self, t: float) -> VehicleMotionEstimate3D:
         """The state extrapolated to `t` [s] (>= filter time), the filter untouched."""
-        t = float(t)
-        if not math.isfinite(t):
-            raise ValueError(f"t must be finite, got {t!r}")
-        if not self._initialised:
-            raise RuntimeError("VehicleMotionEstimator3D has no sample yet: call update() first")
-        dt = t - self._t_filter
-        if dt < 0.0:
-            raise ValueError(f"estimate_at({t!r}) is before the filter time {self._t_filter!r}")
-        xf, pf, xw, pw = self._xf, self._pf, self._xw, self._pw
-        if dt > 0.0:
-            h, qf, qw = self._blocks(dt)
-            blocks_f = [self._predict_f(xf[i], pf[i], h, qf) for i in range(3)]
-            blocks_w = [self._predict_w(xw[i], pw[i], h, qw) for i in range(3)]
-        else:
-            blocks_f = list(zip(xf, pf))
-            blocks_w = list(zip(xw, pw))
-        (f0, p0), (f1, p1), (f2, p2) = blocks_f
-        (w0, q0), (w1, q1), (w2, q2) = blocks_w
+        t, dt = self._lookahead_dt(t)
+        ((f0, r0, v0, _), (f1, r1, v1, _), (f2, r2, v2, _)), \
+            ((w0, a0, j0, u0, _, _), (w1, a1, j1, u1, _, _), (w2, a2, j2, u2, _, _)) = self._extrapolate_channels(dt)
         values = _readonly(np.array((
-            f0[0], f1[0], f2[0], f0[1], f1[1], f2[1],
-            w0[0], w1[0], w2[0], w0[1], w1[1], w2[1], w0[2], w1[2], w2[2],
-            math.sqrt(p0[0]), math.sqrt(p1[0]), math.sqrt(p2[0]),
-            math.sqrt(q0[0]), math.sqrt(q1[0]), math.sqrt(q2[0]))))
+            f0, f1, f2, r0, r1, r2, w0, w1, w2, a0, a1, a2, j0, j1, j2,
+            math.sqrt(v0), math.sqrt(v1), math.sqrt(v2), math.sqrt(u0), math.sqrt(u1), math.sqrt(u2))))
         return VehicleMotionEstimate3D(
             t_s=t, f_imu_vehicle=values[0:3], f_imu_rate_vehicle=values[3:6],
             omega1_rad_s=values[6:9], alpha1_rad_s2=values[9:12], alpha1_rate_rad_s3=values[12:15],

@@ -432,3 +432,37 @@ def test_the_3d_filter_gate_adapts_to_vibration_too():
     fixed, adaptive = run(EstimatorParams(gate_adapt_s=0.0)), run(EstimatorParams())
     assert fixed.reinitialised_count > 10
     assert adaptive.reinitialised_count <= 3
+
+
+def test_the_3d_filter_runs_the_planar_filter_channel_for_channel_bit_for_bit():
+    """One per-channel filter serves both estimators: with the planar process noise, the 3-D
+    filter's (f_y, f_z, omega_x) channels give exactly the planar filter's estimates (state and
+    stds, bit for bit) through irregular dt, gaps, a rejected spike, a step taken after
+    re-initialisation and a shift, whatever its other three channels see."""
+    from firmware_py.estimator import VehicleMotionEstimator3D
+
+    for gate_adapt_s in (0.0, 0.5):
+        params = EstimatorParams(gyro_process_noise_psd_3d=None, gate_adapt_s=gate_adapt_s)
+        planar, full = VehicleMotionEstimator(params), VehicleMotionEstimator3D(params)
+        rng = np.random.default_rng(21)
+        t = 0.0
+        for k in range(600):
+            t += DT * (1.0 + 0.1 * rng.standard_normal()) if k % 50 else 0.15   # a gap every 50
+            fy = math.sin(2.0 * t) + 0.02 * rng.standard_normal() + (3.0 if k in (100, 300, 301, 302, 303, 304) else 0.0)
+            fz = G + 0.5 * math.cos(5.0 * t) + 0.02 * rng.standard_normal() + (1.0 if k > 400 else 0.0)
+            w = 0.2 * math.sin(3.0 * t) + 1e-3 * rng.standard_normal()
+            assert planar.update(t, (fy, fz), w) == full.update(
+                t, (0.3 * math.sin(7.0 * t), fy, fz), (w, 0.1 * math.cos(t), -0.05))
+            if k == 250:
+                planar.shift(0.1, -0.2, 0.01)
+                full.shift((0.0, 0.1, -0.2), (0.01, 0.0, 0.0))
+            for lead in (0.0, 0.0123):
+                a, b = planar.estimate_at(t + lead), full.estimate_at(t + lead)
+                assert b.f_imu_vehicle[1:].tolist() == a.f_imu_vehicle.tolist()
+                assert b.f_imu_rate_vehicle[1:].tolist() == a.f_imu_rate_vehicle.tolist()
+                assert b.f_imu_std_vehicle[1:].tolist() == a.f_imu_std_vehicle.tolist()
+                assert (b.omega1_rad_s[0], b.alpha1_rad_s2[0], b.alpha1_rate_rad_s3[0], b.omega1_std_rad_s[0]) == \
+                    (a.omega1_rad_s, a.alpha1_rad_s2, a.alpha1_rate_rad_s3, a.omega1_std_rad_s)
+                assert b.age_s == a.age_s
+        assert full.rejected_count == planar.rejected_count > 0
+        assert full.reinitialised_count == planar.reinitialised_count >= 1
