@@ -1,6 +1,6 @@
 """What latency and the drives' band cost the 3-D planners on sills: ``python benchmarks/bench_latency3d.py``.
 
-1. The ideal loop (tools/simulate3d) with fmpa3d's input delayed by whole 5 ms steps, the
+1. The ideal loop (tools/simulate3d, ``input_delay_s``) with fmpa3d's input delayed by whole 5 ms steps, the
    counter-rotation on and off: on the default side-sill (h sin^2, whose curvature steps at each
    wheel's entry and exit), on its ``profile = "sin4"`` variant and on a family sill.
 2. The ideal run's platform motion through emulated drives per pose coordinate (second order,
@@ -11,39 +11,26 @@ A rough estimate of what the HIL can reach (docs/PHYSICS3D.md), not the HIL itse
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 
-from firmware_py.kinematics import StewartGeometry
-from firmware_py.model3d import Motion6, contact_world3, specific_force_vehicle3, vehicle_body_rates
-from firmware_py.planners3d import Fmpa3DParams, Fmpa3DPlanner, VehicleInput3D
-from firmware_py.platform3d import ScalarLegChecker3D, ScalarPlatform3DLimiter
+from firmware_py.model3d import Motion6, contact_world3
+from firmware_py.planners3d import Fmpa3DParams, Fmpa3DPlanner
 from hil.scenarios3d import SideSillParams, SideSillScenario, load_scenario3d
-from tools.simulate3d import Simulation3DSettings
+from tools.simulate3d import Simulation3DSettings, run_simulation3d
 
 S = Simulation3DSettings()
 
 
 def run_delayed(scenario, params: Fmpa3DParams, delay_steps: int):
-    """(mu_peak, unactuated mu_peak, platform motion, vehicle motion) with the input delayed."""
-    n = int(np.floor(scenario.duration_s / S.dt_s + 1e-9)) + 1
-    t = scenario.t_start_s + S.dt_s * np.arange(n)
-    vehicle = scenario.sample(t)
-    f = specific_force_vehicle3(vehicle, np.zeros(3), S.model)
-    w, a = vehicle_body_rates(vehicle)
-    geometry = StewartGeometry.from_params(S.geometry)
-    limiter = ScalarPlatform3DLimiter(S.limits, ScalarLegChecker3D(geometry, S.leg_rate_max_m_s, S.limits.leg_margin_m))
-    planner = Fmpa3DPlanner(params, S.model, S.limits)
-    planner.reset(S.dt_s)
-    q, qd, qdd = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6))
-    for k in range(n):
-        j = max(k - delay_steps, 0)
-        q[k], qd[k], qdd[k] = limiter.step(planner.step(VehicleInput3D(float(t[j]), f[j], w[j], a[j]), limiter.state),
-                                           S.dt_s)
-    platform = Motion6(q, qd, qdd)
-    still = contact_world3(vehicle, Motion6.zeros(t.shape), S.model)
-    return float(contact_world3(vehicle, platform, S.model).mu.max()), float(still.mu.max()), platform, vehicle
+    """(mu_peak, unactuated mu_peak, platform motion, vehicle motion) with the input delayed by
+    ``delay_steps`` steps of 5 ms (the ideal run of tools/simulate3d)."""
+    r = run_simulation3d(scenario, Fmpa3DPlanner(params, S.model, S.limits),
+                         dataclasses.replace(S, input_delay_s=delay_steps * S.dt_s))
+    still = contact_world3(r.vehicle, Motion6.zeros(r.t_s.shape), S.model)
+    return float(r.contact.mu.max()), float(still.mu.max()), r.platform, r.vehicle
 
 
 def drive(ref: Motion6, dt: float, hz=3.0, zeta=0.7, delay_s=0.004, inverse=True) -> Motion6:

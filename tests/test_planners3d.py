@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 
@@ -15,7 +16,7 @@ from firmware_py.planners.base import VehicleInput
 from firmware_py.planners.pendulum import PendulumParams, VirtualPendulum
 from firmware_py.planners.washout import WashoutPlanner
 from firmware_py.planners3d.fmpa3d import normal_terms
-from firmware_py.planners3d import (Fmpa3DParams, Fmpa3DPlanner, SphericalPendulum, VehicleInput3D,
+from firmware_py.planners3d import (Fmpa3DParams, Fmpa3DPlanner, Planner3D, SphericalPendulum, VehicleInput3D,
                                     Washout3DPlanner, make_planner3d, tilt_towards, tilt_towards_rate)
 from hil.scenarios3d import load_scenario3d
 from hil.vehicle import HorizontalScenario
@@ -339,3 +340,43 @@ def test_spherical_pendulum_jerk_is_the_derivative_of_its_acceleration():
     sl = slice(2000, -2)
     assert np.abs(ddd[sl]).max() > 5.0
     np.testing.assert_allclose(ddd[sl], numeric[sl], atol=0.02 * np.abs(ddd[sl]).max())
+
+
+class _RecordingPlanner(Planner3D):
+    """Holds the platform still and keeps every input it is given."""
+
+    name = "recording"
+
+    def __init__(self):
+        self.inputs = []
+
+    def step(self, u, state):
+        self.inputs.append((u.t_s, *u.f_vehicle, *u.omega1_rad_s, *u.alpha1_rad_s2))
+        return np.zeros(6)
+
+
+@pytest.mark.parametrize("delay_steps", [1, 3])
+def test_input_delay_feeds_the_planner_the_sample_steps_earlier(delay_steps):
+    """With input_delay_s = d dt the planner's input at step k is the undelayed run's at k - d,
+    time stamp included, and the first sample until the run has d samples."""
+    scenario = load_scenario3d("turn")
+    ideal, late = _RecordingPlanner(), _RecordingPlanner()
+    run_simulation3d(scenario, ideal, SETTINGS)
+    r = run_simulation3d(scenario, late, dataclasses.replace(SETTINGS, input_delay_s=delay_steps * SETTINGS.dt_s))
+    assert SETTINGS.input_delay_steps == 0
+    a, b = np.array(ideal.inputs), np.array(late.inputs)
+    assert a.shape == b.shape == (r.t_s.size, 10)
+    assert np.array_equal(b[delay_steps:], a[:-delay_steps])
+    assert np.array_equal(b[:delay_steps], np.repeat(a[:1], delay_steps, axis=0))
+    assert not np.array_equal(a[delay_steps:], a[:-delay_steps])     # the input does change
+
+
+@pytest.mark.parametrize("delay_s", [-0.005, math.nan, math.inf, 0.0025, 0.0126, True, "0.01"])
+def test_input_delay_must_be_whole_steps(delay_s):
+    with pytest.raises(ValueError, match="input_delay_s"):
+        Simulation3DSettings(input_delay_s=delay_s)
+
+
+def test_input_delay_in_whole_steps_is_accepted():
+    assert Simulation3DSettings(input_delay_s=0.02).input_delay_steps == 4
+    assert Simulation3DSettings(dt_s=0.01, input_delay_s=3 * 0.01).input_delay_steps == 3

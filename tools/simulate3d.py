@@ -51,6 +51,25 @@ class Simulation3DSettings:
     geometry: GeometryParams = field(default_factory=GeometryParams)
     leg_rate_max_m_s: float = 0.5
     cost: CostParams = field(default_factory=CostParams)
+    input_delay_s: float = 0.0
+    """How late the planner sees the vehicle [s]: a whole number of steps ``dt_s`` (within 1e-9
+    of one), >= 0. At step k the planner gets step k - input_delay_s / dt_s's sample, time stamp
+    included (before the run's start: the first sample), as a loop with that sensing latency
+    would; 0 is ideal sensing. ValueError for a negative, non-finite or fractional delay."""
+
+    def __post_init__(self) -> None:
+        d = self.input_delay_s
+        if not (isinstance(d, (int, float)) and not isinstance(d, bool) and math.isfinite(d) and d >= 0.0):
+            raise ValueError(f"Simulation3DSettings.input_delay_s must be a finite number >= 0 [s], got {d!r}")
+        steps = d / self.dt_s
+        if abs(steps - round(steps)) > 1e-9:
+            raise ValueError(f"Simulation3DSettings.input_delay_s must be a whole number of steps of "
+                             f"dt_s = {self.dt_s!r} s, got {d!r} s ({steps:.6g} steps)")
+
+    @property
+    def input_delay_steps(self) -> int:
+        """``input_delay_s`` in steps of ``dt_s``."""
+        return int(round(self.input_delay_s / self.dt_s))
 
 
 @dataclass
@@ -105,7 +124,8 @@ def settings_from_config(config) -> Simulation3DSettings:
 
 def run_simulation3d(scenario: VehicleTrajectory3D, planner: Planner3D,
                      settings: Simulation3DSettings = Simulation3DSettings(), progress=None) -> Simulation3DResult:
-    """Run ``planner`` over ``scenario`` at ``settings.dt_s``; arrays and metrics."""
+    """Run ``planner`` over ``scenario`` at ``settings.dt_s`` (its input ``settings.input_delay_s``
+    late); arrays and metrics."""
     s = settings
     n = int(np.floor(scenario.duration_s / s.dt_s + 1e-9)) + 1
     t = scenario.t_start_s + s.dt_s * np.arange(n)
@@ -120,8 +140,10 @@ def run_simulation3d(scenario: VehicleTrajectory3D, planner: Planner3D,
     planner.reset(s.dt_s)
     q, qd, qdd = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6))
     step_s = np.empty(n)
+    delay = s.input_delay_steps
     for k in range(n):
-        u = VehicleInput3D(float(t[k]), f_base[k], omega[k], alpha[k])
+        j = max(k - delay, 0)   # the sample the planner sees at step k
+        u = VehicleInput3D(float(t[j]), f_base[j], omega[j], alpha[j])
         started = time.perf_counter()
         command = planner.step(u, limiter.state)
         step_s[k] = time.perf_counter() - started
@@ -165,7 +187,8 @@ def summary3d(r: Simulation3DResult) -> dict:
     s = r.settings
     return {"mode": "simulate3d", "scenario": r.scenario.name, "scenario_params": r.scenario.params(),
             "planner": r.planner.name,
-            "params": {**s.model.as_dict(), "k2": s.model.k_xx, "b": s.model.b_y, "dt_s": s.dt_s},
+            "params": {**s.model.as_dict(), "k2": s.model.k_xx, "b": s.model.b_y, "dt_s": s.dt_s,
+                       **({"input_delay_s": s.input_delay_s} if s.input_delay_s else {})},
             "limits": asdict(s.limits), "metrics": r.metrics, "diagnostics": r.diagnostics}
 
 
