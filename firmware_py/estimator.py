@@ -377,17 +377,21 @@ class _ChannelFilter:
         cached = cache.get(key)
         if cached is not None:
             return cached
-        h = key * self.params.dt_resolution_s
-        qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
-        h2, h3 = h * h, h * h * h
-        h4, h5 = h3 * h, h3 * h * h
-        cached = (h, h * h / 2.0, qa * (h3 / 3.0), qa * (h2 / 2.0), qa * h,
-                  qg * (h5 / 20.0), qg * (h4 / 8.0), qg * (h3 / 6.0), qg * (h3 / 3.0),
-                  qg * (h2 / 2.0), qg * h)
+        cached = self._terms_at(key * self.params.dt_resolution_s)
         if len(cache) >= 64:
             cache.clear()
         cache[key] = cached
         return cached
+
+    def _terms_at(self, h: float) -> tuple[float, ...]:
+        """:meth:`_terms` of the step h [s] itself (not quantised, not cached): the exact
+        discretisation of each force channel's and each rate channel's model."""
+        qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
+        h2, h3 = h * h, h * h * h
+        h4, h5 = h3 * h, h3 * h * h
+        return (h, h * h / 2.0, qa * (h3 / 3.0), qa * (h2 / 2.0), qa * h,
+                qg * (h5 / 20.0), qg * (h4 / 8.0), qg * (h3 / 6.0), qg * (h3 / 3.0),
+                qg * (h2 / 2.0), qg * h)
 
     # ------------------------------------------ the numerical core (scalar form)
     # An array form (FilterpyVehicleMotionEstimator) overrides these six (and the planar
@@ -550,50 +554,40 @@ class VehicleMotionEstimator(_ChannelFilter):
 
     # ------------------------------------------------- the model (array form)
     def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """(F(dt), Q(dt)) as 7x7 arrays, cached per quantised dt (the array form's predict)."""
+        """(F(dt), Q(dt)) as 7x7 arrays of the scalar form's entries (:meth:`_terms_at`), cached
+        per quantised dt (the array form's predict)."""
         key = round(dt / self.params.dt_resolution_s)
         cached = self._transition_cache.get(key)
         if cached is not None:
             return cached
-        h = key * self.params.dt_resolution_s
-        f = self._transition_matrix(h)
-        qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
-        h2, h3 = h * h, h * h * h
-        h4, h5 = h3 * h, h3 * h * h
+        h, hh, qf00, qf01, qf11, q00, q01, q02, q11, q12, q22 = self._terms_at(key * self.params.dt_resolution_s)
+        f = self._transition_matrix(h, hh)
         q = np.zeros((_DIM_X, _DIM_X))
-        block_f = qa * np.array([[h3 / 3.0, h2 / 2.0], [h2 / 2.0, h]])
-        q[0:2, 0:2] = block_f
-        q[2:4, 2:4] = block_f
-        q[4:7, 4:7] = qg * np.array([[h5 / 20.0, h4 / 8.0, h3 / 6.0],
-                                     [h4 / 8.0, h3 / 3.0, h2 / 2.0],
-                                     [h3 / 6.0, h2 / 2.0, h]])
+        q[0:2, 0:2] = q[2:4, 2:4] = ((qf00, qf01), (qf01, qf11))
+        q[4:7, 4:7] = ((q00, q01, q02), (q01, q11, q12), (q02, q12, q22))
         if len(self._transition_cache) >= 64:
             self._transition_cache.clear()
         self._transition_cache[key] = (f, q)
         return f, q
 
     @staticmethod
-    def _transition_matrix(h: float) -> np.ndarray:
+    def _transition_matrix(h: float, hh: float) -> np.ndarray:
+        """F(h) (7, 7); hh = h^2 / 2."""
         f = np.eye(_DIM_X)
         f[_FY, _FY_RATE] = f[_FZ, _FZ_RATE] = f[_OMEGA, _ALPHA] = f[_ALPHA, _ALPHA_RATE] = h
-        f[_OMEGA, _ALPHA_RATE] = h * h / 2.0
+        f[_OMEGA, _ALPHA_RATE] = hh
         return f
 
     def _extrapolation(self, dt: float) -> tuple[np.ndarray, float, tuple[float, ...]]:
-        """(F(h), h, diag Q(h)) for the array form's `estimate_at`, h the quantised dt: the same
-        values as :meth:`_transition`'s (diag Q as the same float products), in a cache of their
-        own. The look-ahead's dt changes every cycle, so this builds no full Q and does not evict
+        """(F(h), h, diag Q(h)) for the array form's `estimate_at`, h the quantised dt (the entries
+        of :meth:`_terms_at`, as :meth:`_transition`'s), in a cache of their own. The look-ahead's dt changes every cycle, so this builds no full Q and does not evict
         the filter's steady-rate entry."""
         key = round(dt / self.params.dt_resolution_s)
         cached = self._extrapolation_cache.get(key)
         if cached is not None:
             return cached
-        h = key * self.params.dt_resolution_s
-        qa, qg = self.params.accel_process_noise_psd, self.params.gyro_process_noise_psd
-        h3 = h * h * h
-        q_f = (qa * (h3 / 3.0), qa * h)
-        cached = (self._transition_matrix(h), h,
-                  q_f + q_f + (qg * (h3 * h * h / 20.0), qg * (h3 / 3.0), qg * h))
+        h, hh, qf00, _, qf11, q00, _, _, q11, _, q22 = self._terms_at(key * self.params.dt_resolution_s)
+        cached = (self._transition_matrix(h, hh), h, (qf00, qf11, qf00, qf11, q00, q11, q22))
         if len(self._extrapolation_cache) >= 64:
             self._extrapolation_cache.clear()
         self._extrapolation_cache[key] = cached

@@ -466,3 +466,31 @@ def test_the_3d_filter_runs_the_planar_filter_channel_for_channel_bit_for_bit():
                 assert b.age_s == a.age_s
         assert full.rejected_count == planar.rejected_count > 0
         assert full.reinitialised_count == planar.reinitialised_count >= 1
+
+
+@pytest.mark.parametrize("dt", [0.001, 0.005, 0.0123, 0.2])
+def test_the_model_terms_are_the_exact_discretisation(dt):
+    """F(h) and Q(h) (both forms' one source, ``_terms_at``) against Van Loan's matrix
+    exponential of the continuous models: per force channel x' = A x + (0, 1) w with white
+    d2f/dt2 of density q_a, per rate channel the same with three states and white alpha'' of
+    density q_g."""
+    from scipy.linalg import expm
+
+    params = EstimatorParams(accel_process_noise_psd=30.0, gyro_process_noise_psd=500.0, dt_resolution_s=1e-9)
+    est = VehicleMotionEstimator(params)
+    f, q = est._transition(dt)
+    h = round(dt / params.dt_resolution_s) * params.dt_resolution_s
+    for block, n, psd in ((slice(0, 2), 2, 30.0), (slice(2, 4), 2, 30.0), (slice(4, 7), 3, 500.0)):
+        a = np.diag(np.ones(n - 1), 1)
+        gqg = np.zeros((n, n))
+        gqg[-1, -1] = psd
+        m = expm(np.block([[-a, gqg], [np.zeros((n, n)), a.T]]) * h)
+        f_exact = m[n:, n:].T
+        q_exact = f_exact @ m[:n, n:]
+        np.testing.assert_allclose(f[block, block], f_exact, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(q[block, block], q_exact, rtol=1e-9, atol=1e-18 * psd)
+    # the blocks are independent
+    mask = np.zeros((7, 7), dtype=bool)
+    for block in (slice(0, 2), slice(2, 4), slice(4, 7)):
+        mask[block, block] = True
+    assert not f[~mask].any() and not q[~mask].any()
