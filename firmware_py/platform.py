@@ -223,29 +223,13 @@ class PlanarLegChecker:
         return True
 
     def ok(self, q2, qd2) -> bool:
-        """in_range(q2) and every leg rate within leg_rate_max_m_s: kin.lengths and kin.rates
-        fused into one pass (the same float expressions, so the same decisions)."""
-        y, z, theta = float(q2[0]), float(q2[1]), float(q2[2])
-        yd, zd, thd = float(qd2[0]), float(qd2[1]), float(qd2[2])
-        c, s = math.cos(theta), math.sin(theta)
-        kin = self.kin
-        zz = kin.h0 + z
-        sqrt = math.sqrt
-        lo, hi = self._lo, self._hi
-        for vx, ay, az, by, bz in kin._legs:  # lengths (the in_range part) first, as before
-            vy = y + c * ay - s * az - by
-            vz = zz + s * ay + c * az - bz
-            length = sqrt(vx * vx + vy * vy + vz * vz)
-            if length < lo or length > hi:
-                return False
+        """in_range(q2) and every leg rate (``kin.rates``) within leg_rate_max_m_s."""
+        if not self.in_range(q2):
+            return False
         vmax = self.leg_rate_max_m_s
-        for vx, ay, az, by, bz in kin._legs:
-            ry = c * ay - s * az
-            rz = s * ay + c * az
-            vy = y + ry - by
-            vz = zz + rz - bz
-            inv = 1.0 / sqrt(vx * vx + vy * vy + vz * vz)
-            if abs(((vy * (yd - thd * rz)) + vz * (zd + thd * ry)) * inv) > vmax:
+        for rate in self.kin.rates(float(q2[0]), float(q2[1]), float(q2[2]),
+                                   float(qd2[0]), float(qd2[1]), float(qd2[2])):
+            if abs(rate) > vmax:
                 return False
         return True
 

@@ -150,6 +150,27 @@ def test_planar_fast_kinematics_equal_the_general_code():
         assert fast.ok(q, qd) == checker.ok(q, qd) and fast.in_range(q) == checker.in_range(q)
 
 
+def test_planar_leg_check_rejects_exactly_a_leg_out_of_range_or_too_fast():
+    """PlanarLegChecker.ok is in_range and |kin.rates| <= leg_rate_max, leg by leg, on poses and
+    rates on both sides of both limits; the array LegChecker decides the same away from the
+    rounding band at the limit."""
+    geom = StewartGeometry.default()
+    checker, fast = LegChecker(geom, 0.5, 0.002), PlanarLegChecker(geom, 0.5, 0.002)
+    rng = np.random.default_rng(11)
+    outcomes = {"ok": 0, "range": 0, "rate": 0}
+    for _ in range(400):
+        q = rng.uniform([-0.12, -0.12, -0.8], [0.12, 0.12, 0.8])
+        qd = rng.normal(0.0, [0.3, 0.3, 1.0])
+        rates = fast.kin.rates(*q, *qd)
+        in_range = fast.in_range(q)
+        expected = in_range and max(abs(r) for r in rates) <= 0.5
+        assert fast.ok(q, qd) == expected
+        outcomes["ok" if expected else "range" if not in_range else "rate"] += 1
+        if abs(max(abs(r) for r in rates) - 0.5) > 1e-9:
+            assert checker.ok(q, qd) == expected
+    assert min(outcomes.values()) >= 20, outcomes
+
+
 @pytest.mark.parametrize("translates", [True, False])
 def test_scalar_limiter_equals_the_numpy_limiter(translates):
     from firmware_py.platform import PlatformLimiter, PlatformLimits
