@@ -22,39 +22,47 @@ import time
 import numpy as np
 
 from firmware_py.planners import make_planner
-from firmware_py.platform import LegChecker, PlatformLimiter
 from hil.vehicle import load_scenario
 from tools.config import load_config
-from tools.simulate import vehicle_inputs
+from tools.simulate import run_simulation
 
 
-def bench(scenario_name: str, cfg) -> dict:
-    scenario = load_scenario(scenario_name, cfg.scenario)
-    dt = cfg.simulation.dt_s
-    t = np.arange(0.0, scenario.duration_s + 1e-9, dt)
-    series = vehicle_inputs(scenario.sample(t), t, cfg)
-    planner = make_planner("mpc", cfg.planner, cfg.model_params(), cfg.cost, cfg.platform.limits,
-                           cfg.geometry(), cfg.platform.leg_rate_max_m_s)
-    limiter = PlatformLimiter(cfg.platform.limits, LegChecker(cfg.geometry(), cfg.platform.leg_rate_max_m_s),
-                              planner.translates)
-    planner.reset(dt)
-    times = np.empty(len(series))
-    cpu = np.empty(len(series))
-    for k in range(len(series)):
-        u = series.at(k)
-        started, started_cpu = time.perf_counter(), time.thread_time()
-        command = planner.step(u, limiter.state)
-        times[k] = time.perf_counter() - started
-        cpu[k] = time.thread_time() - started_cpu
-        limiter.step(command, dt)
-    us = times * 1e6
-    cpu_us = cpu * 1e6
-    d = planner.diagnostics()
-    return {"scenario": scenario_name, "steps": len(series), "median": float(np.median(us)),
+def time_steps(planner) -> tuple[list[float], list[float]]:
+    """Wrap ``planner.step`` so that each call's wall-clock and thread CPU time [s] are appended
+    to the two lists returned (the planner's step alone, wherever the loop runs it)."""
+    times, cpu = [], []
+    inner = planner.step
+
+    def timed(u, state):
+        started_cpu = time.thread_time()
+        started = time.perf_counter()   # the wall clock inside the CPU clock's reads
+        command = inner(u, state)
+        elapsed = time.perf_counter() - started
+        cpu.append(time.thread_time() - started_cpu)
+        times.append(elapsed)
+        return command
+
+    planner.step = timed
+    return times, cpu
+
+
+def _row(scenario_name: str, times: list[float], cpu: list[float], d: dict) -> dict:
+    us, cpu_us = np.asarray(times) * 1e6, np.asarray(cpu) * 1e6
+    return {"scenario": scenario_name, "steps": len(us), "median": float(np.median(us)),
             "p99": float(np.percentile(us, 99)), "max": float(np.max(us)),
             "cpu_median": float(np.median(cpu_us)), "cpu_p99": float(np.percentile(cpu_us, 99)),
             "iterations_mean": d["mpc_iterations_mean"], "iterations_max": d["mpc_iterations_max"],
             "refreshes": d["mpc_refreshes"], "fallbacks": d["mpc_fallbacks"], "inaccurate": d["mpc_inaccurate"]}
+
+
+def bench(scenario_name: str, cfg) -> dict:
+    """The planar mpc in the ideal loop (:func:`tools.simulate.run_simulation`, its limiter)."""
+    scenario = load_scenario(scenario_name, cfg.scenario)
+    planner = make_planner("mpc", cfg.planner, cfg.model_params(), cfg.cost, cfg.platform.limits,
+                           cfg.geometry(), cfg.platform.leg_rate_max_m_s)
+    times, cpu = time_steps(planner)
+    run_simulation(scenario, planner, cfg)
+    return _row(scenario_name, times, cpu, planner.diagnostics())
 
 
 def bench3d(scenario_name: str, cfg) -> dict:
@@ -64,27 +72,10 @@ def bench3d(scenario_name: str, cfg) -> dict:
 
     settings = settings_from_config(cfg)
     planner = planner3d_from_config("mpc3d", cfg, settings)
-    times, cpu = [], []
-    inner = planner.step
-
-    def timed(u, state):
-        started, started_cpu = time.perf_counter(), time.thread_time()
-        command = inner(u, state)
-        times.append(time.perf_counter() - started)
-        cpu.append(time.thread_time() - started_cpu)
-        return command
-
-    planner.step = timed
+    times, cpu = time_steps(planner)
     scenario = load_scenario3d(scenario_name, cfg.scenario.scenarios3d(), cfg.scenario)
     result = run_simulation3d(scenario, planner, settings)
-    us, cpu_us = np.asarray(times) * 1e6, np.asarray(cpu) * 1e6
-    d = planner.diagnostics()
-    return {"scenario": scenario_name, "steps": len(us), "median": float(np.median(us)),
-            "p99": float(np.percentile(us, 99)), "max": float(np.max(us)),
-            "cpu_median": float(np.median(cpu_us)), "cpu_p99": float(np.percentile(cpu_us, 99)),
-            "iterations_mean": d["mpc_iterations_mean"], "iterations_max": d["mpc_iterations_max"],
-            "refreshes": d["mpc_refreshes"], "fallbacks": d["mpc_fallbacks"], "inaccurate": d["mpc_inaccurate"],
-            "mu_peak": result.metrics["mu_peak"]}
+    return {**_row(scenario_name, times, cpu, planner.diagnostics()), "mu_peak": result.metrics["mu_peak"]}
 
 
 def main(argv=None) -> None:

@@ -5,15 +5,13 @@ case includes scheduling noise; the FMPA's work per step is bounded by its evalu
 """
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
+from bench_mpc import time_steps   # this folder's (scripts run from here)
 from firmware_py.planners import make_planner
-from firmware_py.platform import LegChecker, PlatformLimiter
 from hil.vehicle import load_scenario
 from tools.config import load_config
-from tools.simulate import vehicle_inputs
+from tools.simulate import run_simulation
 
 
 def main() -> None:
@@ -22,22 +20,13 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for scenario_name in ("horizontal", "wave"):
         scenario = load_scenario(scenario_name, cfg.scenario)
-        dt = cfg.simulation.dt_s
-        t = np.arange(0.0, scenario.duration_s + 1e-9, dt)
-        series = vehicle_inputs(scenario.sample(t), t, cfg)
         for name in ("fmpa", "pendulum", "fmpa3", "washout"):
             planner = make_planner(name, cfg.planner, cfg.model_params(), cfg.cost, cfg.platform.limits)
-            limiter = PlatformLimiter(cfg.platform.limits, LegChecker(cfg.geometry(), 0.5), planner.translates)
-            planner.reset(dt)
-            costs = np.empty(len(t))
-            for k in range(len(t)):
-                u = series.at(k)
-                started = time.perf_counter()
-                command = planner.step(u, limiter.state)
-                costs[k] = (time.perf_counter() - started) * 1e6
-                limiter.step(command, dt)
+            times, _ = time_steps(planner)
+            run_simulation(scenario, planner, cfg)   # the ideal loop, as aac simulate runs it
+            costs = np.asarray(times) * 1e6
             evals = planner.diagnostics().get("fmpa_evaluations_max", "-")
-            print(f"| {scenario_name} | {name} | {len(t)} | {np.median(costs):.0f} | {np.percentile(costs, 99):.0f} | "
+            print(f"| {scenario_name} | {name} | {costs.size} | {np.median(costs):.0f} | {np.percentile(costs, 99):.0f} | "
                   f"{costs.max():.0f} | {evals} |")
 
 
