@@ -245,77 +245,91 @@ def adaptive_gate_variances(z, predicted, model_variances, excess: list, gate: f
 #   [rad/s^3], covariance).
 # The F(h), Q(h) entries come from :meth:`_ChannelFilter._terms` (h the quantised dt [s]).
 
-def _predict_force(ch: list, h: float, q00: float, q01: float, q11: float) -> None:
-    """x = F x, P = F P F^T + Q with F = [[1, h], [0, 1]] on a force channel."""
-    f, fd, a, b, c = ch
-    b_new = b + h * c
-    ch[0] = f + h * fd
-    ch[2] = (a + h * b) + h * b_new + q00
-    ch[3] = b_new + q01
-    ch[4] = c + q11
+def _predict_force(channels: list, h: float, q00: float, q01: float, q11: float) -> None:
+    """x = F x, P = F P F^T + Q with F = [[1, h], [0, 1]] on each force channel."""
+    for ch in channels:
+        f, fd, a, b, c = ch
+        b_new = b + h * c
+        ch[0] = f + h * fd
+        ch[2] = (a + h * b) + h * b_new + q00
+        ch[3] = b_new + q01
+        ch[4] = c + q11
 
 
-def _predict_rate(ch: list, h: float, hh: float, q00: float, q01: float, q02: float, q11: float,
-                  q12: float, q22: float) -> None:
-    """x = F x, P = F P F^T + Q with F = [[1, h, hh], [0, 1, h], [0, 0, 1]] (hh = h^2/2) on a
+def _predict_rate(channels: list, h: float, hh: float, q00: float, q01: float, q02: float,
+                  q11: float, q12: float, q22: float) -> None:
+    """x = F x, P = F P F^T + Q with F = [[1, h, hh], [0, 1, h], [0, 0, 1]] (hh = h^2/2) on each
     rate channel."""
-    w, al, ad, p00, p01, p02, p11, p12, p22 = ch
-    m00 = p00 + h * p01 + hh * p02
-    m01 = p01 + h * p11 + hh * p12
-    m02 = p02 + h * p12 + hh * p22
-    m11 = p11 + h * p12
-    m12 = p12 + h * p22
-    ch[:] = (w + h * al + hh * ad, al + h * ad, ad,
-             m00 + h * m01 + hh * m02 + q00, m01 + h * m02 + q01, m02 + q02,
-             m11 + h * m12 + q11, m12 + q12, p22 + q22)
+    for ch in channels:
+        w, al, ad, p00, p01, p02, p11, p12, p22 = ch
+        m00 = p00 + h * p01 + hh * p02
+        m01 = p01 + h * p11 + hh * p12
+        m02 = p02 + h * p12 + hh * p22
+        m11 = p11 + h * p12
+        m12 = p12 + h * p22
+        ch[:] = (w + h * al + hh * ad, al + h * ad, ad,
+                 m00 + h * m01 + hh * m02 + q00, m01 + h * m02 + q01, m02 + q02,
+                 m11 + h * m12 + q11, m12 + q12, p22 + q22)
 
 
-def _fuse_force(ch: list, z: float, r: float) -> None:
-    """Fuse measurement z of the channel's first state (noise variance r): the scalar update
-    P - P h h^T P / S, S = P00 + r (the measured state's row as P0j r / S, without the
-    cancellation of P0j - P00 P0j / S)."""
-    f, fd, a, b, c = ch
-    s = a + r
-    y = z - f
-    ch[0] = f + (a / s) * y
-    ch[1] = fd + (b / s) * y
-    ch[2] = a * r / s
-    ch[3] = b * r / s
-    ch[4] = c - b * b / s
+def _fuse_force(channels: list, z, first: int, mask: int, r: float) -> None:
+    """Fuse z[first + i] into force channel i where bit first + i of ``mask`` is set (noise
+    variance r): the scalar update P - P h h^T P / S, S = P00 + r (the measured state's row as
+    P0j r / S, without the cancellation of P0j - P00 P0j / S)."""
+    for i, ch in enumerate(channels, first):
+        if mask >> i & 1:
+            f, fd, a, b, c = ch
+            s = a + r
+            y = z[i] - f
+            ch[0] = f + (a / s) * y
+            ch[1] = fd + (b / s) * y
+            ch[2] = a * r / s
+            ch[3] = b * r / s
+            ch[4] = c - b * b / s
 
 
-def _fuse_rate(ch: list, z: float, r: float) -> None:
-    """:func:`_fuse_force` on a rate channel."""
-    w, al, ad, p00, p01, p02, p11, p12, p22 = ch
-    s = p00 + r
-    y = z - w
-    ch[:] = (w + (p00 / s) * y, al + (p01 / s) * y, ad + (p02 / s) * y,
-             p00 * r / s, p01 * r / s, p02 * r / s,
-             p11 - p01 * p01 / s, p12 - p01 * p02 / s, p22 - p02 * p02 / s)
+def _fuse_rate(channels: list, z, first: int, mask: int, r: float) -> None:
+    """:func:`_fuse_force` on the rate channels."""
+    for i, ch in enumerate(channels, first):
+        if mask >> i & 1:
+            w, al, ad, p00, p01, p02, p11, p12, p22 = ch
+            s = p00 + r
+            y = z[i] - w
+            ch[:] = (w + (p00 / s) * y, al + (p01 / s) * y, ad + (p02 / s) * y,
+                     p00 * r / s, p01 * r / s, p02 * r / s,
+                     p11 - p01 * p01 / s, p12 - p01 * p02 / s, p22 - p02 * p02 / s)
 
 
-def _extrapolate_force(ch: list, terms: tuple | None) -> tuple[float, float, float, float]:
-    """(f, f', var f, var f') of the force channel after h (``terms``: :meth:`_ChannelFilter._terms`
-    of h; None: h = 0), the channel untouched: F x and the diagonal of F P F^T + Q in closed form."""
-    f, fd, a, b, c = ch
+def _extrapolate_force(channels: list, terms: tuple | None) -> list[tuple[float, float, float, float]]:
+    """Per force channel (f, f', var f, var f') after h (``terms``: :meth:`_ChannelFilter._terms`
+    of h; None: h = 0), the channels untouched: F x and the diagonal of F P F^T + Q in closed form."""
+    out = []
     if terms is None:
-        return f, fd, a, c
-    h = terms[0]
-    return f + h * fd, fd, a + h * (b + b) + h * h * c + terms[2], c + terms[4]
+        for f, fd, a, _, c in channels:
+            out.append((f, fd, a, c))
+        return out
+    h, q00, q11 = terms[0], terms[2], terms[4]
+    for f, fd, a, b, c in channels:
+        out.append((f + h * fd, fd, a + h * (b + b) + h * h * c + q00, c + q11))
+    return out
 
 
-def _extrapolate_rate(ch: list, terms: tuple | None) -> tuple[float, float, float, float, float, float]:
-    """(omega, alpha, alpha', their variances) of the rate channel after h: :func:`_extrapolate_force`'s
+def _extrapolate_rate(channels: list, terms: tuple | None) -> list[tuple[float, ...]]:
+    """Per rate channel (omega, alpha, alpha', their variances): :func:`_extrapolate_force`'s
     rate-channel form."""
-    w, al, ad, p00, p01, p02, p11, p12, p22 = ch
+    out = []
     if terms is None:
-        return w, al, ad, p00, p11, p22
-    h, hh = terms[0], terms[1]
+        for w, al, ad, p00, _, _, p11, _, p22 in channels:
+            out.append((w, al, ad, p00, p11, p22))
+        return out
+    h, hh, q00, q11, q22 = terms[0], terms[1], terms[5], terms[8], terms[10]
     h2 = h * h
-    return (w + h * al + hh * ad, al + h * ad, ad,
-            (p00 + h * (p01 + p01) + 0.5 * h2 * (p02 + p02) + h2 * p11
-             + 0.5 * h2 * h * (p12 + p12) + 0.25 * h2 * h2 * p22 + terms[5]),
-            p11 + h * (p12 + p12) + h2 * p22 + terms[8], p22 + terms[10])
+    for w, al, ad, p00, p01, p02, p11, p12, p22 in channels:
+        out.append((w + h * al + hh * ad, al + h * ad, ad,
+                    (p00 + h * (p01 + p01) + 0.5 * h2 * (p02 + p02) + h2 * p11
+                     + 0.5 * h2 * h * (p12 + p12) + 0.25 * h2 * h2 * p22 + q00),
+                    p11 + h * (p12 + p12) + h2 * p22 + q11, p22 + q22))
+    return out
 
 
 class _ChannelFilter:
@@ -332,7 +346,6 @@ class _ChannelFilter:
         self._n_force, self._n_rate = n_force, n_rate
         self._r_f = p.accel_measurement_std_m_s2 ** 2
         self._r_w = p.gyro_measurement_std_rad_s ** 2
-        self._r_channels = (self._r_f,) * n_force + (self._r_w,) * n_rate
         self._gate = float(p.gate_nis_threshold)
         # (h, h^2/2, Q's entries) per cache key: predict's, and estimate_at's (whose dt changes
         # every cycle: a cache of its own, so it does not evict the steady-rate entry)
@@ -401,30 +414,29 @@ class _ChannelFilter:
         later change is in place)."""
         self._force = [[0.0] * 5 for _ in range(self._n_force)]
         self._rate = [[0.0] * 9 for _ in range(self._n_rate)]
-        self._channels = self._force + self._rate
-        self._p00_at = (2,) * self._n_force + (3,) * self._n_rate   # where each channel keeps P00
-        # per channel: (its bit in a fuse mask, its index in z, its list, update, noise variance)
-        self._fusers = tuple((1 << i, i, ch, _fuse_force if i < self._n_force else _fuse_rate, r)
-                             for i, (ch, r) in enumerate(zip(self._channels, self._r_channels)))
 
     def _predict(self, dt: float) -> None:
         h, hh, qf00, qf01, qf11, q00, q01, q02, q11, q12, q22 = self._terms(dt, self._terms_cache)
-        for ch in self._force:
-            _predict_force(ch, h, qf00, qf01, qf11)
-        for ch in self._rate:
-            _predict_rate(ch, h, hh, q00, q01, q02, q11, q12, q22)
+        _predict_force(self._force, h, qf00, qf01, qf11)
+        _predict_rate(self._rate, h, hh, q00, q01, q02, q11, q12, q22)
 
     def _prior(self) -> tuple[list[float], list[float]]:
         """(predicted measurement, its variance P00 + R) per channel."""
-        chans = self._channels
-        return ([ch[0] for ch in chans],
-                [ch[k] + r for ch, k, r in zip(chans, self._p00_at, self._r_channels)])
+        predicted, variances = [], []   # loops: cheaper than comprehensions here
+        r = self._r_f
+        for ch in self._force:
+            predicted.append(ch[0])
+            variances.append(ch[2] + r)
+        r = self._r_w
+        for ch in self._rate:
+            predicted.append(ch[0])
+            variances.append(ch[3] + r)
+        return predicted, variances
 
     def _fuse(self, mask: int, z) -> None:
         """Kalman update of the channels in `mask` (bit i: channel i) with z[i]."""
-        for bit, i, ch, fuse, r in self._fusers:
-            if mask & bit:
-                fuse(ch, z[i], r)
+        _fuse_force(self._force, z, 0, mask, self._r_f)
+        _fuse_rate(self._rate, z, self._n_force, mask, self._r_w)
 
     def _initial_channel(self, channel: int, z: float) -> None:
         """(Re-)initialise one channel at measurement z."""
@@ -440,8 +452,7 @@ class _ChannelFilter:
         """Per force channel (f, f', var f, var f') and per rate channel (omega, alpha, alpha',
         their variances) extrapolated by dt >= 0, the filter untouched."""
         terms = self._terms(dt, self._extrapolation_terms_cache) if dt > 0.0 else None
-        return ([_extrapolate_force(ch, terms) for ch in self._force],
-                [_extrapolate_rate(ch, terms) for ch in self._rate])
+        return _extrapolate_force(self._force, terms), _extrapolate_rate(self._rate, terms)
 
     # --------------------------------------------------------------- update
     def _step(self, t: float, z) -> bool:
