@@ -55,12 +55,15 @@ class Simulation3DSettings:
     """How late the planner sees the vehicle [s]: a whole number of steps ``dt_s`` (within 1e-9
     of one), >= 0. At step k the planner gets step k - input_delay_s / dt_s's sample, time stamp
     included (before the run's start: the first sample), as a loop with that sensing latency
-    would; 0 is ideal sensing. ValueError for a negative, non-finite or fractional delay."""
+    would; 0 is ideal sensing (a summary's ``params`` carry it when it is not 0). ValueError for a
+    negative, non-finite or fractional delay."""
 
     def __post_init__(self) -> None:
         d = self.input_delay_s
         if not (isinstance(d, (int, float)) and not isinstance(d, bool) and math.isfinite(d) and d >= 0.0):
             raise ValueError(f"Simulation3DSettings.input_delay_s must be a finite number >= 0 [s], got {d!r}")
+        if d == 0.0:
+            return   # ideal sensing: nothing to check against dt_s
         steps = d / self.dt_s
         if abs(steps - round(steps)) > 1e-9:
             raise ValueError(f"Simulation3DSettings.input_delay_s must be a whole number of steps of "
@@ -69,7 +72,7 @@ class Simulation3DSettings:
     @property
     def input_delay_steps(self) -> int:
         """``input_delay_s`` in steps of ``dt_s``."""
-        return int(round(self.input_delay_s / self.dt_s))
+        return int(round(self.input_delay_s / self.dt_s)) if self.input_delay_s else 0
 
 
 @dataclass
