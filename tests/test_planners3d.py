@@ -20,7 +20,7 @@ from firmware_py.planners3d import (Fmpa3DParams, Fmpa3DPlanner, Planner3D, Sphe
                                     Washout3DPlanner, make_planner3d, tilt_towards, tilt_towards_rate)
 from hil.scenarios3d import load_scenario3d
 from hil.vehicle import HorizontalScenario
-from tools.simulate3d import Simulation3DSettings, run_simulation3d, simulate3d_command
+from tools.simulate3d import Simulation3DSettings, run_simulation3d, simulate3d_command, summary3d
 
 DT = 0.005
 SETTINGS = Simulation3DSettings()
@@ -369,6 +369,7 @@ def test_input_delay_feeds_the_planner_the_sample_steps_earlier(delay_steps):
     assert np.array_equal(b[delay_steps:], a[:-delay_steps])
     assert np.array_equal(b[:delay_steps], np.repeat(a[:1], delay_steps, axis=0))
     assert not np.array_equal(a[delay_steps:], a[:-delay_steps])     # the input does change
+    assert summary3d(r)["params"]["input_delay_s"] == delay_steps * SETTINGS.dt_s
 
 
 @pytest.mark.parametrize("delay_s", [-0.005, math.nan, math.inf, 0.0025, 0.0126, True, "0.01"])
