@@ -10,7 +10,7 @@ The vehicle's signals (specific force f, pitch acceleration alpha1) are split at
   -f_z,mid, double-integrated with a return-to-centre spring so it cannot drift), plus the
   translation that turns the tray about the object's centre of mass (below).
 
-Do no harm (the quiet gate, ``quiet_gate_hz`` > 0): a :class:`~firmware_py.filters.SpectralGate` on
+Do no harm (the quiet gate, ``quiet_gate_hz`` > 0): a :class:`~firmware_py.filters.QuietInput` (its SpectralGate) on
 the vehicle's heave force f_z and the rotation's push at the object (h0 + dz) alpha1 above
 ``quiet_gate_hz`` (4 Hz) blends the planner's input from the input itself (gate open: what follows)
 to its low band (``quiet_band_hz``, 1 Hz; gate closed) and scales the mid band by the same weight.
@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..cost import CostParams
-from ..filters import SpectralGate, check_quiet_gate, lowpass2
+from ..filters import QuietInput, check_quiet_gate, lowpass2
 from ..model import ObjectParams, PlanarMotion
 from ..platform import PlatformLimits
 from .base import Planner, VehicleInput
@@ -120,31 +120,25 @@ class Fmpa3Planner(Planner):
         self.pendulum.reset(dt_s)
         self.predictor = InputPredictor(dt_s, p.fmpa.rate_filter_hz)
         self.heave = (0.0, 0.0)  # heave reference z [m] and z' [m/s]
-        self.quiet = [lowpass2(min(p.quiet_band_hz, 0.45 * fs), fs) for _ in range(3)]
-        self.gate = (SpectralGate(min(p.quiet_gate_hz, 0.45 * fs), fs, *p.quiet_gate_m_s2,
-                                  attack_s=p.quiet_attack_s, release_s=p.quiet_release_s, n_channels=2)
-                     if p.quiet_gate_hz > 0.0 else None)
-        self.open = self.open_min = 1.0
+        # on (f_y, f_z, alpha1), gated on the heave force and the rotation's push; None: off
+        self.quiet = QuietInput.from_params(p, fs, 3, 2)
         self._first = True
 
     def step(self, u: VehicleInput, state: PlanarMotion) -> np.ndarray:
         dt, p = self.dt_s, self.params
         x = (float(u.f_vehicle[0]), float(u.f_vehicle[1]), float(u.alpha1_rad_s2))
         if self._first:
-            for filt, x0 in zip(self.low + self.mid + self.quiet, x + x + x):
+            for filt, x0 in zip(self.low + self.mid, x + x):
                 filt.reset(x0)
             self._first = False
         # Do no harm: where the vehicle's motion has a sustained band the drives cannot follow
         # (rough floors, sills, vibration), the planner sees only the input's low band and drops the
         # mid band, so it stops chasing what the tray cannot follow (see the module docstring).
-        quiet = [filt(v) for filt, v in zip(self.quiet, x)]
-        if self.gate is not None:
-            w = self.open = self.gate.step(x[1], (self.model.h0 + self.model.dz) * x[2])
-            self.open_min = min(self.open_min, w)
+        if self.quiet is not None:
+            w, x = self.quiet.step(x, x[1], (self.model.h0 + self.model.dz) * x[2])
         else:
             w = 1.0
         if w < 1.0:
-            x = tuple(q + w * (v - q) for q, v in zip(quiet, x))
             rate = u.f_vehicle_rate
             u = VehicleInput(u.t_s, np.array(x[:2]), u.omega1_rad_s, x[2],
                              None if rate is None else w * np.asarray(rate),
@@ -186,4 +180,5 @@ class Fmpa3Planner(Planner):
         return np.array([trans[0] + pivot_acc[0], trans[1] + pivot_acc[1], alpha])
 
     def diagnostics(self) -> dict:
-        return {**self.core.diagnostics(), "quiet_gate_open_min": self.open_min}
+        return {**self.core.diagnostics(),
+                "quiet_gate_open_min": 1.0 if self.quiet is None else self.quiet.open_min}
