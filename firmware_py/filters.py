@@ -142,8 +142,8 @@ class SpectralGate:
 
 
 class QuietInput:
-    """A planner's quiet gate on its input (do no harm; fmpa3, and the 6-DOF planners fmpa3d and mpc3d): a
-    :class:`SpectralGate` on the given gate signals blends the input vector from itself (open,
+    """A planner's quiet gate on its input (do no harm; fmpa3, and the 6-DOF planners fmpa3d and
+    mpc3d): a :class:`SpectralGate` on the given gate signals blends the input vector from itself (open,
     weight 1) to its low band (``band_hz``, second-order low-passes; shut, weight 0). The
     low-passes start at the first input (no start-up step). ``open`` is the last weight,
     ``open_min`` the smallest so far. Units are the input's own; no I/O."""
