@@ -187,6 +187,14 @@ class FirmwareParams:
     the planar output stage (46 ms lead, 5 Hz acceleration low-pass, no jerk term, whose command
     over the reference is 1.5x at 1.5 Hz, 2x at 2 Hz) the tray overshot those corners (2.2 rad/s
     against the 1.5 rad/s limit; docs/HIL3D.md)."""
+    tilt_rate_share_3d: float = 0.87
+    """Share (0, 1] of ``[platform.limits] tilt_rate_max_rad_s`` the 6-DOF firmware's planner
+    plans its tilt rate to (the limiter keeps the whole limit); the rest is headroom for the
+    output stage, which amplifies the reference 1.35x at 1.5 Hz and 2.7x at 3 Hz, so that the tray
+    overshot each corner of the planner's 1.5 rad/s plateau to 2.0 rad/s and the object slid there
+    (HIL brake-in-turn, fmpa3d, seeds 5-12: mu_peak mean 0.129 at 1.0, 0.103 at 0.87; seeds 13-20:
+    0.140 -> 0.103; docs/HIL3D.md). The planar firmware does not read it; nor does ``aac simulate``
+    (an ideal platform has no output stage to leave room for)."""
     output_band_hz: float = 1.5
     """Corner [Hz] above which the lag inverse and output lead fade out
     (``firmware_py.trajectory.BandLimitedInverse``; 0: no fading). Above the drives' bandwidth
@@ -326,6 +334,9 @@ class FirmwareParams:
                                  f"{'>= 0' if low is None else '> 0'}, got {values!r}")
         if not (math.isfinite(self.drive_delay_s) and 0.0 <= self.drive_delay_s <= 0.2):
             raise ValueError(f"firmware.drive_delay_s must lie in [0, 0.2] s, got {self.drive_delay_s!r}")
+        if not (isinstance(self.tilt_rate_share_3d, (int, float)) and math.isfinite(self.tilt_rate_share_3d)
+                and 0.0 < self.tilt_rate_share_3d <= 1.0):
+            raise ValueError(f"firmware.tilt_rate_share_3d must lie in (0, 1], got {self.tilt_rate_share_3d!r}")
         for name in ("output_lead_s",) + (("lookahead_s",) if self.lookahead_s is not None else ()):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 0.5):
@@ -551,8 +562,11 @@ class Firmware:
             self.model3d = cfg.object3d()
             limits3d = cfg.platform3d_limits()
             self.estimator = VehicleMotionEstimator3D(cfg.estimator)
-            self.planner = make_planner3d(p.planner, self.model3d, limits3d, cfg.planner.washout, cfg.fmpa3d,
-                                          cfg.mpc3d, self.geometry, cfg.leg_rate_max_m_s)
+            # the planner plans within a share of the tilt-rate limit: headroom for the output stage
+            planner_limits3d = dataclasses.replace(
+                limits3d, tilt_rate_max_rad_s=p.tilt_rate_share_3d * limits3d.tilt_rate_max_rad_s)
+            self.planner = make_planner3d(p.planner, self.model3d, planner_limits3d, cfg.planner.washout,
+                                          cfg.fmpa3d, cfg.mpc3d, self.geometry, cfg.leg_rate_max_m_s)
             self.kin = LegKinematics6(self.geometry)
             self.limiter = ScalarPlatform3DLimiter(
                 limits3d, ScalarLegChecker3D(self.geometry, cfg.leg_rate_max_m_s, limits3d.leg_margin_m))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,7 +23,7 @@ from hil.imu_model import ImuModelParams
 from hil.imu_node import ImuNode
 from hil.plant import Plant
 from hil.scenarios3d import load_scenario3d
-from tools.config import Config
+from tools.config import Config, load_config
 
 GEOMETRY = StewartGeometry.default()
 
@@ -273,6 +274,29 @@ def test_output_lead_terms_of_each_form():
             FirmwareParams(**{key: value})
 
 
+def test_the_6dof_planner_plans_within_the_tilt_rate_share():
+    """firmware.tilt_rate_share_3d scales the tilt-rate limit the 6-DOF planner is built with; the
+    limiter keeps the whole limit, the other limits are the limiter's; out of (0, 1]: the key's error."""
+    import can
+    from firmware_py.app import Firmware, FirmwareConfig
+    from hal.clock import SimulatedClock
+
+    limits = Config().limits3d()
+    bus = can.Bus(interface="virtual", channel="test-tilt-rate-share")
+    try:
+        fw = Firmware(FirmwareConfig(firmware=FirmwareParams(planner="fmpa3d", tilt_rate_share_3d=0.6)), bus,
+                      SimulatedClock(0.0))
+        planned = fw.planner.limits
+        assert planned.tilt_rate_max_rad_s == pytest.approx(0.6 * limits.tilt_rate_max_rad_s)
+        assert dataclasses.replace(planned, tilt_rate_max_rad_s=limits.tilt_rate_max_rad_s) == limits
+        assert fw.limiter.limits.tilt_rate_max_rad_s == limits.tilt_rate_max_rad_s
+    finally:
+        bus.shutdown()
+    for value in (0.0, -0.5, 1.2, math.nan):
+        with pytest.raises(ValueError, match="firmware.tilt_rate_share_3d"):
+            FirmwareParams(tilt_rate_share_3d=value)
+
+
 def test_the_base_force_rate_is_the_derivative_of_the_carried_force():
     """f_O' (what the 3-D firmware hands fmpa3d as f_vehicle_rate) against central differences of
     f_O along a smooth motion; with alpha1' zeroed the alpha' x r term is the only difference."""
@@ -343,21 +367,44 @@ def test_hil3d_trajectory_columns(turn_runs):
     assert np.max(np.abs(cols["rz1"])) > 0.2                   # and the vehicle turned
 
 
-def test_hil_brake_in_turn_with_the_lead_s_jerk_term():
-    """docs/hil3d-corners.toml (the lead's jerk term, 30 ms lead) on brake-in-turn, seed 3 (not
-    tuned on): the tray overshoots the 1.5 rad/s tilt-rate limit less than behind the default
-    output stage (1.74 against 2.06 rad/s) and stays under 0.3x the flat tray (0.24x; default 0.33x)."""
+@pytest.fixture(scope="module")
+def brake_runs():
+    """brake-in-turn, seed 3 (not tuned on), HIL: the defaults, the planner's whole tilt-rate
+    limit (tilt_rate_share_3d = 1, the defaults before it) and docs/hil3d-corners.toml."""
     cfg = Config()
     scenario = load_scenario3d("brake-in-turn", cfg.scenario.scenarios3d(), cfg.scenario)
-    corners = dataclasses.replace(cfg, firmware=dataclasses.replace(
-        cfg.firmware, output_lead_3d_s=0.03, lead_acceleration_3d_hz=5.0, lead_jerk_3d_hz=8.0))
-    runs = {name: run_hil(scenario, "fmpa3", c, seed=3) for name, c in (("default", cfg), ("corners", corners))}
-    flat = contact_world3(runs["corners"].record.vehicle6, Motion6.zeros(runs["corners"].t_s.shape),
+    whole = dataclasses.replace(cfg, firmware=dataclasses.replace(cfg.firmware, tilt_rate_share_3d=1.0))
+    corners = load_config(Path(__file__).resolve().parents[1] / "docs" / "hil3d-corners.toml")
+    runs = {name: run_hil(scenario, "fmpa3", c, seed=3)
+            for name, c in (("default", cfg), ("whole", whole), ("corners", corners))}
+    flat = contact_world3(runs["default"].record.vehicle6, Motion6.zeros(runs["default"].t_s.shape),
                           cfg.model3d_params())
-    mu_flat = float(np.max(flat.mu))
-    m, m0 = runs["corners"].metrics, runs["default"].metrics
-    print(f"HIL brake-in-turn seed 3: flat {mu_flat:.4f}, default {m0['mu_peak']:.4f} "
+    runs["mu_flat"] = float(np.max(flat.mu))
+    return runs
+
+
+def test_hil_brake_in_turn_with_the_lead_s_jerk_term(brake_runs):
+    """docs/hil3d-corners.toml (the lead's jerk term, 30 ms lead, the whole tilt-rate limit): the
+    tray overshoots the 1.5 rad/s tilt-rate limit less than behind the default output stage
+    (1.74 against 2.06 rad/s) and stays under 0.3x the flat tray (0.24x; whole limit 0.33x)."""
+    mu_flat = brake_runs["mu_flat"]
+    m, m0 = brake_runs["corners"].metrics, brake_runs["whole"].metrics
+    print(f"HIL brake-in-turn seed 3: flat {mu_flat:.4f}, default output stage {m0['mu_peak']:.4f} "
           f"({m0['tilt_rate_peak_rad_s']:.2f} rad/s), jerk term {m['mu_peak']:.4f} ({m['tilt_rate_peak_rad_s']:.2f} rad/s)")
-    assert runs["corners"].firmware_counters["faults"] == 0
+    assert brake_runs["corners"].firmware_counters["faults"] == 0
     assert m["mu_peak"] < 0.3 * mu_flat
     assert m["tilt_rate_peak_rad_s"] < m0["tilt_rate_peak_rad_s"] - 0.2
+
+
+def test_hil_brake_in_turn_with_tilt_rate_headroom(brake_runs):
+    """The default tilt_rate_share_3d (0.87): the planner's tilt-rate plateau at 1.3 rad/s, the
+    limiter's 1.5 left to the output stage's overshoot; the object slides less than with the whole
+    limit (0.096 against 0.115) and stays under 0.3x the flat tray, within the limiter's limit in
+    the reference."""
+    mu_flat = brake_runs["mu_flat"]
+    m, m0 = brake_runs["default"].metrics, brake_runs["whole"].metrics
+    print(f"HIL brake-in-turn seed 3: flat {mu_flat:.4f}, whole limit {m0['mu_peak']:.4f}, "
+          f"share 0.87 {m['mu_peak']:.4f}")
+    assert brake_runs["default"].firmware_counters["faults"] == 0
+    assert m["mu_peak"] < 0.9 * m0["mu_peak"]
+    assert m["mu_peak"] < 0.3 * mu_flat
