@@ -188,8 +188,10 @@ class FirmwareParams:
     over the reference is 1.5x at 1.5 Hz, 2x at 2 Hz) the tray overshot those corners (2.2 rad/s
     against the 1.5 rad/s limit; docs/HIL3D.md)."""
     tilt_rate_share_3d: float = 0.87
-    """Share (0, 1] of ``[platform.limits] tilt_rate_max_rad_s`` the 6-DOF firmware's planner
-    plans its tilt rate to (the limiter keeps the whole limit); the rest is headroom for the
+    """Share (0, 1] of ``[platform.limits] tilt_rate_max_rad_s`` the 6-DOF firmware's fmpa3d
+    plans its tilt rate to (the limiter keeps the whole limit; mpc3d and washout plan with the
+    whole limit: not measured for them, mpc3d's HIL figures change on every scenario with it,
+    turn worse); the rest is headroom for the
     output stage, which amplifies the reference 1.35x at 1.5 Hz and 2.7x at 3 Hz, so that the tray
     overshot each corner of the planner's 1.5 rad/s plateau to 2.0 rad/s and the object slid there
     (HIL brake-in-turn, fmpa3d, seeds 5-12: mu_peak mean 0.129 at 1.0, 0.103 at 0.87; seeds 13-20:
@@ -562,8 +564,8 @@ class Firmware:
             self.model3d = cfg.object3d()
             limits3d = cfg.platform3d_limits()
             self.estimator = VehicleMotionEstimator3D(cfg.estimator)
-            # the planner plans within a share of the tilt-rate limit: headroom for the output stage
-            planner_limits3d = dataclasses.replace(
+            # fmpa3d plans within a share of the tilt-rate limit: headroom for the output stage
+            planner_limits3d = limits3d if p.planner != "fmpa3d" else dataclasses.replace(
                 limits3d, tilt_rate_max_rad_s=p.tilt_rate_share_3d * limits3d.tilt_rate_max_rad_s)
             self.planner = make_planner3d(p.planner, self.model3d, planner_limits3d, cfg.planner.washout,
                                           cfg.fmpa3d, cfg.mpc3d, self.geometry, cfg.leg_rate_max_m_s)

@@ -275,8 +275,9 @@ def test_output_lead_terms_of_each_form():
 
 
 def test_the_6dof_planner_plans_within_the_tilt_rate_share():
-    """firmware.tilt_rate_share_3d scales the tilt-rate limit the 6-DOF planner is built with; the
-    limiter keeps the whole limit, the other limits are the limiter's; out of (0, 1]: the key's error."""
+    """firmware.tilt_rate_share_3d scales the tilt-rate limit fmpa3d is built with in the 6-DOF
+    firmware (mpc3d keeps the whole limit); the limiter keeps the whole limit, the other limits are
+    the limiter's; out of (0, 1]: the key's error."""
     import can
     from firmware_py.app import Firmware, FirmwareConfig
     from hal.clock import SimulatedClock
@@ -290,6 +291,9 @@ def test_the_6dof_planner_plans_within_the_tilt_rate_share():
         assert planned.tilt_rate_max_rad_s == pytest.approx(0.6 * limits.tilt_rate_max_rad_s)
         assert dataclasses.replace(planned, tilt_rate_max_rad_s=limits.tilt_rate_max_rad_s) == limits
         assert fw.limiter.limits.tilt_rate_max_rad_s == limits.tilt_rate_max_rad_s
+        mpc = Firmware(FirmwareConfig(firmware=FirmwareParams(planner="mpc3d", tilt_rate_share_3d=0.6)), bus,
+                       SimulatedClock(0.0))
+        assert mpc.planner.limits == limits   # fmpa3d's only
     finally:
         bus.shutdown()
     for value in (0.0, -0.5, 1.2, math.nan):
