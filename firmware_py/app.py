@@ -191,12 +191,13 @@ class FirmwareParams:
     """Share (0, 1] of ``[platform.limits] tilt_rate_max_rad_s`` the 6-DOF firmware's fmpa3d
     plans its tilt rate to (the limiter keeps the whole limit; mpc3d and washout plan with the
     whole limit: not measured for them, mpc3d's HIL figures change on every scenario with it,
-    turn worse); the rest is headroom for the
-    output stage, which amplifies the reference 1.35x at 1.5 Hz and 2.7x at 3 Hz, so that the tray
-    overshot each corner of the planner's 1.5 rad/s plateau to 2.0 rad/s and the object slid there
-    (HIL brake-in-turn, fmpa3d, seeds 5-12: mu_peak mean 0.129 at 1.0, 0.103 at 0.87; seeds 13-20:
-    0.140 -> 0.103; docs/HIL3D.md). The planar firmware does not read it; nor does ``aac simulate``
-    (an ideal platform has no output stage to leave room for)."""
+    turn worse). The output stage makes the tray overshoot the corners of the planner's rate
+    plateau (2.0 rad/s) either way; with the lower plateau the legs' reference carries more
+    velocity above the output gate's corner in a hard braking, the gate closes partly (weight
+    ~0.65) and fades the lag inverse and lead there (HIL brake-in-turn, fmpa3d, seeds 5-12:
+    mu_peak mean 0.129 at 1.0, 0.100 at 0.87; seeds 13-20: 0.140 -> 0.103; with the gate held open
+    0.87 is worse than 1.0; docs/HIL3D.md, "Tilt-rate headroom"). The planar firmware does not
+    read it; nor does ``aac simulate`` (the ideal brake-in-turn would lose: 0.023 -> 0.034)."""
     output_band_hz: float = 1.5
     """Corner [Hz] above which the lag inverse and output lead fade out
     (``firmware_py.trajectory.BandLimitedInverse``; 0: no fading). Above the drives' bandwidth

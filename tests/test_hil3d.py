@@ -401,10 +401,9 @@ def test_hil_brake_in_turn_with_the_lead_s_jerk_term(brake_runs):
 
 
 def test_hil_brake_in_turn_with_tilt_rate_headroom(brake_runs):
-    """The default tilt_rate_share_3d (0.87): the planner's tilt-rate plateau at 1.3 rad/s, the
-    limiter's 1.5 left to the output stage's overshoot; the object slides less than with the whole
-    limit (0.096 against 0.115) and stays under 0.3x the flat tray, within the limiter's limit in
-    the reference."""
+    """The default tilt_rate_share_3d (0.87): fmpa3d's tilt-rate plateau at 1.3 rad/s (the
+    limiter keeps 1.5, the output gate closes partly in the braking); the object slides less than
+    with the whole limit (0.096 against 0.115) and stays under 0.3x the flat tray."""
     mu_flat = brake_runs["mu_flat"]
     m, m0 = brake_runs["default"].metrics, brake_runs["whole"].metrics
     print(f"HIL brake-in-turn seed 3: flat {mu_flat:.4f}, whole limit {m0['mu_peak']:.4f}, "
