@@ -121,6 +121,16 @@ class EstimatorParams:
     max_consecutive_rejections: int = 4
     """After this many gated samples in a row a channel is re-initialised at the measurement
     (20 ms at 200 Hz: longer than a spike, shorter than the 3 Hz platform reacts to)."""
+    reopen_on_rejection: bool = False
+    """Model-mismatch recovery (a kink: the jerk, or alpha', changed at once; a step): on a gated
+    sample short of ``max_consecutive_rejections`` the channel keeps its state and its covariance
+    is reopened: the measured value's variance gains the innovation's square and the rate states'
+    variances are raised to at least their initial ones (``initial_*_std``). A step or kink
+    confirmed by the next sample then passes the gate and is taken with a gain near 1 on the
+    value while the rates re-converge from where they were (no hard re-initialisation: no jump
+    of the value three samples late, no rate reset to zero); a spike is still rejected, and the
+    sample after it (near the prediction) moves the value by its noise only. Off by default:
+    see docs/HIL3D.md for the HIL figures."""
     dt_resolution_s: float = 1e-6
     """Quantum for the F(dt), Q(dt) cache [s]; the propagation error is <= dt_resolution/2."""
 
@@ -145,6 +155,8 @@ class EstimatorParams:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"EstimatorParams.{name} must be a finite number >= 0, got {value!r}")
+        if not isinstance(self.reopen_on_rejection, bool):
+            raise ValueError(f"EstimatorParams.reopen_on_rejection must be a bool, got {self.reopen_on_rejection!r}")
         m = self.max_consecutive_rejections
         if not (isinstance(m, int) and not isinstance(m, bool) and m >= 1):
             raise ValueError(f"EstimatorParams.max_consecutive_rejections must be an int >= 1, got {m!r}")
@@ -347,6 +359,11 @@ class _ChannelFilter:
         self._r_f = p.accel_measurement_std_m_s2 ** 2
         self._r_w = p.gyro_measurement_std_rad_s ** 2
         self._gate = float(p.gate_nis_threshold)
+        self._reopen = p.reopen_on_rejection
+        # the rate states' initial variances: the floor of reopen_on_rejection
+        self._v_f_rate = p.initial_f_rate_std_m_s3 ** 2
+        self._v_alpha = p.initial_alpha_std_rad_s2 ** 2
+        self._v_alpha_rate = p.initial_alpha_rate_std_rad_s3 ** 2
         # (h, h^2/2, Q's entries) per cache key: predict's, and estimate_at's (whose dt changes
         # every cycle: a cache of its own, so it does not evict the steady-rate entry)
         self._terms_cache: dict[int, tuple[float, ...]] = {}
@@ -440,13 +457,28 @@ class _ChannelFilter:
 
     def _initial_channel(self, channel: int, z: float) -> None:
         """(Re-)initialise one channel at measurement z."""
-        p = self.params
         if channel < self._n_force:
-            self._force[channel][:] = (z, 0.0, self._r_f, 0.0, p.initial_f_rate_std_m_s3 ** 2)
+            self._force[channel][:] = (z, 0.0, self._r_f, 0.0, self._v_f_rate)
         else:
             self._rate[channel - self._n_force][:] = (
-                z, 0.0, 0.0, self._r_w, 0.0, 0.0, p.initial_alpha_std_rad_s2 ** 2, 0.0,
-                p.initial_alpha_rate_std_rad_s3 ** 2)
+                z, 0.0, 0.0, self._r_w, 0.0, 0.0, self._v_alpha, 0.0, self._v_alpha_rate)
+
+    def _reopen_channel(self, channel: int, innovation: float) -> None:
+        """``reopen_on_rejection`` on one channel: the measured value's variance + innovation^2
+        [(m/s^2)^2 or (rad/s)^2], the rate states' variances raised to their initial ones; the
+        state and the covariances stay (P stays positive semi-definite: a diagonal >= 0 added)."""
+        if channel < self._n_force:
+            ch = self._force[channel]
+            ch[2] += innovation * innovation
+            if ch[4] < self._v_f_rate:
+                ch[4] = self._v_f_rate
+        else:
+            ch = self._rate[channel - self._n_force]
+            ch[3] += innovation * innovation
+            if ch[6] < self._v_alpha:
+                ch[6] = self._v_alpha
+            if ch[8] < self._v_alpha_rate:
+                ch[8] = self._v_alpha_rate
 
     def _extrapolate_channels(self, dt: float) -> tuple[list[tuple], list[tuple]]:
         """Per force channel (f, f', var f, var f') and per rate channel (omega, alpha, alpha',
@@ -483,6 +515,7 @@ class _ChannelFilter:
         mask = 0
         all_accepted = True
         rejections = self._consecutive_rejections
+        reopen = self._reopen
         for i in range(len(z)):
             innovation = z[i] - predicted[i]
             if innovation * innovation <= gate * variances[i]:
@@ -497,6 +530,8 @@ class _ChannelFilter:
                 rejections[i] = 0
                 self.reinitialised_count += 1
                 self._t_last_accepted = t
+            elif reopen:
+                self._reopen_channel(i, innovation)
         if mask:
             self._fuse(mask, z)
             self._t_last_accepted = t
@@ -768,6 +803,16 @@ class FilterpyVehicleMotionEstimator(VehicleMotionEstimator):
         for i, value, var in zip(idx, values, variances):
             x[i, 0] = value
             cov[i, i] = var
+
+    def _reopen_channel(self, channel: int, innovation: float) -> None:
+        cov = self.kf.P
+        i = _MEASURED_STATES[channel]
+        cov[i, i] += innovation * innovation
+        floors = ((i + 1, self._v_f_rate),) if channel < 2 else \
+            ((_ALPHA, self._v_alpha), (_ALPHA_RATE, self._v_alpha_rate))
+        for j, v in floors:
+            if cov[j, j] < v:
+                cov[j, j] = v
 
     def _shift_state(self, d_f_y: float, d_f_z: float, d_omega1: float) -> None:
         x = self.kf.x

@@ -149,8 +149,12 @@ def test_coasting_over_gap_grows_age_and_covariance():
     assert abs(steady.f_imu_vehicle[0] - f_y_true(ts[-1])) < 0.06
 
 
-def test_spike_is_rejected_and_counted():
-    est = VehicleMotionEstimator()
+REOPEN = EstimatorParams(reopen_on_rejection=True)
+
+
+@pytest.mark.parametrize("params", [EstimatorParams(), REOPEN], ids=["hard", "reopen"])
+def test_spike_is_rejected_and_counted(params):
+    est = VehicleMotionEstimator(params)
     ts, f, w = noisy_samples(duration=2.0)
     spike_index = int(1.5 / DT)
     errors = []
@@ -166,6 +170,61 @@ def test_spike_is_rejected_and_counted():
     assert est.rejected_count == 2  # f_y and omega at the spike
     assert est.reinitialised_count == 0
     assert abs(errors[spike_index]) < 0.06
+    assert max(abs(e) for e in errors[spike_index:spike_index + 40]) < 0.06  # and after it
+
+
+def test_persistent_step_is_followed_at_once_with_a_reopened_covariance():
+    """reopen_on_rejection: a step confirmed by the next sample is taken then (one rejection, no
+    re-initialisation) and the rate is not reset nor kicked; with max_consecutive_rejections = 1
+    the hard re-initialisation still comes first."""
+    est = VehicleMotionEstimator(REOPEN)
+    for k in range(200):
+        est.update(k * DT, (0.0, G), 0.0)
+    for k in range(200, 230):
+        est.update(k * DT, (0.0, G + 2.0), 0.0)
+        if k == 201:
+            assert est.estimate_at(k * DT).f_imu_vehicle[1] == pytest.approx(G + 2.0, abs=0.05)
+    assert (est.rejected_count, est.reinitialised_count) == (1, 0)
+    e = est.estimate_at(229 * DT)
+    assert e.f_imu_vehicle[1] == pytest.approx(G + 2.0, abs=0.02)
+    assert abs(e.f_imu_rate_vehicle[1]) < 1.0
+    hard = VehicleMotionEstimator(dataclasses.replace(REOPEN, max_consecutive_rejections=1))
+    for k in range(230):
+        hard.update(k * DT, (0.0, G + 2.0 * (k >= 200)), 0.0)
+    assert (hard.rejected_count, hard.reinitialised_count) == (1, 1)
+
+
+def _kink_run(params, rate_m_s3=40.0, seed=1):
+    """f_y ramps at rate_m_s3 from 0.5 s to 1.0 s (kinks in the jerk at both ends; noise 0.015
+    m/s^2): the estimator's largest error, largest change of f_y and of its rate from one sample to
+    the next, and the estimator."""
+    rng = np.random.default_rng(seed)
+    est = VehicleMotionEstimator(params)
+    ts = np.arange(int(1.5 / DT)) * DT
+    truth = rate_m_s3 * np.clip(ts - 0.5, 0.0, 0.5)
+    f, rate = [], []
+    for t, f_true in zip(ts, truth):
+        est.update(t, (f_true + rng.normal(0.0, 0.015), G + rng.normal(0.0, 0.015)), 0.0)
+        e = est.estimate_at(t)
+        f.append(e.f_imu_vehicle[0])
+        rate.append(e.f_imu_rate_vehicle[0])
+    f, rate = np.array(f), np.array(rate)
+    return np.max(np.abs(f - truth)), np.max(np.abs(np.diff(f))), np.max(np.abs(np.diff(rate))), est
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_reopen_on_rejection_follows_a_kink_in_the_jerk_without_a_jump(seed):
+    """A ramp at 40 m/s^3 (0.2 m/s^2 a sample) that starts and stops at once: the hard
+    re-initialisation coasts blind for 4 samples, then jumps onto the measurement with the rate
+    reset to zero; with the reopened covariance the filter takes the kink after one rejection,
+    with no re-initialisation, half the error and no jump of the value or of the rate."""
+    err_hard, jump_hard, rate_jump_hard, hard = _kink_run(EstimatorParams(), seed=seed)
+    err, jump, rate_jump, est = _kink_run(REOPEN, seed=seed)
+    assert hard.reinitialised_count >= 2 and err_hard > 0.5 and jump_hard > 0.7  # the failure is real
+    assert est.reinitialised_count == 0 and est.rejected_count <= 4
+    assert err < 0.35
+    assert jump < 0.45            # the ramp itself moves 0.2 a sample
+    assert rate_jump < 0.7 * rate_jump_hard
 
 
 def test_persistent_step_is_accepted_after_reinitialisation():
@@ -214,7 +273,8 @@ def test_bad_lookup_times_and_uninitialised():
 @pytest.mark.parametrize(
     "field, value",
     [("accel_process_noise_psd", 0.0), ("gate_nis_threshold", -1.0),
-     ("accel_quantisation_m_s2", math.nan), ("max_consecutive_rejections", 0)],
+     ("accel_quantisation_m_s2", math.nan), ("max_consecutive_rejections", 0),
+     ("reopen_on_rejection", 1), ("reopen_on_rejection", "yes")],
 )
 def test_params_validate_names_bad_field(field, value):
     with pytest.raises(ValueError, match=field):
@@ -358,7 +418,8 @@ def test_scalar_form_follows_the_filterpy_form(seed, gate_adapt_s, n):
     per-channel filter gives the 7x7 filterpy filter's gate decisions, counters, state,
     covariance and estimates, to rounding."""
     rng = np.random.default_rng(seed)
-    params = EstimatorParams(gate_adapt_s=gate_adapt_s, max_consecutive_rejections=int(rng.integers(1, 6)))
+    params = EstimatorParams(gate_adapt_s=gate_adapt_s, max_consecutive_rejections=int(rng.integers(1, 6)),
+                             reopen_on_rejection=bool(rng.random() < 0.5))
     fast, ref = VehicleMotionEstimator(params), FilterpyVehicleMotionEstimator(params)
     t = float(rng.uniform(-5.0, 5.0))
     offset = np.zeros(3)
