@@ -124,13 +124,14 @@ class EstimatorParams:
     reopen_on_rejection: bool = False
     """Model-mismatch recovery (a kink: the jerk, or alpha', changed at once; a step): on a gated
     sample short of ``max_consecutive_rejections`` the channel keeps its state and its covariance
-    is reopened: the measured value's variance gains the innovation's square and the rate states'
-    variances are raised to at least their initial ones (``initial_*_std``). A step or kink
-    confirmed by the next sample then passes the gate and is taken with a gain near 1 on the
-    value while the rates re-converge from where they were (no hard re-initialisation: no jump
-    of the value three samples late, no rate reset to zero); a spike is still rejected, and the
-    sample after it (near the prediction) moves the value by its noise only. Off by default:
-    see docs/HIL3D.md for the HIL figures."""
+    is reopened: the measured value's variance gains the innovation's square and its first
+    derivative's (f' or alpha; a kink is a step of it) is raised to at least its initial one
+    (``initial_f_rate_std_m_s3``, ``initial_alpha_std_rad_s2``). A step or kink confirmed by the
+    next sample then passes the gate and is taken with a gain near 1 on the value while the
+    rates re-converge from where they were (no hard re-initialisation: no jump of the value
+    three samples late, no rate reset to zero); a spike is still rejected, and the sample after
+    it (near the prediction) moves the value by its noise only. Off by default: a gain on the
+    HIL turn, lane change and brake-in-turn, a loss on the slalom (docs/HIL3D.md)."""
     dt_resolution_s: float = 1e-6
     """Quantum for the F(dt), Q(dt) cache [s]; the propagation error is <= dt_resolution/2."""
 
@@ -360,7 +361,7 @@ class _ChannelFilter:
         self._r_w = p.gyro_measurement_std_rad_s ** 2
         self._gate = float(p.gate_nis_threshold)
         self._reopen = p.reopen_on_rejection
-        # the rate states' initial variances: the floor of reopen_on_rejection
+        # the initial variances of the first derivatives (f', alpha): reopen_on_rejection's floor
         self._v_f_rate = p.initial_f_rate_std_m_s3 ** 2
         self._v_alpha = p.initial_alpha_std_rad_s2 ** 2
         self._v_alpha_rate = p.initial_alpha_rate_std_rad_s3 ** 2
@@ -465,8 +466,9 @@ class _ChannelFilter:
 
     def _reopen_channel(self, channel: int, innovation: float) -> None:
         """``reopen_on_rejection`` on one channel: the measured value's variance + innovation^2
-        [(m/s^2)^2 or (rad/s)^2], the rate states' variances raised to their initial ones; the
-        state and the covariances stay (P stays positive semi-definite: a diagonal >= 0 added)."""
+        [(m/s^2)^2 or (rad/s)^2], its first derivative's (f' or alpha) raised to its initial
+        one; the states and the other entries stay (P stays positive semi-definite: a diagonal
+        >= 0 is added)."""
         if channel < self._n_force:
             ch = self._force[channel]
             ch[2] += innovation * innovation
@@ -477,8 +479,6 @@ class _ChannelFilter:
             ch[3] += innovation * innovation
             if ch[6] < self._v_alpha:
                 ch[6] = self._v_alpha
-            if ch[8] < self._v_alpha_rate:
-                ch[8] = self._v_alpha_rate
 
     def _extrapolate_channels(self, dt: float) -> tuple[list[tuple], list[tuple]]:
         """Per force channel (f, f', var f, var f') and per rate channel (omega, alpha, alpha',
@@ -808,11 +808,9 @@ class FilterpyVehicleMotionEstimator(VehicleMotionEstimator):
         cov = self.kf.P
         i = _MEASURED_STATES[channel]
         cov[i, i] += innovation * innovation
-        floors = ((i + 1, self._v_f_rate),) if channel < 2 else \
-            ((_ALPHA, self._v_alpha), (_ALPHA_RATE, self._v_alpha_rate))
-        for j, v in floors:
-            if cov[j, j] < v:
-                cov[j, j] = v
+        j, v = (i + 1, self._v_f_rate) if channel < 2 else (_ALPHA, self._v_alpha)
+        if cov[j, j] < v:
+            cov[j, j] = v
 
     def _shift_state(self, d_f_y: float, d_f_z: float, d_omega1: float) -> None:
         x = self.kf.x
