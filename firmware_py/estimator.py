@@ -43,6 +43,12 @@ Robustness:
   `max_consecutive_rejections` in a row on one channel the measurement is taken as a real step
   (e.g. a bump, not a spike): the channel is re-initialised at the measurement, counted in
   `reinitialised_count`.
+- model mismatch (opt-in `reopen_on_rejection`): a kink (the jerk, or alpha', changes at once)
+  or a step gated short of that count keeps the channel's state and reopens its covariance
+  (value variance + innovation^2, the first derivative's variance raised to its initial one),
+  so the next sample that confirms it is taken with a large gain and the rates re-converge
+  from where they were, instead of coasting blind to a hard re-initialisation (a late jump of
+  the value, its rate reset to zero). A spike stays rejected.
 """
 from __future__ import annotations
 
@@ -870,8 +876,8 @@ class VehicleMotionEstimator3D(_ChannelFilter):
     filter is exactly six small filters; they run in plain floats (the control loop's budget,
     benchmarks/bench_firmware3d.py). The per-channel filter is the planar
     :class:`VehicleMotionEstimator`'s own (:class:`_ChannelFilter`: the same F(dt), Q(dt),
-    measurement noise, NIS gate, re-initialisation after ``max_consecutive_rejections`` and
-    extrapolation; one model), with three force and three rate channels (the rate channels'
+    measurement noise, NIS gate, re-initialisation after ``max_consecutive_rejections`` or the
+    opt-in ``reopen_on_rejection`` and extrapolation; one model), with three force and three rate channels (the rate channels'
     process noise is ``gyro_process_noise_psd_3d``; the gate adapts as the planar one does,
     :func:`adaptive_gate_variances`: HIL seed 100, turn, side-sill, lane-change, brake-in-turn,
     sill-left:102 the same to 1e-4 with and without, turn:102 0.026 against 0.031). For motion in
