@@ -43,7 +43,7 @@ Robustness:
   `max_consecutive_rejections` in a row on one channel the measurement is taken as a real step
   (e.g. a bump, not a spike): the channel is re-initialised at the measurement, counted in
   `reinitialised_count`.
-- model mismatch (opt-in `reopen_on_rejection`): a kink (the jerk, or alpha', changes at once)
+- model mismatch (opt-in `reopen_on_rejection`): a kink (a step of the jerk f' or of alpha)
   or a step gated short of that count keeps the channel's state and reopens its covariance
   (value variance + innovation^2, the first derivative's variance raised to its initial one),
   so the next sample that confirms it is taken with a large gain and the rates re-converge
@@ -128,7 +128,7 @@ class EstimatorParams:
     """After this many gated samples in a row a channel is re-initialised at the measurement
     (20 ms at 200 Hz: longer than a spike, shorter than the 3 Hz platform reacts to)."""
     reopen_on_rejection: bool = False
-    """Model-mismatch recovery (a kink: the jerk, or alpha', changed at once; a step): on a gated
+    """Model-mismatch recovery (a kink: a step of the jerk f' or of alpha; a step): on a gated
     sample short of ``max_consecutive_rejections`` the channel keeps its state and its covariance
     is reopened: the measured value's variance gains the innovation's square and its first
     derivative's (f' or alpha; a kink is a step of it) is raised to at least its initial one
@@ -877,12 +877,12 @@ class VehicleMotionEstimator3D(_ChannelFilter):
     benchmarks/bench_firmware3d.py). The per-channel filter is the planar
     :class:`VehicleMotionEstimator`'s own (:class:`_ChannelFilter`: the same F(dt), Q(dt),
     measurement noise, NIS gate, re-initialisation after ``max_consecutive_rejections`` or the
-    opt-in ``reopen_on_rejection`` and extrapolation; one model), with three force and three rate channels (the rate channels'
-    process noise is ``gyro_process_noise_psd_3d``; the gate adapts as the planar one does,
-    :func:`adaptive_gate_variances`: HIL seed 100, turn, side-sill, lane-change, brake-in-turn,
-    sill-left:102 the same to 1e-4 with and without, turn:102 0.026 against 0.031). For motion in
-    the vehicle's y-z plane and the same process noise the (f_y, f_z, omega_x) channels are the
-    planar filter's (tested)."""
+    opt-in ``reopen_on_rejection`` and extrapolation; one model), with three force and three
+    rate channels (the rate channels' process noise is ``gyro_process_noise_psd_3d``; the gate
+    adapts as the planar one does, :func:`adaptive_gate_variances`: HIL seed 100, turn,
+    side-sill, lane-change, brake-in-turn, sill-left:102 the same to 1e-4 with and without,
+    turn:102 0.026 against 0.031). For motion in the vehicle's y-z plane and the same process
+    noise the (f_y, f_z, omega_x) channels are the planar filter's (tested)."""
 
     _NAME = "VehicleMotionEstimator3D"
 
