@@ -194,37 +194,54 @@ def test_persistent_step_is_followed_at_once_with_a_reopened_covariance():
     assert (hard.rejected_count, hard.reinitialised_count) == (1, 1)
 
 
-def _kink_run(params, rate_m_s3=40.0, seed=1):
-    """f_y ramps at rate_m_s3 from 0.5 s to 1.0 s (kinks in the jerk at both ends; noise 0.015
-    m/s^2): the estimator's largest error, largest change of f_y and of its rate from one sample to
-    the next, and the estimator."""
+def _kink_run(params, seed):
+    """f_y ramps at 20 m/s^3 from 0.25 s, 60 m/s^3 from 0.5 s, stops at 0.75 s; omega1 the same
+    at 1.5 and 4.5 rad/s^2 (kinks: steps of the jerk and of alpha1; the IMU's noise): per
+    channel (f_y, omega1) the metrics below, and the estimator."""
     rng = np.random.default_rng(seed)
     est = VehicleMotionEstimator(params)
     ts = np.arange(int(1.5 / DT)) * DT
-    truth = rate_m_s3 * np.clip(ts - 0.5, 0.0, 0.5)
-    f, rate = [], []
-    for t, f_true in zip(ts, truth):
-        est.update(t, (f_true + rng.normal(0.0, 0.015), G + rng.normal(0.0, 0.015)), 0.0)
+    slope = np.select([ts <= 0.25, ts <= 0.5, ts <= 0.75], [0.0, 1.0, 3.0], 0.0)  # of the truth
+    ramp = np.concatenate(([0.0], np.cumsum(slope[1:] * DT)))
+    f_true, w_true = 20.0 * ramp, 1.5 * ramp
+    f, f_rate, w, alpha = [], [], [], []
+    for t, fk, wk in zip(ts, f_true, w_true):
+        noise = rng.normal(0.0, (0.015, 0.015, 1.75e-3))
+        est.update(t, (fk + noise[0], G + noise[1]), wk + noise[2])
         e = est.estimate_at(t)
         f.append(e.f_imu_vehicle[0])
-        rate.append(e.f_imu_rate_vehicle[0])
-    f, rate = np.array(f), np.array(rate)
-    return np.max(np.abs(f - truth)), np.max(np.abs(np.diff(f))), np.max(np.abs(np.diff(rate))), est
+        f_rate.append(e.f_imu_rate_vehicle[0])
+        w.append(e.omega1_rad_s)
+        alpha.append(e.alpha1_rad_s2)
+
+    def metrics(value, derivative, truth, derivative_truth):
+        """(largest error of the value, largest change of the value in a sample, largest setback
+        of the derivative in a sample: growth of its error while the true derivative stays)."""
+        value, derivative = np.array(value), np.array(derivative)
+        error = np.abs(derivative - derivative_truth)
+        steady = np.diff(derivative_truth) == 0.0
+        return (np.max(np.abs(value - truth)), np.max(np.abs(np.diff(value))),
+                np.max(np.diff(error)[steady]))
+    return metrics(f, f_rate, f_true, 20.0 * slope), metrics(w, alpha, w_true, 1.5 * slope), est
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_reopen_on_rejection_follows_a_kink_in_the_jerk_without_a_jump(seed):
-    """A ramp at 40 m/s^3 (0.2 m/s^2 a sample) that starts and stops at once: the hard
-    re-initialisation coasts blind for 4 samples, then jumps onto the measurement with the rate
-    reset to zero; with the reopened covariance the filter takes the kink after one rejection,
-    with no re-initialisation, half the error and no jump of the value or of the rate."""
-    err_hard, jump_hard, rate_jump_hard, hard = _kink_run(EstimatorParams(), seed=seed)
-    err, jump, rate_jump, est = _kink_run(REOPEN, seed=seed)
-    assert hard.reinitialised_count >= 2 and err_hard > 0.5 and jump_hard > 0.7  # the failure is real
-    assert est.reinitialised_count == 0 and est.rejected_count <= 4
-    assert err < 0.35
-    assert jump < 0.45            # the ramp itself moves 0.2 a sample
-    assert rate_jump < 0.7 * rate_jump_hard
+    """Ramps whose slope changes at once: the hard re-initialisation coasts blind for 4 samples,
+    then jumps onto the measurement with the derivative reset to zero; with the reopened
+    covariance the filter takes each kink after one or two rejections, with no
+    re-initialisation, a third of the error, no jump of the value and no setback of its
+    derivative (force and rate channel)."""
+    f_hard, w_hard, hard = _kink_run(EstimatorParams(), seed)
+    f_new, w_new, est = _kink_run(REOPEN, seed)
+    # the failure is real: re-initialised at the kinks, the rates reset to zero mid-ramp
+    assert hard.reinitialised_count >= 4
+    assert f_hard[0] > 0.8 and f_hard[2] > 15.0 and w_hard[2] > 1.0
+    assert est.reinitialised_count == 0 and est.rejected_count <= 8
+    err, jump, setback = f_new          # f_y: the ramp moves 0.3 m/s^2 a sample at 60 m/s^3
+    assert err < 0.4 and jump < 0.6 and setback < 8.0
+    err, jump, setback = w_new          # omega1: 0.0225 rad/s a sample at 4.5 rad/s^2
+    assert err < 0.035 and jump < 0.055 and setback < 0.5 * w_hard[2]
 
 
 def test_persistent_step_is_accepted_after_reinitialisation():
