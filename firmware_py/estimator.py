@@ -43,6 +43,12 @@ Robustness:
   `max_consecutive_rejections` in a row on one channel the measurement is taken as a real step
   (e.g. a bump, not a spike): the channel is re-initialised at the measurement, counted in
   `reinitialised_count`.
+- model mismatch (opt-in `reopen_on_rejection`): a kink (a step of the jerk f' or of alpha)
+  or a step gated short of that count keeps the channel's state and reopens its covariance
+  (value variance + innovation^2, the first derivative's variance raised to its initial one),
+  so the next sample that confirms it is taken with a large gain and the rates re-converge
+  from where they were, instead of coasting blind to a hard re-initialisation (a late jump of
+  the value, its rate reset to zero). A spike stays rejected.
 """
 from __future__ import annotations
 
@@ -121,6 +127,17 @@ class EstimatorParams:
     max_consecutive_rejections: int = 4
     """After this many gated samples in a row a channel is re-initialised at the measurement
     (20 ms at 200 Hz: longer than a spike, shorter than the 3 Hz platform reacts to)."""
+    reopen_on_rejection: bool = False
+    """Model-mismatch recovery (a kink: a step of the jerk f' or of alpha; a step): on a gated
+    sample short of ``max_consecutive_rejections`` the channel keeps its state and its covariance
+    is reopened: the measured value's variance gains the innovation's square and its first
+    derivative's (f' or alpha; a kink is a step of it) is raised to at least its initial one
+    (``initial_f_rate_std_m_s3``, ``initial_alpha_std_rad_s2``). A step or kink confirmed by the
+    next sample then passes the gate and is taken with a gain near 1 on the value while the
+    rates re-converge from where they were (no hard re-initialisation: no jump of the value
+    three samples late, no rate reset to zero); a spike is still rejected, and the sample after
+    it (near the prediction) moves the value by its noise only. Off by default: a gain on the
+    HIL turn, lane change and brake-in-turn, a loss on the slalom (docs/HIL3D.md)."""
     dt_resolution_s: float = 1e-6
     """Quantum for the F(dt), Q(dt) cache [s]; the propagation error is <= dt_resolution/2."""
 
@@ -145,6 +162,8 @@ class EstimatorParams:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"EstimatorParams.{name} must be a finite number >= 0, got {value!r}")
+        if not isinstance(self.reopen_on_rejection, bool):
+            raise ValueError(f"EstimatorParams.reopen_on_rejection must be a bool, got {self.reopen_on_rejection!r}")
         m = self.max_consecutive_rejections
         if not (isinstance(m, int) and not isinstance(m, bool) and m >= 1):
             raise ValueError(f"EstimatorParams.max_consecutive_rejections must be an int >= 1, got {m!r}")
@@ -347,6 +366,11 @@ class _ChannelFilter:
         self._r_f = p.accel_measurement_std_m_s2 ** 2
         self._r_w = p.gyro_measurement_std_rad_s ** 2
         self._gate = float(p.gate_nis_threshold)
+        self._reopen = p.reopen_on_rejection
+        # the initial variances of the first derivatives (f', alpha): reopen_on_rejection's floor
+        self._v_f_rate = p.initial_f_rate_std_m_s3 ** 2
+        self._v_alpha = p.initial_alpha_std_rad_s2 ** 2
+        self._v_alpha_rate = p.initial_alpha_rate_std_rad_s3 ** 2
         # (h, h^2/2, Q's entries) per cache key: predict's, and estimate_at's (whose dt changes
         # every cycle: a cache of its own, so it does not evict the steady-rate entry)
         self._terms_cache: dict[int, tuple[float, ...]] = {}
@@ -440,13 +464,27 @@ class _ChannelFilter:
 
     def _initial_channel(self, channel: int, z: float) -> None:
         """(Re-)initialise one channel at measurement z."""
-        p = self.params
         if channel < self._n_force:
-            self._force[channel][:] = (z, 0.0, self._r_f, 0.0, p.initial_f_rate_std_m_s3 ** 2)
+            self._force[channel][:] = (z, 0.0, self._r_f, 0.0, self._v_f_rate)
         else:
             self._rate[channel - self._n_force][:] = (
-                z, 0.0, 0.0, self._r_w, 0.0, 0.0, p.initial_alpha_std_rad_s2 ** 2, 0.0,
-                p.initial_alpha_rate_std_rad_s3 ** 2)
+                z, 0.0, 0.0, self._r_w, 0.0, 0.0, self._v_alpha, 0.0, self._v_alpha_rate)
+
+    def _reopen_channel(self, channel: int, innovation: float) -> None:
+        """``reopen_on_rejection`` on one channel: the measured value's variance + innovation^2
+        [(m/s^2)^2 or (rad/s)^2], its first derivative's (f' or alpha) raised to its initial
+        one; the states and the other entries stay (P stays positive semi-definite: a diagonal
+        >= 0 is added)."""
+        if channel < self._n_force:
+            ch = self._force[channel]
+            ch[2] += innovation * innovation
+            if ch[4] < self._v_f_rate:
+                ch[4] = self._v_f_rate
+        else:
+            ch = self._rate[channel - self._n_force]
+            ch[3] += innovation * innovation
+            if ch[6] < self._v_alpha:
+                ch[6] = self._v_alpha
 
     def _extrapolate_channels(self, dt: float) -> tuple[list[tuple], list[tuple]]:
         """Per force channel (f, f', var f, var f') and per rate channel (omega, alpha, alpha',
@@ -483,6 +521,7 @@ class _ChannelFilter:
         mask = 0
         all_accepted = True
         rejections = self._consecutive_rejections
+        reopen = self._reopen
         for i in range(len(z)):
             innovation = z[i] - predicted[i]
             if innovation * innovation <= gate * variances[i]:
@@ -497,6 +536,8 @@ class _ChannelFilter:
                 rejections[i] = 0
                 self.reinitialised_count += 1
                 self._t_last_accepted = t
+            elif reopen:
+                self._reopen_channel(i, innovation)
         if mask:
             self._fuse(mask, z)
             self._t_last_accepted = t
@@ -769,6 +810,14 @@ class FilterpyVehicleMotionEstimator(VehicleMotionEstimator):
             x[i, 0] = value
             cov[i, i] = var
 
+    def _reopen_channel(self, channel: int, innovation: float) -> None:
+        cov = self.kf.P
+        i = _MEASURED_STATES[channel]
+        cov[i, i] += innovation * innovation
+        j, v = (i + 1, self._v_f_rate) if channel < 2 else (_ALPHA, self._v_alpha)
+        if cov[j, j] < v:
+            cov[j, j] = v
+
     def _shift_state(self, d_f_y: float, d_f_z: float, d_omega1: float) -> None:
         x = self.kf.x
         x[_FY, 0] += d_f_y
@@ -827,13 +876,13 @@ class VehicleMotionEstimator3D(_ChannelFilter):
     filter is exactly six small filters; they run in plain floats (the control loop's budget,
     benchmarks/bench_firmware3d.py). The per-channel filter is the planar
     :class:`VehicleMotionEstimator`'s own (:class:`_ChannelFilter`: the same F(dt), Q(dt),
-    measurement noise, NIS gate, re-initialisation after ``max_consecutive_rejections`` and
-    extrapolation; one model), with three force and three rate channels (the rate channels'
-    process noise is ``gyro_process_noise_psd_3d``; the gate adapts as the planar one does,
-    :func:`adaptive_gate_variances`: HIL seed 100, turn, side-sill, lane-change, brake-in-turn,
-    sill-left:102 the same to 1e-4 with and without, turn:102 0.026 against 0.031). For motion in
-    the vehicle's y-z plane and the same process noise the (f_y, f_z, omega_x) channels are the
-    planar filter's (tested)."""
+    measurement noise, NIS gate, re-initialisation after ``max_consecutive_rejections`` or the
+    opt-in ``reopen_on_rejection`` and extrapolation; one model), with three force and three
+    rate channels (the rate channels' process noise is ``gyro_process_noise_psd_3d``; the gate
+    adapts as the planar one does, :func:`adaptive_gate_variances`: HIL seed 100, turn,
+    side-sill, lane-change, brake-in-turn, sill-left:102 the same to 1e-4 with and without,
+    turn:102 0.026 against 0.031). For motion in the vehicle's y-z plane and the same process
+    noise the (f_y, f_z, omega_x) channels are the planar filter's (tested)."""
 
     _NAME = "VehicleMotionEstimator3D"
 

@@ -149,8 +149,12 @@ def test_coasting_over_gap_grows_age_and_covariance():
     assert abs(steady.f_imu_vehicle[0] - f_y_true(ts[-1])) < 0.06
 
 
-def test_spike_is_rejected_and_counted():
-    est = VehicleMotionEstimator()
+REOPEN = EstimatorParams(reopen_on_rejection=True)
+
+
+@pytest.mark.parametrize("params", [EstimatorParams(), REOPEN], ids=["hard", "reopen"])
+def test_spike_is_rejected_and_counted(params):
+    est = VehicleMotionEstimator(params)
     ts, f, w = noisy_samples(duration=2.0)
     spike_index = int(1.5 / DT)
     errors = []
@@ -166,6 +170,78 @@ def test_spike_is_rejected_and_counted():
     assert est.rejected_count == 2  # f_y and omega at the spike
     assert est.reinitialised_count == 0
     assert abs(errors[spike_index]) < 0.06
+    assert max(abs(e) for e in errors[spike_index:spike_index + 40]) < 0.06  # and after it
+
+
+def test_persistent_step_is_followed_at_once_with_a_reopened_covariance():
+    """reopen_on_rejection: a step confirmed by the next sample is taken then (one rejection, no
+    re-initialisation) and the rate is not reset nor kicked; with max_consecutive_rejections = 1
+    the hard re-initialisation still comes first."""
+    est = VehicleMotionEstimator(REOPEN)
+    for k in range(200):
+        est.update(k * DT, (0.0, G), 0.0)
+    for k in range(200, 230):
+        est.update(k * DT, (0.0, G + 2.0), 0.0)
+        if k == 201:
+            assert est.estimate_at(k * DT).f_imu_vehicle[1] == pytest.approx(G + 2.0, abs=0.05)
+    assert (est.rejected_count, est.reinitialised_count) == (1, 0)
+    e = est.estimate_at(229 * DT)
+    assert e.f_imu_vehicle[1] == pytest.approx(G + 2.0, abs=0.02)
+    assert abs(e.f_imu_rate_vehicle[1]) < 1.0
+    hard = VehicleMotionEstimator(dataclasses.replace(REOPEN, max_consecutive_rejections=1))
+    for k in range(230):
+        hard.update(k * DT, (0.0, G + 2.0 * (k >= 200)), 0.0)
+    assert (hard.rejected_count, hard.reinitialised_count) == (1, 1)
+
+
+def _kink_run(params, seed):
+    """f_y ramps at 20 m/s^3 from 0.25 s, 60 m/s^3 from 0.5 s, stops at 0.75 s; omega1 the same
+    at 1.5 and 4.5 rad/s^2 (kinks: steps of the jerk and of alpha1; the IMU's noise): per
+    channel (f_y, omega1) the metrics below, and the estimator."""
+    rng = np.random.default_rng(seed)
+    est = VehicleMotionEstimator(params)
+    ts = np.arange(int(1.5 / DT)) * DT
+    slope = np.select([ts <= 0.25, ts <= 0.5, ts <= 0.75], [0.0, 1.0, 3.0], 0.0)  # of the truth
+    ramp = np.concatenate(([0.0], np.cumsum(slope[1:] * DT)))
+    f_true, w_true = 20.0 * ramp, 1.5 * ramp
+    f, f_rate, w, alpha = [], [], [], []
+    for t, fk, wk in zip(ts, f_true, w_true):
+        noise = rng.normal(0.0, (0.015, 0.015, 1.75e-3))
+        est.update(t, (fk + noise[0], G + noise[1]), wk + noise[2])
+        e = est.estimate_at(t)
+        f.append(e.f_imu_vehicle[0])
+        f_rate.append(e.f_imu_rate_vehicle[0])
+        w.append(e.omega1_rad_s)
+        alpha.append(e.alpha1_rad_s2)
+
+    def metrics(value, derivative, truth, derivative_truth):
+        """(largest error of the value, largest change of the value in a sample, largest setback
+        of the derivative in a sample: growth of its error while the true derivative stays)."""
+        value, derivative = np.array(value), np.array(derivative)
+        error = np.abs(derivative - derivative_truth)
+        steady = np.diff(derivative_truth) == 0.0
+        return (np.max(np.abs(value - truth)), np.max(np.abs(np.diff(value))),
+                np.max(np.diff(error)[steady]))
+    return metrics(f, f_rate, f_true, 20.0 * slope), metrics(w, alpha, w_true, 1.5 * slope), est
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_reopen_on_rejection_follows_a_kink_in_the_jerk_without_a_jump(seed):
+    """Ramps whose slope changes at once: the hard re-initialisation coasts blind for 4 samples,
+    then jumps onto the measurement with the derivative reset to zero; with the reopened
+    covariance the filter takes each kink after one or two rejections, with no
+    re-initialisation, a third of the error, no jump of the value and no setback of its
+    derivative (force and rate channel)."""
+    f_hard, w_hard, hard = _kink_run(EstimatorParams(), seed)
+    f_new, w_new, est = _kink_run(REOPEN, seed)
+    # the failure is real: re-initialised at the kinks, the rates reset to zero mid-ramp
+    assert hard.reinitialised_count >= 4
+    assert f_hard[0] > 0.8 and f_hard[2] > 15.0 and w_hard[2] > 1.0
+    assert est.reinitialised_count == 0 and est.rejected_count <= 8
+    err, jump, setback = f_new          # f_y: the ramp moves 0.3 m/s^2 a sample at 60 m/s^3
+    assert err < 0.4 and jump < 0.6 and setback < 8.0
+    err, jump, setback = w_new          # omega1: 0.0225 rad/s a sample at 4.5 rad/s^2
+    assert err < 0.035 and jump < 0.055 and setback < 0.5 * w_hard[2]
 
 
 def test_persistent_step_is_accepted_after_reinitialisation():
@@ -214,7 +290,8 @@ def test_bad_lookup_times_and_uninitialised():
 @pytest.mark.parametrize(
     "field, value",
     [("accel_process_noise_psd", 0.0), ("gate_nis_threshold", -1.0),
-     ("accel_quantisation_m_s2", math.nan), ("max_consecutive_rejections", 0)],
+     ("accel_quantisation_m_s2", math.nan), ("max_consecutive_rejections", 0),
+     ("reopen_on_rejection", 1), ("reopen_on_rejection", "yes")],
 )
 def test_params_validate_names_bad_field(field, value):
     with pytest.raises(ValueError, match=field):
@@ -358,7 +435,8 @@ def test_scalar_form_follows_the_filterpy_form(seed, gate_adapt_s, n):
     per-channel filter gives the 7x7 filterpy filter's gate decisions, counters, state,
     covariance and estimates, to rounding."""
     rng = np.random.default_rng(seed)
-    params = EstimatorParams(gate_adapt_s=gate_adapt_s, max_consecutive_rejections=int(rng.integers(1, 6)))
+    params = EstimatorParams(gate_adapt_s=gate_adapt_s, max_consecutive_rejections=int(rng.integers(1, 6)),
+                             reopen_on_rejection=bool(rng.random() < 0.5))
     fast, ref = VehicleMotionEstimator(params), FilterpyVehicleMotionEstimator(params)
     t = float(rng.uniform(-5.0, 5.0))
     offset = np.zeros(3)
