@@ -73,9 +73,15 @@ class SupervisorParams:
         mu_floor: windows below this mu are "neither matters": k keeps its course; also the
             smallest flat-tray figure a ratio is taken against.
         flat_floor: while the flat tray's rms stays below this mu, k keeps its course whatever
-            the compensated one predicts (0: no such condition). The fast band supervisor's
-            (``fast_flat_floor``): a quiet standstill, where the estimate's noise is all the
-            flat tray would feel, is no evidence to take the fast band away before an onset.
+            the compensated one predicts (0: no such condition). A quiet standstill, where the
+            estimate's noise is all the flat tray would feel, is no evidence to take the authority
+            away before the next onset. Default 0.01: on the wall clock (``aac firmware`` and
+            ``aac emulate`` as separate processes) the IMU frames' jitter lifted the compensated
+            prediction at standstill above ``mu_floor``, k fell to 0.003 before the braking and
+            the onset test did not restore it in time (horizontal mu_peak 0.23 in 2 of 9 runs,
+            0.055-0.10 otherwise; with 0.01, 5 of 5 runs 0.055-0.096, k >= 0.56). On the simulated
+            clock it changes little (tuning campaign, docs/SUPERVISOR.md). The fast band
+            supervisor's own is ``fast_flat_floor``.
         harm_ratio: compensated / flat (the larger of the rms and peak ratios) above which k
             falls to 0.
         help_ratio: ratio below which k rises to 1 (below harm_ratio: the hysteresis).
@@ -127,7 +133,7 @@ class SupervisorParams:
     peak_window_s: float = 1.0
     peak_weight: float = 0.0
     mu_floor: float = 0.03
-    flat_floor: float = 0.0
+    flat_floor: float = 0.01
     harm_ratio: float = 1.0
     help_ratio: float = 0.8
     fall_s: float = 0.8

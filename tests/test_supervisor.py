@@ -242,7 +242,9 @@ def test_step_forces3_is_step_forces_in_the_tray_plane():
 def test_k_falls_when_the_3d_model_predicts_more_force_on_the_commanded_tray():
     """The 3-D object model's vehicle form at standstill: a tray held tilted (the static tilt of
     an IMU bias) predicts |f_t| / f_n of about the tilt on the object, the flat tray none, so k
-    falls; the same tilt against a steady lateral force it cancels keeps k at 1."""
+    falls; the same tilt against a steady lateral force it cancels keeps k at 1. (Without the
+    flat-tray floor: by default a standstill whose flat tray predicts under 0.01 keeps k's course,
+    test_flat_floor_keeps_the_course_while_the_flat_tray_is_quiet.)"""
     from firmware_py.model3d import Object3DParams, contact_outputs3_scalar_fn
     forces = contact_outputs3_scalar_fn(Object3DParams())
     zeros = (0.0,) * 6
@@ -250,7 +252,7 @@ def test_k_falls_when_the_3d_model_predicts_more_force_on_the_commanded_tray():
     tilted = (0.0, 0.0, 0.0, 0.08, 0.0, 0.0)   # roll 0.08 rad (coordinates x, y, z, rx, ry, rz)
 
     def k_after(f_base, q, seconds=3.0):
-        sup = supervisor()
+        sup = supervisor(flat_floor=0.0)
         for _ in range(int(seconds / 0.005)):
             c = forces(f_base, (0.0,) * 3, (0.0,) * 3, q, zeros, zeros)
             f = forces(f_base, (0.0,) * 3, (0.0,) * 3, zeros, zeros, zeros)
@@ -367,7 +369,8 @@ def test_6dof_full_authority_is_bit_identical_to_no_supervisor():
 
 def test_6dof_standing_tilt_takes_the_authority_away_and_the_turn_gives_it_back():
     """The 6-DOF firmware before the turn: the planner's static tilt (the estimate's bias) and
-    jitter predict more force than the flat tray; with a floor under that level k falls and the
+    jitter predict more force than the flat tray; with floors under that level (mu_floor, and no
+    flat-tray floor) k falls and the
     tray goes home (the planner's shadow reference keeps its tilt); the turn's onset, where the
     commanded tray clearly helps, gives the authority back."""
     rows = []
@@ -377,7 +380,7 @@ def test_6dof_standing_tilt_takes_the_authority_away_and_the_turn_gives_it_back(
             rows.append((fw.supervisor.k, *fw.limiter.state.q[3:5], *fw.shadow_limiter.state.q[3:5]))
 
     _, fw = _hil_with_firmware("turn", {"hil": {"duration_s": 2.0}, "firmware": {"supervisor": {
-        "planners": ["fmpa3d"], "mu_floor": 0.005}}}, 7, rec)
+        "planners": ["fmpa3d"], "mu_floor": 0.005, "flat_floor": 0.0}}}, 7, rec)
     a = np.array(rows)
     assert fw.supervisor.releases >= 1 and fw.supervisor.k_min < 0.2
     low = a[:, 0] < 0.25
