@@ -79,9 +79,10 @@ class SupervisorParams:
             ``aac emulate`` as separate processes) the IMU frames' jitter lifted the compensated
             prediction at standstill above ``mu_floor``, k fell to 0.003 before the braking and
             the onset test did not restore it in time (horizontal mu_peak 0.23 in 2 of 9 runs,
-            0.055-0.10 otherwise; with 0.01, 5 of 5 runs 0.055-0.096, k >= 0.56). On the simulated
-            clock it changes little (tuning campaign, docs/SUPERVISOR.md). The fast band
-            supervisor's own is ``fast_flat_floor``.
+            0.055-0.10 otherwise; with 0.01, 15 of 16 runs 0.035-0.12, k >= 0.56, but one 0.285:
+            the jitter inflates the flat prediction too, not closed). On the simulated clock it
+            changes little (tuning campaign, docs/SUPERVISOR.md). The fast band supervisor's own
+            is ``fast_flat_floor``.
         harm_ratio: compensated / flat (the larger of the rms and peak ratios) above which k
             falls to 0.
         help_ratio: ratio below which k rises to 1 (below harm_ratio: the hysteresis).
