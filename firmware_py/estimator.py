@@ -367,7 +367,8 @@ class _ChannelFilter:
         self._r_w = p.gyro_measurement_std_rad_s ** 2
         self._gate = float(p.gate_nis_threshold)
         self._reopen = p.reopen_on_rejection
-        # the initial variances of the first derivatives (f', alpha): reopen_on_rejection's floor
+        # the initial variances of the first derivatives (f', alpha, alpha'): re-initialisation, and
+        # reopen_on_rejection's floor
         self._v_f_rate = p.initial_f_rate_std_m_s3 ** 2
         self._v_alpha = p.initial_alpha_std_rad_s2 ** 2
         self._v_alpha_rate = p.initial_alpha_rate_std_rad_s3 ** 2
@@ -795,15 +796,14 @@ class FilterpyVehicleMotionEstimator(VehicleMotionEstimator):
         kf.x, kf.P = kalman_update(kf.x, kf.P, z_column, r, h, kf.inv)
 
     def _initial_channel(self, channel: int, z: float) -> None:
-        p, x, cov = self.params, self.kf.x, self.kf.P
+        x, cov = self.kf.x, self.kf.P
         if channel < 2:
             s = 2 * channel
             idx, values = (s, s + 1), (z, 0.0)
-            variances = (self._r_f, p.initial_f_rate_std_m_s3 ** 2)
+            variances = (self._r_f, self._v_f_rate)
         else:
             idx, values = (_OMEGA, _ALPHA, _ALPHA_RATE), (z, 0.0, 0.0)
-            variances = (self._r_w, p.initial_alpha_std_rad_s2 ** 2,
-                         p.initial_alpha_rate_std_rad_s3 ** 2)
+            variances = (self._r_w, self._v_alpha, self._v_alpha_rate)
         cov[list(idx), :] = 0.0
         cov[:, list(idx)] = 0.0
         for i, value, var in zip(idx, values, variances):
