@@ -322,13 +322,35 @@ class HilWorld:
         if not self.is_3d:
             return
         t_imu = [float(t) for t in self.imu.model.sample_times(t_hil_start, t_hil_end)]
-        rows = [self.vehicle_at(t) for t in t_imu]
-        if rows:
-            v = Motion6(np.array([r.q for r in rows]), np.array([r.qd for r in rows]),
-                        np.array([r.qdd for r in rows]))
+        if t_imu:
+            v = self._vehicle_at_times(t_imu)
             f = specific_force_vehicle3(v, self._r_imu3, self.model3d)
             w = vehicle_body_rates(v)[0]
             self._imu_grid.update({t: (f[i], w[i]) for i, t in enumerate(t_imu)})
+
+    def _vehicle_at_times(self, t_hil) -> Motion6:
+        """:meth:`vehicle_at` at many HIL times at once, as one Motion6 of (n, 6) arrays: the
+        grid's rows where they are computed, the others from one vectorised
+        ``scenario.sample`` (a call costs about 0.6 ms whatever its length: one per reading
+        stalled ``aac emulate``'s loop for 100 ms every half second)."""
+        rows = [self._grid.get(t) for t in t_hil]
+        missing = [i for i, r in enumerate(rows) if r is None]
+        if missing:
+            ts = np.array([self.scenario_time(t_hil[i]) for i in missing])
+            s = self._start
+            moving = ts >= self.scenario.t_start_s
+            m = self.scenario.sample(np.minimum(ts[moving], self.scenario.t_end_s)) \
+                if moving.any() else None
+            j = 0
+            for i, t_s, is_moving in zip(missing, ts, moving):
+                if is_moving:
+                    rows[i] = self._motion(m.q[j], m.qd[j], m.qdd[j])
+                    j += 1
+                else:   # held at the initial state, as vehicle_at
+                    dt = t_s - self.scenario.t_start_s
+                    rows[i] = self._motion(s.q + s.qd * dt, s.qd.copy(), np.zeros_like(s.q))
+        return Motion6(np.array([r.q for r in rows]), np.array([r.qd for r in rows]),
+                       np.array([r.qdd for r in rows]))
 
     def vehicle_at(self, t_hil: float) -> PlanarMotion:
         """The vehicle's true motion at HIL time t (held at its initial state before the start)."""

@@ -305,11 +305,11 @@ def _check_run(run: dict) -> None:
     assert math.degrees(m["theta2_peak"]) < 25.0
     assert math.degrees(diag["whole_run_theta2_peak"]) < 25.0
     # On the wall clock the compensation is not what the simulated clock measures (0.0345): the
-    # IMU frames' jitter can make the do-no-harm supervisor take the authority away at the
-    # standstill before the braking and give it back late (docs/SUPERVISOR.md, "On the wall
-    # clock"): 0.035-0.12 in most runs, 0.24-0.28 in some. The bound here is the object's: it
-    # does not slide (mu_s 0.3), and the tray does better than the flat one (0.41).
-    assert m["mu_peak"] is not None and m["mu_peak"] < 0.3
+    # firmware wakes late and drains frames late on a loaded machine. 0.040-0.079 in 10 runs
+    # (the flat tray: 0.41). Before the emulator stamped its frames itself (the bus server's
+    # late stamps split IMU samples and shook the supervisor's predictions, docs/SUPERVISOR.md
+    # "On the wall clock") some runs measured 0.24-0.28.
+    assert m["mu_peak"] is not None and m["mu_peak"] < 0.2
     assert not m["slid"] and not m["tipped"] and not m["lifted"]
 
 
@@ -343,8 +343,10 @@ def test_6dof_firmware_and_3d_emulator_as_separate_processes(processes, tmp_path
     assert summary["model"] == "3-D" and summary["planner"] == "fmpa3d" and summary["scenario"] == "turn"
     assert summary["diagnostics"]["bringup_complete"]
     assert math.degrees(m["tilt_peak_rad"]) > 5.0 and m["stroke_peak_m"] < 0.1
-    # better than the flat tray on the turn (0.306); measured 0.185 here (jitter, skipped ticks),
-    # 0.071 in the lockstep HIL
+    # better than the flat tray on the turn (0.306): 0.045-0.138 in 10 runs here (late wake-ups,
+    # skipped ticks), 0.048 in the lockstep HIL. Before the emulator computed its IMU readings
+    # in one vectorised call and stamped its frames itself, 0.15-0.55 (a 100 ms stall every half
+    # second; the bus server's late stamps split IMU samples)
     assert m["mu_peak"] is not None and m["mu_peak"] < 0.306
 
 

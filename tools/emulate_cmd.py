@@ -197,9 +197,10 @@ class Emulator:
                 msg = self.bus.recv(timeout=0.0)
         return outcome
 
-    IMU_CHUNK_S = 0.25
-    """3-D world: the IMU's readings are computed this far ahead, a chunk at a time
-    (:meth:`hil.harness.HilWorld.precompute_imu3d`; about 1 ms each one by one)."""
+    IMU_CHUNK_S = 0.1
+    """3-D world: the IMU's readings are computed up to two chunks ahead, a chunk at a time
+    (:meth:`hil.harness.HilWorld.precompute_imu3d`, one vectorised call of about 1 ms; one by
+    one they cost about 0.6 ms each)."""
 
     def _imu_ahead(self, now: float) -> None:
         if self.world.is_3d and now + self.IMU_CHUNK_S > self.imu_ahead_s:
@@ -303,7 +304,7 @@ def _run(args: argparse.Namespace) -> int:
                     "firmware with [firmware] motion = \"3d\" (a 6-DOF planner) to compensate it",
                     scenario.name)
     try:
-        bus = open_bus_from_args(args, config=config.bus)
+        bus = open_bus_from_args(args, config=config.bus, **_bus_keeps_sender_stamps(args, config))
     except BusOpenError as exc:
         log.error("%s", exc)
         return EXIT_BUS
@@ -432,15 +433,40 @@ def _run(args: argparse.Namespace) -> int:
             log.exception("bus shutdown failed")
 
 
+def _bus_keeps_sender_stamps(args: argparse.Namespace, config) -> dict:
+    """``preserve_timestamps=True`` for the buses that would otherwise restamp what the emulator
+    sends (python-can's ``virtual``, and ``remote``, whose server opens a ``virtual`` bus with
+    the client's settings); nothing for a real interface, whose adapter stamps the frames."""
+    from hal.canbus import BusOpenError, bus_options_from_args, resolve_bus_config
+
+    try:
+        interface = resolve_bus_config(config=config.bus, **bus_options_from_args(args)).get("interface")
+    except BusOpenError:  # open_bus_from_args reports it
+        return {}
+    return {"preserve_timestamps": True} if interface in ("virtual", "remote") else {}
+
+
 class _StampingBus:
-    """What HilWorld sends goes to the real bus; the emulator logs it (HIL time of sending)."""
+    """What HilWorld sends goes to the real bus; the emulator logs it (HIL time of sending).
+
+    Each frame leaves stamped with the instant the world put it on the wire (its due time, HIL
+    time, carried onto the wall clock's epoch as ``time.time()`` reads), the way a CAN
+    adapter's hardware stamp would be, and the bus keeps it (``preserve_timestamps``, see
+    :func:`_bus_keeps_sender_stamps`). Otherwise a bus server in another process stamps the
+    frame when it gets round to it: on a loaded machine tens of ms late, and an IMU's ACC and
+    ARI of one sample further apart than the firmware's pairing window (13 % of the samples were
+    dropped as unpaired), an artefact no real bus has. A frame without a stamp gets the time of
+    sending."""
 
     def __init__(self, bus: can.BusABC, clock, emulator) -> None:
         self._bus = bus
         self._clock = clock
         self.emulator = emulator
+        self._epoch_s = time.time() - clock.now()   # wall-clock epoch at HIL time 0
 
     def send(self, msg: can.Message, timeout=None) -> None:
+        t_due = msg.timestamp
+        msg.timestamp = self._epoch_s + t_due if t_due > 0.0 else time.time()
         self._bus.send(msg, timeout)
         if self.emulator is not None:
             self.emulator._log(msg, self._clock.now(), rx=False)
