@@ -34,8 +34,10 @@ A refused or missing drive at bring-up, legs outside the stroke or far from neut
 before anything moved. A drive fault statusword, an EMCY, a lost heartbeat, lost drive
 feedback, a following error (bit 13, or the actual outside the following window too long), a
 drive ignoring its target (bit 12) or an internal error -> FAULT: every leg brakes within its jerk limit, then holds or ramps to
-neutral (``safe_state``). A stale IMU in ACTIVE is no fault: the reference brakes to rest and
-holds for ``imu_hold_s``, then ramps to neutral; it resumes when fresh readings return.
+neutral (``safe_state``). A short IMU gap in ACTIVE is bridged: the planner keeps running on
+the estimator's extrapolation (mode "coast") until the last reading is ``imu_coast_s`` old. A
+stale IMU (older than that) is no fault either: the reference brakes to rest and holds for
+``imu_hold_s``, then ramps to neutral; it resumes when fresh readings return.
 
 The dependency rule of ARCHITECTURE.md (firmware_py imports only numpy/scipy/filterpy/ruckig)
 holds for the algorithm modules; this application module also imports ``hal`` and ``bus``.
@@ -145,9 +147,21 @@ class FirmwareParams:
     inverse kinematics, docs/HIL3D.md); "auto": "3d" for a planner that only exists in 6-DOF
     (fmpa3d, mpc3d), else "planar". ``aac hil`` on a 3-D scenario sets "3d"."""
     imu_max_age_s: float = 0.02
-    """An IMU reading older than this is stale (3 ms latency + 3 lost samples)."""
+    """An IMU reading older than this is late (3 ms latency + 3 lost samples): the firmware
+    coasts on the estimator's extrapolation (mode "coast", counter ``imu_coast``) up to
+    ``imu_coast_s``."""
+    imu_coast_s: float = 0.1
+    """An IMU reading older than this is stale: the reference brakes to rest and holds (mode
+    "hold"). Between ``imu_max_age_s`` and this the planner keeps running on the estimate
+    extrapolated from the last reading, so that a short gap in the frames (lost frames, a
+    stalled gateway) neither jolts the tray to rest nor restarts the planner. HIL, seeds 5-7,
+    30 ms gaps at five points of the manoeuvre, mean mu_peak: horizontal 0.124 -> 0.036, wave
+    0.230 -> 0.036 (no gap 0.033 / 0.036; docs/IMU.md "Gaps in the frames").
+    ``imu_coast_s = imu_max_age_s`` switches coasting off; must be >= ``imu_max_age_s``."""
     imu_hold_s: float = 0.5
-    """With a stale IMU the platform holds this long, then ramps to neutral."""
+    """With a late IMU (older than ``imu_max_age_s``) the platform coasts, then holds, this
+    long in all (the coast is part of it: the ramp's start does not move with
+    ``imu_coast_s``), then ramps to neutral."""
     heartbeat_timeout_s: float = 0.35
     """A drive heartbeat older than this is lost (3.5 heartbeat periods of 100 ms)."""
     feedback_timeout_s: float = 0.05
@@ -309,6 +323,11 @@ class FirmwareParams:
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not (math.isfinite(value) and value > 0):
                 raise ValueError(f"firmware.{name} must be a finite number > 0, got {value!r}")
+        c = self.imu_coast_s
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) \
+                or c < self.imu_max_age_s:
+            raise ValueError("firmware.imu_coast_s must be a finite number >= imu_max_age_s "
+                             f"({self.imu_max_age_s!r}), got {c!r}")
         for name in ("lead_adaptation_window_s",):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -497,8 +516,9 @@ class FirmwareConfig:
 class CycleReport(NamedTuple):
     """What one cycle did.
 
-    mode: "unconfigured", "configured", "activating", "track", "hold" (stale IMU, reference
-    braked), "ramp" (stale IMU, ramp to neutral), "stopping", "safe" (FAULT motion),
+    mode: "unconfigured", "configured", "activating", "track", "coast" (tracking on the
+    extrapolated estimate through a short IMU gap), "hold" (stale IMU, reference braked),
+    "ramp" (stale IMU, ramp to neutral), "stopping", "safe" (FAULT motion),
     "finalized". setpoint_m: the leg positions sent this cycle (None if no RPDO was sent).
     reference_q2: the planar reference (y2, z2, theta2) (None outside ACTIVE).
     """
@@ -679,6 +699,7 @@ class Firmware:
         self._stop_requested = False
         self._stop_final = False
         self._t_stale_since: float | None = None
+        self._t_late_since: float | None = None   # first cycle of the current coast
         self._was_tracking = False
         self._last_estimate = None
         self._last_f_base = (0.0, 0.0)
@@ -691,6 +712,8 @@ class Firmware:
         self.overruns = 0
         self.skipped_deadlines = 0
         self.stale_cycles = 0
+        self.coast_cycles = 0
+        self._coasting = False
         self.imu_out_of_order = 0
         self.planner_errors = 0
         self.cycle_exceptions = 0
@@ -965,7 +988,9 @@ class Firmware:
                            setpoint, reference, total)
 
     def _estimate(self, now: float) -> bool:
-        """Fuse new IMU readings; True when a fresh estimate for now + lookahead is available."""
+        """Fuse new IMU readings; True when an estimate for now + lookahead is available: from a
+        reading at most ``imu_max_age_s`` old, or (``self._coasting``) extrapolated from one at
+        most ``imu_coast_s`` old."""
         est = self.estimator
         bias = self.imu_bias
         if self.imu.has_new():
@@ -989,8 +1014,15 @@ class Firmware:
                     est.shift(fc[1] - f3[1], fc[2] - f3[2], wc[0] - w3[0])
                 est.update(r.t_sample_s, (fc[1], fc[2]), wc[0])
         latest = self.imu.latest
-        fresh = latest is not None and est.is_initialised and bias.usable and not latest.is_stale(
-            now + self._backlog_cycles * self.dt_s, self.params.imu_max_age_s)
+        fresh = False
+        self._coasting = False
+        if latest is not None and est.is_initialised and bias.usable:
+            t_age = now + self._backlog_cycles * self.dt_s
+            if not latest.is_stale(t_age, self.params.imu_max_age_s):
+                fresh = True
+            elif not latest.is_stale(t_age, self.params.imu_coast_s):
+                fresh = self._coasting = True
+                self.coast_cycles += self.lifecycle.state is FirmwareState.ACTIVE
         if fresh and self.is_3d:
             t_pred = max(now + self.lookahead_s, est.t_filter_s)
             e = est.estimate_at(t_pred)
@@ -1090,6 +1122,7 @@ class Firmware:
         self._predicting = False
         self._activating = False
         self._t_stale_since = None
+        self._t_late_since = None
         self._was_tracking = False
         self.lifecycle.transition(FirmwareState.ACTIVE, now, "all drives operation enabled")
         self._mode = "hold"
@@ -1137,8 +1170,14 @@ class Firmware:
                     if self.realisation is not None:
                         self.realisation.reset(state.q.tolist())
                 self._was_tracking = True
+            if self._coasting:   # the hold's time counts from the first late reading
+                if self._t_late_since is None:
+                    self._t_late_since = now
+                self._mode = "coast"
+            else:
+                self._t_late_since = None
+                self._mode = "track"
             self._t_stale_since = None
-            self._mode = "track"
             e = self._last_estimate
             if self.is_3d:
                 u3 = VehicleInput3D(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2,
@@ -1166,7 +1205,8 @@ class Firmware:
         else:
             self._was_tracking = False
             if self._t_stale_since is None:
-                self._t_stale_since = now
+                self._t_stale_since = now if self._t_late_since is None else self._t_late_since
+                self._t_late_since = None
             if now - self._t_stale_since < p.imu_hold_s:
                 self._mode = "hold"
                 np.clip(-state.qd / dt, -self._qdd_max, self._qdd_max, out=qdd)
@@ -1342,14 +1382,14 @@ class Firmware:
         self._t_next_status = now + period if self._t_next_status == -math.inf or \
             now - self._t_next_status > period else self._t_next_status + period
         mu = None
-        if fresh and self.state is FirmwareState.ACTIVE and self._mode == "track" and self.is_3d:
+        if fresh and self.state is FirmwareState.ACTIVE and self._mode in ("track", "coast") and self.is_3d:
             s = self.limiter.state
             e = self._last_estimate
             c = self._contact3(self._last_f_base, e.omega1_rad_s.tolist(), e.alpha1_rad_s2.tolist(),
                                s.q.tolist(), s.qd.tolist(), (0.0,) * 6)
             if math.isfinite(c[3]) and c[2] > 0.0:
                 mu = min(c[3], 65.534)
-        elif fresh and self.state is FirmwareState.ACTIVE and self._mode == "track":
+        elif fresh and self.state is FirmwareState.ACTIVE and self._mode in ("track", "coast"):
             s = self.limiter.state
             e = self._last_estimate
             fy, fz = self._last_f_base
@@ -1379,6 +1419,7 @@ class Firmware:
             "overruns": self.overruns,
             "skipped_deadlines": self.skipped_deadlines,
             "stale": self.stale_cycles,
+            "imu_coast": self.coast_cycles,
             "imu_rejected": self.imu.rejected,
             "imu_out_of_order": self.imu_out_of_order,
             "estimator_gated": self.estimator.rejected_count,

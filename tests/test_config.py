@@ -154,6 +154,8 @@ def test_integer_is_accepted_for_a_float():
     ("[scenario.wave]\nn_waves = 0\n", ["scenario.wave.n_waves"]),
     ("[simulation]\ndt_s = 1.0\n", ["simulation.dt_s"]),
     ("[simulation]\ndt_s = nan\n", ["simulation.dt_s"]),
+    ("[firmware]\nimu_coast_s = 0.01\n", ["firmware.imu_coast_s", "imu_max_age_s"]),
+    ("[firmware]\nimu_max_age_s = 0.2\n", ["firmware.imu_coast_s"]),
 ])
 def test_bad_value_names_the_key(tmp_path, text, names):
     """Values the dataclasses' own validation refuses are ConfigErrors at load time (not later, in

@@ -47,6 +47,8 @@ def runs():
         out[name] = run_fault(name, cfg, seed=0, t_inject_s=T_INJECT, window_s=WINDOW)
     out["drive_emcy_fault_hold"] = run_fault("drive_emcy_fault", short_config(safe_state="hold"),
                                              t_inject_s=T_INJECT, window_s=WINDOW)
+    out["imu_gap_no_coast"] = run_fault("imu_gap", short_config(imu_coast_s=FW.imu_max_age_s),
+                                        t_inject_s=T_INJECT, window_s=WINDOW)
     print(f"\nfault campaign (short scenario): {len(out)} runs in {time.perf_counter() - started:.1f} s")
     print(campaign_table([out["baseline"]] + [out[n] for n in FAULT_NAMES]))
     return out
@@ -87,25 +89,49 @@ def test_baseline_tracks_within_limits(runs):
 def test_imu_stale_holds_then_ramps_then_tracks_again(runs):
     r = runs["imu_stale"]
     s = r.safe
-    assert s["hold_after_s"] <= FW.imu_max_age_s + 2 * DT         # 20 ms max age + a cycle
-    assert s["ramp_after_s"] - s["hold_after_s"] == pytest.approx(FW.imu_hold_s, abs=DT + 1e-9)
+    # it coasts on the extrapolated estimate until the last reading is imu_coast_s old
+    assert FW.imu_coast_s - 2 * DT <= s["hold_after_s"] <= FW.imu_coast_s + 2 * DT
+    coasting = modes_after(r)[int(round((FW.imu_max_age_s + 2 * DT) / DT)):
+                              int(round((FW.imu_coast_s - 2 * DT) / DT))]
+    assert coasting and set(coasting) == {"coast"}
+    # imu_hold_s counts from the first late reading: the coast is part of it
+    assert s["ramp_after_s"] == pytest.approx(FW.imu_max_age_s + FW.imu_hold_s, abs=2 * DT)
     assert s["track_again_after_s"] == pytest.approx(0.8, abs=0.02)   # the frames are back
     i0 = int(np.searchsorted(r.t_s, r.t_inject_s + s["hold_after_s"] + 0.1))
     i1 = int(np.searchsorted(r.t_s, r.t_inject_s + s["ramp_after_s"] - 1e-9))
     assert np.ptp(r.reference[i0:i1], axis=0).max() < 1e-3           # braked, holding
     assert all(st is FirmwareState.ACTIVE for st in r.states[i0:i1])   # stale is no fault
-    assert r.counters_delta()["stale"] >= 0.8 / DT - 10
+    d = r.counters_delta()
+    assert d["imu_coast"] >= (FW.imu_coast_s - FW.imu_max_age_s) / DT - 3
+    assert d["stale"] >= (0.8 - FW.imu_coast_s) / DT - 10
+    assert_within_limits(r)
+
+
+def test_a_short_imu_gap_is_coasted_through(runs):
+    """60 ms without frames (< imu_coast_s): the planner keeps running on the estimator's
+    extrapolation; no hold, no restart. Here, mid-acceleration, the extrapolation misses the
+    motion's change (mu 0.091, no gap 0.022), but the hold and restart it replaces cost more
+    (0.130); at 0.7, 1.3, 1.6 and 2.0 s the coasted gap measured the same as no gap (0.022 -
+    0.034), the hold 0.034 - 0.123."""
+    r, b, off = runs["imu_gap"], runs["baseline"], runs["imu_gap_no_coast"]
+    assert "hold_after_s" not in r.safe and r.outcome == "n/a: loop continues"
+    assert set(modes_after(r)) <= {"track", "coast", "stopping"}
+    d = r.counters_delta()
+    assert (0.06 - FW.imu_max_age_s) / DT - 2 <= d["imu_coast"] <= 0.06 / DT and "stale" not in d
+    assert off.safe["hold_after_s"] <= FW.imu_max_age_s + 2 * DT   # coasting off: the old hold
+    assert b.window_metrics["mu_peak"] < r.window_metrics["mu_peak"] < off.window_metrics["mu_peak"]
+    assert not r.window_metrics["slid"]
     assert_within_limits(r)
 
 
 def test_imu_lost_holds_then_ramps_to_neutral(runs):
     r = runs["imu_lost"]
     s = r.safe
-    assert s["hold_after_s"] <= FW.imu_max_age_s + 2 * DT
-    assert s["ramp_after_s"] - s["hold_after_s"] == pytest.approx(FW.imu_hold_s, abs=DT + 1e-9)
+    assert FW.imu_coast_s - 2 * DT <= s["hold_after_s"] <= FW.imu_coast_s + 2 * DT
+    assert s["ramp_after_s"] == pytest.approx(FW.imu_max_age_s + FW.imu_hold_s, abs=2 * DT)
     assert s["neutral_after_s"] is not None and s.get("track_again_after_s") is None
     modes = modes_after(r)
-    assert set(modes) <= {"track", "hold", "ramp", "stopping", "configured"}
+    assert set(modes) <= {"track", "coast", "hold", "ramp", "stopping", "configured"}
     assert "track" not in modes[5:]
     i = int(np.searchsorted(r.t_s, r.t_inject_s + s["neutral_after_s"]))
     assert np.nanmax(np.abs(r.reference[i:])) < 1e-3       # (NaN: CONFIGURED after the stop)
@@ -117,7 +143,7 @@ def test_imu_out_of_range_is_detected_and_treated_as_lost(runs):
     r = runs["imu_out_of_range"]
     d = r.counters_delta()
     assert d["imu_rejected_out_of_range"] == 20                      # 0.1 s at 200 Hz, every one
-    assert r.safe["hold_after_s"] <= FW.imu_max_age_s + 2 * DT       # lost: the reference holds
+    assert r.safe["hold_after_s"] <= FW.imu_coast_s + 2 * DT        # lost: coast, then hold
     assert r.safe["track_again_after_s"] == pytest.approx(0.1, abs=0.02)
     assert r.states[-1] is not FirmwareState.FAULT and "fault_after_s" not in r.safe
     assert_within_limits(r)
@@ -130,7 +156,7 @@ def test_imu_stuck_is_detected_and_treated_as_lost(runs):
     # the last good sample and the first stuck_samples - 2 repeats pass (a still vehicle could
     # give them), the rest of the 100 are rejected; then the reference holds
     assert d["imu_rejected_stuck"] == 0.5 * 200 - (p.stuck_samples - 2)
-    assert r.safe["hold_after_s"] == pytest.approx((p.stuck_samples - 1) / 200 + FW.imu_max_age_s, abs=0.015)
+    assert r.safe["hold_after_s"] == pytest.approx((p.stuck_samples - 1) / 200 + FW.imu_coast_s, abs=0.015)
     assert r.safe["track_again_after_s"] == pytest.approx(0.5, abs=0.02)
     assert_within_limits(r)
 

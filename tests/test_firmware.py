@@ -270,15 +270,19 @@ def test_stale_imu_holds_then_ramps_to_neutral_then_resumes():
         rig.step(700)
         modes = [r.mode for r in rig.reports[n0:]]
         stale_at = modes.index("hold")
-        assert stale_at <= 5                                  # 20 ms max age + one cycle
+        # it coasts on the extrapolated estimate until the last reading is imu_coast_s old
+        coast_at = modes.index("coast")
+        assert coast_at <= 5                                  # 20 ms max age + one cycle
+        assert stale_at == pytest.approx(coast_at + (FirmwareParams().imu_coast_s - FirmwareParams().imu_max_age_s) / DT, abs=1)
+        assert set(modes[coast_at:stale_at]) == {"coast"}
         ramp_at = modes.index("ramp")
-        assert ramp_at - stale_at == pytest.approx(0.2 / DT, abs=1)
+        assert ramp_at - coast_at == pytest.approx(0.2 / DT, abs=1)   # imu_hold_s, coast included
         assert set(modes[stale_at:ramp_at]) == {"hold"} and set(modes[ramp_at:]) == {"ramp"}
         hold = np.array([r.reference_q2 for r in rig.reports[n0 + stale_at + 20:n0 + ramp_at]])
         assert np.ptp(hold, axis=0).max() < 1e-3            # braked to rest, holding
         assert np.abs(rig.reports[-1].reference_q2).max() < 1e-3
         assert rig.reports[-1].setpoint_m == pytest.approx(rig.fw.neutral_legs, abs=2e-4)
-        assert rig.fw.state is FirmwareState.ACTIVE and rig.fw.counters["stale"] >= 690
+        assert rig.fw.state is FirmwareState.ACTIVE and rig.fw.counters["stale"] >= 675
         t, targets, _ = rig.drives.setpoints()
         assert_within_leg_limits(t, targets)
         rig.imu_on = True

@@ -6,8 +6,9 @@ the fault injected mid-manoeuvre (``t_inject_s`` of scenario time, default 2.0 s
 vehicle's acceleration, 1 s after it started). Every run uses the same seed, so the runs differ by
 the fault alone. Per fault the campaign reports
 
-- the time from injection to the safe state: for IMU faults the reference braked to rest and
-  holding ("hold"), then the ramp to neutral; for drive faults the lifecycle's FAULT (every leg
+- the time from injection to the safe state: for IMU faults the coast on the estimator's
+  extrapolation (up to ``firmware.imu_coast_s``), the reference braked to rest and holding
+  ("hold"), then the ramp to neutral; for drive faults the lifecycle's FAULT (every leg
   brakes within its jerk limit), the legs at rest, and the end of the ramp to neutral (or the
   hold); for tolerated faults "n/a: loop continues" and the evidence (counters, the rate held);
 - the largest limit violation of the commanded setpoints, from the RPDO1 targets the firmware
@@ -20,7 +21,8 @@ the fault alone. Per fault the campaign reports
   slid / tipped / lifted (the world form of the model, the HIL's truth), with the baseline's in
   the same window for comparison.
 
-The faults (:data:`FAULTS`): the IMU stale (frames stop for a while), lost for good, implausible
+The faults (:data:`FAULTS`): the IMU stale (frames stop for a while), a short gap in its frames
+(the firmware coasts on the estimate), lost for good, implausible
 (out-of-range values, stuck values, a spike); a drive's heartbeat lost, an EMCY with a fault
 statusword, a drive stuck (following error); send failures and a full bus (the firmware's bus is
 wrapped so that ``send`` raises ``can.CanOperationError`` for a window: shorter and longer than
@@ -420,6 +422,8 @@ def _flood(duration, budget=None, factor=10.0):
 FAULTS: tuple[FaultSpec, ...] = (
     FaultSpec("imu_stale", "IMU stale: frames stop for 0.8 s", "hold", _imu_stale(0.8),
               "no ACC/ARI for 0.8 s (> imu_hold_s 0.5 s), then they return"),
+    FaultSpec("imu_gap", "IMU frames lost for 60 ms", "tolerated", _imu_stale(0.06),
+              "no ACC/ARI for 60 ms (< imu_coast_s 0.1 s): the planner coasts on the estimate"),
     FaultSpec("imu_lost", "IMU lost for good", "hold", _imu_lost, "no ACC/ARI from t on"),
     FaultSpec("imu_out_of_range", "IMU implausible: out of range for 0.1 s", "hold",
               _imu_out_of_range(0.1), "f_y +60 m/s^2, saturating at 4 g (> 39 m/s^2)"),
@@ -742,7 +746,7 @@ def _time_to_safe(run: FaultRun) -> str:
 _EVIDENCE_KEYS = ("imu_rejected_out_of_range", "imu_rejected_stuck", "imu_rejected_jump",
                   "imu_rejected_not_available", "unknown_frames", "malformed_frames", "error_frames",
                   "send_failures", "overruns", "skipped_deadlines", "drain_limit_hits",
-                  "ignored_frames", "stale")
+                  "ignored_frames", "imu_coast", "stale")
 
 
 def _evidence(run: FaultRun) -> str:

@@ -161,7 +161,9 @@ class FirmwareRunner:
         mode = self.fw.mode
         if mode != self._mode:
             if self._mode is not None and mode not in ("stopping", "safe", "finalized"):
-                log.info("mode %s -> %s", self._mode, mode)
+                # a late IMU frame makes a cycle of coasting: counted (imu_coast), not logged
+                quiet = {self._mode, mode} == {"track", "coast"}
+                log.log(logging.DEBUG if quiet else logging.INFO, "mode %s -> %s", self._mode, mode)
             self._mode = mode
 
     # ------------------------------------------------------------------ phases
