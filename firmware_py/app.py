@@ -79,7 +79,7 @@ from .platform3d import Platform3DLimits, ScalarLegChecker3D, ScalarPlatform3DLi
 from .filters import lowpass2
 from .identification import DrivePredictor
 from .supervisor import (AuthoritySupervisor, BandSplit, SupervisorParams, TrayRealisation, blend_target,
-                         fast_band_params)
+                         ease_in_target, fast_band_params)
 from .trajectory import (BandLimitedInverse, DriveEqualizer, LagCompensator, LeadAdapter, LegLimits,
                          SetpointGenerator)
 
@@ -162,6 +162,12 @@ class FirmwareParams:
     """With a late IMU (older than ``imu_max_age_s``) the platform coasts, then holds, this
     long in all (the coast is part of it: the ramp's start does not move with
     ``imu_coast_s``), then ramps to neutral."""
+    imu_resume_s: float = 0.6
+    """When tracking resumes after a hold or ramp (the IMU was stale), the tray is eased from
+    where it stands onto the planner's reference over this long [s]
+    (``supervisor.ease_in_target``; the planner runs on its own reference, as under the
+    supervisor; 0: the planner drives the tray directly from the first cycle). Only with the
+    do-no-harm supervisor configured for the planner (it keeps that reference)."""
     heartbeat_timeout_s: float = 0.35
     """A drive heartbeat older than this is lost (3.5 heartbeat periods of 100 ms)."""
     feedback_timeout_s: float = 0.05
@@ -323,6 +329,9 @@ class FirmwareParams:
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not (math.isfinite(value) and value > 0):
                 raise ValueError(f"firmware.{name} must be a finite number > 0, got {value!r}")
+        r = self.imu_resume_s
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not (math.isfinite(r) and r >= 0):
+            raise ValueError(f"firmware.imu_resume_s must be a finite number >= 0, got {r!r}")
         c = self.imu_coast_s
         if isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) \
                 or c < self.imu_max_age_s:
@@ -700,6 +709,7 @@ class Firmware:
         self._stop_final = False
         self._t_stale_since: float | None = None
         self._t_late_since: float | None = None   # first cycle of the current coast
+        self._resume: tuple[float, list] | None = None   # (time, pose) of a resume being eased in
         self._was_tracking = False
         self._last_estimate = None
         self._last_f_base = (0.0, 0.0)
@@ -1155,6 +1165,10 @@ class Firmware:
             self._ramp_command(state, qdd)
         elif fresh:
             if not self._was_tracking:
+                # back from a hold or ramp: ease the tray onto the planner's reference
+                self._resume = (now, state.q.tolist()) if (
+                    self._t_stale_since is not None and p.imu_resume_s > 0.0
+                    and self.supervisor is not None) else None
                 self.planner.reset(dt)
                 for lead_filter in self._lead_filters or ():
                     lead_filter.reset(0.0)  # forget the hold or ramp motion: tracking starts afresh
@@ -1200,7 +1214,7 @@ class Firmware:
                 self.planner_errors += 1
                 command = np.zeros(qdd.shape[0])
             if self.supervisor is not None:
-                command = self._supervise(command, state, e)
+                command = self._supervise(command, state, e, now)
             qdd[:] = command
         else:
             self._was_tracking = False
@@ -1275,7 +1289,8 @@ class Firmware:
     """Bandwidth [Hz] of the PD with which the limiter's reference tracks k times the planner's
     (the remainder the product's exact derivatives leave: integration, clamping)."""
 
-    def _supervise(self, command: np.ndarray, state: PlanarMotion | Motion6, e: Any) -> np.ndarray:
+    def _supervise(self, command: np.ndarray, state: PlanarMotion | Motion6, e: Any,
+                   now: float) -> np.ndarray:
         """The do-no-harm supervisor's cycle (planar or 6-DOF): the planner's command moves its
         own reference (the shadow limiter); mu on that reference as the drives will realise it
         and on the flat tray (the planar vehicle form, or the 3-D one's |f_t| / f_n) set the
@@ -1316,7 +1331,7 @@ class Firmware:
             x, xd, xdd = self.band_split.step(q_s)
             full = k == 1.0 and sup.k_rate == 0.0 and sup.k_acc == 0.0 \
                 and k_f == 1.0 and fast.k_rate == 0.0 and fast.k_acc == 0.0
-        if full and state.q.tolist() == q_s and state.qd.tolist() == qd_s:
+        if full and self._resume is None and state.q.tolist() == q_s and state.qd.tolist() == qd_s:
             return command   # full authority, on the planner's reference: exactly its command
         if fast is None:
             tq, tqd, tqdd = blend_target(k, sup.k_rate, sup.k_acc, q_s, qd_s, qdd_s)
@@ -1332,6 +1347,13 @@ class Firmware:
             tq = [a + b for a, b in zip(sq, fq)]
             tqd = [a + b for a, b in zip(sqd, fqd)]
             tqdd = [a + b for a, b in zip(sqdd, fqdd)]
+        if self._resume is not None:
+            t_resume, q0 = self._resume
+            elapsed = now - t_resume
+            if elapsed >= self.params.imu_resume_s:
+                self._resume = None
+            else:
+                tq, tqd, tqdd = ease_in_target(elapsed, self.params.imu_resume_s, q0, tq, tqd, tqdd)
         wn = 2.0 * math.pi * self.SUPERVISOR_TRACK_HZ
         q, qd = state.q.tolist(), state.qd.tolist()
         return np.array([tqdd[i] + wn * wn * (tq[i] - q[i]) + 2.0 * wn * (tqd[i] - qd[i])

@@ -421,6 +421,26 @@ def blend_target(k: float, k_rate: float, k_acc: float, q, qd, qdd) -> tuple[lis
     return tq, tqd, tqdd
 
 
+def ease_in_target(elapsed_s: float, duration_s: float, q0, q, qd, qdd) -> tuple[list, list, list]:
+    """The reference eased from the fixed pose ``q0`` onto the target (q, qd, qdd) over
+    ``duration_s`` [s]: q0 + w (q - q0) with the quintic smoothstep w(elapsed / duration) (w, w'
+    and w'' are 0 at the start and w = 1, w' = w'' = 0 at the end: no step in acceleration
+    either side) and its exact derivatives. After ``duration_s`` it is the target itself.
+    Used when tracking resumes after a hold: the planner's catch-up from where the hold left
+    the tray runs on its own reference and the tray is brought onto it smoothly."""
+    if elapsed_s >= duration_s:
+        return list(q), list(qd), list(qdd)
+    u = max(elapsed_s, 0.0) / duration_s
+    w = u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+    w_d = 30.0 * u * u * (1.0 - u) * (1.0 - u) / duration_s
+    w_dd = 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u) / (duration_s * duration_s)
+    e = [a - b for a, b in zip(q, q0)]
+    tq = [b + w * x for b, x in zip(q0, e)]
+    tqd = [w * v + w_d * x for x, v in zip(e, qd)]
+    tqdd = [w * a + 2.0 * w_d * v + w_dd * x for x, v, a in zip(e, qd, qdd)]
+    return tq, tqd, tqdd
+
+
 class SecondOrderLag:
     """n independent copies of x'' = w^2 (u - x) - 2 zeta w x' (``f_hz``, ``damping``), exact
     zero-order-hold discretisation at ``rate_hz``. :meth:`step` returns (x, x', x'') at this

@@ -47,7 +47,9 @@ def runs():
         out[name] = run_fault(name, cfg, seed=0, t_inject_s=T_INJECT, window_s=WINDOW)
     out["drive_emcy_fault_hold"] = run_fault("drive_emcy_fault", short_config(safe_state="hold"),
                                              t_inject_s=T_INJECT, window_s=WINDOW)
-    out["imu_gap_no_coast"] = run_fault("imu_gap", short_config(imu_coast_s=FW.imu_max_age_s),
+    out["imu_stuck_abrupt_resume"] = run_fault("imu_stuck", short_config(imu_resume_s=0.0),
+                                               t_inject_s=T_INJECT, window_s=WINDOW)
+    out["imu_gap_no_coast"] = run_fault("imu_gap", short_config(imu_coast_s=FW.imu_max_age_s, imu_resume_s=0.0),
                                         t_inject_s=T_INJECT, window_s=WINDOW)
     print(f"\nfault campaign (short scenario): {len(out)} runs in {time.perf_counter() - started:.1f} s")
     print(campaign_table([out["baseline"]] + [out[n] for n in FAULT_NAMES]))
@@ -110,9 +112,9 @@ def test_imu_stale_holds_then_ramps_then_tracks_again(runs):
 def test_a_short_imu_gap_is_coasted_through(runs):
     """60 ms without frames (< imu_coast_s): the planner keeps running on the estimator's
     extrapolation; no hold, no restart. Here, mid-acceleration, the extrapolation misses the
-    motion's change (mu 0.091, no gap 0.022), but the hold and restart it replaces cost more
-    (0.130); at 0.7, 1.3, 1.6 and 2.0 s the coasted gap measured the same as no gap (0.022 -
-    0.034), the hold 0.034 - 0.123."""
+    motion's change (mu 0.091, no gap 0.022), but the hold and abrupt restart it replaces cost
+    more (0.130; 0.085 with the restart eased in, imu_resume_s); at 0.7, 1.3, 1.6 and 2.0 s the
+    coasted gap measured the same as no gap (0.022 - 0.034), the hold 0.034 - 0.123."""
     r, b, off = runs["imu_gap"], runs["baseline"], runs["imu_gap_no_coast"]
     assert "hold_after_s" not in r.safe and r.outcome == "n/a: loop continues"
     assert set(modes_after(r)) <= {"track", "coast", "stopping"}
@@ -158,6 +160,18 @@ def test_imu_stuck_is_detected_and_treated_as_lost(runs):
     assert d["imu_rejected_stuck"] == 0.5 * 200 - (p.stuck_samples - 2)
     assert r.safe["hold_after_s"] == pytest.approx((p.stuck_samples - 1) / 200 + FW.imu_coast_s, abs=0.015)
     assert r.safe["track_again_after_s"] == pytest.approx(0.5, abs=0.02)
+    assert_within_limits(r)
+
+
+def test_tracking_resumes_eased_in_after_a_hold(runs):
+    """After the stuck IMU's hold the tray is brought onto the planner's reference over
+    imu_resume_s instead of being driven by the planner's catch-up from the first cycle."""
+    r, abrupt, b = runs["imu_stuck"], runs["imu_stuck_abrupt_resume"], runs["baseline"]
+    for run in (r, abrupt):
+        assert run.safe["track_again_after_s"] == pytest.approx(0.5, abs=0.02)
+    print(f"stuck IMU, mu_peak in the window: eased {r.window_metrics['mu_peak']:.3f}, abrupt "
+          f"{abrupt.window_metrics['mu_peak']:.3f}, no fault {b.window_metrics['mu_peak']:.3f}")
+    assert r.window_metrics["mu_peak"] < abrupt.window_metrics["mu_peak"]
     assert_within_limits(r)
 
 

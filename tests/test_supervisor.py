@@ -11,7 +11,7 @@ import pytest
 from firmware_py.app import FirmwareParams
 from firmware_py.filters import lowpass2
 from firmware_py.supervisor import (AuthoritySupervisor, BandSplit, SupervisorParams, TrayRealisation, blend_target,
-                                   fast_band_params)
+                                   ease_in_target, fast_band_params)
 from firmware_py.trajectory import LagCompensator
 from tools.config import ConfigError, config_from_dict
 
@@ -143,6 +143,35 @@ def test_uncertain_fast_contribution_is_charged_to_the_compensated_tray():
     for a, b in zip(slow_comp, slow_flat):
         sup.step_forces(float(a), 9.81, float(b), 9.81)
     assert sup.k == 1.0
+
+
+@pytest.mark.parametrize("elapsed", [0.013, 0.1, 0.2, 0.31])
+def test_ease_in_target_is_the_blend_and_its_derivatives(elapsed):
+    """q0 + w(t / T) (q(t) - q0) against finite differences of itself, two coordinates."""
+    duration, h = 0.4, 1e-5
+    q0 = [0.03, -0.3]
+
+    def target(t):
+        return ([0.01 * math.sin(5 * t), -0.2 + 0.1 * t * t], [0.05 * math.cos(5 * t), 0.2 * t],
+                [-0.25 * math.sin(5 * t), 0.2])
+
+    def eased(t):
+        return ease_in_target(t, duration, q0, *target(t))
+
+    (p_lo, _, _), (p0, v0, a0), (p_hi, _, _) = eased(elapsed - h), eased(elapsed), eased(elapsed + h)
+    for i in range(2):
+        assert v0[i] == pytest.approx((p_hi[i] - p_lo[i]) / (2 * h), rel=1e-6, abs=1e-9)
+        assert a0[i] == pytest.approx((p_hi[i] - 2 * p0[i] + p_lo[i]) / h ** 2, rel=1e-3, abs=1e-5)
+
+
+def test_ease_in_target_starts_at_the_pose_at_rest_and_ends_on_the_target():
+    q0, q, qd, qdd = [0.05, -0.3], [0.0, -0.2], [0.1, 0.4], [2.0, -3.0]
+    assert ease_in_target(0.0, 0.4, q0, q, qd, qdd) == (q0, [0.0, 0.0], [0.0, 0.0])
+    assert ease_in_target(0.4, 0.4, q0, q, qd, qdd) == (q, qd, qdd)
+    assert ease_in_target(1.0, 0.4, q0, q, qd, qdd) == (q, qd, qdd)
+    end = ease_in_target(0.4 - 1e-9, 0.4, q0, q, qd, qdd)
+    for got, want in zip(end, (q, qd, qdd)):
+        assert got == pytest.approx(want, abs=1e-6)
 
 
 def test_blend_target_is_the_product_and_its_derivatives():
