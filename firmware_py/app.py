@@ -165,9 +165,9 @@ class FirmwareParams:
     imu_resume_s: float = 0.6
     """When tracking resumes after a hold or ramp (the IMU was stale), the tray is eased from
     where it stands onto the planner's reference over this long [s]
-    (``supervisor.ease_in_target``; the planner runs on its own reference, as under the
-    supervisor; 0: the planner drives the tray directly from the first cycle). Only with the
-    do-no-harm supervisor configured for the planner (it keeps that reference)."""
+    (``supervisor.ease_in_target``; meanwhile the planner runs on its own reference, the
+    shadow limiter, as it always does under the supervisor; 0: the planner drives the tray
+    directly from the first cycle)."""
     heartbeat_timeout_s: float = 0.35
     """A drive heartbeat older than this is lost (3.5 heartbeat periods of 100 ms)."""
     feedback_timeout_s: float = 0.05
@@ -679,14 +679,17 @@ class Firmware:
         self.band_split = None
         self.shadow_limiter = None
         self.realisation = None
-        if sp.supervises(p.planner):
-            self.supervisor = AuthoritySupervisor(sp, self.dt_s)
+        supervised = sp.supervises(p.planner)
+        if supervised or p.imu_resume_s > 0.0:   # the eased restart needs the shadow too
             if self.is_3d:
                 self.shadow_limiter = ScalarPlatform3DLimiter(limits3d, self.limiter.leg_checker)
-                self._contact3_forces = contact_outputs3_scalar_fn(self.model3d)
             else:
                 self.shadow_limiter = ScalarPlatformLimiter(cfg.limits, self.limiter.leg_checker,
                                                             translates=self.planner.translates)
+        if supervised:
+            self.supervisor = AuthoritySupervisor(sp, self.dt_s)
+            if self.is_3d:
+                self._contact3_forces = contact_outputs3_scalar_fn(self.model3d)
             if sp.split_hz > 0.0:   # authority per band: the fast band's own supervisor
                 self.fast_supervisor = AuthoritySupervisor(fast_band_params(sp), self.dt_s)
                 self.band_split = BandSplit(6 if self.is_3d else 3, sp.split_hz, p.rate_hz)
@@ -709,7 +712,7 @@ class Firmware:
         self._stop_final = False
         self._t_stale_since: float | None = None
         self._t_late_since: float | None = None   # first cycle of the current coast
-        self._resume: tuple[float, list] | None = None   # (time, pose) of a resume being eased in
+        self._resume: tuple[float, list, list] | None = None   # a restart being eased in: (time, q, qd)
         self._was_tracking = False
         self._last_estimate = None
         self._last_f_base = (0.0, 0.0)
@@ -1166,9 +1169,10 @@ class Firmware:
         elif fresh:
             if not self._was_tracking:
                 # back from a hold or ramp: ease the tray onto the planner's reference
-                self._resume = (now, state.q.tolist()) if (
-                    self._t_stale_since is not None and p.imu_resume_s > 0.0
-                    and self.supervisor is not None) else None
+                self._resume = (now, state.q.tolist(), state.qd.tolist()) if (
+                    self._t_stale_since is not None and p.imu_resume_s > 0.0) else None
+                if self._resume is not None:   # the planner's reference starts where the tray is
+                    self.shadow_limiter.reset(state)
                 self.planner.reset(dt)
                 for lead_filter in self._lead_filters or ():
                     lead_filter.reset(0.0)  # forget the hold or ramp motion: tracking starts afresh
@@ -1193,17 +1197,18 @@ class Firmware:
                 self._mode = "track"
             self._t_stale_since = None
             e = self._last_estimate
+            # the planner's fed-back state: its own reference under the supervisor or while a
+            # restart is eased in, else the limiter's
+            own = self.supervisor is not None or self._resume is not None
             if self.is_3d:
                 u3 = VehicleInput3D(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2,
                                     np.array(self._last_f_base_rate), e.alpha1_rate_rad_s3)
-                command = self.planner.step(u3, state if self.supervisor is None
-                                            else self.shadow_limiter.state)
+                command = self.planner.step(u3, self.shadow_limiter.state if own else state)
                 finite = np.shape(command) == (6,) and bool(np.all(np.isfinite(command)))
             else:
                 u = VehicleInput(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2,
                                  np.array(self._last_f_base_rate), e.alpha1_rate_rad_s3)
-                command = self.planner.step(u, state if self.supervisor is None
-                                            else self.shadow_limiter.state)
+                command = self.planner.step(u, self.shadow_limiter.state if own else state)
                 if command.__class__ is np.ndarray and command.dtype == np.float64 \
                         and command.shape == (3,):
                     c0, c1, c2 = command.tolist()
@@ -1215,6 +1220,10 @@ class Firmware:
                 command = np.zeros(qdd.shape[0])
             if self.supervisor is not None:
                 command = self._supervise(command, state, e, now)
+            elif self._resume is not None:
+                planned = self.shadow_limiter.step(command, dt)
+                command = self._track(self._eased(now, planned.q.tolist(), planned.qd.tolist(),
+                                                  planned.qdd.tolist()), state)
             qdd[:] = command
         else:
             self._was_tracking = False
@@ -1347,13 +1356,25 @@ class Firmware:
             tq = [a + b for a, b in zip(sq, fq)]
             tqd = [a + b for a, b in zip(sqd, fqd)]
             tqdd = [a + b for a, b in zip(sqdd, fqdd)]
-        if self._resume is not None:
-            t_resume, q0 = self._resume
-            elapsed = now - t_resume
-            if elapsed >= self.params.imu_resume_s:
-                self._resume = None
-            else:
-                tq, tqd, tqdd = ease_in_target(elapsed, self.params.imu_resume_s, q0, tq, tqd, tqdd)
+        return self._track(self._eased(now, tq, tqd, tqdd), state)
+
+    def _eased(self, now: float, tq: list, tqd: list, tqdd: list) -> tuple[list, list, list]:
+        """The target (tq, tqd, tqdd), eased in from the held pose while a restart after an IMU
+        hold is (``imu_resume_s``, :func:`firmware_py.supervisor.ease_in_target`)."""
+        if self._resume is None:
+            return tq, tqd, tqdd
+        t_resume, q0, qd0 = self._resume
+        elapsed = now - t_resume
+        if elapsed >= self.params.imu_resume_s:
+            self._resume = None   # from the next cycle the planner runs on the limiter again
+            return tq, tqd, tqdd
+        return ease_in_target(elapsed, self.params.imu_resume_s, q0, qd0, tq, tqd, tqdd)
+
+    def _track(self, target: tuple[list, list, list], state) -> np.ndarray:
+        """The acceleration that makes the limiter's reference follow ``target`` (q, qd, qdd):
+        its acceleration and a PD at ``SUPERVISOR_TRACK_HZ`` on what integration and clamping
+        leave."""
+        tq, tqd, tqdd = target
         wn = 2.0 * math.pi * self.SUPERVISOR_TRACK_HZ
         q, qd = state.q.tolist(), state.qd.tolist()
         return np.array([tqdd[i] + wn * wn * (tq[i] - q[i]) + 2.0 * wn * (tqd[i] - qd[i])

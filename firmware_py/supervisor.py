@@ -421,23 +421,31 @@ def blend_target(k: float, k_rate: float, k_acc: float, q, qd, qdd) -> tuple[lis
     return tq, tqd, tqdd
 
 
-def ease_in_target(elapsed_s: float, duration_s: float, q0, q, qd, qdd) -> tuple[list, list, list]:
-    """The reference eased from the fixed pose ``q0`` onto the target (q, qd, qdd) over
-    ``duration_s`` [s]: q0 + w (q - q0) with the quintic smoothstep w(elapsed / duration) (w, w'
-    and w'' are 0 at the start and w = 1, w' = w'' = 0 at the end: no step in acceleration
-    either side) and its exact derivatives. After ``duration_s`` it is the target itself.
-    Used when tracking resumes after a hold: the planner's catch-up from where the hold left
-    the tray runs on its own reference and the tray is brought onto it smoothly."""
+def ease_in_target(elapsed_s: float, duration_s: float, q0, qd0, q, qd, qdd) -> tuple[list, list, list]:
+    """The reference eased from the tray's motion at the start onto the target (q, qd, qdd)
+    over ``duration_s`` [s]: a + w (q - a) and its exact derivatives, w the quintic smoothstep of
+    elapsed / duration (w, w', w'' are 0 at the start and w = 1, w' = w'' = 0 at the end: no
+    step in acceleration either side), a the start pose ``q0`` carried on at its rate ``qd0``
+    and brought to rest with the time constant duration / 6 (a = q0 + qd0 tau (1 - e^(-t/tau))).
+    After ``duration_s`` it is the target itself. Used when tracking resumes after an IMU hold
+    or ramp: the planner's catch-up from a reset runs on its own reference and the tray, still
+    moving as the ramp left it, is brought onto it smoothly."""
     if elapsed_s >= duration_s:
         return list(q), list(qd), list(qdd)
-    u = max(elapsed_s, 0.0) / duration_s
+    t = max(elapsed_s, 0.0)
+    u = t / duration_s
     w = u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
     w_d = 30.0 * u * u * (1.0 - u) * (1.0 - u) / duration_s
     w_dd = 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u) / (duration_s * duration_s)
-    e = [a - b for a, b in zip(q, q0)]
-    tq = [b + w * x for b, x in zip(q0, e)]
-    tqd = [w * v + w_d * x for x, v in zip(e, qd)]
-    tqdd = [w * a + 2.0 * w_d * v + w_dd * x for x, v, a in zip(e, qd, qdd)]
+    tau = duration_s / 6.0
+    decay = math.exp(-t / tau)
+    a = [p0 + v0 * tau * (1.0 - decay) for p0, v0 in zip(q0, qd0)]
+    a_d = [v0 * decay for v0 in qd0]
+    a_dd = [-v0 * decay / tau for v0 in qd0]
+    tq = [x0 + w * (x - x0) for x0, x in zip(a, q)]
+    tqd = [v0 + w * (v - v0) + w_d * (x - x0) for x0, v0, x, v in zip(a, a_d, q, qd)]
+    tqdd = [c0 + w * (c - c0) + 2.0 * w_d * (v - v0) + w_dd * (x - x0)
+            for x0, v0, c0, x, v, c in zip(a, a_d, a_dd, q, qd, qdd)]
     return tq, tqd, tqdd
 
 

@@ -15,6 +15,7 @@ import pytest
 from bus.codec import try_decode
 from bus.messages import Controlword, DriveState, FirmwareState
 from firmware_py.app import Firmware, FirmwareConfig, FirmwareParams, STAGES, FaultCode, run_fixed_rate
+from firmware_py.supervisor import SupervisorParams
 from firmware_py.kinematics import PlanarLegKinematics
 from firmware_py.platform import PlanarLegChecker, ScalarPlatformLimiter
 from firmware_py.kinematics import (StewartGeometry, inverse_kinematics, jacobian,
@@ -290,6 +291,46 @@ def test_stale_imu_holds_then_ramps_to_neutral_then_resumes():
         assert rig.reports[-1].mode == "track"
     finally:
         rig.close()
+
+
+def _resume_after_hold(params: FirmwareParams) -> tuple[float, float]:
+    """Track a held 2 m/s^2, lose the IMU into the ramp, bring it back while the vehicle now
+    brakes at -2 m/s^2 (the planner's tilt goes from -0.2 to +0.2 rad): the largest tilt
+    acceleration of the reference [rad/s^2] over the first 0.1 s and the first 0.3 s after
+    the restart."""
+    rig = Rig(params)
+    try:
+        rig.activate()
+        rig.accel = lambda t: 2.0
+        rig.step(150)
+        rig.imu_on = False
+        rig.step(60)                       # coast 0.08 s, hold, 0.2 s ramp (imu_hold_s 0.2)
+        assert rig.reports[-1].mode == "ramp"
+        rig.accel = lambda t: -2.0
+        rig.imu_on = True
+        n0 = len(rig.reports)
+        rig.step(60)
+        modes = [r.mode for r in rig.reports[n0:]]
+        i = modes.index("track")
+        th = np.array([r.reference_q2[2] for r in rig.reports[n0 + i - 2:n0 + i + 60]])
+        acc = np.abs(np.diff(th, 2)) / DT ** 2
+        return float(acc[:22].max()), float(acc.max())
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize("supervised", [True, False])
+def test_tracking_after_a_hold_is_eased_in(supervised):
+    """imu_resume_s: the tray is eased onto the planner's reference after an IMU hold, with or
+    without the do-no-harm supervisor (whose shadow reference the planner otherwise runs on)."""
+    sup = {} if supervised else {"supervisor": SupervisorParams(planners=())}
+    eased = _resume_after_hold(FirmwareParams(imu_hold_s=0.2, **sup))
+    abrupt = _resume_after_hold(FirmwareParams(imu_hold_s=0.2, imu_resume_s=0.0, **sup))
+    print(f"supervised={supervised}: peak tilt acceleration after the restart, first 0.1 s / "
+          f"0.3 s: eased {eased[0]:.1f} / {eased[1]:.1f}, abrupt {abrupt[0]:.1f} / {abrupt[1]:.1f} rad/s^2")
+    # eased: the ramp's rate brought to rest, then the 0.4 rad over the quintic's 0.6 s
+    # (measured 2.4 / 9.3); abrupt: the reset planner's catch-up (16.3 / 16.3)
+    assert eased[0] < 0.25 * abrupt[0] and eased[1] < 0.7 * abrupt[1]
 
 
 @pytest.mark.parametrize("fault", ["statusword", "emcy", "heartbeat"])

@@ -149,14 +149,14 @@ def test_uncertain_fast_contribution_is_charged_to_the_compensated_tray():
 def test_ease_in_target_is_the_blend_and_its_derivatives(elapsed):
     """q0 + w(t / T) (q(t) - q0) against finite differences of itself, two coordinates."""
     duration, h = 0.4, 1e-5
-    q0 = [0.03, -0.3]
+    q0, qd0 = [0.03, -0.3], [0.2, -0.1]
 
     def target(t):
         return ([0.01 * math.sin(5 * t), -0.2 + 0.1 * t * t], [0.05 * math.cos(5 * t), 0.2 * t],
                 [-0.25 * math.sin(5 * t), 0.2])
 
     def eased(t):
-        return ease_in_target(t, duration, q0, *target(t))
+        return ease_in_target(t, duration, q0, qd0, *target(t))
 
     (p_lo, _, _), (p0, v0, a0), (p_hi, _, _) = eased(elapsed - h), eased(elapsed), eased(elapsed + h)
     for i in range(2):
@@ -164,12 +164,14 @@ def test_ease_in_target_is_the_blend_and_its_derivatives(elapsed):
         assert a0[i] == pytest.approx((p_hi[i] - 2 * p0[i] + p_lo[i]) / h ** 2, rel=1e-3, abs=1e-5)
 
 
-def test_ease_in_target_starts_at_the_pose_at_rest_and_ends_on_the_target():
-    q0, q, qd, qdd = [0.05, -0.3], [0.0, -0.2], [0.1, 0.4], [2.0, -3.0]
-    assert ease_in_target(0.0, 0.4, q0, q, qd, qdd) == (q0, [0.0, 0.0], [0.0, 0.0])
-    assert ease_in_target(0.4, 0.4, q0, q, qd, qdd) == (q, qd, qdd)
-    assert ease_in_target(1.0, 0.4, q0, q, qd, qdd) == (q, qd, qdd)
-    end = ease_in_target(0.4 - 1e-9, 0.4, q0, q, qd, qdd)
+def test_ease_in_target_starts_on_the_tray_s_motion_and_ends_on_the_target():
+    q0, qd0, q, qd, qdd = [0.05, -0.3], [0.12, 0.0], [0.0, -0.2], [0.1, 0.4], [2.0, -3.0]
+    start = ease_in_target(0.0, 0.6, q0, qd0, q, qd, qdd)
+    assert start[0] == q0 and start[1] == qd0
+    assert start[2] == pytest.approx([-0.12 / 0.1, 0.0])    # the rate brought to rest, tau 0.1 s
+    assert ease_in_target(0.6, 0.6, q0, qd0, q, qd, qdd) == (q, qd, qdd)
+    assert ease_in_target(1.0, 0.6, q0, qd0, q, qd, qdd) == (q, qd, qdd)
+    end = ease_in_target(0.6 - 1e-9, 0.6, q0, qd0, q, qd, qdd)
     for got, want in zip(end, (q, qd, qdd)):
         assert got == pytest.approx(want, abs=1e-6)
 
