@@ -1359,8 +1359,9 @@ class Firmware:
         return self._track(self._eased(now, tq, tqd, tqdd), state)
 
     def _eased(self, now: float, tq: list, tqd: list, tqdd: list) -> tuple[list, list, list]:
-        """The target (tq, tqd, tqdd), eased in from the held pose while a restart after an IMU
-        hold is (``imu_resume_s``, :func:`firmware_py.supervisor.ease_in_target`)."""
+        """The target (tq, tqd, tqdd), eased in from the tray's motion at the restart while a
+        restart after an IMU hold is (``imu_resume_s``,
+        :func:`firmware_py.supervisor.ease_in_target`)."""
         if self._resume is None:
             return tq, tqd, tqdd
         t_resume, q0, qd0 = self._resume
