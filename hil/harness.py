@@ -302,15 +302,7 @@ class HilWorld:
         times = [i * self.period_s for i in range(n)]
         times += [float(t) for t in self.imu.model.sample_times(0.0, t_hil_end + 1e-9)]
         times = sorted(set(times))
-        ts = np.array([self.scenario_time(t) for t in times])
-        moving = ts >= self.scenario.t_start_s
-        m = self.scenario.sample(np.minimum(ts[moving], self.scenario.t_end_s))
-        motion = self._motion
-        j = 0
-        for t, is_moving in zip(times, moving):
-            if is_moving:
-                self._grid[t] = motion(m.q[j], m.qd[j], m.qdd[j])
-                j += 1
+        self._grid.update(zip(times, self._vehicle_rows(times)))
         if self.is_3d:   # the IMU's ideal readings on its own grid, in one vectorised call
             self._imu_grid.clear()
             self.precompute_imu3d(0.0, t_hil_end + 1e-9)
@@ -323,16 +315,18 @@ class HilWorld:
             return
         t_imu = [float(t) for t in self.imu.model.sample_times(t_hil_start, t_hil_end)]
         if t_imu:
-            v = self._vehicle_at_times(t_imu)
+            rows = self._vehicle_rows(t_imu)
+            v = Motion6(np.array([r.q for r in rows]), np.array([r.qd for r in rows]),
+                        np.array([r.qdd for r in rows]))
             f = specific_force_vehicle3(v, self._r_imu3, self.model3d)
             w = vehicle_body_rates(v)[0]
             self._imu_grid.update({t: (f[i], w[i]) for i, t in enumerate(t_imu)})
 
-    def _vehicle_at_times(self, t_hil) -> Motion6:
-        """:meth:`vehicle_at` at many HIL times at once, as one Motion6 of (n, 6) arrays: the
-        grid's rows where they are computed, the others from one vectorised
-        ``scenario.sample`` (a call costs about 0.6 ms whatever its length: one per reading
-        stalled ``aac emulate``'s loop for 100 ms every half second)."""
+    def _vehicle_rows(self, t_hil) -> list:
+        """The vehicle's true motion at each of the HIL times ``t_hil`` (held at its initial
+        state before the start): the grid's rows where they are computed, the others from one
+        vectorised ``scenario.sample`` (a call costs about 0.6 ms whatever its length: one per
+        IMU reading stalled ``aac emulate``'s loop for 100 ms every half second)."""
         rows = [self._grid.get(t) for t in t_hil]
         missing = [i for i, r in enumerate(rows) if r is None]
         if missing:
@@ -346,11 +340,10 @@ class HilWorld:
                 if is_moving:
                     rows[i] = self._motion(m.q[j], m.qd[j], m.qdd[j])
                     j += 1
-                else:   # held at the initial state, as vehicle_at
+                else:   # held at the initial state, moving on at its initial speed
                     dt = t_s - self.scenario.t_start_s
                     rows[i] = self._motion(s.q + s.qd * dt, s.qd.copy(), np.zeros_like(s.q))
-        return Motion6(np.array([r.q for r in rows]), np.array([r.qd for r in rows]),
-                       np.array([r.qdd for r in rows]))
+        return rows
 
     def vehicle_at(self, t_hil: float) -> PlanarMotion:
         """The vehicle's true motion at HIL time t (held at its initial state before the start)."""
@@ -359,14 +352,7 @@ class HilWorld:
             return hit
         if self._cache is not None and self._cache[0] == t_hil:
             return self._cache[1]
-        ts = self.scenario_time(t_hil)
-        s = self._start
-        if ts < self.scenario.t_start_s:
-            dt = ts - self.scenario.t_start_s
-            motion = self._motion(s.q + s.qd * dt, s.qd.copy(), np.zeros_like(s.q))
-        else:
-            m = self.scenario.sample(np.array([min(ts, self.scenario.t_end_s)]))
-            motion = self._motion(m.q[0], m.qd[0], m.qdd[0])
+        motion = self._vehicle_rows((t_hil,))[0]
         self._cache = (t_hil, motion)
         return motion
 
