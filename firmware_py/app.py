@@ -1171,17 +1171,16 @@ class Firmware:
                 # back from a hold or ramp: ease the tray onto the planner's reference
                 self._resume = (now, state.q.tolist(), state.qd.tolist()) if (
                     self._t_stale_since is not None and p.imu_resume_s > 0.0) else None
-                if self._resume is not None:   # the planner's reference starts where the tray is
-                    self.shadow_limiter.reset(state)
+                if self.supervisor is not None or self._resume is not None:
+                    self.shadow_limiter.reset(state)   # the planner's reference starts where the tray is
                 self.planner.reset(dt)
                 for lead_filter in self._lead_filters or ():
                     lead_filter.reset(0.0)  # forget the hold or ramp motion: tracking starts afresh
                 self._a_prev = [None] * 6
                 for jerk_filter in self._jerk_filters or ():
                     jerk_filter.reset(0.0)
-                if self.supervisor is not None:   # the planner's reference starts where the tray is
+                if self.supervisor is not None:
                     self.supervisor.reset(p.supervisor.start_authority)
-                    self.shadow_limiter.reset(state)
                     if self.band_split is not None:
                         self.fast_supervisor.reset()
                         self.band_split.reset(state.q.tolist())
