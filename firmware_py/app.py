@@ -180,11 +180,14 @@ class FirmwareParams:
     """Invert the drives' second-order lag (drive_bandwidth_hz, drive_damping)."""
     lookahead_s: float | None = None
     """Prediction of the estimate from now [s]; None: half a cycle."""
-    output_lead_s: float = 0.046
+    output_lead_s: float = 0.02
     """Lead [s] given to the leg setpoints on top of the lag inverse: the setpoint aims at the
     reference ``output_lead_s + drive_delay_s`` ahead (x + v d + a d^2 / 2), covering the delays
-    downstream of the planner (Ruckig's one cycle, CSP interpolation; the drives' transport
-    delay is ``drive_delay_s``)."""
+    downstream of the planner (the setpoint's cycle, CSP interpolation; the drives' transport
+    delay is ``drive_delay_s``). 46 ms while the setpoints' jerk limit was 1000 m/s^3 (LegLimits):
+    that lead made up for the lag of Ruckig's excursions from the command. HIL, 3DOF-FMPA, seeds
+    3-6, horizontal / wave mean mu_peak with 20000 m/s^3: 0 ms 0.027 / 0.045, 10 ms 0.026 / 0.038,
+    20 ms 0.026 / 0.032, 30 ms 0.029 / 0.028, 46 ms 0.038 / 0.036."""
     lead_acceleration_hz: float = 5.0
     """Low-pass [Hz] on the legs' reference acceleration where the lag inverse and Ruckig use it
     (0: none). The planner's acceleration is piecewise constant and changes every cycle; through
@@ -197,8 +200,11 @@ class FirmwareParams:
     the jerk with k_j = d^3 / 6 + k_v d^2 / 2 + k_a d (d = output lead + drive delay,
     ``LagCompensator.jerk_gain``), which the second-order command x + k_v x' + k_a x'' leaves out
     (0: left out, the planar default)."""
-    output_lead_3d_s: float | None = None
-    """output_lead_s of the 6-DOF firmware (None: output_lead_s); see lead_jerk_3d_hz."""
+    output_lead_3d_s: float | None = 0.01
+    """output_lead_s of the 6-DOF firmware (None: output_lead_s); see lead_jerk_3d_hz. HIL, fmpa3d,
+    seeds 3-6, mean mu_peak turn / lane-change / slalom / brake-in-turn: 5 ms 0.025 / 0.046 /
+    0.020 / 0.086, 10 ms 0.026 / 0.044 / 0.022 / 0.086, 20 ms 0.032 / 0.045 / 0.026 / 0.085, 46 ms
+    0.048 / 0.072 / 0.047 / 0.098 (46 ms with the old 1000 m/s^3: 0.048 / 0.068 / 0.039 / 0.099)."""
     lead_acceleration_3d_hz: float | None = None
     """lead_acceleration_hz of the 6-DOF firmware (None: lead_acceleration_hz)."""
     lead_jerk_3d_hz: float | None = None
@@ -207,17 +213,16 @@ class FirmwareParams:
     the planar output stage (46 ms lead, 5 Hz acceleration low-pass, no jerk term, whose command
     over the reference is 1.5x at 1.5 Hz, 2x at 2 Hz) the tray overshot those corners (2.2 rad/s
     against the 1.5 rad/s limit; docs/HIL3D.md)."""
-    tilt_rate_share_3d: float = 0.87
+    tilt_rate_share_3d: float = 1.0
     """Share (0, 1] of ``[platform.limits] tilt_rate_max_rad_s`` the 6-DOF firmware's fmpa3d
     plans its tilt rate to (the limiter keeps the whole limit; mpc3d and washout plan with the
-    whole limit: not measured for them, mpc3d's HIL figures change on every scenario with it,
-    turn worse). The output stage makes the tray overshoot the corners of the planner's rate
-    plateau (2.0 rad/s) either way; with the lower plateau the legs' reference carries more
-    velocity above the output gate's corner in a hard braking, the gate closes partly (weight
-    ~0.65) and fades the lag inverse and lead there (HIL brake-in-turn, fmpa3d, seeds 5-12:
-    mu_peak mean 0.129 at 1.0, 0.100 at 0.87; seeds 13-20: 0.140 -> 0.103; with the gate held open
-    0.87 is worse than 1.0; docs/HIL3D.md, "Tilt-rate headroom"). The planar firmware does not
-    read it; nor does ``aac simulate`` (the ideal brake-in-turn would lose: 0.023 -> 0.034)."""
+    whole limit). 0.87 while the setpoints' jerk limit was 1000 m/s^3 (LegLimits): the output
+    stage then made the tray overshoot the corners of the planner's rate plateau, and the lower
+    plateau left it room (HIL brake-in-turn, fmpa3d, seeds 5-12: mu_peak mean 0.129 at 1.0, 0.100
+    at 0.87). With 20000 m/s^3 the stage follows the plateau and the headroom only slows the tilt:
+    seeds 3-6, brake-in-turn 0.086 at 0.87, 0.043 at 1.0; turn, lane change, slalom the same
+    within 1 % (docs/HIL3D.md, "Tilt-rate headroom"). The planar firmware does not read it; nor
+    does ``aac simulate``."""
     output_band_hz: float = 1.5
     """Corner [Hz] above which the lag inverse and output lead fade out
     (``firmware_py.trajectory.BandLimitedInverse``; 0: no fading). Above the drives' bandwidth

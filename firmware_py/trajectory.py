@@ -53,20 +53,26 @@ def _check_positive(owner: str, name: str, value) -> None:
 
 @dataclass(frozen=True)
 class LegLimits:
-    """Limits of each linear actuator (the same for all legs), SI units.
+    """Limits of each linear actuator's *setpoints* (the same for all legs), SI units.
 
     Defaults describe a fast ball-screw actuator of 0.25 m stroke (matching the default
     `GeometryParams` legs 0.27-0.52 m): 0.5 m/s, 20 m/s^2 (~2 g, the drive model's own
-    saturation), 1000 m/s^3 (a 0->a_max ramp in 20 ms). These are limits on the *setpoints*: the
-    inverse of the drives' 3 Hz lag leads the reference by 2 zeta / w_n ~ 74 ms of velocity, which
-    needs setpoint acceleration and jerk well above the tray's own; with 8 m/s^2 and 200 m/s^3
-    Ruckig could not follow the lead at an onset and the HIL's horizontal mu_peak was 0.052
-    instead of 0.029 (measured, 3DOF-FMPA, seed 0).
+    saturation), 20000 m/s^3. These bound the target stream sent to the drives, not the legs'
+    motion (the drives' closed loop filters it): the inverse of the drives' 3 Hz lag leads the
+    reference by 2 zeta / w_n ~ 74 ms of velocity, so the command carries the reference's
+    derivatives amplified, and each change of the planner's (piecewise constant) acceleration
+    steps the command's rate. The jerk limit lets the setpoint's acceleration reach a_max within
+    a fifth of a cycle: it keeps the stream continuous inside a cycle without reshaping the
+    command across cycles. With 1000 m/s^3 Ruckig turned each such step into a time-optimal
+    excursion away from the command (up to 8 mm and 190 mm/s, median 0.17 mm; HIL turn, seed 3)
+    and mu_peak was 0.048 instead of 0.026 (turn) and 0.035 instead of 0.026 (horizontal),
+    HIL seeds 3-6 (docs/DRIVES.md, "The setpoints' jerk limit"); with 8 m/s^2 and 200 m/s^3
+    Ruckig could not follow the lead at an onset at all.
     """
 
     v_max_m_s: float = 0.5
     a_max_m_s2: float = 20.0
-    j_max_m_s3: float = 1000.0
+    j_max_m_s3: float = 20000.0
     length_min_m: float = 0.27
     length_max_m: float = 0.52
 

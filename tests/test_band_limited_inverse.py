@@ -19,11 +19,13 @@ def _default_stage():
     return p, BandLimitedInverse(p.output_band_hz, p.rate_hz, p.output_band_passthrough), k_v, k_a
 
 
-def _drive_with_delay(p, f_hz):
-    """The firmware's drive model with the delay the lead covers: x / u (complex)."""
+def _drive_with_delay(p, f_hz, lead_s=None):
+    """The firmware's drive model with the delay the lead covers (``lead_s``, default
+    ``p.output_lead_s``, plus the drive's delay): x / u (complex)."""
+    lead_s = p.output_lead_s if lead_s is None else lead_s
     s = 2j * np.pi * np.asarray(f_hz, dtype=float)
     wn = 2 * np.pi * p.drive_bandwidth_hz
-    return wn ** 2 / (s * s + 2 * p.drive_damping * wn * s + wn ** 2) * np.exp(-s * (p.output_lead_s + p.drive_delay_s))
+    return wn ** 2 / (s * s + 2 * p.drive_damping * wn * s + wn ** 2) * np.exp(-s * (lead_s + p.drive_delay_s))
 
 
 @pytest.mark.parametrize("corner_hz, passthrough", [(1.5, 0.0), (2.5, 1.0), (3.0, 0.4)])
@@ -144,18 +146,19 @@ def test_jerk_term_enters_the_command_and_its_rate():
 
 
 def test_jerk_term_removes_the_lead_s_overshoot_at_the_drives_bandwidth():
-    """The second-order command x + k_v x' + k_a x'' over the drive and the delay it leads
-    overshoots 1.45x at 2 Hz (the Taylor lead's jerk term left out); with k_j (LagCompensator.
-    jerk_gain) the unfaded command over the drive is within 3 % of 1 in gain up to 2 Hz (the
-    phase within 8 deg: the lead's fourth-order term)."""
+    """With a 46 ms output lead (the default before the setpoints' jerk limit was raised) the
+    second-order command x + k_v x' + k_a x'' over the drive and the delay it leads overshoots
+    1.45x at 2 Hz (the Taylor lead's jerk term left out); with k_j (LagCompensator.jerk_gain)
+    the unfaded command over the drive is within 3 % of 1 in gain up to 2 Hz (the phase within
+    8 deg: the lead's fourth-order term)."""
     p = FirmwareParams()
-    lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping, p.output_lead_s + p.drive_delay_s)
+    lag = LagCompensator(p.drive_bandwidth_hz, p.drive_damping, 0.046 + p.drive_delay_s)
     k_v, k_a = lag.feedforward_gains(True)
     k_j = lag.jerk_gain(True)
     low = np.array([0.5, 1.0, 1.5, 2.0])
     plain = BandLimitedInverse(0.0, RATE_HZ)
-    without = plain.frequency_response(low, k_v, k_a) * _drive_with_delay(p, low)
-    with_jerk = plain.frequency_response(low, k_v, k_a, k_j) * _drive_with_delay(p, low)
+    without = plain.frequency_response(low, k_v, k_a) * _drive_with_delay(p, low, 0.046)
+    with_jerk = plain.frequency_response(low, k_v, k_a, k_j) * _drive_with_delay(p, low, 0.046)
     assert abs(without[-1]) > 1.3
     assert np.all(np.abs(np.abs(with_jerk) - 1.0) < 0.03), np.abs(with_jerk)
     assert np.all(np.abs(np.angle(with_jerk)) < np.radians(8.0)), np.degrees(np.angle(with_jerk))

@@ -1,13 +1,14 @@
 """Issue 9, item 1: the default planner against the flat tray on a seeded sample of the generated
 families, in the HIL (the same path as ``aac hil``), nominal hardware.
 
-Seeds 300 (scenario) and 5 (sensor noise) were not used to tune anything. What holds today is
-asserted with a margin (a regression back to the chasing planner of before the quiet gate and the
-adaptive estimator gate gave 1.24x on rough:300, 2.30x on vibration:300 and 1.45x on sill:300;
-without the do-no-harm supervisor, ``[firmware.supervisor]``, the floors were 1.05x, 1.06x and
-1.02x); the issue's bound itself, never worse than the flat tray, is not met on the floors
-(measured with the supervisor 1.009x, 1.000x, 1.002x: docs/SUPERVISOR.md) and stands as a strict
-xfail.
+Seeds 300 (scenario) and 5 (sensor noise) were not used to tune anything. A regression back to
+the chasing planner of before the quiet gate and the adaptive estimator gate gave 1.24x on
+rough:300, 2.30x on vibration:300 and 1.45x on sill:300; without the do-no-harm supervisor
+(``[firmware.supervisor]``) the floors were 1.05x, 1.06x and 1.02x; with it, behind the
+setpoints' old 1000 m/s^3 jerk limit, 1.009x, 1.000x, 1.002x. Since the limit is 20000 m/s^3
+(``LegLimits``): 0.987x, 0.9999x, 0.9993x, and the braking and the ramp 0.090x and 0.161x (were
+0.224x and 0.198x). The issue's bound, never worse than the flat tray, holds on this sample; the
+robustness campaign still has runs above it (README, "Campaigns").
 """
 from __future__ import annotations
 
@@ -42,7 +43,5 @@ def test_braking_and_ramps_within_0_3_of_the_flat_tray(ratios, scenario):
     assert ratios[scenario] <= 0.3, ratios
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9 open: 1.000-1.009x of the flat tray on rough, "
-                                       "vibration and sill (docs/SUPERVISOR.md, 'What it does not do')")
 def test_floors_never_worse_than_the_flat_tray(ratios):
     assert max(ratios[s] for s in FLOORS) <= 1.0, ratios

@@ -79,15 +79,10 @@ def test_identification_at_a_far_corner_is_within_10_percent():
     assert keys["lead_cautious_scale"] == [1.0, 1.0]
 
 
-DELAY_GAP = ("issue 9 item 4 not met with 20 ms of delay on this seed: the 16 ms beyond the reference "
-             "drive's delay are predicted by the estimator, and the onset of horizontal cannot be "
-             "(0.064 measured; 20 ms corners 0.043-0.067 over seeds 100-105, 2 ms corners <= 0.047)")
-
-
 @pytest.mark.parametrize("drive, seed", [
     ((5.0, 0.4, 0.002), 33),   # equalised to the 3 Hz reference: as the reference drive itself
     ((5.0, 0.4, 0.020), 33),
-    pytest.param((5.0, 0.4, 0.020), 102, marks=pytest.mark.xfail(reason=DELAY_GAP, strict=False)),
+    ((5.0, 0.4, 0.020), 102),   # 0.064 behind the setpoints' old 1000 m/s^3 jerk limit
 ])
 def test_with_the_identified_model_a_far_corner_stays_within_0_05(drive, seed):
     """The identified 5 Hz / 0.4 drives are equalised to the 3 Hz / 0.7 / 4 ms reference drive

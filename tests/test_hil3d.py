@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,7 +22,7 @@ from hil.imu_model import ImuModelParams
 from hil.imu_node import ImuNode
 from hil.plant import Plant
 from hil.scenarios3d import load_scenario3d
-from tools.config import Config, load_config
+from tools.config import Config, config_from_dict
 
 GEOMETRY = StewartGeometry.default()
 
@@ -267,7 +266,9 @@ def test_output_lead_terms_of_each_form():
     assert planar.output_lead_terms() == (planar.output_lead_s, planar.lead_acceleration_hz, planar.lead_jerk_hz)
     assert FirmwareParams(planner="fmpa3d", **corners).output_lead_terms() == (0.03, 5.0, 8.0)
     default3d = FirmwareParams(planner="fmpa3d", lead_jerk_hz=6.0)   # None: the planar values
-    assert default3d.output_lead_terms() == (default3d.output_lead_s, default3d.lead_acceleration_hz, 6.0)
+    assert default3d.output_lead_terms() == (0.01, default3d.lead_acceleration_hz, 6.0)
+    unset = FirmwareParams(planner="fmpa3d", output_lead_3d_s=None, output_lead_s=0.03)
+    assert unset.output_lead_terms()[0] == 0.03
     for key, value in (("output_lead_3d_s", -0.01), ("output_lead_3d_s", 0.6), ("lead_jerk_hz", -1.0),
                        ("lead_jerk_3d_hz", math.nan), ("lead_acceleration_3d_hz", -2.0)):
         with pytest.raises(ValueError, match=f"firmware.{key}"):
@@ -373,41 +374,31 @@ def test_hil3d_trajectory_columns(turn_runs):
 
 @pytest.fixture(scope="module")
 def brake_runs():
-    """brake-in-turn, seed 3 (not tuned on), HIL: the defaults, the planner's whole tilt-rate
-    limit (tilt_rate_share_3d = 1, the defaults before it) and docs/hil3d-corners.toml."""
+    """brake-in-turn, seed 3 (not tuned on), HIL: the defaults, and the output stage of before
+    (the setpoints' jerk limit 1000 m/s^3, a 46 ms output lead, fmpa3d planning to 0.87 of the
+    tilt-rate limit)."""
     cfg = Config()
     scenario = load_scenario3d("brake-in-turn", cfg.scenario.scenarios3d(), cfg.scenario)
-    whole = dataclasses.replace(cfg, firmware=dataclasses.replace(cfg.firmware, tilt_rate_share_3d=1.0))
-    corners = load_config(Path(__file__).resolve().parents[1] / "docs" / "hil3d-corners.toml")
-    runs = {name: run_hil(scenario, "fmpa3", c, seed=3)
-            for name, c in (("default", cfg), ("whole", whole), ("corners", corners))}
+    before = config_from_dict({"actuator": {"j_max_m_s3": 1000.0},
+                               "firmware": {"output_lead_3d_s": 0.046, "tilt_rate_share_3d": 0.87}})
+    runs = {name: run_hil(scenario, "fmpa3", c, seed=3) for name, c in (("default", cfg), ("before", before))}
     flat = contact_world3(runs["default"].record.vehicle6, Motion6.zeros(runs["default"].t_s.shape),
                           cfg.model3d_params())
     runs["mu_flat"] = float(np.max(flat.mu))
     return runs
 
 
-def test_hil_brake_in_turn_with_the_lead_s_jerk_term(brake_runs):
-    """docs/hil3d-corners.toml (the lead's jerk term, 30 ms lead, the whole tilt-rate limit): the
-    tray overshoots the 1.5 rad/s tilt-rate limit less than behind the default output stage
-    (1.74 against 2.06 rad/s) and stays under 0.3x the flat tray (0.24x; whole limit 0.33x)."""
+def test_hil_brake_in_turn_the_setpoints_follow_the_tilt_rate_plateau(brake_runs):
+    """With the setpoints' jerk limit at 20000 m/s^3 Ruckig no longer reshapes the lag-inverted
+    command, and fmpa3d plans to the whole tilt-rate limit: the object slides at half the figure
+    of the output stage of before (measured 0.043 against 0.086) and at 0.12x the flat tray; the
+    tray's tilt rate overshoots the 1.5 rad/s limit less."""
     mu_flat = brake_runs["mu_flat"]
-    m, m0 = brake_runs["corners"].metrics, brake_runs["whole"].metrics
-    print(f"HIL brake-in-turn seed 3: flat {mu_flat:.4f}, default output stage {m0['mu_peak']:.4f} "
-          f"({m0['tilt_rate_peak_rad_s']:.2f} rad/s), jerk term {m['mu_peak']:.4f} ({m['tilt_rate_peak_rad_s']:.2f} rad/s)")
-    assert brake_runs["corners"].firmware_counters["faults"] == 0
-    assert m["mu_peak"] < 0.3 * mu_flat
-    assert m["tilt_rate_peak_rad_s"] < m0["tilt_rate_peak_rad_s"] - 0.2
-
-
-def test_hil_brake_in_turn_with_tilt_rate_headroom(brake_runs):
-    """The default tilt_rate_share_3d (0.87): fmpa3d's tilt-rate plateau at 1.3 rad/s (the
-    limiter keeps 1.5, the output gate closes partly in the braking); the object slides less than
-    with the whole limit (0.096 against 0.115) and stays under 0.3x the flat tray."""
-    mu_flat = brake_runs["mu_flat"]
-    m, m0 = brake_runs["default"].metrics, brake_runs["whole"].metrics
-    print(f"HIL brake-in-turn seed 3: flat {mu_flat:.4f}, whole limit {m0['mu_peak']:.4f}, "
-          f"share 0.87 {m['mu_peak']:.4f}")
+    m, m0 = brake_runs["default"].metrics, brake_runs["before"].metrics
+    print(f"HIL brake-in-turn seed 3: flat {mu_flat:.4f}, stage of before {m0['mu_peak']:.4f} "
+          f"({m0['tilt_rate_peak_rad_s']:.2f} rad/s), default {m['mu_peak']:.4f} "
+          f"({m['tilt_rate_peak_rad_s']:.2f} rad/s)")
     assert brake_runs["default"].firmware_counters["faults"] == 0
-    assert m["mu_peak"] < 0.9 * m0["mu_peak"]
-    assert m["mu_peak"] < 0.3 * mu_flat
+    assert m["mu_peak"] < 0.7 * m0["mu_peak"]
+    assert m["mu_peak"] < 0.2 * mu_flat
+    assert m["tilt_rate_peak_rad_s"] < m0["tilt_rate_peak_rad_s"]
