@@ -266,7 +266,8 @@ class FirmwareParams:
     differs get this drive's lag inverse and lead, and a drive equaliser on the targets sent
     (``firmware_py.trajectory.DriveEqualizer``: G_ref / G_leg, and a delay up to the longest of the
     legs' and the reference's): they move as the reference drive with that delay would. The
-    delay beyond the reference's is added to the estimator's look-ahead. ``()``: each leg's own
+    delay beyond the reference's is added to the output lead (it was the estimator's look-ahead:
+    identified 2 / 5 Hz drives with 20 ms, HIL wave seeds 101-102 worst 0.113 -> 0.038). ``()``: each leg's own
     model inverted and its delay led on the output (identified 5 Hz drives then passed the
     commands' fast content the 3 Hz drive filters out: HIL horizontal / wave mu_peak up to
     0.072 / 0.084, seed 100; docs/IDENTIFY.md). Drives equal to the reference are unchanged."""
@@ -625,7 +626,8 @@ class Firmware:
         # the lag inverse of the reference drive, and the equaliser making each leg move like it
         # with the longest of the legs' and the reference's delays (None: every leg is the
         # reference, or output_reference_drive = (): each leg's own model); the delay beyond the
-        # reference's is predicted by the estimator
+        # reference's is led on the output with the rest (it was the estimator's look-ahead:
+        # identified 20 ms drives, wave 0.113 -> 0.038, docs/IDENTIFY.md)
         lead_s, acc_hz, jerk_hz = p.output_lead_terms()   # the planar or the 6-DOF firmware's
         ref = tuple(p.output_reference_drive) if p.lag_compensation else ()
         models = p.drive_models()
@@ -633,9 +635,8 @@ class Firmware:
         if ref:
             delay_common = max(ref[2], max(d for _, _, d in models))
             delay_shift = delay_common - ref[2]
-            self.lookahead_s += delay_shift
             models_eq = [(f, z, delay_common - d) for f, z, d in models]
-            self.lags = [LagCompensator(ref[0], ref[1], lead_s + ref[2]) for _ in models]
+            self.lags = [LagCompensator(ref[0], ref[1], lead_s + ref[2] + delay_shift) for _ in models]
         else:
             self.lags = [LagCompensator(f, z, lead_s + d) for f, z, d in models]
         self.delay_shift_s = delay_shift

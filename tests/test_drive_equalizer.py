@@ -9,7 +9,7 @@ import pytest
 
 from firmware_py.app import FirmwareParams
 from firmware_py.filters import bilinear2
-from firmware_py.trajectory import DriveEqualizer
+from firmware_py.trajectory import DriveEqualizer, LagCompensator
 from hil.drive_model import DriveModel, DriveModelParams
 
 DT = 0.005
@@ -114,12 +114,16 @@ def test_firmware_wiring_and_the_config_key():
     assert nominal.equalizer is None and nominal.delay_shift_s == 0.0   # the model is the reference
     fast = firmware(drive_bandwidth_hz=5.0, drive_damping=0.4, drive_delay_s=0.02)
     assert fast.equalizer is not None
-    # the reference's lag inverse and lead; the 16 ms of delay beyond it moved to the look-ahead
-    assert fast._k_v_legs == nominal._k_v_legs and fast._k_a_legs == nominal._k_a_legs
-    assert fast.lookahead_s == pytest.approx(nominal.lookahead_s + 0.016)
+    # the reference's lag inverse, led by the 16 ms of delay beyond the reference's on top of
+    # its lead (the estimator's look-ahead unchanged)
+    lead = FirmwareParams().output_lead_s + 0.004
+    expected = LagCompensator(3.0, 0.7, lead + 0.016).feedforward_gains(True)
+    assert fast._k_v_legs == pytest.approx([expected[0]] * 6) and fast._k_a_legs == pytest.approx([expected[1]] * 6)
+    assert nominal._k_v_legs == pytest.approx([LagCompensator(3.0, 0.7, lead).feedforward_gains(True)[0]] * 6)
+    assert fast.lookahead_s == nominal.lookahead_s
     spread = firmware(drive_leg_delay_s=(0.002, 0.004, 0.004, 0.004, 0.004, 0.008))
     assert spread.delay_shift_s == pytest.approx(0.004)   # all legs made the longest delay
-    assert spread.equalizer is not None and spread._k_v_legs == nominal._k_v_legs
+    assert spread.equalizer is not None and spread._k_v_legs[0] > nominal._k_v_legs[0]
     assert [m[2] for m in spread.equalizer.models] == pytest.approx([0.006, 0.004, 0.004, 0.004, 0.004, 0.0])
     short = firmware(drive_delay_s=0.0)   # a shorter delay is made the reference's by delaying
     assert short.delay_shift_s == 0.0 and short.equalizer is not None
