@@ -258,3 +258,46 @@ def test_lag_compensator_jerk_gain_is_the_command_s_jerk_term():
     assert comp.command(x, v, a, jerk=j) == pytest.approx(x + k_v * v + k_a * a + k_j * j, rel=1e-12)
     assert comp.jerk_gain(False) == pytest.approx(0.05 ** 3 / 6)
     assert LagCompensator(3.0, 0.7).jerk_gain(True) == 0.0   # no lead, no jerk term
+
+
+def _follow_lag_inverted_command(limits: LegLimits, seed: int, dt: float = 0.005, n: int = 800):
+    """A leg reference as the planner makes it (its acceleration constant over a cycle, a PD on
+    a 0.7 Hz wave plus noise and a one-cycle 3 m/s^2 jump every 0.3 s) through the lag inverse
+    and a 24 ms lead with the 5 Hz low-passed acceleration, as the firmware's output stage
+    does; returns |setpoint - command| per cycle [m] after the first 0.2 s."""
+    from firmware_py.filters import lowpass2
+
+    rng = np.random.default_rng(seed)
+    k_v, k_a = LagCompensator(3.0, 0.7, 0.024).feedforward_gains(True)
+    low = lowpass2(5.0, 1.0 / dt)
+    low.reset(0.0)
+    x, v = 0.40, 0.0
+    gen = SetpointGenerator(limits, dt, 1)
+    gen.reset([x])
+    dev = []
+    for k in range(n):
+        target = 0.40 + 0.01 * math.sin(2 * math.pi * 0.7 * k * dt)
+        a = 400.0 * (target - x) - 40.0 * v + 0.3 * rng.standard_normal()
+        if k % 60 == 0:
+            a += 3.0 * rng.choice([-1.0, 1.0])
+        a_f = low(a)
+        u = x + k_v * v + k_a * a_f
+        sp = gen.step([u], [v + k_v * a_f], [a_f])
+        if k >= 40:
+            dev.append(abs(float(sp.position[0]) - u))
+        x += v * dt + 0.5 * a * dt * dt
+        v += a * dt
+    return np.array(dev)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_default_limits_follow_the_lag_inverted_command(seed):
+    """The command steps its rate every cycle (the planner's acceleration changes between
+    cycles): behind the default 20000 m/s^3 the setpoints stay on it (median 0.06 mm off,
+    measured), behind the old 1000 m/s^3 Ruckig's jerk-limited answer left it five times as far
+    (0.30-0.35 mm, rms 0.68 against 0.27 mm): the excursions that made the HIL's tray ring at
+    5-15 Hz (docs/DRIVES.md, "The setpoints")."""
+    now = _follow_lag_inverted_command(LegLimits(), seed)
+    old = _follow_lag_inverted_command(LegLimits(j_max_m_s3=1000.0), seed)
+    assert np.median(now) < 1e-4 and np.sqrt(np.mean(now ** 2)) < 0.35e-3
+    assert np.median(old) > 2.5 * np.median(now)
