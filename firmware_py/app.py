@@ -330,17 +330,18 @@ class FirmwareParams:
         positive = ("rate_hz", "imu_max_age_s", "imu_hold_s", "heartbeat_timeout_s",
                     "feedback_timeout_s", "enable_timeout_s", "drive_bandwidth_hz",
                     "drive_damping", "status_period_s", "stop_ramp_hz", "stop_timeout_s")
+        def finite(v) -> bool:   # a real number (not a bool), finite
+            return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+
         for name in positive:
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not (math.isfinite(value) and value > 0):
+            if not (finite(value) and value > 0):
                 raise ValueError(f"firmware.{name} must be a finite number > 0, got {value!r}")
         r = self.imu_resume_s
-        if isinstance(r, bool) or not isinstance(r, (int, float)) or not (math.isfinite(r) and r >= 0):
+        if not (finite(r) and r >= 0):
             raise ValueError(f"firmware.imu_resume_s must be a finite number >= 0, got {r!r}")
         c = self.imu_coast_s
-        if isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) \
-                or c < self.imu_max_age_s:
+        if not (finite(c) and c >= self.imu_max_age_s):
             raise ValueError("firmware.imu_coast_s must be a finite number >= imu_max_age_s "
                              f"({self.imu_max_age_s!r}), got {c!r}")
         for name in ("lead_adaptation_window_s",):
@@ -1365,8 +1366,8 @@ class Firmware:
 
     def _eased(self, now: float, tq: list, tqd: list, tqdd: list) -> tuple[list, list, list]:
         """The target (tq, tqd, tqdd), eased in from the tray's motion at the restart while a
-        restart after an IMU hold is (``imu_resume_s``,
-        :func:`firmware_py.supervisor.ease_in_target`)."""
+        restart after an IMU hold is being eased in (for ``imu_resume_s``,
+        :func:`firmware_py.supervisor.ease_in_target`); the target itself otherwise."""
         if self._resume is None:
             return tq, tqd, tqdd
         t_resume, q0, qd0 = self._resume

@@ -266,9 +266,11 @@ def _follow_lag_inverted_command(limits: LegLimits, seed: int, dt: float = 0.005
     and a 24 ms lead with the 5 Hz low-passed acceleration, as the firmware's output stage
     does; returns |setpoint - command| per cycle [m] after the first 0.2 s."""
     from firmware_py.filters import lowpass2
+    from firmware_py.trajectory import BandLimitedInverse
 
     rng = np.random.default_rng(seed)
     k_v, k_a = LagCompensator(3.0, 0.7, 0.024).feedforward_gains(True)
+    stage = BandLimitedInverse(0.0, 1.0 / dt, n_legs=1)   # the unfaded command, as the firmware's
     low = lowpass2(5.0, 1.0 / dt)
     low.reset(0.0)
     x, v = 0.40, 0.0
@@ -281,8 +283,8 @@ def _follow_lag_inverted_command(limits: LegLimits, seed: int, dt: float = 0.005
         if k % 60 == 0:
             a += 3.0 * rng.choice([-1.0, 1.0])
         a_f = low(a)
-        u = x + k_v * v + k_a * a_f
-        sp = gen.step([u], [v + k_v * a_f], [a_f])
+        u, u_v = stage.step(0, x, v, a_f, k_v, k_a)
+        sp = gen.step([u], [u_v], [a_f])
         if k >= 40:
             dev.append(abs(float(sp.position[0]) - u))
         x += v * dt + 0.5 * a * dt * dt
