@@ -126,6 +126,9 @@ class SupervisorParams:
         fast_flat_floor: the fast band supervisor's ``flat_floor`` [-].
         fast_band_window_s, fast_band_fall_s: the fast band supervisor's ``window_s`` and
             ``fall_s`` [s] (0: the same as the slow band's).
+        fast_uncertain_gain: the fast band supervisor's ``uncertain_gain`` (None: the slow
+            band's). Above 2 it takes the fast band away before a floor's burst but also before
+            a braking onset (opt-in; docs/SUPERVISOR.md, "Floors against braking").
     """
 
     enabled: bool = True
@@ -156,6 +159,7 @@ class SupervisorParams:
     fast_flat_floor: float = 0.0
     fast_band_window_s: float = 0.0
     fast_band_fall_s: float = 0.0
+    fast_uncertain_gain: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
@@ -185,6 +189,11 @@ class SupervisorParams:
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"firmware.supervisor.{name} must be a finite number >= 0, got {value!r}")
+        value = self.fast_uncertain_gain
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                  or not (math.isfinite(value) and value >= 0.0)):
+            raise ValueError(f"firmware.supervisor.fast_uncertain_gain must be a finite number >= 0, "
+                             f"got {value!r}")
         value = self.start_authority
         if isinstance(value, bool) or not isinstance(value, (int, float)) \
                 or not (math.isfinite(value) and 0.0 <= value <= 1.0):
@@ -214,7 +223,9 @@ def fast_band_params(params: SupervisorParams) -> SupervisorParams:
                                window_s=params.fast_band_window_s or params.window_s,
                                fall_s=params.fast_band_fall_s or params.fall_s,
                                rise_s=params.fast_rise_s or params.rise_s,
-                               help_floor=params.fast_help_floor or params.help_floor)
+                               help_floor=params.fast_help_floor or params.help_floor,
+                               uncertain_gain=(params.uncertain_gain if params.fast_uncertain_gain is None
+                                               else params.fast_uncertain_gain))
 
 
 class AuthoritySupervisor:

@@ -234,6 +234,9 @@ def test_realisation_at_rest_stays_put():
     ("fast_mu_floor", float("inf"), "firmware.supervisor.fast_mu_floor"),
     ("flat_floor", -0.01, "firmware.supervisor.flat_floor"),
     ("onset_compare", 0, "firmware.supervisor.onset_compare"),
+    ("fast_uncertain_gain", -1.0, "firmware.supervisor.fast_uncertain_gain"),
+    ("fast_uncertain_gain", True, "firmware.supervisor.fast_uncertain_gain"),
+    ("fast_uncertain_gain", float("nan"), "firmware.supervisor.fast_uncertain_gain"),
 ])
 def test_bad_parameters_name_the_key(key, value, fragment):
     with pytest.raises(ValueError, match=fragment.replace(".", r"\.")):
@@ -461,6 +464,30 @@ def test_fast_band_parameters_take_the_fast_keys():
         (0.02, 0.5, 0.03, 0.004, 0.2, 0.8)
     assert f.onset_compare is False and p.onset_compare is True
     assert fast_band_params(SupervisorParams(fast_rise_s=0.0)).rise_s == SupervisorParams().rise_s
+    assert fast_band_params(SupervisorParams(uncertain_gain=2.5)).uncertain_gain == 2.5
+    assert fast_band_params(SupervisorParams(uncertain_gain=2.5, fast_uncertain_gain=4.0)).uncertain_gain == 4.0
+
+
+def test_fast_uncertain_gain_charges_the_fast_band_supervisor_alone():
+    """A quiet floor (flat mu 0.015 at 0.3 Hz, below every onset floor) that the tray halves,
+    with a fast jitter of the tray's own on top (0.08 m/s^2 at 5 Hz): at the default charge the
+    fast band supervisor lets it be; with ``fast_uncertain_gain = 4`` the jitter counts as harm
+    there and the fast band goes home, while the slow band supervisor (its own
+    ``uncertain_gain``, its higher floor) does not move."""
+    t = np.arange(0, 4.0, DT)
+    flat = 0.15 * np.sin(2 * np.pi * 0.3 * t)
+    comp = 0.5 * flat + 0.08 * np.sin(2 * np.pi * 5.0 * t)
+
+    def k_min(params: SupervisorParams) -> float:
+        sup = AuthoritySupervisor(params, DT)
+        for a, b in zip(comp, flat):
+            sup.step_forces(float(a), 9.81, float(b), 9.81)
+        return sup.k_min
+
+    p = SupervisorParams(fast_uncertain_gain=4.0)
+    assert k_min(fast_band_params(SupervisorParams())) == 1.0
+    assert k_min(fast_band_params(p)) < 0.01
+    assert k_min(p) == 1.0
 
 
 def test_flat_floor_keeps_the_course_while_the_flat_tray_is_quiet():
