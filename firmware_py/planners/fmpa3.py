@@ -12,7 +12,7 @@ The vehicle's signals (specific force f, pitch acceleration alpha1) are split at
 
 Do no harm (the quiet gate, ``quiet_gate_hz`` > 0): a :class:`~firmware_py.filters.QuietInput` (its SpectralGate) on
 the vehicle's heave force f_z and the rotation's push at the object (h0 + dz) alpha1 above
-``quiet_gate_hz`` (4 Hz) blends the planner's input from the input itself (gate open: what follows)
+``quiet_gate_hz`` (3.5 Hz) blends the planner's input from the input itself (gate open: what follows)
 to its low band (``quiet_band_hz``, 1 Hz; gate closed) and scales the mid band by the same weight.
 Rough floors, sills and vibration put a sustained band there that the 3 Hz drives cannot follow:
 the FMPA's tilt search chased it at its full tilt acceleration, and what the drives made of that
@@ -24,6 +24,10 @@ robustness campaign that it did not close, class-A floors below 1 m/s and 3-6 Hz
 at 0.12-0.25; in ideal simulation horizontal and wave are bit-identical with and without it). In ideal simulation, where the platform follows
 everything, the gate gives up what a perfect platform could do (vibration:5 0.013 without the
 gate, 0.038 with it, 0.037 unactuated): the gate describes the drives, not the physics.
+The corner was 4 Hz until the setpoints' jerk limit rose to 20000 m/s^3; 3.5 Hz also catches
+the 3.5-4 Hz band the output stage with its gate open realises at 2-2.5x (robustness campaign,
+fmpa3: p90 of the ratio to the flat tray 1.19 -> 1.09, worst 2.83 -> 2.57, braking and ramps
+unchanged; 2.5 Hz doubled the wave's mu on seeds 3-6, docs/PLANNERS.md).
 
 Where we depart from the paper's figure, and why (measured with ``aac simulate``, ideal):
 
@@ -74,7 +78,7 @@ class Fmpa3Params:
     mid_hz: float = 3.0
     heave_return_hz: float = 0.5
     rotate_about_m: float | None = None
-    quiet_gate_hz: float = 4.0
+    quiet_gate_hz: float = 3.5
     quiet_gate_m_s2: tuple[float, float] = (0.10, 0.16)
     quiet_band_hz: float = 1.0
     quiet_attack_s: float = 0.05
