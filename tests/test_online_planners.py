@@ -211,6 +211,23 @@ def test_fmpa3_quiet_gate_closes_on_a_vibrating_floor_and_stops_the_chase():
     assert tilt_acc_gated < 0.2 * tilt_acc_plain, (tilt_acc_gated, tilt_acc_plain)
 
 
+def test_fmpa3_quiet_gate_corner_takes_the_band_the_open_output_stage_amplifies():
+    """A sustained 3.8 Hz floor vibration (the band the output stage with its gate open realises
+    at 2-2.5x): the default corner (3.5 Hz) shuts the gate most of the way, the old 4 Hz corner
+    only half; a 3.3 Hz one stays below both corners and leaves the gate open."""
+    from tools.config import config_from_dict
+
+    def open_min(frequency_hz: float, corner_hz: float | None = None) -> float:
+        table = {"scenario": {"vibration": {"frequency_hz": frequency_hz, "spread": 0.0}}}
+        if corner_hz is not None:
+            table["planner"] = {"fmpa3": {"quiet_gate_hz": corner_hz}}
+        cfg = config_from_dict(table)
+        return simulate(load_scenario("vibration:31", cfg.scenario), "fmpa3", cfg).diagnostics["quiet_gate_open_min"]
+
+    assert open_min(3.8) < 0.3 < open_min(3.8, corner_hz=4.0)
+    assert open_min(3.3) == 1.0
+
+
 # ---- the pendulum's plain-float translation command against its two-element array form ----
 
 from hypothesis import given, settings, strategies as st  # noqa: E402
