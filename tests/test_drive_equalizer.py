@@ -2,8 +2,6 @@
 made to move as the reference drive the output stage was calibrated for (issue 9, item 4)."""
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 

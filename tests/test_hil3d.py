@@ -17,7 +17,7 @@ from firmware_py.kinematics import (LegKinematics6, StewartGeometry, inverse_kin
 from firmware_py.model3d import (Motion6, Object3DParams, base_specific_force3, base_specific_force3_rate_scalar,
                                  base_specific_force3_scalar, contact_world3, specific_force_vehicle3, vehicle_body_rates)
 from hil.drive_node import Outbox
-from hil.harness import HilParams, HilWorld, ImuVariationParams, firmware_config3d, run_hil
+from hil.harness import HilParams, HilWorld, firmware_config3d, run_hil
 from hil.imu_model import ImuModelParams
 from hil.imu_node import ImuNode
 from hil.plant import Plant
