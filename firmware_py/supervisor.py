@@ -176,31 +176,26 @@ class SupervisorParams:
         if not isinstance(self.realise_drives, bool):
             raise ValueError(f"firmware.supervisor.realise_drives must be true or false, "
                              f"got {self.realise_drives!r}")
+        def finite(v) -> bool:   # a real number (not a bool), finite
+            return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+
         for name in ("window_s", "peak_window_s", "fall_s", "rise_s", "harm_ratio", "help_ratio",
                      "fast_window_s", "help_floor", "start_rise_s"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not (math.isfinite(value) and value > 0.0):
+            if not (finite(value) and value > 0.0):
                 raise ValueError(f"firmware.supervisor.{name} must be a finite number > 0, got {value!r}")
         for name in ("warmup_s", "help_hold_s", "uncertain_hz", "uncertain_gain", "peak_weight",
                      "split_hz", "fast_mu_floor", "fast_rise_s", "fast_help_floor",
-                     "flat_floor", "fast_flat_floor", "fast_band_window_s", "fast_band_fall_s"):
+                     "flat_floor", "fast_flat_floor", "fast_band_window_s", "fast_band_fall_s",
+                     "mu_floor", "fast_uncertain_gain"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not (math.isfinite(value) and value >= 0.0):
+            if value is None and name == "fast_uncertain_gain":   # unset: the slow band's
+                continue
+            if not (finite(value) and value >= 0.0):
                 raise ValueError(f"firmware.supervisor.{name} must be a finite number >= 0, got {value!r}")
-        value = self.fast_uncertain_gain
-        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
-                                  or not (math.isfinite(value) and value >= 0.0)):
-            raise ValueError(f"firmware.supervisor.fast_uncertain_gain must be a finite number >= 0, "
-                             f"got {value!r}")
         value = self.start_authority
-        if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                or not (math.isfinite(value) and 0.0 <= value <= 1.0):
+        if not (finite(value) and 0.0 <= value <= 1.0):
             raise ValueError(f"firmware.supervisor.start_authority must be a number in [0, 1], got {value!r}")
-        if isinstance(self.mu_floor, bool) or not isinstance(self.mu_floor, (int, float)) \
-                or not (math.isfinite(self.mu_floor) and self.mu_floor >= 0.0):
-            raise ValueError(f"firmware.supervisor.mu_floor must be a finite number >= 0, got {self.mu_floor!r}")
         if self.help_ratio >= self.harm_ratio:
             raise ValueError(f"firmware.supervisor.help_ratio ({self.help_ratio}) must be below "
                              f"harm_ratio ({self.harm_ratio})")
