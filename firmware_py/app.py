@@ -67,7 +67,8 @@ from .estimator import EstimatorParams, VehicleMotionEstimator, VehicleMotionEst
 from .first_motion import first_motion_problems
 from .imu_bias import CalibrationStatus, ImuBiasEstimator, ImuBiasParams
 from .kinematics import (ForwardKinematicsError, GeometryParams, LegKinematics6, PlanarLegKinematics,
-                         StewartGeometry, forward_kinematics, inverse_kinematics, neutral_pose, pose6_to_planar)
+                         StewartGeometry, forward_kinematics, inverse_kinematics, jacobian, neutral_pose,
+                         pose6_to_planar)
 from .lifecycle import LegSafeStop, Lifecycle, LifecycleError
 from .model import ObjectParams, PlanarMotion, contact_vehicle_scalar
 from .model3d import (Motion6, Object3DParams, base_specific_force3_rate_scalar, base_specific_force3_scalar,
@@ -78,7 +79,8 @@ from .platform import PlanarLegChecker, PlatformLimits, ScalarPlatformLimiter
 from .platform3d import Platform3DLimits, ScalarLegChecker3D, ScalarPlatform3DLimiter
 from .filters import lowpass2
 from .identification import DrivePredictor
-from .supervisor import (AuthoritySupervisor, BandSplit, SupervisorParams, TrayRealisation, blend_target,
+from .supervisor import (AuthoritySupervisor, BandSplit, MeasuredRealisationError, SupervisorParams,
+                         TrayRealisation, blend_target,
                          ease_in_target, fast_band_params)
 from .trajectory import (BandLimitedInverse, DriveEqualizer, LagCompensator, LeadAdapter, LegLimits,
                          SetpointGenerator)
@@ -648,6 +650,7 @@ class Firmware:
                                          p.lead_adaptation_bounds_s) if p.lead_adaptation else None)
         self.drive_predictor = DrivePredictor(p.drive_models(), self.dt_s) if p.lead_adaptation else None
         self._predicting = False  # the predictor follows the targets sent since the last reset
+        self._lead_applied = (0.0, 0.0)   # the learnt (tau [s], kappa [s^2]) the last commands carried
         self.band_inverse = BandLimitedInverse(p.output_band_hz, p.rate_hz, p.output_band_passthrough,
                                                p.output_gate_hz, tuple(
                                                    p.output_gate_speed_3d_m_s if self.is_3d and
@@ -686,6 +689,7 @@ class Firmware:
         self.band_split = None
         self.shadow_limiter = None
         self.realisation = None
+        self.measured_error = None
         supervised = sp.supervises(p.planner)
         if supervised or p.imu_resume_s > 0.0:   # the eased restart needs the shadow too
             if self.is_3d:
@@ -706,6 +710,11 @@ class Firmware:
                     self._qdd.shape[0], p.rate_hz, p.output_band_hz, p.output_band_passthrough, self._k_v, self._k_a,
                     drive[0], drive[1], lead_s + (ref[2] if ref else models[0][2]),
                     acc_hz)   # the output stage of the form that runs (output_lead_terms)
+            if sp.measured_error_gain > 0.0 and self.drive_predictor is not None:
+                # legs -> pose rows of the Jacobian's inverse at neutral, in the firmware's pose order
+                legs_to_pose = np.linalg.pinv(jacobian(self.geometry, neutral_pose(self.geometry)))
+                rows = legs_to_pose if self.is_3d else legs_to_pose[1:4]   # (y, z, rx) planar
+                self.measured_error = MeasuredRealisationError(rows.tolist(), self.dt_s, sp.measured_error_hz)
         self._sup_gate = 1.0
         self._wn_stop = 2.0 * math.pi * p.stop_ramp_hz
         # timing ring: rows = STAGES + total, microseconds
@@ -1193,6 +1202,8 @@ class Firmware:
                         self.band_split.reset(state.q.tolist())
                     if self.realisation is not None:
                         self.realisation.reset(state.q.tolist())
+                    if self.measured_error is not None:
+                        self.measured_error.reset()
                 self._was_tracking = True
             if self._coasting:   # the hold's time counts from the first late reading
                 if self._t_late_since is None:
@@ -1262,6 +1273,7 @@ class Firmware:
                                predictor.acceleration if p.lead_adaptation_kappa else None)
             w = adapter.confidence
             extra, kappa = w * adapter.lead_s, w * adapter.kappa_s2
+            self._lead_applied = (extra, kappa)
             c_v, c_a = self.params.lead_cautious_scale
             scale_v, scale_a = c_v + w * (1.0 - c_v), c_a + w * (1.0 - c_a)
         else:
@@ -1294,6 +1306,8 @@ class Firmware:
             if not self._predicting:
                 self.drive_predictor.reset(act.positions_m.tolist())
                 self._predicting = True
+                if self.measured_error is not None:
+                    self.measured_error.reset()
             self.drive_predictor.push(sp.position.tolist())
         q = ref.q
         if self.is_3d:   # the planar part (y2, z2, rx2)
@@ -1322,15 +1336,29 @@ class Firmware:
             q_r, qd_r, qdd_r = self.realisation.step(q_s, qd_s, qdd_s, self._sup_gate)
         else:
             q_r, qd_r, qdd_r = q_s, qd_s, qdd_s
+        err = None   # the drives' pose error against the model's, at the last SYNC
+        if self.measured_error is not None and self._predicting:
+            # the model's legs less what the learnt correction already makes up: the drives
+            # move as model(u) if x_model - x = tau x_model' + kappa x_model'' holds
+            pr = self.drive_predictor
+            tau, kappa = self._lead_applied
+            model = [x - tau * v - kappa * a for x, v, a in zip(pr.position, pr.velocity, pr.acceleration)]
+            err = self.measured_error.step(model, self.actuators.positions_m.tolist())
         if self.is_3d:
             f_base, w3, a3 = self._last_f_base, e.omega1_rad_s.tolist(), e.alpha1_rad_s2.tolist()
             forces = self._contact3_forces
             comp = forces(f_base, w3, a3, q_r, qd_r, qdd_r)
             zeros = (0.0,) * 6
             flat = forces(f_base, w3, a3, zeros, zeros, zeros)
-            k = sup.step_forces3(comp[0], comp[1], comp[2], flat[0], flat[1], flat[2])
+            f_err = 0.0
+            if err is not None:   # the force the drives' pose error changes, same model
+                dq, dqd, dqdd = err
+                off = forces(f_base, w3, a3, [a + b for a, b in zip(q_r, dq)],
+                             [a + b for a, b in zip(qd_r, dqd)], [a + b for a, b in zip(qdd_r, dqdd)])
+                f_err = math.hypot(off[0] - comp[0], off[1] - comp[1])
+            k = sup.step_forces3(comp[0], comp[1], comp[2], flat[0], flat[1], flat[2], f_err)
             k_f = None if fast is None else fast.step_forces3(comp[0], comp[1], comp[2],
-                                                              flat[0], flat[1], flat[2])
+                                                              flat[0], flat[1], flat[2], f_err)
         else:
             fy, fz = self._last_f_base
             w, a = float(e.omega1_rad_s), float(e.alpha1_rad_s2)
@@ -1338,8 +1366,15 @@ class Firmware:
             comp = contact_vehicle_scalar(fy, fz, w, a, q_r[0], q_r[1], q_r[2], qd_r[0], qd_r[1], qd_r[2],
                                           qdd_r[0], qdd_r[1], qdd_r[2], model)
             flat = contact_vehicle_scalar(fy, fz, w, a, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, model)
-            k = sup.step_forces(comp[0], comp[1], flat[0], flat[1])
-            k_f = None if fast is None else fast.step_forces(comp[0], comp[1], flat[0], flat[1])
+            f_err = 0.0
+            if err is not None:   # the force the drives' pose error changes, same model
+                (ey, ez, et), (vy, vz, vt), (ay, az, at) = err
+                off = contact_vehicle_scalar(fy, fz, w, a, q_r[0] + ey, q_r[1] + ez, q_r[2] + et,
+                                             qd_r[0] + vy, qd_r[1] + vz, qd_r[2] + vt,
+                                             qdd_r[0] + ay, qdd_r[1] + az, qdd_r[2] + at, model)
+                f_err = abs(off[0] - comp[0])
+            k = sup.step_forces(comp[0], comp[1], flat[0], flat[1], f_err)
+            k_f = None if fast is None else fast.step_forces(comp[0], comp[1], flat[0], flat[1], f_err)
         if fast is None:
             full = k == 1.0 and sup.k_rate == 0.0 and sup.k_acc == 0.0
         else:   # authority per band: k on the slow band, the fast supervisor's on the rest
@@ -1495,6 +1530,12 @@ class Firmware:
             "imu_zupt_rejected": self.imu_bias.zupt_rejected,
             "frame_clock_trusted": int(self.dispatcher.frame_clock.trusted),
             "frame_clock_clamped": self.dispatcher.frame_clock.clamped,
+            # the drives against the firmware's drive model (TPDO1 vs DrivePredictor), 0 without
+            # lead_adaptation: large figures say the configured model is not the drives'
+            "drive_model_error_rms_um": 0 if self.lead_adapter is None else
+            int(round(1e6 * self.lead_adapter.residual_rms_m)),
+            "drive_model_error_peak_um": 0 if self.lead_adapter is None else
+            int(round(1e6 * self.lead_adapter.residual_peak_m)),
         }
         out.update({k: v for k, v in d.items() if k not in out})
         out.update({k: v for k, v in self.imu.counters().items() if k not in out})

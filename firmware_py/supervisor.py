@@ -10,7 +10,7 @@ estimator's vehicle motion, the object's required friction mu on
 
 and hands both to :class:`AuthoritySupervisor` (:meth:`~AuthoritySupervisor.step_forces`: the
 tray's own contribution above ``uncertain_hz``, whose phase through the drives is uncertain, is
-charged to (a)). It tracks each over a sliding window (an exponential rms over ``window_s``) and
+charged to (a), and so is the force of the drives' measured departure from the drive model). It tracks each over a sliding window (an exponential rms over ``window_s``) and
 sets the authority k in [0, 1]: when (a) is not clearly below (b) (ratio above ``harm_ratio``) k
 ramps to 0 and the tray returns home; when (a) is clearly below (b) (ratio under ``help_ratio``,
 or at an onset on a fast window) k ramps back to 1. Between the two ratios, and while both
@@ -21,7 +21,11 @@ adds only a small, bounded acceleration.
 
 The decision compares two fixed alternatives (full compensation against none), never the blend
 it produced, so there is no loop through k: the prediction (a) is of the planner's own reference,
-which does not depend on k.
+which does not depend on k. One charge is the exception: the measured realisation error
+(:class:`MeasuredRealisationError`, ``measured_error_gain``), the drives' reported legs against
+the drive model's, is of the tray as it moved, k times the planner's motion; it shrinks as k
+does, and the hysteresis between the two ratios and the slow ramps are what keep it from
+cycling.
 
 Blend (:func:`blend_target`): the planner keeps running on its own reference (the firmware keeps
 a shadow limiter for it), so its fed-back state and internal filters stay consistent whatever k
@@ -129,6 +133,15 @@ class SupervisorParams:
         fast_uncertain_gain: the fast band supervisor's ``uncertain_gain`` (None: the slow
             band's). Above 2 it takes the fast band away before a floor's burst but also before
             a braking onset (opt-in; docs/SUPERVISOR.md, "Floors against braking").
+        measured_error_gain: how much of the measured realisation error is charged to the
+            compensated tray (both bands; 0: none). The error is the tray's pose as the
+            drives report it (TPDO1, through the legs' Jacobian) minus the drive model's
+            (:class:`MeasuredRealisationError`), turned into the force it changes with the
+            same object model: drives unlike the model show it where their fast motion goes
+            wrong. Needs the firmware's drive model run forward (``lead_adaptation``). Opt-in:
+            it cut the floors' worst runs but cost the braking with drives slower and more
+            damped than the model (docs/SUPERVISOR.md, "Drives unlike the model").
+        measured_error_hz: the low-pass [Hz] on that pose error before it is differenced.
     """
 
     enabled: bool = True
@@ -160,6 +173,8 @@ class SupervisorParams:
     fast_band_window_s: float = 0.0
     fast_band_fall_s: float = 0.0
     fast_uncertain_gain: float | None = None
+    measured_error_gain: float = 0.0
+    measured_error_hz: float = 15.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
@@ -180,14 +195,14 @@ class SupervisorParams:
             return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
 
         for name in ("window_s", "peak_window_s", "fall_s", "rise_s", "harm_ratio", "help_ratio",
-                     "fast_window_s", "help_floor", "start_rise_s"):
+                     "fast_window_s", "help_floor", "start_rise_s", "measured_error_hz"):
             value = getattr(self, name)
             if not (finite(value) and value > 0.0):
                 raise ValueError(f"firmware.supervisor.{name} must be a finite number > 0, got {value!r}")
         for name in ("warmup_s", "help_hold_s", "uncertain_hz", "uncertain_gain", "peak_weight",
                      "split_hz", "fast_mu_floor", "fast_rise_s", "fast_help_floor",
                      "flat_floor", "fast_flat_floor", "fast_band_window_s", "fast_band_fall_s",
-                     "mu_floor", "fast_uncertain_gain"):
+                     "mu_floor", "fast_uncertain_gain", "measured_error_gain"):
             value = getattr(self, name)
             if value is None and name == "fast_uncertain_gain":   # unset: the slow band's
                 continue
@@ -243,6 +258,7 @@ class AuthoritySupervisor:
         self._help_hold = int(round(params.help_hold_s / self.dt_s))
         self._uncertain_hz = min(params.uncertain_hz, 0.45 / self.dt_s)
         self._uncertain_gain = float(params.uncertain_gain)
+        self._error_gain = float(params.measured_error_gain)
         self._peak_decay = math.exp(-self.dt_s / params.peak_window_s)
         self._w_fall, self._w_rise = 4.0 / params.fall_s, 4.0 / params.rise_s
         self._w_start = 4.0 / params.start_rise_s
@@ -270,6 +286,7 @@ class AuthoritySupervisor:
         self._uncertain_y = (highpass2(self._uncertain_hz, 1.0 / self.dt_s)
                              if self._uncertain is not None else None)
         self.uncertain = 0.0
+        self.measured = 0.0   # the last measured realisation error's force [m/s^2]
         self.fast_comp = self.fast_flat = 0.0
         self._help_left = 0
         self._warmup_left = int(round(self.params.warmup_s / self.dt_s))
@@ -284,7 +301,8 @@ class AuthoritySupervisor:
     def rms_flat(self) -> float:
         return math.sqrt(self.ms_flat)
 
-    def step_forces(self, f_t_comp: float, f_n_comp: float, f_t_flat: float, f_n_flat: float) -> float:
+    def step_forces(self, f_t_comp: float, f_n_comp: float, f_t_flat: float, f_n_flat: float,
+                    f_error: float = 0.0) -> float:
         """One cycle from the predicted tangential and normal forces per unit mass [m/s^2] on the
         compensated and the flat tray: the compensated mu is charged with the uncertain part of
         what the tray adds (below), then :meth:`step`.
@@ -294,24 +312,28 @@ class AuthoritySupervisor:
         (their bandwidth and damping vary, the lead and the inverse fade there): it is counted
         as ``uncertain_gain`` times its magnitude against the compensated tray, so a benefit made
         of fast cancellation must be large to count, a slow one (braking, ramps, the wave) hardly
-        pays anything."""
+        pays anything. ``f_error`` [m/s^2, >= 0]: the measured realisation error's force
+        (:class:`MeasuredRealisationError`), charged ``measured_error_gain`` times."""
         d = f_t_comp - f_t_flat
         hp = self._uncertain(d) if self._uncertain is not None else 0.0
         self.uncertain = hp
+        self.measured = f_error
         if not (f_n_comp > 0.0):
             mu_c = math.inf
         else:
             mu_c = ((f_t_comp if f_t_comp >= 0.0 else -f_t_comp)
-                    + self._uncertain_gain * (hp if hp >= 0.0 else -hp)) / f_n_comp
+                    + self._uncertain_gain * (hp if hp >= 0.0 else -hp)
+                    + self._error_gain * f_error) / f_n_comp
         mu_f = (f_t_flat if f_t_flat >= 0.0 else -f_t_flat) / f_n_flat if f_n_flat > 0.0 else math.inf
         return self.step(mu_c, mu_f)
 
     def step_forces3(self, f_tx_comp: float, f_ty_comp: float, f_n_comp: float,
-                     f_tx_flat: float, f_ty_flat: float, f_n_flat: float) -> float:
+                     f_tx_flat: float, f_ty_flat: float, f_n_flat: float, f_error: float = 0.0) -> float:
         """:meth:`step_forces` with the tangential force a vector in the tray plane (the 6-DOF
         firmware; tray axes x, y [m/s^2] per unit mass): mu = |f_t| / f_n, and the uncertain
         part is the high-pass of each component of the tray's contribution, charged by its
-        magnitude. With f_ty = 0 on both trays it is :meth:`step_forces` on f_tx (to rounding)."""
+        magnitude; ``f_error`` as there (the in-plane magnitude). With f_ty = 0 on both trays it is
+        :meth:`step_forces` on f_tx (to rounding)."""
         if self._uncertain is not None:
             hx = self._uncertain(f_tx_comp - f_tx_flat)
             hy = self._uncertain_y(f_ty_comp - f_ty_flat)
@@ -319,11 +341,12 @@ class AuthoritySupervisor:
         else:
             hp = 0.0
         self.uncertain = hp
+        self.measured = f_error
         if not (f_n_comp > 0.0):
             mu_c = math.inf
         else:
             mu_c = (math.sqrt(f_tx_comp * f_tx_comp + f_ty_comp * f_ty_comp)
-                    + self._uncertain_gain * hp) / f_n_comp
+                    + self._uncertain_gain * hp + self._error_gain * f_error) / f_n_comp
         mu_f = math.sqrt(f_tx_flat * f_tx_flat + f_ty_flat * f_ty_flat) / f_n_flat if f_n_flat > 0.0 \
             else math.inf
         return self.step(mu_c, mu_f)
@@ -579,3 +602,72 @@ class TrayRealisation:
         ring[self._j] = u
         self._j = (self._j + 1) % len(ring)
         return self._drive.step(ring[self._j])   # the oldest: delay_steps cycles ago
+
+
+class MeasuredRealisationError:
+    """How far the drives' tray is from the drive model's, from the positions they report.
+
+    Each cycle the firmware's drive model, run forward on the targets it sent
+    (:class:`firmware_py.identification.DrivePredictor`), says where each leg should be at the
+    last SYNC; the drives' TPDO1 says where it is. Their difference, mapped to the tray's pose
+    through the legs' Jacobian at the neutral pose (``pose_from_legs``: the n x 6 rows of its
+    pseudo-inverse, pose coordinates in the firmware's order, [m] and [rad]), is the pose
+    error the prediction (a) of the supervisor does not know about. :meth:`step` returns that
+    error (measured minus model) and its rate and acceleration: the error is low-passed
+    (second order, ``lowpass_hz``) and differenced, so position quantisation and the
+    reports' jitter are damped before the second difference amplifies them.
+
+    With drives that are the model, the error is the rounding of the reports (micrometres); a
+    drive faster or less damped than the model rings where the model does not, and the error
+    is of the size of the harm it does (docs/SUPERVISOR.md, "Drives unlike the model").
+    A cycle without a full, finite report holds the last result.
+    """
+
+    def __init__(self, pose_from_legs, dt_s: float, lowpass_hz: float = 15.0) -> None:
+        rows = [[float(v) for v in row] for row in pose_from_legs]
+        if not rows or any(len(row) != 6 or not all(math.isfinite(v) for v in row) for row in rows):
+            raise ValueError("MeasuredRealisationError: pose_from_legs must be n rows of 6 finite numbers")
+        if not (math.isfinite(dt_s) and dt_s > 0.0):
+            raise ValueError(f"MeasuredRealisationError: dt_s must be > 0, got {dt_s!r}")
+        if not (math.isfinite(lowpass_hz) and lowpass_hz > 0.0):
+            raise ValueError(f"MeasuredRealisationError: lowpass_hz must be > 0, got {lowpass_hz!r}")
+        self._rows = rows
+        self.n = len(rows)
+        self.dt_s = float(dt_s)
+        rate = 1.0 / self.dt_s
+        self._filters = [lowpass2(min(lowpass_hz, 0.45 * rate), rate) for _ in rows]
+        self.reset()
+
+    def reset(self) -> None:
+        """No error known (the start of tracking, another drive set)."""
+        for f in self._filters:
+            f.reset(0.0)
+        zeros = [0.0] * self.n
+        self._x1, self._x2 = list(zeros), list(zeros)
+        self._seen = 0
+        self.error = (list(zeros), list(zeros), list(zeros))
+
+    def step(self, model_legs_m, measured_legs_m) -> tuple[list, list, list]:
+        """One cycle: the model's and the drives' leg positions [m] for the same SYNC
+        (sequences of 6). Returns (pose error, its rate, its acceleration), measured - model."""
+        diff = []
+        for r, x in zip(model_legs_m, measured_legs_m):
+            d = float(x) - float(r)
+            if not (d - d == 0.0):   # nan / inf or a missing report: hold
+                return self.error
+            diff.append(d)
+        if len(diff) != 6:
+            return self.error
+        dt = self.dt_s
+        x0 = [f(sum(c * d for c, d in zip(row, diff))) for f, row in zip(self._filters, self._rows)]
+        x1, x2 = self._x1, self._x2
+        self._seen = min(self._seen + 1, 3)
+        if self._seen < 3:   # no second difference yet
+            v = [(a - b) / dt for a, b in zip(x0, x1)] if self._seen == 2 else [0.0] * self.n
+            acc = [0.0] * self.n
+        else:
+            v = [(a - b) / dt for a, b in zip(x0, x1)]
+            acc = [(a - 2.0 * b + c) / (dt * dt) for a, b, c in zip(x0, x1, x2)]
+        self._x2, self._x1 = x1, x0
+        self.error = (x0, v, acc)
+        return self.error

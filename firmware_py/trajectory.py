@@ -725,7 +725,10 @@ class LeadAdapter:
         self.reset()
 
     def reset(self) -> None:
-        """Forget everything learnt (another drive set)."""
+        """Forget everything learnt (another drive set), the residual's statistics too."""
+        self.residual_sq_sum_m2 = 0.0   # sum over cycles and legs of (model - reported)^2
+        self.residual_count = 0
+        self.residual_peak_m = 0.0
         self._s = [0.0, 0.0, 0.0]  # S_vv, S_va, S_aa
         self._b = [0.0, 0.0]       # b_v, b_a
         self.lead_s = 0.0
@@ -737,22 +740,37 @@ class LeadAdapter:
         """The current least-squares shift of the drives behind the model, tau only [s]."""
         return self._b[0] / self._s[0] if self._s[0] > 0.0 else 0.0
 
+    @property
+    def residual_rms_m(self) -> float:
+        """The rms [m] of model minus reported position over every leg and cycle since the last
+        reset: the drives' departure from the firmware's drive model before any correction
+        (micrometres with drives that are the model; tenths of a millimetre on a rough floor for a
+        3.5 Hz, 0.58 drive against the 3 Hz, 0.7 model: docs/IDENTIFY.md)."""
+        return math.sqrt(self.residual_sq_sum_m2 / self.residual_count) if self.residual_count else 0.0
+
     def update(self, predicted_m, predicted_velocity_m_s, measured_m,
                predicted_acceleration_m_s2=None) -> float:
         """One SYNC: the model's positions, rates (and accelerations) and the positions the
         drives reported for it (sequences of n_legs floats; a non-finite measurement skips the
         cycle). Returns the extra lead tau [s] (``kappa_s2`` holds kappa)."""
-        svv = sva = saa = bv = ba = 0.0
+        svv = sva = saa = bv = ba = ee = 0.0
+        peak = self.residual_peak_m
         accs = predicted_acceleration_m_s2 or (0.0,) * len(predicted_m)
         for r, v, x, a in zip(predicted_m, predicted_velocity_m_s, measured_m, accs):
             if not (x - x == 0.0):  # nan / inf: no feedback for that leg this cycle
                 return self.lead_s
             e = r - x
+            ee += e * e
+            if e > peak or -e > peak:
+                peak = e if e > 0.0 else -e
             svv += v * v
             sva += v * a
             saa += a * a
             bv += e * v
             ba += e * a
+        self.residual_sq_sum_m2 += ee
+        self.residual_count += len(predicted_m)
+        self.residual_peak_m = peak
         share = svv / self._v_ref2
         alpha = self._alpha
         lam = 1.0 - alpha * (share if share < 1.0 else 1.0)

@@ -170,6 +170,21 @@ def test_lead_adapter_learns_the_drives_shift_behind_the_model():
         LeadAdapter(DT, bounds_s=(0.01, 0.05))
 
 
+def test_lead_adapter_keeps_the_rms_and_peak_of_the_model_s_departure():
+    """The residual statistics (the firmware's drive_model_error counters): every leg of every
+    cycle with a full report counts, a cycle with a nan report does not; reset forgets them."""
+    adapter = LeadAdapter(DT)
+    assert adapter.residual_rms_m == 0.0 and adapter.residual_peak_m == 0.0
+    adapter.update([X0] * 6, [0.0] * 6, [X0 + 3e-4] * 6)
+    adapter.update([X0] * 6, [0.0] * 6, [X0 - 4e-4] + [X0] * 5)
+    adapter.update([X0] * 6, [0.0] * 6, [math.nan] + [X0 + 1.0] * 5)   # skipped
+    assert adapter.residual_count == 12
+    assert adapter.residual_rms_m == pytest.approx(math.sqrt((6 * 9e-8 + 16e-8) / 12))
+    assert adapter.residual_peak_m == pytest.approx(4e-4)
+    adapter.reset()
+    assert adapter.residual_rms_m == 0.0 and adapter.residual_count == 0
+
+
 def test_drive_predictor_steps_the_fitted_model_at_the_control_period():
     """DrivePredictor (the firmware's per-cycle model) against simulate_drive (the fit's)."""
     from firmware_py.identification import DrivePredictor

@@ -10,7 +10,7 @@ import pytest
 
 from firmware_py.app import FirmwareParams
 from firmware_py.filters import lowpass2
-from firmware_py.supervisor import (AuthoritySupervisor, BandSplit, SupervisorParams, TrayRealisation, blend_target,
+from firmware_py.supervisor import (AuthoritySupervisor, BandSplit, MeasuredRealisationError, SupervisorParams, TrayRealisation, blend_target,
                                    ease_in_target, fast_band_params)
 from firmware_py.trajectory import LagCompensator
 from tools.config import ConfigError, config_from_dict
@@ -237,6 +237,9 @@ def test_realisation_at_rest_stays_put():
     ("fast_uncertain_gain", -1.0, "firmware.supervisor.fast_uncertain_gain"),
     ("fast_uncertain_gain", True, "firmware.supervisor.fast_uncertain_gain"),
     ("fast_uncertain_gain", float("nan"), "firmware.supervisor.fast_uncertain_gain"),
+    ("measured_error_gain", -1.0, "firmware.supervisor.measured_error_gain"),
+    ("measured_error_gain", None, "firmware.supervisor.measured_error_gain"),
+    ("measured_error_hz", 0.0, "firmware.supervisor.measured_error_hz"),
 ])
 def test_bad_parameters_name_the_key(key, value, fragment):
     with pytest.raises(ValueError, match=fragment.replace(".", r"\.")):
@@ -529,3 +532,119 @@ def test_the_fast_band_goes_home_while_the_slow_band_stays():
     shadow, sent = np.array(shadow)[gone, 2], np.array(sent)[gone, 2]
     hp = lambda v: v - np.convolve(v, np.ones(25) / 25, mode="same")   # crude: above ~8 Hz / 2
     assert np.std(hp(sent)[15:-15]) < 0.3 * np.std(hp(shadow)[15:-15])
+
+
+# ---- the measured realisation error (drives unlike the model)
+
+def _legs_to_pose():
+    from firmware_py.kinematics import StewartGeometry, jacobian, neutral_pose
+    g = StewartGeometry.default()
+    jac = jacobian(g, neutral_pose(g))
+    return jac, np.linalg.pinv(jac)
+
+
+def test_measured_error_is_the_pose_the_legs_disagree_by_and_its_derivatives():
+    """Legs reported off the model's by J dq(t) give back dq(t), dq' and dq'' (here a 2 Hz
+    tilt and a 1 Hz translation, after the low-pass's settling; its 15 Hz corner costs a few
+    per cent of amplitude and a few degrees of phase at 2 Hz)."""
+    jac, inv = _legs_to_pose()
+    meas = MeasuredRealisationError(inv[1:4].tolist(), DT, 15.0)   # planar: y, z, rx
+    model_legs = [0.4] * 6
+    w_t, w_y = 2 * np.pi * 2.0, 2 * np.pi * 1.0
+    out = []
+    for i in range(400):
+        t = i * DT
+        dq = np.zeros(6)
+        dq[1] = 1e-3 * np.sin(w_y * t)
+        dq[3] = 5e-3 * np.sin(w_t * t)
+        measured = (np.array(model_legs) + jac @ dq).tolist()
+        x, v, a = meas.step(model_legs, measured)
+        out.append((t, x[0], x[2], v[2], a[2], a[0], x[1]))
+    o = np.array(out)[200:]
+    t = o[:, 0]
+    lag = 0.0095   # the 15 Hz second-order low-pass's delay at low frequency [s]
+    assert np.max(np.abs(o[:, 6])) < 1e-9   # no heave error: none reported
+    def close(got, want, amplitude):   # within 8 % of the amplitude (the low-pass's own error)
+        return np.max(np.abs(got - want)) < 0.08 * amplitude
+
+    assert close(o[:, 1], 1e-3 * np.sin(w_y * (t - lag)), 1e-3)
+    assert close(o[:, 2], 5e-3 * np.sin(w_t * (t - lag)), 5e-3)
+    assert close(o[:, 3], 5e-3 * w_t * np.cos(w_t * (t - lag - DT / 2)), 5e-3 * w_t)
+    assert close(o[:, 4], -5e-3 * w_t ** 2 * np.sin(w_t * (t - lag - DT)), 5e-3 * w_t ** 2)
+    assert close(o[:, 5], -1e-3 * w_y ** 2 * np.sin(w_y * (t - lag - DT)), 1e-3 * w_y ** 2)
+
+
+def test_measured_error_is_zero_for_drives_that_are_the_model_and_holds_on_a_missing_report():
+    _, inv = _legs_to_pose()
+    meas = MeasuredRealisationError(inv.tolist(), DT)   # 6-DOF: all six pose coordinates
+    legs = [0.41, 0.40, 0.42, 0.39, 0.40, 0.41]
+    for _ in range(50):
+        x, v, a = meas.step(legs, legs)
+    assert x == [0.0] * 6 and v == [0.0] * 6 and a == [0.0] * 6
+    off = [v + 1e-3 for v in legs]
+    for _ in range(3):
+        held = meas.step(legs, off)
+    assert any(abs(v) > 0.0 for v in held[0])
+    assert meas.step(legs, off[:5] + [float("nan")]) is held   # a nan report: the last result
+    meas.reset()
+    assert meas.error == ([0.0] * 6, [0.0] * 6, [0.0] * 6)
+
+
+@pytest.mark.parametrize("rows, dt, hz", [([], DT, 15.0), ([[1.0] * 5], DT, 15.0),
+                                          ([[float("nan")] * 6], DT, 15.0), ([[1.0] * 6], 0.0, 15.0),
+                                          ([[1.0] * 6], DT, 0.0)])
+def test_measured_error_bad_arguments(rows, dt, hz):
+    with pytest.raises(ValueError, match="MeasuredRealisationError"):
+        MeasuredRealisationError(rows, dt, hz)
+
+
+def test_measured_error_force_is_charged_to_the_compensated_tray():
+    """The same predictions; with a measured error of the flat tray's size charged, the
+    compensated tray no longer counts as help, and k falls. Without the gain it is ignored."""
+    for gain, expect in ((0.0, 1.0), (1.0, 0.0)):
+        sup = supervisor(measured_error_gain=gain)
+        for _ in range(int(2.0 / DT)):
+            sup.step_forces(0.2, 9.81, 0.4, 9.81, f_error=0.4)
+        assert sup.target == expect
+    sup3 = supervisor(measured_error_gain=1.0)
+    for _ in range(int(2.0 / DT)):
+        sup3.step_forces3(0.1, 0.1, 9.81, 0.3, 0.3, 9.81, f_error=0.4)
+    assert sup3.target == 0.0
+
+
+def test_hil_measured_error_is_small_on_the_model_s_drives_and_large_on_others():
+    """Through the firmware, a rough floor: with the drives the model, the measured error is the
+    reports' rounding and charging it changes nothing measurable; with a 3.5 Hz, 0.58-damped
+    drive (the firmware assumes 3 Hz, 0.7) it is several times larger (measured: rms 0.003
+    against 0.018 m/s^2; the nominal figure is the second difference of the reports' rounding)."""
+    base = {"hil": {"duration_s": 3.0}, "scenario": {"rough": {"iso_class": "A", "speed_m_s": 1.0}}}
+    drive = {"bandwidth_hz": 3.5, "damping": 0.58, "transport_delay_s": 0.008}
+    rms = {}
+    for name, hil, gain in (("nominal, off", {}, 0.0), ("nominal", {}, 2.0), ("unlike", {"drive": drive}, 2.0)):
+        # (0: the default, off)
+        table = {**base, "hil": {**base["hil"], **hil}, "firmware": {"supervisor": {"measured_error_gain": gain}}}
+        seen = []
+        result, fw = _hil_with_firmware("rough:7", table, 11, lambda fw: seen.append(fw.supervisor.measured))
+        assert (fw.measured_error is not None) == (gain > 0.0)
+        rms[name] = (float(np.sqrt(np.mean(np.square(seen)))), result.metrics["mu_peak"],
+                     result.firmware_counters["drive_model_error_rms_um"])
+    assert rms["nominal, off"][0] == 0.0 and SupervisorParams().measured_error_gain == 0.0
+    assert rms["nominal"][0] < 0.006
+    assert rms["unlike"][0] > 3.0 * rms["nominal"][0]
+    assert abs(rms["nominal"][1] - rms["nominal, off"][1]) < 1e-3
+    # the operator's counter of the same departure (legs, before any correction) [um]
+    assert rms["nominal"][2] <= 5 and rms["unlike"][2] >= 20 * max(rms["nominal"][2], 1)
+
+
+def test_6dof_measured_error_covers_the_six_coordinates():
+    """The 6-DOF firmware supervised (fmpa3d): the error maps all six legs to six pose
+    coordinates, and a drive unlike the model shows in the turn's in-plane force error."""
+    drive = {"bandwidth_hz": 3.5, "damping": 0.58, "transport_delay_s": 0.008}
+    seen = {}
+    for name, hil in (("nominal", {}), ("unlike", {"drive": drive})):
+        out = seen[name] = []
+        _, fw = _hil_with_firmware("turn", {"hil": {"duration_s": 2.5, **hil}, "firmware": {"supervisor": {
+            "planners": ["fmpa3d"], "measured_error_gain": 2.0}}}, 7,
+            lambda fw, out=out: out.append(fw.supervisor.measured))
+        assert fw.is_3d and fw.measured_error is not None and fw.measured_error.n == 6
+    assert max(seen["unlike"]) > 3.0 * max(seen["nominal"]) > 0.0
