@@ -1356,7 +1356,10 @@ class Firmware:
                 off = forces(f_base, w3, a3, [a + b for a, b in zip(q_r, dq)],
                              [a + b for a, b in zip(qd_r, dqd)], [a + b for a, b in zip(qdd_r, dqdd)])
                 f_err = math.hypot(off[0] - comp[0], off[1] - comp[1])
-            k = sup.step_forces3(comp[0], comp[1], comp[2], flat[0], flat[1], flat[2], f_err)
+            # the measured error is charged on the fast band where there is one: the slow band
+            # (braking, ramps) still helps when late (docs/SUPERVISOR.md, "Drives unlike the model")
+            k = sup.step_forces3(comp[0], comp[1], comp[2], flat[0], flat[1], flat[2],
+                                 f_err if fast is None else 0.0)
             k_f = None if fast is None else fast.step_forces3(comp[0], comp[1], comp[2],
                                                               flat[0], flat[1], flat[2], f_err)
         else:
@@ -1373,7 +1376,7 @@ class Firmware:
                                              qd_r[0] + vy, qd_r[1] + vz, qd_r[2] + vt,
                                              qdd_r[0] + ay, qdd_r[1] + az, qdd_r[2] + at, model)
                 f_err = abs(off[0] - comp[0])
-            k = sup.step_forces(comp[0], comp[1], flat[0], flat[1], f_err)
+            k = sup.step_forces(comp[0], comp[1], flat[0], flat[1], f_err if fast is None else 0.0)   # as above
             k_f = None if fast is None else fast.step_forces(comp[0], comp[1], flat[0], flat[1], f_err)
         if fast is None:
             full = k == 1.0 and sup.k_rate == 0.0 and sup.k_acc == 0.0

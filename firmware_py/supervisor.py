@@ -134,13 +134,14 @@ class SupervisorParams:
             band's). Above 2 it takes the fast band away before a floor's burst but also before
             a braking onset (opt-in; docs/SUPERVISOR.md, "Floors against braking").
         measured_error_gain: how much of the measured realisation error is charged to the
-            compensated tray (both bands; 0: none). The error is the tray's pose as the
-            drives report it (TPDO1, through the legs' Jacobian) minus the drive model's
+            compensated tray (0: none), by the fast band's supervisor where the authority is
+            split (``split_hz`` > 0; else by the one supervisor). The error is the tray's pose
+            as the drives report it (TPDO1, through the legs' Jacobian) minus the drive model's
             (:class:`MeasuredRealisationError`), turned into the force it changes with the
             same object model: drives unlike the model show it where their fast motion goes
-            wrong. Needs the firmware's drive model run forward (``lead_adaptation``). Opt-in:
-            it cut the floors' worst runs but cost the braking with drives slower and more
-            damped than the model (docs/SUPERVISOR.md, "Drives unlike the model").
+            wrong. Needs the firmware's drive model run forward (``lead_adaptation``). On the
+            slow band it cost the braking with drives slower and more damped than the model
+            (docs/SUPERVISOR.md, "Drives unlike the model").
         measured_error_hz: the low-pass [Hz] on that pose error before it is differenced.
     """
 
@@ -173,7 +174,7 @@ class SupervisorParams:
     fast_band_window_s: float = 0.0
     fast_band_fall_s: float = 0.0
     fast_uncertain_gain: float | None = None
-    measured_error_gain: float = 0.0
+    measured_error_gain: float = 2.0
     measured_error_hz: float = 15.0
 
     def __post_init__(self) -> None:
@@ -313,7 +314,8 @@ class AuthoritySupervisor:
         as ``uncertain_gain`` times its magnitude against the compensated tray, so a benefit made
         of fast cancellation must be large to count, a slow one (braking, ramps, the wave) hardly
         pays anything. ``f_error`` [m/s^2, >= 0]: the measured realisation error's force
-        (:class:`MeasuredRealisationError`), charged ``measured_error_gain`` times."""
+        (:class:`MeasuredRealisationError`), charged ``measured_error_gain`` times (the firmware
+        hands it to the fast band's supervisor only, where the authority is split)."""
         d = f_t_comp - f_t_flat
         hp = self._uncertain(d) if self._uncertain is not None else 0.0
         self.uncertain = hp

@@ -613,22 +613,30 @@ def test_measured_error_force_is_charged_to_the_compensated_tray():
 
 
 def test_hil_measured_error_is_small_on_the_model_s_drives_and_large_on_others():
-    """Through the firmware, a rough floor: with the drives the model, the measured error is the
-    reports' rounding and charging it changes nothing measurable; with a 3.5 Hz, 0.58-damped
-    drive (the firmware assumes 3 Hz, 0.7) it is several times larger (measured: rms 0.003
-    against 0.018 m/s^2; the nominal figure is the second difference of the reports' rounding)."""
+    """Through the firmware, a rough floor (the charge goes to the fast band's supervisor): with
+    the drives the model, the measured error is the reports' rounding and charging it changes
+    nothing measurable; with a 3.5 Hz, 0.58-damped drive (the firmware assumes 3 Hz, 0.7) it is
+    several times larger (measured: rms 0.003 against 0.018 m/s^2; the nominal figure is the
+    second difference of the reports' rounding)."""
     base = {"hil": {"duration_s": 3.0}, "scenario": {"rough": {"iso_class": "A", "speed_m_s": 1.0}}}
     drive = {"bandwidth_hz": 3.5, "damping": 0.58, "transport_delay_s": 0.008}
     rms = {}
     for name, hil, gain in (("nominal, off", {}, 0.0), ("nominal", {}, 2.0), ("unlike", {"drive": drive}, 2.0)):
-        # (0: the default, off)
+        # (2: the default)
         table = {**base, "hil": {**base["hil"], **hil}, "firmware": {"supervisor": {"measured_error_gain": gain}}}
         seen = []
-        result, fw = _hil_with_firmware("rough:7", table, 11, lambda fw: seen.append(fw.supervisor.measured))
+        slow = []
+
+        def rec(fw, seen=seen, slow=slow):
+            seen.append(fw.fast_supervisor.measured)
+            slow.append(fw.supervisor.measured)
+
+        result, fw = _hil_with_firmware("rough:7", table, 11, rec)
         assert (fw.measured_error is not None) == (gain > 0.0)
+        assert not any(slow)   # with the authority per band, the fast band's supervisor alone is charged
         rms[name] = (float(np.sqrt(np.mean(np.square(seen)))), result.metrics["mu_peak"],
                      result.firmware_counters["drive_model_error_rms_um"])
-    assert rms["nominal, off"][0] == 0.0 and SupervisorParams().measured_error_gain == 0.0
+    assert rms["nominal, off"][0] == 0.0 and SupervisorParams().measured_error_gain == 2.0
     assert rms["nominal"][0] < 0.006
     assert rms["unlike"][0] > 3.0 * rms["nominal"][0]
     assert abs(rms["nominal"][1] - rms["nominal, off"][1]) < 1e-3
@@ -645,6 +653,6 @@ def test_6dof_measured_error_covers_the_six_coordinates():
         out = seen[name] = []
         _, fw = _hil_with_firmware("turn", {"hil": {"duration_s": 2.5, **hil}, "firmware": {"supervisor": {
             "planners": ["fmpa3d"], "measured_error_gain": 2.0}}}, 7,
-            lambda fw, out=out: out.append(fw.supervisor.measured))
+            lambda fw, out=out: out.append(fw.fast_supervisor.measured))
         assert fw.is_3d and fw.measured_error is not None and fw.measured_error.n == 6
     assert max(seen["unlike"]) > 3.0 * max(seen["nominal"]) > 0.0
