@@ -1338,12 +1338,9 @@ class Firmware:
             q_r, qd_r, qdd_r = q_s, qd_s, qdd_s
         err = None   # the drives' pose error against the model's, at the last SYNC
         if self.measured_error is not None and self._predicting:
-            # the model's legs less what the learnt correction already makes up: the drives
-            # move as model(u) if x_model - x = tau x_model' + kappa x_model'' holds
-            pr = self.drive_predictor
-            tau, kappa = self._lead_applied
-            model = [x - tau * v - kappa * a for x, v, a in zip(pr.position, pr.velocity, pr.acceleration)]
-            err = self.measured_error.step(model, self.actuators.positions_m.tolist())
+            # against the model on the commands without the learnt correction: prediction (a)'s
+            err = self.measured_error.step(self.drive_predictor.without_correction(*self._lead_applied),
+                                           self.actuators.positions_m.tolist())
         if self.is_3d:
             f_base, w3, a3 = self._last_f_base, e.omega1_rad_s.tolist(), e.alpha1_rad_s2.tolist()
             forces = self._contact3_forces

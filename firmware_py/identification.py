@@ -326,6 +326,16 @@ class DrivePredictor:
         self._history: list[list[float]] = []
         self._u_last = [0.0] * self.n
 
+    def without_correction(self, tau_s: float, kappa_s2: float) -> list[float]:
+        """Where the model's legs would be [m] on the commands without a learnt correction
+        ``tau u' + kappa u''`` (:class:`firmware_py.trajectory.LeadAdapter`), to first order:
+        x - tau x' - kappa x'' (the second-order term (tau^2) x'' is left out: with a 20 ms lead
+        on the test's 0.8 + 2.1 Hz motion it leaves a fifth of the lead's effect; the
+        supervisor's figures were measured with this form). With the correction right, the
+        drives report this."""
+        return [x - tau_s * v - kappa_s2 * a
+                for x, v, a in zip(self.position, self.velocity, self.acceleration)]
+
     def reset(self, positions) -> None:
         """At rest at ``positions`` [m] with every earlier target there."""
         p = [float(v) for v in positions]

@@ -203,6 +203,32 @@ def test_drive_predictor_steps_the_fitted_model_at_the_control_period():
         np.testing.assert_allclose(out[:, 1], simulate_drive(t, targets, X0, 4.5, 0.5, delay), atol=tol)
 
 
+def test_drive_predictor_without_correction_is_the_model_on_the_uncorrected_commands():
+    """The model run on commands u + tau u' (the learnt lead; kappa is off by default), taken
+    back by without_correction, is the model run on u within a quarter of the lead's own effect
+    (first order: 18 % here, the (tau x')' term left; the supervisor's measured error relies on
+    it), where leaving the lead in would be off by all of it."""
+    from firmware_py.identification import DrivePredictor
+
+    t = DT * np.arange(600)
+    u = X0 + 0.01 * np.sin(2 * np.pi * 0.8 * t) + 0.004 * np.sin(2 * np.pi * 2.1 * t + 0.3)
+    du, ddu = np.gradient(u, DT), np.gradient(np.gradient(u, DT), DT)
+    tau, kappa = 0.02, 0.0
+    plain, led = (DrivePredictor([(3.0, 0.7, 0.004)], DT) for _ in range(2))
+    plain.reset([u[0]])
+    led.reset([u[0]])
+    err, raw = [], []
+    for k in range(t.size):
+        plain.push([u[k]])
+        led.push([u[k] + tau * du[k] + kappa * ddu[k]])
+        err.append(led.without_correction(tau, kappa)[0] - plain.position[0])
+        raw.append(led.position[0] - plain.position[0])
+    err = np.abs(np.array(err[100:]))
+    effect = np.abs(np.array(raw[100:]))   # the lead's effect on the model's legs: ~1.9 mm
+    assert err.max() < 0.25 * effect.max()
+    assert plain.without_correction(0.0, 0.0) == plain.position
+
+
 KNOWN = {"leg_bandwidth_hz": [2.0, 2.6, 3.1, 3.7, 4.4, 5.0],
          "leg_damping": [0.45, 0.6, 0.75, 0.9, 1.0, 0.5],
          "leg_transport_delay_s": [0.002, 0.018, 0.007, 0.012, 0.004, 0.015]}
