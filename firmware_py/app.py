@@ -64,6 +64,7 @@ from hal.imu import ImuParams, ImuSource
 
 from .cost import CostParams
 from .estimator import EstimatorParams, VehicleMotionEstimator, VehicleMotionEstimator3D
+from .checks import is_finite_real
 from .first_motion import first_motion_problems
 from .imu_bias import CalibrationStatus, ImuBiasEstimator, ImuBiasParams
 from .kinematics import (ForwardKinematicsError, GeometryParams, LegKinematics6, PlanarLegKinematics,
@@ -332,18 +333,15 @@ class FirmwareParams:
         positive = ("rate_hz", "imu_max_age_s", "imu_hold_s", "heartbeat_timeout_s",
                     "feedback_timeout_s", "enable_timeout_s", "drive_bandwidth_hz",
                     "drive_damping", "status_period_s", "stop_ramp_hz", "stop_timeout_s")
-        def finite(v) -> bool:   # a real number (not a bool), finite
-            return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
-
         for name in positive:
             value = getattr(self, name)
-            if not (finite(value) and value > 0):
+            if not (is_finite_real(value) and value > 0):
                 raise ValueError(f"firmware.{name} must be a finite number > 0, got {value!r}")
         r = self.imu_resume_s
-        if not (finite(r) and r >= 0):
+        if not (is_finite_real(r) and r >= 0):
             raise ValueError(f"firmware.imu_resume_s must be a finite number >= 0, got {r!r}")
         c = self.imu_coast_s
-        if not (finite(c) and c >= self.imu_max_age_s):
+        if not (is_finite_real(c) and c >= self.imu_max_age_s):
             raise ValueError("firmware.imu_coast_s must be a finite number >= imu_max_age_s "
                              f"({self.imu_max_age_s!r}), got {c!r}")
         for name in ("lead_adaptation_window_s",):

@@ -55,6 +55,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .checks import is_finite_real
+
 __all__ = ["ImuBiasParams", "ImuBiasEstimator", "CalibrationStatus", "gravity_in_vehicle"]
 
 
@@ -113,11 +115,11 @@ class ImuBiasParams:
                      "still_gyro_mean_rad_s", "still_gravity_m_s2", "gravity_check_m_s2",
                      "zupt_episode_max_s", "zupt_floor_slope_std_rad", "zupt_gate_sigma"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+            if not (is_finite_real(v) and v > 0):
                 raise ValueError(f"firmware.imu_bias.{name} must be a finite number > 0, got {v!r}")
         for name in ("zupt_accel_random_walk_m_s2_rt_s", "zupt_gyro_random_walk_rad_s_rt_s"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+            if not (is_finite_real(v) and v >= 0):
                 raise ValueError(f"firmware.imu_bias.{name} must be a finite number >= 0, got {v!r}")
         for name in ("floor_pitch_rad", "floor_roll_rad"):
             v = getattr(self, name)

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kinematics as kin
+from .checks import is_finite_real
 from .model3d import Motion6
 from .platform import PlatformLimiter, PlatformLimits, _max_rate_towards, axis_bounds_scalar
 
@@ -78,8 +79,7 @@ class Platform3DLimits:
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-            if not (ok and (value > 0.0 or (name == "leg_margin_m" and value == 0.0))):
+            if not (is_finite_real(value) and (value > 0.0 or (name == "leg_margin_m" and value == 0.0))):
                 raise ValueError(f"platform.limits3d.{name} must be a positive number, got {value!r}")
 
     @classmethod

@@ -51,6 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
+from .checks import is_finite_real
 from .filters import highpass2, lowpass2
 from .trajectory import BandLimitedInverse
 
@@ -192,13 +193,10 @@ class SupervisorParams:
         if not isinstance(self.realise_drives, bool):
             raise ValueError(f"firmware.supervisor.realise_drives must be true or false, "
                              f"got {self.realise_drives!r}")
-        def finite(v) -> bool:   # a real number (not a bool), finite
-            return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
-
         for name in ("window_s", "peak_window_s", "fall_s", "rise_s", "harm_ratio", "help_ratio",
                      "fast_window_s", "help_floor", "start_rise_s", "measured_error_hz"):
             value = getattr(self, name)
-            if not (finite(value) and value > 0.0):
+            if not (is_finite_real(value) and value > 0.0):
                 raise ValueError(f"firmware.supervisor.{name} must be a finite number > 0, got {value!r}")
         for name in ("warmup_s", "help_hold_s", "uncertain_hz", "uncertain_gain", "peak_weight",
                      "split_hz", "fast_mu_floor", "fast_rise_s", "fast_help_floor",
@@ -207,10 +205,10 @@ class SupervisorParams:
             value = getattr(self, name)
             if value is None and name == "fast_uncertain_gain":   # unset: the slow band's
                 continue
-            if not (finite(value) and value >= 0.0):
+            if not (is_finite_real(value) and value >= 0.0):
                 raise ValueError(f"firmware.supervisor.{name} must be a finite number >= 0, got {value!r}")
         value = self.start_authority
-        if not (finite(value) and 0.0 <= value <= 1.0):
+        if not (is_finite_real(value) and 0.0 <= value <= 1.0):
             raise ValueError(f"firmware.supervisor.start_authority must be a number in [0, 1], got {value!r}")
         if self.help_ratio >= self.harm_ratio:
             raise ValueError(f"firmware.supervisor.help_ratio ({self.help_ratio}) must be below "

@@ -36,6 +36,7 @@ import numpy as np
 from ruckig import (ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError,
                     Synchronization)
 
+from .checks import is_finite_real
 from .filters import bilinear2, highpass2, lowpass2
 
 __all__ = ["LegLimits", "LegSetpoint", "SetpointGenerator", "LagCompensator", "DriveEqualizer",
@@ -46,8 +47,7 @@ _LIMIT_SAFETY = 0.999
 
 
 def _check_positive(owner: str, name: str, value) -> None:
-    if not (isinstance(value, (int, float)) and not isinstance(value, bool)
-            and math.isfinite(value) and value > 0):
+    if not (is_finite_real(value) and value > 0):
         raise ValueError(f"{owner}.{name} must be a finite number > 0, got {value!r}")
 
 

@@ -192,3 +192,12 @@ def test_invalid_toml_names_the_file(tmp_path, text):
 def test_config_error_is_a_value_error():
     assert issubclass(ConfigError, ValueError)
     assert math.isfinite(Config().platform.leg_rate_max_m_s)
+
+
+@pytest.mark.parametrize("value, ok", [(1, True), (0.5, True), (-2.0, True), (True, False), (False, False),
+                                       (float("nan"), False), (float("inf"), False), (None, False),
+                                       ("1.0", False), ([1.0], False)])
+def test_is_finite_real_takes_finite_numbers_and_nothing_else(value, ok):
+    """The one predicate the parameter classes' checks share (a TOML true is no number)."""
+    from firmware_py.checks import is_finite_real
+    assert is_finite_real(value) is ok
