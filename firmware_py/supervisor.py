@@ -10,8 +10,9 @@ estimator's vehicle motion, the object's required friction mu on
 
 and hands both to :class:`AuthoritySupervisor` (:meth:`~AuthoritySupervisor.step_forces`: the
 tray's own contribution above ``uncertain_hz``, whose phase through the drives is uncertain, is
-charged to (a), and so is the force of the drives' measured departure from the drive model). It tracks each over a sliding window (an exponential rms over ``window_s``) and
-sets the authority k in [0, 1]: when (a) is not clearly below (b) (ratio above ``harm_ratio``) k
+charged to (a), and so is the force of the drives' measured departure from the drive model). It
+tracks each over a sliding window (an exponential rms over ``window_s``) and sets the authority
+k in [0, 1]: when (a) is not clearly below (b) (ratio above ``harm_ratio``) k
 ramps to 0 and the tray returns home; when (a) is clearly below (b) (ratio under ``help_ratio``,
 or at an onset on a fast window) k ramps back to 1. Between the two ratios, and while both
 windows stay under ``mu_floor`` (the start of a run, standing still: neither tray matters), k
@@ -661,13 +662,10 @@ class MeasuredRealisationError:
         dt = self.dt_s
         x0 = [f(sum(c * d for c, d in zip(row, diff))) for f, row in zip(self._filters, self._rows)]
         x1, x2 = self._x1, self._x2
-        self._seen = min(self._seen + 1, 3)
-        if self._seen < 3:   # no second difference yet
-            v = [(a - b) / dt for a, b in zip(x0, x1)] if self._seen == 2 else [0.0] * self.n
-            acc = [0.0] * self.n
-        else:
-            v = [(a - b) / dt for a, b in zip(x0, x1)]
-            acc = [(a - 2.0 * b + c) / (dt * dt) for a, b, c in zip(x0, x1, x2)]
+        seen = self._seen = min(self._seen + 1, 3)   # differences need one / two earlier samples
+        zeros = [0.0] * self.n
+        v = [(a - b) / dt for a, b in zip(x0, x1)] if seen >= 2 else zeros
+        acc = [(a - 2.0 * b + c) / (dt * dt) for a, b, c in zip(x0, x1, x2)] if seen == 3 else zeros
         self._x2, self._x1 = x1, x0
         self.error = (x0, v, acc)
         return self.error
