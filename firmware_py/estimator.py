@@ -82,7 +82,17 @@ class EstimatorParams:
     """
 
     sample_rate_hz: float = 200.0
-    """Nominal IMU sample rate [Hz]; sets the noise bandwidth of the measurement std."""
+    """Nominal IMU sample rate [Hz]; sets the noise bandwidth of the measurement std (until the
+    rate the samples arrive at is known, with ``track_sample_rate``)."""
+    track_sample_rate: bool = True
+    """The measurement noise follows the rate the IMU really runs at: the mean interval between
+    samples is tracked (the plain mean of the first 50, then an exponential mean over about 50;
+    intervals longer than ten times it, a pause, are left out) and the per-sample variance is re-derived from the noise
+    densities at that rate once it is 2 % off the one in use. A white-noise density sampled
+    faster gives noisier samples (variance density^2 rate / 2): with the 200 Hz figure, a 1 kHz
+    IMU's samples were trusted 5 times too much, the filter's bandwidth doubled and passed the
+    noise to the planner (HIL wave, fmpa3, seed 11: 0.092 against 0.030 at 200 Hz; 0.032 with
+    the rate tracked). False: ``sample_rate_hz`` throughout."""
     accel_noise_density_m_s2_rt_hz: float = 150e-6 * STANDARD_GRAVITY_M_S2
     """Accelerometer white-noise density [m/s^2/sqrt(Hz)] (150 ug/sqrt(Hz))."""
     accel_quantisation_m_s2: float = 0.01
@@ -164,6 +174,8 @@ class EstimatorParams:
                 raise ValueError(f"EstimatorParams.{name} must be a finite number >= 0, got {value!r}")
         if not isinstance(self.reopen_on_rejection, bool):
             raise ValueError(f"EstimatorParams.reopen_on_rejection must be a bool, got {self.reopen_on_rejection!r}")
+        if not isinstance(self.track_sample_rate, bool):
+            raise ValueError(f"EstimatorParams.track_sample_rate must be a bool, got {self.track_sample_rate!r}")
         m = self.max_consecutive_rejections
         if not (isinstance(m, int) and not isinstance(m, bool) and m >= 1):
             raise ValueError(f"EstimatorParams.max_consecutive_rejections must be an int >= 1, got {m!r}")
@@ -171,15 +183,23 @@ class EstimatorParams:
 
     @property
     def accel_measurement_std_m_s2(self) -> float:
-        """Per-sample accelerometer noise std [m/s^2]."""
-        return math.sqrt(self.accel_noise_density_m_s2_rt_hz ** 2 * self.sample_rate_hz / 2.0
-                         + self.accel_quantisation_m_s2 ** 2 / 12.0
-                         + self.accel_extra_noise_std_m_s2 ** 2)
+        """Per-sample accelerometer noise std [m/s^2] at ``sample_rate_hz``."""
+        return self.accel_measurement_std_at(self.sample_rate_hz)
 
     @property
     def gyro_measurement_std_rad_s(self) -> float:
-        """Per-sample gyro noise std [rad/s]."""
-        return math.sqrt(self.gyro_noise_density_rad_s_rt_hz ** 2 * self.sample_rate_hz / 2.0
+        """Per-sample gyro noise std [rad/s] at ``sample_rate_hz``."""
+        return self.gyro_measurement_std_at(self.sample_rate_hz)
+
+    def accel_measurement_std_at(self, rate_hz: float) -> float:
+        """Per-sample accelerometer noise std [m/s^2] of samples taken at ``rate_hz`` [Hz]."""
+        return math.sqrt(self.accel_noise_density_m_s2_rt_hz ** 2 * rate_hz / 2.0
+                         + self.accel_quantisation_m_s2 ** 2 / 12.0
+                         + self.accel_extra_noise_std_m_s2 ** 2)
+
+    def gyro_measurement_std_at(self, rate_hz: float) -> float:
+        """Per-sample gyro noise std [rad/s] of samples taken at ``rate_hz`` [Hz]."""
+        return math.sqrt(self.gyro_noise_density_rad_s_rt_hz ** 2 * rate_hz / 2.0
                          + self.gyro_quantisation_rad_s ** 2 / 12.0)
 
 
@@ -365,6 +385,10 @@ class _ChannelFilter:
         self._n_force, self._n_rate = n_force, n_rate
         self._r_f = p.accel_measurement_std_m_s2 ** 2
         self._r_w = p.gyro_measurement_std_rad_s ** 2
+        # the mean sample interval [s] (track_sample_rate) and the one the variances are set for;
+        # kept over reset(): the IMU's rate is the hardware's
+        self._dt_mean = self._dt_noise = 1.0 / float(p.sample_rate_hz)
+        self._n_intervals = 0
         self._gate = float(p.gate_nis_threshold)
         self._reopen = p.reopen_on_rejection
         # the initial variances of the first derivatives (f', alpha, alpha'): re-initialisation, and
@@ -399,6 +423,32 @@ class _ChannelFilter:
     def t_filter_s(self) -> float:
         """Time the filter state refers to [s] (nan before the first sample)."""
         return self._t_filter
+
+    @property
+    def sample_rate_hz(self) -> float:
+        """The IMU sample rate the measurement noise is set for [Hz] (``track_sample_rate``:
+        the rate the samples arrive at, once known; else the configured one)."""
+        return 1.0 / self._dt_noise
+
+    def _track_interval(self, dt: float) -> None:
+        """``track_sample_rate``: one more interval dt > 0 [s] between samples into the mean;
+        the measurement variances are re-derived once the mean is 2 % off theirs."""
+        mean = self._dt_mean
+        if dt > 10.0 * mean:   # a pause, not the rate
+            return
+        n = self._n_intervals = self._n_intervals + 1
+        mean += (1.0 / n if n < 50 else 0.02) * (dt - mean)   # a plain mean over the first 50
+        self._dt_mean = mean
+        ratio = mean / self._dt_noise
+        if ratio > 1.02 or ratio < 0.98:
+            self._dt_noise = mean
+            p = self.params
+            self._set_measurement_variances(p.accel_measurement_std_at(1.0 / mean) ** 2,
+                                            p.gyro_measurement_std_at(1.0 / mean) ** 2)
+
+    def _set_measurement_variances(self, r_f: float, r_w: float) -> None:
+        """The per-sample variances of the force [(m/s^2)^2] and rate [(rad/s)^2] channels."""
+        self._r_f, self._r_w = r_f, r_w
 
     @property
     def t_last_accepted_s(self) -> float:
@@ -512,6 +562,8 @@ class _ChannelFilter:
             raise ValueError(
                 f"t_sample {t!r} is before the filter time {self._t_filter!r}: time went backwards")
         if dt > 0.0:
+            if self.params.track_sample_rate:
+                self._track_interval(dt)
             self._predict(dt)
             self._t_filter = t
         predicted, variances = self._prior()
@@ -583,6 +635,10 @@ class VehicleMotionEstimator(_ChannelFilter):
         self._transition_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         # (F(h), h, diag(Q(h)) as floats) per cache key: the array form's estimate_at
         self._extrapolation_cache: dict[int, tuple[np.ndarray, float, tuple[float, ...]]] = {}
+
+    def _set_measurement_variances(self, r_f: float, r_w: float) -> None:
+        super()._set_measurement_variances(r_f, r_w)
+        self._r_diag = np.array([r_f, r_f, r_w])
 
     # ----------------------------------------------------------------- state
     @property
@@ -747,14 +803,7 @@ class FilterpyVehicleMotionEstimator(VehicleMotionEstimator):
 
     def __init__(self, params: EstimatorParams | None = None) -> None:
         super().__init__(params)
-        # H and R for each non-empty subset of accepted channels (bit i = channel i accepted)
-        self._h_r_by_mask: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        for mask in range(1, 8):
-            rows = [i for i in range(3) if mask >> i & 1]
-            h = np.zeros((len(rows), _DIM_X))
-            for k, i in enumerate(rows):
-                h[k, _MEASURED_STATES[i]] = 1.0
-            self._h_r_by_mask[mask] = (h, np.diag(self._r_diag[rows]))
+        self._build_h_r()
         self._rows_by_mask = {m: [i for i in range(3) if m >> i & 1] for m in range(1, 8)}
         self._z_column = np.zeros((3, 1))
         self.kf = KalmanFilter(dim_x=_DIM_X, dim_z=3)
@@ -763,6 +812,21 @@ class FilterpyVehicleMotionEstimator(VehicleMotionEstimator):
         # diagonal here (H picks one state of each independent block, R is diagonal), so its
         # inverse is the reciprocal of the diagonal; anything else goes to numpy.linalg.inv
         self.kf.inv = _inverse_diagonal_first
+
+    def _build_h_r(self) -> None:
+        """H and R for each non-empty subset of accepted channels (bit i = channel i accepted)."""
+        self._h_r_by_mask: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for mask in range(1, 8):
+            rows = [i for i in range(3) if mask >> i & 1]
+            h = np.zeros((len(rows), _DIM_X))
+            for k, i in enumerate(rows):
+                h[k, _MEASURED_STATES[i]] = 1.0
+            self._h_r_by_mask[mask] = (h, np.diag(self._r_diag[rows]))
+
+    def _set_measurement_variances(self, r_f: float, r_w: float) -> None:
+        super()._set_measurement_variances(r_f, r_w)
+        self._build_h_r()
+        self.kf.H, self.kf.R = self._h_r_by_mask[7]
 
     @property
     def x(self) -> np.ndarray:

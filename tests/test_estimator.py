@@ -572,3 +572,55 @@ def test_the_model_terms_are_the_exact_discretisation(dt):
     for block in (slice(0, 2), slice(2, 4), slice(4, 7)):
         mask[block, block] = True
     assert not f[~mask].any() and not q[~mask].any()
+
+
+# ---- the measurement noise follows the IMU's real sample rate ----
+
+def _standstill_rms_error(params: EstimatorParams, rate_hz: float, seconds: float = 3.0,
+                          pause_at_s: float | None = None) -> tuple[float, VehicleMotionEstimator]:
+    """rms error of the f_y estimate over the last second at standstill, the samples taken at
+    ``rate_hz`` with the white noise of the configured densities at that rate (the per-sample
+    std an IMU of those densities has there); an optional 0.5 s pause in the samples."""
+    est = VehicleMotionEstimator(params)
+    rng = np.random.default_rng(3)
+    std_f, std_w = params.accel_measurement_std_at(rate_hz), params.gyro_measurement_std_at(rate_hz)
+    errors, t = [], 0.0
+    while t < seconds:
+        t += 1.0 / rate_hz
+        if pause_at_s is not None and pause_at_s <= t < pause_at_s + 0.5:
+            continue
+        est.update(t, (float(rng.normal(0.0, std_f)), G + float(rng.normal(0.0, std_f))),
+                   float(rng.normal(0.0, std_w)))
+        if t > seconds - 1.0:
+            e = est.estimate_at(t)
+            errors.append((e.f_imu_vehicle[0], e.f_imu_rate_vehicle[0], e.alpha1_rad_s2))
+    return np.sqrt(np.mean(np.square(errors), axis=0)), est
+
+
+@pytest.mark.parametrize("rate_hz", [50.0, 1000.0])
+def test_measurement_noise_follows_the_sample_rate_the_imu_runs_at(rate_hz):
+    """Configured for 200 Hz, fed at 50 Hz or 1 kHz: the filter finds the rate (within 2 %) and
+    sets the per-sample variances of the densities at that rate. At 1 kHz its estimates of a
+    still vehicle (f_y, its rate, alpha1: what the planner reads) are less noisy than with the
+    200 Hz variances kept, which trust each sample five times too much. (At 50 Hz the 200 Hz
+    figure over-states the noise: smoother at a standstill, later on motion.)"""
+    tracked, est = _standstill_rms_error(EstimatorParams(), rate_hz)
+    fixed, est_fixed = _standstill_rms_error(EstimatorParams(track_sample_rate=False), rate_hz)
+    assert est.sample_rate_hz == pytest.approx(rate_hz, rel=0.02)
+    assert est._r_f == pytest.approx(EstimatorParams().accel_measurement_std_at(est.sample_rate_hz) ** 2)
+    assert est_fixed.sample_rate_hz == 200.0
+    print(f"{rate_hz:.0f} Hz: rms errors of f_y, f_y', alpha1 {tracked} tracked, {fixed} at the 200 Hz figure")
+    if rate_hz > 200.0:
+        assert np.all(tracked < 0.85 * fixed)
+
+
+def test_sample_rate_tracking_ignores_a_pause_and_keeps_the_nominal_rate_when_it_is_right():
+    """A 0.5 s pause in the samples does not count as a slow rate; at the configured rate
+    (200 Hz, 1 % off: a free-running clock) the variances stay the configured ones exactly."""
+    _, est = _standstill_rms_error(EstimatorParams(), 1000.0, pause_at_s=1.0)
+    assert est.sample_rate_hz == pytest.approx(1000.0, rel=0.02)
+    _, est = _standstill_rms_error(EstimatorParams(), 198.0)
+    assert est.sample_rate_hz == 200.0
+    assert est._r_f == EstimatorParams().accel_measurement_std_m_s2 ** 2
+    with pytest.raises(ValueError, match="track_sample_rate"):
+        EstimatorParams(track_sample_rate=1).validate()

@@ -480,6 +480,20 @@ def test_hil_with_accelerometer_bias_of_0_3_stays_within_0_05(scenario, bias, se
     assert not (r.metrics["slid"] or r.metrics["tipped"] or r.metrics["lifted"])
 
 
+def test_hil_a_1khz_imu_is_no_worse_than_a_200hz_one():
+    """An IMU five times faster than the configured 200 Hz, same noise densities: its samples
+    are five times noisier each. The estimator finds the rate and sets its measurement noise
+    from it (``[estimator] track_sample_rate``), and the wave stays where it is at 200 Hz
+    (0.030-0.035 on the acceptance seeds): 0.0345 on this seed. With the 200 Hz figure kept
+    (``track_sample_rate = false``) the filter trusted each sample five times too much and the
+    noise reached the tray: 0.0716 on this seed."""
+    cfg = _hil_config(imu={"rate_hz": 1000.0})
+    r = run_hil(load_scenario("wave", cfg.scenario), "fmpa3", cfg, seed=23)
+    print(f"HIL wave, 1 kHz IMU: mu_peak {r.metrics['mu_peak']:.4f}")
+    assert r.diagnostics["bringup_complete"]
+    assert r.metrics["mu_peak"] <= 0.045
+
+
 def test_hil_firmware_stamps_samples_with_the_imus_own_sample_times():
     """Free-running IMU clock in the lockstep HIL: every reading's sample time is the emulated
     sample's instant (frame timestamp - latency), not the drain time (up to 5 ms later)."""
