@@ -1513,6 +1513,7 @@ class Firmware:
             "ruckig_errors": self.setpoints.error_count,
             "ruckig_clamps": self.setpoints.clamp_count,
             "ruckig_unsafe_outputs": self.setpoints.unsafe_output_count,
+            "ruckig_degenerate_targets": self.setpoints.degenerate_count,
             "limiter_clamped_steps": self.limiter.clamped_steps,
             "limiter_leg_interventions": self.limiter.leg_interventions,
             "planner_errors": self.planner_errors,

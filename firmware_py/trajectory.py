@@ -16,9 +16,12 @@ Every new state is checked to be able to brake within v_max and the stroke; if n
 extrapolates past a reached target with the target's acceleration when a target with v, a != 0
 is held still), that cycle is re-planned to rest at the target (`unsafe_output_count`). A failed
 time-synchronised solve is retried once unsynchronised (`unsynchronised_retry_count`).
-A Ruckig error (result < 0, or an exception) is never passed on: the generator brakes to rest
-within the jerk limit with a velocity-interface Ruckig (hold position, v = a = 0, as a last
-resort) and counts it in `error_count`.
+A Ruckig error (result < 0, or an exception) is never passed on: on a target the state already
+sits on to below the drives' resolution (``RESOLUTION_M``; Ruckig's profile degenerates there:
+a tray held at home, the legs micrometres off) the target is taken as the setpoint
+(`degenerate_count`); otherwise the generator brakes to rest within the jerk limit with a
+velocity-interface Ruckig (hold position, v = a = 0, as a last resort) and counts it in
+`error_count`.
 
 `LagCompensator` inverts the drive's closed position loop, modelled as the second-order lag
 x'' = wn^2 (u - x) - 2 zeta wn x' (see `hil.drive_model`): feeding u = x + 2 zeta/wn x' +
@@ -160,6 +163,7 @@ class SetpointGenerator:
         self.error_count = 0
         self.clamp_count = 0
         self.unsafe_output_count = 0
+        self.degenerate_count = 0
         self.unsynchronised_retry_count = 0
         self._position = None
         self._velocity = self._zeros.copy()
@@ -296,9 +300,31 @@ class SetpointGenerator:
             inp.target_velocity = inp.target_acceleration = [0.0] * n
             result = self._update(inp, out)
         if int(result) < 0:
+            if self._within_resolution(p_t, v_t, a_t):
+                # a target the state already sits on, to below the drives' resolution: Ruckig's
+                # time-optimal profile degenerates there (e.g. 10 nm behind a state moving
+                # forward at the target's own v and a: "error in step 1"); take the target
+                self.degenerate_count += 1
+                self._position = np.array(p_t)
+                self._velocity = np.array(v_t)
+                self._acceleration = np.array(a_t)
+                return self._setpoint(Result.Working, False, clamped)
             self.error_count += 1
             return self._brake(result, clamped)
         return self._accept(out, result, fallback=False, clamped=clamped)
+
+    #: a target state within this [m] of the current one over a cycle (|dp| + |dv| dt + |da|
+    #: dt^2 / 2 per leg) is taken as it is when Ruckig fails on it: below the drives' position
+    #: resolution (1 um)
+    RESOLUTION_M = 1e-6
+
+    def _within_resolution(self, p_t: list, v_t: list, a_t: list) -> bool:
+        dt, half_dt2, tol = self.dt_s, 0.5 * self.dt_s * self.dt_s, self.RESOLUTION_M
+        for p, v, a, p0, v0, a0 in zip(p_t, v_t, a_t, self._position.tolist(), self._velocity.tolist(),
+                                       self._acceleration.tolist()):
+            if abs(p - p0) + abs(v - v0) * dt + abs(a - a0) * half_dt2 > tol:
+                return False
+        return True
 
     def _update(self, inp: InputParameter, out: OutputParameter):
         """Ruckig update; on a failed time-synchronised solve retry once with each leg on its

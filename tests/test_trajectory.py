@@ -133,6 +133,26 @@ def test_ruckig_error_falls_back_to_brake():
     assert np.abs(rows[-1].velocity).max() < 1e-12
 
 
+def test_a_target_within_resolution_that_ruckig_fails_on_is_taken_as_it_is():
+    """Ruckig 0.19 fails ("error in step 1") on a target 10 nm behind a state moving forward at
+    the target's own tiny v and a (a tray held at home by the supervisor, legs micrometres
+    off): that target is taken as the setpoint, not a brake; a real failure still brakes."""
+    gen = SetpointGenerator(LIM, DT)
+    p0, v0, a0 = np.full(6, 0.39047), np.full(6, 2e-5), np.full(6, 3e-4)
+    gen.reset(p0, velocities=v0, accelerations=a0)
+    row = gen.step(p0 - 1.02e-8, v0, a0)
+    assert (gen.error_count, gen.degenerate_count) == (0, 1)
+    assert not row.fallback_used and np.array_equal(row.position, p0 - 1.02e-8)
+    assert np.array_equal(row.velocity, v0) and np.array_equal(row.acceleration, a0)
+    # the next ordinary target is planned by Ruckig again from there
+    row = gen.step(p0 + 1e-3)
+    assert gen.error_count == 0 and row.result in (Result.Working, Result.Finished)
+    # a failure far from the state is still an error and brakes
+    gen._otg = type("Failing", (), {"update": lambda self, inp, out: Result.ErrorInvalidInput})()
+    gen.step(p0 + 0.05)
+    assert (gen.error_count, gen.degenerate_count) == (1, 1)
+
+
 @pytest.mark.parametrize(
     "call, match",
     [
