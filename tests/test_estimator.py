@@ -598,20 +598,23 @@ def _standstill_rms_error(params: EstimatorParams, rate_hz: float, seconds: floa
 
 
 @pytest.mark.parametrize("rate_hz", [50.0, 1000.0])
-def test_measurement_noise_follows_the_sample_rate_the_imu_runs_at(rate_hz):
-    """Configured for 200 Hz, fed at 50 Hz or 1 kHz: the filter finds the rate (within 2 %) and
-    sets the per-sample variances of the densities at that rate. At 1 kHz its estimates of a
-    still vehicle (f_y, its rate, alpha1: what the planner reads) are less noisy than with the
-    200 Hz variances kept, which trust each sample five times too much. (At 50 Hz the 200 Hz
-    figure over-states the noise: smoother at a standstill, later on motion.)"""
+def test_measurement_noise_follows_an_imu_faster_than_configured(rate_hz):
+    """Configured for 200 Hz, fed at 50 Hz or 1 kHz: the filter measures the rate (within 2 %).
+    At 1 kHz it sets the per-sample variances of the densities at that rate, and its estimates
+    of a still vehicle (f_y, its rate, alpha1: what the planner reads) are less noisy than with
+    the 200 Hz variances kept, which trust each sample five times too much. At 50 Hz it keeps
+    the configured variances (an over-statement there, which keeps the estimate smoother)."""
     tracked, est = _standstill_rms_error(EstimatorParams(), rate_hz)
     fixed, est_fixed = _standstill_rms_error(EstimatorParams(track_sample_rate=False), rate_hz)
-    assert est.sample_rate_hz == pytest.approx(rate_hz, rel=0.02)
-    assert est._r_f == pytest.approx(EstimatorParams().accel_measurement_std_at(est.sample_rate_hz) ** 2)
+    assert est.measured_sample_rate_hz == pytest.approx(rate_hz, rel=0.02)
     assert est_fixed.sample_rate_hz == 200.0
     print(f"{rate_hz:.0f} Hz: rms errors of f_y, f_y', alpha1 {tracked} tracked, {fixed} at the 200 Hz figure")
     if rate_hz > 200.0:
+        assert est.sample_rate_hz == pytest.approx(rate_hz, rel=0.02)
+        assert est._r_f == pytest.approx(EstimatorParams().accel_measurement_std_at(est.sample_rate_hz) ** 2)
         assert np.all(tracked < 0.85 * fixed)
+    else:
+        assert est.sample_rate_hz == 200.0 and np.array_equal(tracked, fixed)
 
 
 def test_sample_rate_tracking_ignores_a_pause_and_keeps_the_nominal_rate_when_it_is_right():
