@@ -1507,6 +1507,9 @@ class Firmware:
             "imu_out_of_order": self.imu_out_of_order,
             "estimator_gated": self.estimator.rejected_count,
             "estimator_reinitialised": self.estimator.reinitialised_count,
+            # the IMU's sample rate as measured, and the one the estimator's noise is set for
+            "imu_sample_rate_hz": int(round(self.estimator.measured_sample_rate_hz)),
+            "estimator_noise_rate_hz": int(round(self.estimator.sample_rate_hz)),
             "unknown_frames": d["unknown_frames"],
             "malformed_frames": d["malformed_frames"],
             "send_failures": self.actuators.send_failures,

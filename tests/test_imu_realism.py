@@ -491,6 +491,8 @@ def test_hil_a_1khz_imu_is_no_worse_than_a_200hz_one():
     r = run_hil(load_scenario("wave", cfg.scenario), "fmpa3", cfg, seed=23)
     print(f"HIL wave, 1 kHz IMU: mu_peak {r.metrics['mu_peak']:.4f}")
     assert r.diagnostics["bringup_complete"]
+    c = r.firmware_counters
+    assert abs(c["imu_sample_rate_hz"] - 1000) <= 20 and c["estimator_noise_rate_hz"] == c["imu_sample_rate_hz"]
     assert r.metrics["mu_peak"] <= 0.045
 
 
