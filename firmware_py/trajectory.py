@@ -16,10 +16,10 @@ Every new state is checked to be able to brake within v_max and the stroke; if n
 extrapolates past a reached target with the target's acceleration when a target with v, a != 0
 is held still), that cycle is re-planned to rest at the target (`unsafe_output_count`). A failed
 time-synchronised solve is retried once unsynchronised (`unsynchronised_retry_count`).
-A Ruckig error (result < 0, or an exception) is never passed on: on a target the state already
-sits on to below the drives' resolution (``RESOLUTION_M``; Ruckig's profile degenerates there:
-a tray held at home, the legs micrometres off) the target is taken as the setpoint
-(`degenerate_count`); otherwise the generator brakes to rest within the jerk limit with a
+A Ruckig error (result < 0, or an exception) is never passed on: the legs whose target the state
+already sits on to below the drives' resolution (``RESOLUTION_M``; Ruckig's profile degenerates
+there: a tray held at home, the legs micrometres off) start on their targets and the solve is
+repeated (`degenerate_count`); otherwise the generator brakes to rest within the jerk limit with a
 velocity-interface Ruckig (hold position, v = a = 0, as a last resort) and counts it in
 `error_count`.
 
@@ -300,31 +300,45 @@ class SetpointGenerator:
             inp.target_velocity = inp.target_acceleration = [0.0] * n
             result = self._update(inp, out)
         if int(result) < 0:
-            if self._within_resolution(p_t, v_t, a_t):
-                # a target the state already sits on, to below the drives' resolution: Ruckig's
-                # time-optimal profile degenerates there (e.g. 10 nm behind a state moving
-                # forward at the target's own v and a: "error in step 1"); take the target
+            # Ruckig's time-optimal profile degenerates on a leg whose target it already sits on
+            # to below the drives' resolution (e.g. 10 nm behind a state moving forward at the
+            # target's own tiny v and a: "error in step 1"), and one such leg fails the whole
+            # solve. Those legs start on their targets; the others are solved again.
+            snapped = self._snap_within_resolution(inp, p_t, v_t, a_t)
+            if snapped == n:
                 self.degenerate_count += 1
                 self._position = np.array(p_t)
                 self._velocity = np.array(v_t)
                 self._acceleration = np.array(a_t)
                 return self._setpoint(Result.Working, False, clamped)
+            if snapped:
+                result = self._update(inp, out)
+                if int(result) >= 0 and self._is_safe(out):
+                    self.degenerate_count += 1
+                    return self._accept(out, result, fallback=False, clamped=clamped)
+                result = Result.Error if int(result) >= 0 else result
             self.error_count += 1
             return self._brake(result, clamped)
         return self._accept(out, result, fallback=False, clamped=clamped)
 
-    #: a target state within this [m] of the current one over a cycle (|dp| + |dv| dt + |da|
-    #: dt^2 / 2 per leg) is taken as it is when Ruckig fails on it: below the drives' position
+    #: a leg whose target state is within this [m] of its current one over a cycle (|dp| + |dv|
+    #: dt + |da| dt^2 / 2) starts on its target when Ruckig fails: below the drives' position
     #: resolution (1 um)
     RESOLUTION_M = 1e-6
 
-    def _within_resolution(self, p_t: list, v_t: list, a_t: list) -> bool:
+    def _snap_within_resolution(self, inp: InputParameter, p_t: list, v_t: list, a_t: list) -> int:
+        """Set ``inp``'s current state of each leg within ``RESOLUTION_M`` of its target to the
+        target; returns how many legs that was."""
         dt, half_dt2, tol = self.dt_s, 0.5 * self.dt_s * self.dt_s, self.RESOLUTION_M
-        for p, v, a, p0, v0, a0 in zip(p_t, v_t, a_t, self._position.tolist(), self._velocity.tolist(),
-                                       self._acceleration.tolist()):
-            if abs(p - p0) + abs(v - v0) * dt + abs(a - a0) * half_dt2 > tol:
-                return False
-        return True
+        cur_p, cur_v, cur_a = self._position.tolist(), self._velocity.tolist(), self._acceleration.tolist()
+        snapped = 0
+        for i, (p, v, a) in enumerate(zip(p_t, v_t, a_t)):
+            if abs(p - cur_p[i]) + abs(v - cur_v[i]) * dt + abs(a - cur_a[i]) * half_dt2 <= tol:
+                cur_p[i], cur_v[i], cur_a[i] = p, v, a
+                snapped += 1
+        if 0 < snapped < len(p_t):
+            inp.current_position, inp.current_velocity, inp.current_acceleration = cur_p, cur_v, cur_a
+        return snapped
 
     def _update(self, inp: InputParameter, out: OutputParameter):
         """Ruckig update; on a failed time-synchronised solve retry once with each leg on its

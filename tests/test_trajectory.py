@@ -147,10 +147,17 @@ def test_a_target_within_resolution_that_ruckig_fails_on_is_taken_as_it_is():
     # the next ordinary target is planned by Ruckig again from there
     row = gen.step(p0 + 1e-3)
     assert gen.error_count == 0 and row.result in (Result.Working, Result.Finished)
+    # one such leg among others that move: it starts on its target, the others are solved
+    gen.reset(p0, velocities=v0, accelerations=a0)
+    targets = p0 - 1.02e-8
+    targets[2:4] += 4e-4
+    row = gen.step(targets, v0, a0)
+    assert (gen.error_count, gen.degenerate_count) == (0, 2) and not row.fallback_used
+    assert row.position[0] == pytest.approx(targets[0], abs=1e-9) and 0.0 < row.position[2] - p0[2] <= 4e-4
     # a failure far from the state is still an error and brakes
     gen._otg = type("Failing", (), {"update": lambda self, inp, out: Result.ErrorInvalidInput})()
     gen.step(p0 + 0.05)
-    assert (gen.error_count, gen.degenerate_count) == (1, 1)
+    assert (gen.error_count, gen.degenerate_count) == (1, 2)
 
 
 @pytest.mark.parametrize(
