@@ -151,6 +151,16 @@ class EstimatorParams:
     three samples late, no rate reset to zero); a spike is still rejected, and the sample after
     it (near the prediction) moves the value by its noise only. Off by default: a gain on the
     HIL turn, lane change and brake-in-turn, a loss on the slalom (docs/HIL3D.md)."""
+    reopen_rate_ratio: float = 3.5
+    """``reopen_on_rejection`` also holds while the IMU is measured (``track_sample_rate``) to run
+    at least this many times faster than ``sample_rate_hz`` (0: only by the key itself). The hard
+    re-initialisation counts samples (``max_consecutive_rejections``: 20 ms at 200 Hz, 4 ms at
+    1 kHz): on a fast IMU a step at the IMU (a kink of the yaw rate through the lever arm) was
+    taken within a few ms while alpha followed the kink through the filter, and the force carried
+    to the base centre was off for a moment (HIL turn, fmpa3d, 1 kHz, seeds 5-7: 0.063-0.065
+    against 0.025-0.030 at 200 Hz; reopened 0.024-0.027; docs/IMU.md). At 3.5x (700 Hz for the
+    200 Hz default) a 600 Hz IMU (turn 0.019) and the campaigns' 400 Hz ones keep the hard
+    re-initialisation."""
     dt_resolution_s: float = 1e-6
     """Quantum for the F(dt), Q(dt) cache [s]; the propagation error is <= dt_resolution/2."""
 
@@ -162,7 +172,7 @@ class EstimatorParams:
             "dt_resolution_s",
         )
         non_negative = ("accel_quantisation_m_s2", "accel_extra_noise_std_m_s2", "gate_adapt_s",
-                        "gyro_quantisation_rad_s")
+                        "gyro_quantisation_rad_s", "reopen_rate_ratio")
         g3 = self.gyro_process_noise_psd_3d
         if g3 is not None and not (isinstance(g3, (int, float)) and math.isfinite(g3) and g3 > 0):
             raise ValueError(f"EstimatorParams.gyro_process_noise_psd_3d must be a finite number > 0 "
@@ -447,6 +457,9 @@ class _ChannelFilter:
         n = self._n_intervals = self._n_intervals + 1
         mean += (1.0 / n if n < 50 else 0.02) * (dt - mean)   # a plain mean over the first 50
         self._dt_mean = mean
+        ratio_rate = self.params.reopen_rate_ratio
+        self._reopen = self.params.reopen_on_rejection or (
+            ratio_rate > 0.0 and mean * ratio_rate < self._dt_nominal)
         dt_noise = mean if mean < self._dt_nominal else self._dt_nominal   # faster only (see params)
         ratio = dt_noise / self._dt_noise
         if ratio > 1.02 or ratio < 0.98:

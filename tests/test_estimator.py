@@ -627,3 +627,28 @@ def test_sample_rate_tracking_ignores_a_pause_and_keeps_the_nominal_rate_when_it
     assert est._r_f == EstimatorParams().accel_measurement_std_m_s2 ** 2
     with pytest.raises(ValueError, match="track_sample_rate"):
         EstimatorParams(track_sample_rate=1).validate()
+
+
+def test_a_fast_imu_switches_the_gate_to_reopening():
+    """``reopen_rate_ratio``: an IMU measured to run at least 3.5x faster than configured gets
+    ``reopen_on_rejection``'s handling of a gated sample (no hard re-initialisation after a
+    count of samples that is a few ms there); 400 Hz keeps the re-initialisation, and so does
+    1 kHz with the ratio 0. On a step the reopened filter re-initialises nothing."""
+    def step_run(rate_hz, **kw):
+        est = VehicleMotionEstimator(EstimatorParams(**kw))
+        rng = np.random.default_rng(5)
+        std = EstimatorParams().accel_measurement_std_at(rate_hz)
+        t = 0.0
+        for k in range(int(1.0 * rate_hz)):
+            t += 1.0 / rate_hz
+            step = 0.8 if t > 0.6 else 0.0          # a step of f_y at 0.6 s
+            est.update(t, (step + float(rng.normal(0.0, std)), G + float(rng.normal(0.0, std))),
+                       float(rng.normal(0.0, 1e-3)))
+        return est
+    fast = step_run(1000.0)
+    assert fast._reopen and fast.reinitialised_count == 0 and fast.rejected_count >= 1
+    assert not step_run(400.0)._reopen and step_run(400.0).reinitialised_count >= 1
+    off = step_run(1000.0, reopen_rate_ratio=0.0)
+    assert not off._reopen and off.reinitialised_count >= 1
+    with pytest.raises(ValueError, match="reopen_rate_ratio"):
+        EstimatorParams(reopen_rate_ratio=-1.0).validate()

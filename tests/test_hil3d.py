@@ -358,6 +358,24 @@ def test_hil_turn_end_to_end(turn_runs):
     assert still.metrics["tilt_peak_rad"] < math.radians(0.5)
 
 
+def test_hil_turn_with_a_1khz_imu_is_as_good_as_with_a_200hz_one():
+    """The whole turn with an IMU five times faster than configured: the estimator measures the
+    rate, sets its noise from it and, above 3.5x, handles a gated step by reopening the
+    channel's covariance instead of the hard re-initialisation after 4 samples (4 ms there).
+    Seed 9: 0.027 (0.062 with the re-initialisation, the lever-arm transfer off at the
+    clothoids' kinks; 200 Hz seeds 5-7: 0.025-0.030)."""
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, hil=dataclasses.replace(
+        cfg.hil, imu=dataclasses.replace(cfg.hil.imu, rate_hz=1000.0)))
+    scenario = load_scenario3d("turn", cfg.scenario.scenarios3d(), cfg.scenario)
+    r = run_hil(scenario, "fmpa3", cfg, seed=9)
+    c = r.firmware_counters
+    print(f"HIL turn, 1 kHz IMU, seed 9: fmpa3d {r.metrics['mu_peak']:.4f}, counters rate "
+          f"{c['imu_sample_rate_hz']} / {c['estimator_noise_rate_hz']} Hz")
+    assert abs(c["imu_sample_rate_hz"] - 1000) <= 20
+    assert r.metrics["mu_peak"] <= 0.04
+
+
 def test_hil3d_trajectory_columns(turn_runs):
     cols = turn_runs["fmpa3"].columns()
     for name in ("t", "y1", "z1", "theta1", "y2", "z2", "theta2", "f_t", "f_n", "m_r", "mu", "n_min", "L",
