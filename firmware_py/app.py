@@ -576,6 +576,7 @@ class Firmware:
         self.neutral_legs = inverse_kinematics(self.geometry, neutral_pose(self.geometry))
         self.dispatcher = FrameDispatcher(bus, clock, codec, p.max_frames_per_cycle)
         self.imu = ImuSource(self.dispatcher, clock, p.imu)
+        self._imu_assumed_latency_s = float(p.imu.assumed_latency_s)
         d = p.drives
         self.actuators = ActuatorArray(
             bus, p.node_ids, clock,
@@ -1045,6 +1046,11 @@ class Firmware:
         self._coasting = False
         if latest is not None and est.is_initialised and bias.usable:
             t_age = now + self._backlog_cycles * self.dt_s
+            # a unit whose frames say it measures with more latency than assumed is not late for
+            # that: its readings are as old as it is slow (capped, see IMU_LATENCY_EXCESS_MAX_S)
+            excess = latest.t_received_s - latest.t_sample_s - self._imu_assumed_latency_s
+            if excess > 0.0:
+                t_age -= excess if excess < self.IMU_LATENCY_EXCESS_MAX_S else self.IMU_LATENCY_EXCESS_MAX_S
             if not latest.is_stale(t_age, self.params.imu_max_age_s):
                 fresh = True
             elif not latest.is_stale(t_age, self.params.imu_coast_s):
@@ -1311,6 +1317,12 @@ class Firmware:
         if self.is_3d:   # the planar part (y2, z2, rx2)
             return sp.position, (float(q[1]), float(q[2]), float(q[3]))
         return sp.position, (float(q[0]), float(q[1]), float(q[2]))
+
+    IMU_LATENCY_EXCESS_MAX_S = 0.05
+    """The most [s] of an IMU's reported measurement latency beyond ``[firmware.imu]
+    assumed_latency_s`` that moves the lateness thresholds (``imu_max_age_s``, ``imu_coast_s``)
+    on: with a 20 ms unit every reading was 'late' and the firmware coasted for ever (mode
+    "coast", counter ``imu_coast``; the hold after a gap then counted from the first reading)."""
 
     SUPERVISOR_TRACK_HZ = 8.0
     """Bandwidth [Hz] of the PD with which the limiter's reference tracks k times the planner's

@@ -293,6 +293,30 @@ def test_stale_imu_holds_then_ramps_to_neutral_then_resumes():
         rig.close()
 
 
+def test_a_slow_imu_is_not_late_for_its_own_latency():
+    """An IMU whose frames report 20 ms of measurement latency (the assumed unit: 3 ms): its
+    readings arrive every cycle, each 20 ms old, past ``imu_max_age_s`` (20 ms). The firmware
+    tracks ("track", no coasting) instead of coasting for ever; when the frames stop it still
+    coasts, then holds, at the thresholds moved on by the 17 ms."""
+    rig = Rig(FirmwareParams(imu_hold_s=0.2))
+    rig.imu.latency_s = 0.02
+    try:
+        rig.activate()
+        rig.step(100)
+        assert {r.mode for r in rig.reports[-80:]} == {"track"}
+        assert rig.fw.counters["imu_coast"] == 0
+        rig.imu_on = False
+        n0 = len(rig.reports)
+        rig.step(100)
+        modes = [r.mode for r in rig.reports[n0:]]
+        coast_at, hold_at = modes.index("coast"), modes.index("hold")
+        assert coast_at <= 5    # 20 ms past the 20 ms-old reading and a cycle: as a 3 ms unit's
+        assert hold_at - coast_at == pytest.approx(
+            (FirmwareParams().imu_coast_s - FirmwareParams().imu_max_age_s) / DT, abs=1)
+    finally:
+        rig.close()
+
+
 def _resume_after_hold(params: FirmwareParams) -> tuple[float, float]:
     """Track a held 2 m/s^2, lose the IMU into the ramp, bring it back while the vehicle now
     brakes at -2 m/s^2 (the planner's tilt goes from -0.2 to +0.2 rad): the largest tilt
