@@ -87,7 +87,8 @@ class EstimatorParams:
     track_sample_rate: bool = True
     """The measurement noise follows the IMU where it runs faster than ``sample_rate_hz``: the
     mean interval between samples is tracked (the plain mean of the first 50, then an exponential
-    mean over about 50; intervals longer than ten times it, a pause, are left out) and, where it
+    mean over about 50; intervals longer than ten times it, a pause, are left out, so a unit
+    slower than a tenth of ``sample_rate_hz`` is not measured at all) and, where it
     is the shorter, the per-sample variance is re-derived from the noise densities at that rate
     once it is 2 % off the one in use. A white-noise density sampled faster gives noisier samples
     (variance density^2 rate / 2): with the 200 Hz figure a 1 kHz IMU's samples were trusted five
