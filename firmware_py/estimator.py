@@ -403,6 +403,8 @@ class _ChannelFilter:
         # kept over reset(): the IMU's rate is the hardware's
         self._dt_mean = self._dt_noise = self._dt_nominal = 1.0 / float(p.sample_rate_hz)
         self._n_intervals = 0
+        # reopen_rate_ratio: a mean interval below this [s] reopens instead of re-initialising
+        self._dt_reopen = self._dt_nominal / p.reopen_rate_ratio if p.reopen_rate_ratio > 0.0 else 0.0
         self._gate = float(p.gate_nis_threshold)
         self._reopen = p.reopen_on_rejection
         # the initial variances of the first derivatives (f', alpha, alpha'): re-initialisation, and
@@ -458,9 +460,7 @@ class _ChannelFilter:
         n = self._n_intervals = self._n_intervals + 1
         mean += (1.0 / n if n < 50 else 0.02) * (dt - mean)   # a plain mean over the first 50
         self._dt_mean = mean
-        ratio_rate = self.params.reopen_rate_ratio
-        self._reopen = self.params.reopen_on_rejection or (
-            ratio_rate > 0.0 and mean * ratio_rate < self._dt_nominal)
+        self._reopen = self.params.reopen_on_rejection or mean < self._dt_reopen
         dt_noise = mean if mean < self._dt_nominal else self._dt_nominal   # faster only (see params)
         ratio = dt_noise / self._dt_noise
         if ratio > 1.02 or ratio < 0.98:
