@@ -4,7 +4,8 @@ A script, not a test: ``.venv/bin/python benchmarks/bench_imu_mismatch.py [--see
 [--cases ...] [--json FILE]`` runs each case on each seed and prints the mean and worst mu_peak
 per scenario. The cases (see CASES): the IMU as configured by default; an IMU clock at 197 Hz
 (free-running); IMUs at 50 Hz and 1 kHz (the firmware configured for 200 Hz; ``_fixed_r``: its
-estimator keeps the 200 Hz noise figure, ``[estimator] track_sample_rate = false``); the IMU 0.3 m off-centre with the lever arm configured in the firmware;
+estimator keeps the 200 Hz noise figure, ``[estimator] track_sample_rate = false``); the IMU
+0.3 m off-centre with the lever arm configured in the firmware;
 accelerometer biases (0.2, -0.1) and (0.3, -0.3) m/s^2 (longitudinal, vertical) and (-0.3, 0.3);
 a random-walk bias 20x the datasheet's. "ideal" switches every IMU imperfection off (the planner
 alone). Tune on seeds the tests do not use (the tests use 0..9; these default to 100..102).
@@ -48,15 +49,17 @@ def _case(name: str, base: Config) -> Config:
             hil = dataclasses.replace(hil, imu_variation=ImuVariationParams.none())
         hil = dataclasses.replace(hil, imu_lever_arm_m=(0.0, 0.0))
         fw = dataclasses.replace(fw, r_imu_vehicle_m=(0.0, 0.0))
-    elif name.startswith("rate_") and name.endswith("hz"):   # rate_197hz, rate_50hz, rate_1000hz
-        imu = dataclasses.replace(imu, rate_hz=float(name[5:-2]))
+    elif name.startswith("rate_"):   # rate_197hz, rate_1000hz, rate_1000hz_fixed_r ...
+        rate, unit, rest = name[5:].partition("hz")
+        if not unit or rest not in ("", "_fixed_r"):
+            raise SystemExit(f"unknown case {name!r}")
+        imu = dataclasses.replace(imu, rate_hz=float(rate))
+        if rest:   # the estimator keeps the configured 200 Hz noise figure
+            base = dataclasses.replace(base, estimator=dataclasses.replace(
+                base.estimator, track_sample_rate=False))
     elif name == "lever_0.3m":
         hil = dataclasses.replace(hil, imu_lever_arm_m=(0.3, 0.0))
         fw = dataclasses.replace(fw, r_imu_vehicle_m=(0.3, 0.0))
-    elif name.startswith("rate_") and name.endswith("_fixed_r"):
-        imu = dataclasses.replace(imu, rate_hz=float(name[5:].split("hz")[0]))
-        base = dataclasses.replace(base, estimator=dataclasses.replace(
-            base.estimator, track_sample_rate=False))   # the configured 200 Hz noise figure
     elif name.startswith("bias_"):
         y, z = (float(v) for v in name[5:].split("_"))
         imu = dataclasses.replace(imu, accel_bias_m_s2=_bias(y, z))
