@@ -134,6 +134,24 @@ def test_wrong_type_names_the_key(tmp_path, text, key, expected):
     assert f"{key}:" in msg and expected in msg and str(path) in msg
 
 
+def test_partial_nested_section_keeps_the_parents_own_defaults():
+    """A nested section that gives one key keeps the other keys as the parent declares them, not
+    as the nested class does: ``[planner.fmpa3.fmpa] tilt_jerk_max_rad_s3 = 200`` once reset the
+    3DOF-FMPA's 30 / 60 ms look-ahead to FmpaParams' 1-DOF 0.13-0.21 s (HIL wave 0.031 -> 0.117)."""
+    defaults = Config()
+    cfg = config_from_dict({"planner": {"fmpa3": {"fmpa": {"tilt_jerk_max_rad_s3": 200.0}}}})
+    assert cfg.planner.fmpa3.fmpa.tilt_jerk_max_rad_s3 == 200.0
+    assert cfg.planner.fmpa3.fmpa.horizon_points_s == defaults.planner.fmpa3.fmpa.horizon_points_s == (0.03, 0.06)
+    assert cfg.planner.fmpa3.low_hz == defaults.planner.fmpa3.low_hz
+    cfg = config_from_dict({"scenario": {"brake-in-turn": {"turn": {"v_m_s": 1.5}}}})
+    turn = cfg.scenario.brake_in_turn.turn
+    assert turn.v_m_s == 1.5
+    assert turn.turn_deg == defaults.scenario.brake_in_turn.turn.turn_deg == 180.0
+    # a value the nested class refuses is still refused, named by its dotted key
+    with pytest.raises(ConfigError, match="fmpa"):
+        config_from_dict({"planner": {"fmpa3": {"fmpa": {"rate_filter_hz": -1.0}}}})
+
+
 def test_integer_is_accepted_for_a_float():
     assert config_from_dict({"object": {"mu_s": 1}}).object.mu_s == 1.0
 

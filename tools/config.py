@@ -200,8 +200,9 @@ def _type_name(tp) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-def _convert(value: Any, tp, key: str):
-    """Check/convert one TOML value against a dataclass field type."""
+def _convert(value: Any, tp, key: str, base: Any = None):
+    """Check/convert one TOML value against a dataclass field type; a table for a dataclass
+    field overrides ``base`` (the field's default), so the keys it does not give keep it."""
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(tp)
@@ -212,14 +213,14 @@ def _convert(value: Any, tp, key: str):
             if arg is type(None):
                 continue
             try:
-                return _convert(value, arg, key)
+                return _convert(value, arg, key, base)
             except ConfigError as exc:
                 errors.append(str(exc))
         raise ConfigError(errors[0] if errors else f"{key}: bad value {value!r}")
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{key}: expected a table [{key}], got {type(value).__name__}")
-        return _build(tp, value, key)
+        return _build(tp, value, key, base if isinstance(base, tp) else None)
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true or false, got {value!r}")
@@ -248,9 +249,20 @@ def _convert(value: Any, tp, key: str):
     raise ConfigError(f"{key}: unsupported type {_type_name(tp)}")  # pragma: no cover
 
 
-def _build(cls, table: dict, prefix: str):
+def _field_default(f: dataclasses.Field) -> Any:
+    """A dataclass field's default value (a fresh one from its factory), None without one."""
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None if f.default is dataclasses.MISSING else f.default
+
+
+def _build(cls, table: dict, prefix: str, base: Any = None):
+    """``cls`` from a TOML table. The keys not given take ``base``'s values where there is one
+    (a nested section's default as its parent declares it: ``[planner.fmpa3.fmpa]`` keeps the
+    3DOF-FMPA's own look-ahead, not FmpaParams' class default), else the class defaults."""
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    init_fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    names = set(init_fields)
     if any("-" in key for key in table):  # 'lane-change' is the field lane_change (scenario names)
         spelled = {}
         for key in table:
@@ -268,9 +280,12 @@ def _build(cls, table: dict, prefix: str):
     for name in names:
         if name in table:
             dotted = f"{prefix}.{name}" if prefix else name
-            kwargs[name] = _convert(table[name], hints[name], dotted)
+            nested = table[name]
+            default = (getattr(base, name) if base is not None else _field_default(init_fields[name])
+                       ) if isinstance(nested, dict) else None
+            kwargs[name] = _convert(nested, hints[name], dotted, default)
     try:
-        obj = cls(**kwargs)
+        obj = dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
         validate = getattr(obj, "validate", None)
         if callable(validate):  # dataclasses that validate on demand, not in __post_init__
             validate()
