@@ -113,9 +113,17 @@ class EstimatorParams:
     (15 Hz) tracks the 4 m/s^2 profile's kinks a sample sooner, but its noisier jerk estimate
     shakes the 3DOF-FMPA's tray: HIL horizontal mu_peak over seeds 1-3 was 0.044-0.050 with 100
     and 0.046 with 30 (raise it for rougher floors)."""
-    gyro_process_noise_psd: float = 500.0
+    gyro_process_noise_psd: float = 100.0
     """Density of the white alpha1'' driving the rate channel [(rad/s^4)^2/Hz]; bandwidth
-    (q / (r dt))^(1/6) ~ 56 rad/s (9 Hz) with the default gyro noise."""
+    (q / (r dt))^(1/6) ~ 43 rad/s (7 Hz) with the default gyro noise. It was 500 (9 Hz): the
+    gyro's noise then reached alpha1 at about 0.1 rad/s^2 rms, which the 3DOF-FMPA's 30-60 ms
+    tilt search cancels one for one, so the tray's pitch acceleration chattered at 10-25 Hz by
+    +-2 rad/s^2 and the lag inverse turned it into a 0.4 mm leg command ripple (HIL ramp:303,
+    seed 0: the peak, mu 0.0175 against 0.0106 with the gyro noise switched off). With 100 the
+    tuning runs (ramp:300-309, accel:300-306, seeds 0; horizontal, wave seeds 3-7) gave ramps
+    0.205 / 0.220 -> 0.181 / 0.192 of the flat tray (means of two sets), braking 0.082 / 0.091 ->
+    0.077 / 0.081, horizontal and wave within +-0.003, floors and sills within 0.005; 50 was
+    about the same, 20 cost the rough floors (docs/IMU.md, "The gyro's noise in the tilt")."""
     gyro_process_noise_psd_3d: float | None = 20.0
     """The same density for the 3-D filter (:class:`VehicleMotionEstimator3D`; None: as the
     planar one). Lower (about 6 Hz): in 6-DOF the planner carries the force to the object's centre

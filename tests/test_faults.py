@@ -111,17 +111,19 @@ def test_imu_stale_holds_then_ramps_then_tracks_again(runs):
 
 def test_a_short_imu_gap_is_coasted_through(runs):
     """60 ms without frames (< imu_coast_s): the planner keeps running on the estimator's
-    extrapolation; no hold, no restart. Here, mid-acceleration, the extrapolation misses the
-    motion's change (mu 0.091, no gap 0.022), but the hold and abrupt restart it replaces cost
-    more (0.130; 0.085 with the restart eased in, imu_resume_s); at 0.7, 1.3, 1.6 and 2.0 s the
-    coasted gap measured the same as no gap (0.022 - 0.034), the hold 0.034 - 0.123."""
+    extrapolation; no hold, no restart. Here, mid-acceleration, the coasted gap costs nothing
+    (mu 0.0147, no gap 0.0147) and the hold with its abrupt restart that it replaces 0.186. With
+    the estimator's old pitch-channel process noise (gyro_process_noise_psd 500, docs/IMU.md) the
+    extrapolation missed the motion's change there (0.092 against 0.015); at 0.7, 1.3, 1.6 and
+    2.0 s the coasted gap measured the same as no gap (0.022 - 0.034), the hold 0.034 - 0.123."""
     r, b, off = runs["imu_gap"], runs["baseline"], runs["imu_gap_no_coast"]
     assert "hold_after_s" not in r.safe and r.outcome == "n/a: loop continues"
     assert set(modes_after(r)) <= {"track", "coast", "stopping"}
     d = r.counters_delta()
     assert (0.06 - FW.imu_max_age_s) / DT - 2 <= d["imu_coast"] <= 0.06 / DT and "stale" not in d
     assert off.safe["hold_after_s"] <= FW.imu_max_age_s + 2 * DT   # coasting off: the old hold
-    assert b.window_metrics["mu_peak"] < r.window_metrics["mu_peak"] < off.window_metrics["mu_peak"]
+    mu_gap = r.window_metrics["mu_peak"]
+    assert mu_gap < 1.1 * b.window_metrics["mu_peak"] and mu_gap < 0.2 * off.window_metrics["mu_peak"]
     assert not r.window_metrics["slid"]
     assert_within_limits(r)
 
