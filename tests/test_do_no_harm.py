@@ -7,7 +7,8 @@ rough:300, 2.30x on vibration:300 and 1.45x on sill:300; without the do-no-harm 
 (``[firmware.supervisor]``) the floors were 1.05x, 1.06x and 1.02x; with it, behind the
 setpoints' old 1000 m/s^3 jerk limit, 1.009x, 1.000x, 1.002x. Since the limit is 20000 m/s^3
 (``LegLimits``): 0.987x, 0.9999x, 0.9993x, and the braking and the ramp 0.090x and 0.161x (were
-0.224x and 0.198x). The issue's bound, never worse than the flat tray, holds on this sample; the
+0.224x and 0.198x); with the estimator's 7 Hz pitch channel (docs/IMU.md) 0.979x, 0.9995x,
+0.997x, 0.089x and 0.150x. The issue's bound, never worse than the flat tray, holds on this sample; the
 robustness campaign still has runs above it (README, "Campaigns").
 """
 from __future__ import annotations
