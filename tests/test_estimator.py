@@ -652,3 +652,34 @@ def test_a_fast_imu_switches_the_gate_to_reopening():
     assert not off._reopen and off.reinitialised_count >= 1
     with pytest.raises(ValueError, match="reopen_rate_ratio"):
         EstimatorParams(reopen_rate_ratio=-1.0).validate()
+
+
+def _alpha_noise_above_10_hz(params: EstimatorParams, seed: int) -> float:
+    """rms [rad/s^2] above 10 Hz of alpha1's error on a 0.5 Hz, 0.3 rad/s pitch oscillation seen
+    by the HIL's gyro (0.01 deg/s/sqrt(Hz) white noise, 1/128 deg/s steps, 200 Hz)."""
+    rng = np.random.default_rng(seed)
+    est = VehicleMotionEstimator(params)
+    sigma = math.radians(0.01) * math.sqrt(0.5 / DT)
+    step = math.radians(1.0 / 128.0)
+    w0 = 2.0 * math.pi * 0.5
+    errors = []
+    for k in range(2000):
+        t = k * DT
+        omega = round((0.3 * math.sin(w0 * t) + rng.normal(0.0, sigma)) / step) * step
+        est.update(t, (rng.normal(0.0, 0.015), G + rng.normal(0.0, 0.015)), omega)
+        if k > 200:
+            errors.append(est.estimate_at(t).alpha1_rad_s2 - 0.3 * w0 * math.cos(w0 * t))
+    spectrum = np.fft.rfft(np.array(errors))
+    freqs = np.fft.rfftfreq(len(errors), DT)
+    return float(np.sqrt(2.0 * np.sum(np.abs(spectrum[freqs > 10.0]) ** 2)) / len(errors))
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_pitch_acceleration_carries_little_gyro_noise_above_what_the_drives_follow(seed):
+    """alpha1 goes one for one into the 3DOF-FMPA's tilt search, so its noise above 10 Hz became
+    a leg chatter (docs/IMU.md, "The gyro's noise in the tilt"). With the default pitch channel
+    (7 Hz) it is about 0.03 rad/s^2 rms; with the old 9 Hz one (gyro_process_noise_psd 500),
+    0.05."""
+    now = _alpha_noise_above_10_hz(EstimatorParams(), seed)
+    before = _alpha_noise_above_10_hz(EstimatorParams(gyro_process_noise_psd=500.0), seed)
+    assert now < 0.04 and now < 0.7 * before, (now, before)
