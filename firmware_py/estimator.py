@@ -414,7 +414,8 @@ class _ChannelFilter:
         # reopen_rate_ratio: a mean interval below this [s] reopens instead of re-initialising
         self._dt_reopen = self._dt_nominal / p.reopen_rate_ratio if p.reopen_rate_ratio > 0.0 else 0.0
         self._gate = float(p.gate_nis_threshold)
-        self._reopen = p.reopen_on_rejection
+        self._reopen_configured = p.reopen_on_rejection
+        self._reopen = p.reopen_on_rejection   # and, by _track_interval, on a fast IMU
         # the initial variances of the first derivatives (f', alpha, alpha'): re-initialisation, and
         # reopen_on_rejection's floor
         self._v_f_rate = p.initial_f_rate_std_m_s3 ** 2
@@ -468,7 +469,7 @@ class _ChannelFilter:
         n = self._n_intervals = self._n_intervals + 1
         mean += (1.0 / n if n < 50 else 0.02) * (dt - mean)   # a plain mean over the first 50
         self._dt_mean = mean
-        self._reopen = self.params.reopen_on_rejection or mean < self._dt_reopen
+        self._reopen = self._reopen_configured or mean < self._dt_reopen
         dt_noise = mean if mean < self._dt_nominal else self._dt_nominal   # faster only (see params)
         ratio = dt_noise / self._dt_noise
         if ratio > 1.02 or ratio < 0.98:

@@ -307,10 +307,7 @@ class SetpointGenerator:
             snapped = self._snap_within_resolution(inp, p_t, v_t, a_t)
             if snapped == n:
                 self.degenerate_count += 1
-                self._position = np.array(p_t)
-                self._velocity = np.array(v_t)
-                self._acceleration = np.array(a_t)
-                return self._setpoint(Result.Working, False, clamped)
+                return self._take(p_t, v_t, a_t, Result.Working, fallback=False, clamped=clamped)
             if snapped:
                 result = self._update(inp, out)
                 if int(result) >= 0 and self._is_safe(out):
@@ -409,9 +406,16 @@ class SetpointGenerator:
                             fallback=count_as_fallback, clamped=clamped)
 
     def _accept(self, out: OutputParameter, result, fallback: bool, clamped: bool) -> LegSetpoint:
-        self._position = np.array(out.new_position)
-        self._velocity = np.array(out.new_velocity)
-        self._acceleration = np.array(out.new_acceleration)
+        return self._take(out.new_position, out.new_velocity, out.new_acceleration, result,
+                          fallback, clamped)
+
+    def _take(self, position, velocity, acceleration, result, fallback: bool,
+              clamped: bool) -> LegSetpoint:
+        """The new state (sequences per leg [m, m/s, m/s^2]) becomes the generator's and the
+        setpoint."""
+        self._position = np.array(position)
+        self._velocity = np.array(velocity)
+        self._acceleration = np.array(acceleration)
         return self._setpoint(result, fallback, clamped)
 
     def _setpoint(self, result, fallback: bool, clamped: bool) -> LegSetpoint:
