@@ -71,7 +71,7 @@ from .kinematics import (ForwardKinematicsError, GeometryParams, LegKinematics6,
                          StewartGeometry, forward_kinematics, inverse_kinematics, jacobian, neutral_pose,
                          pose6_to_planar)
 from .lifecycle import LegSafeStop, Lifecycle, LifecycleError
-from .model import ObjectParams, PlanarMotion, contact_vehicle_scalar
+from .model import ObjectParams, PlanarMotion, contact_vehicle_scalar, contact_vehicle_scalar_fn
 from .model3d import (Motion6, Object3DParams, base_specific_force3_rate_scalar, base_specific_force3_scalar,
                       contact_outputs3_scalar_fn, contact_vehicle3_scalar_fn)
 from .planners import PlannerParams, VehicleInput, make_planner
@@ -80,6 +80,7 @@ from .platform import PlanarLegChecker, PlatformLimits, ScalarPlatformLimiter
 from .platform3d import Platform3DLimits, ScalarLegChecker3D, ScalarPlatform3DLimiter
 from .filters import lowpass2
 from .identification import DrivePredictor
+from .tone import ToneCanceller, ToneParams
 from .supervisor import (AuthoritySupervisor, BandSplit, MeasuredRealisationError, SupervisorParams,
                          TrayRealisation, blend_target,
                          ease_in_target, fast_band_params)
@@ -328,6 +329,9 @@ class FirmwareParams:
     supervisor: SupervisorParams = field(default_factory=SupervisorParams)
     """The ``[firmware.supervisor]`` section: the do-no-harm authority monitor
     (firmware_py.supervisor, docs/SUPERVISOR.md; planar and 6-DOF firmware)."""
+    tone: ToneParams = field(default_factory=ToneParams)
+    """The ``[firmware.tone]`` section: the steady-vibration canceller (firmware_py.tone,
+    docs/TONE.md; planar firmware)."""
 
     def __post_init__(self) -> None:
         positive = ("rate_hz", "imu_max_age_s", "imu_hold_s", "heartbeat_timeout_s",
@@ -715,6 +719,25 @@ class Firmware:
                 rows = legs_to_pose if self.is_3d else legs_to_pose[1:4]   # (y, z, rx) planar
                 self.measured_error = MeasuredRealisationError(rows.tolist(), self.dt_s, sp.measured_error_hz)
         self._sup_gate = 1.0
+        # the steady-vibration canceller (planar firmware): the legs' Jacobian at home for a
+        # tray translation, the object model's flat-tray forces (linear: no omega^2 term)
+        self.tone = None
+        if p.tone.runs_with(p.planner) and not self.is_3d:
+            zero = [0.0] * 3
+            jac = []
+            for unit in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)):
+                legs0, rates, acc0 = [0.0] * 6, [0.0] * 6, [0.0] * 6
+                self.kin.full(zero, list(unit), zero, legs0, rates, acc0)
+                jac.append(rates)
+            contact = contact_vehicle_scalar_fn(cfg.model)
+
+            def flat_tray_forces(f_y, f_z, alpha1):
+                out = contact(f_y, f_z, 0.0, alpha1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                return out[0], out[1]
+
+            self._contact_flat = contact
+            self.tone = ToneCanceller(p.tone, self.dt_s, jac, p.drive_models(), flat_tray_forces,
+                                      (self._r_y, self._r_z), cfg.actuator.v_max_m_s, cfg.model.g)
         self._wn_stop = 2.0 * math.pi * p.stop_ramp_hz
         # timing ring: rows = STAGES + total, microseconds
         self._times = np.zeros((len(STAGES) + 1, p.timing_capacity))
@@ -1041,6 +1064,8 @@ class Firmware:
                     # the correction starts now: move the filter onto the corrected readings
                     est.shift(fc[1] - f3[1], fc[2] - f3[2], wc[0] - w3[0])
                 est.update(r.t_sample_s, (fc[1], fc[2]), wc[0])
+                if self.tone is not None:
+                    self.tone.push_imu(r.t_sample_s, fc[1], fc[2], wc[0])
         latest = self.imu.latest
         fresh = False
         self._coasting = False
@@ -1180,6 +1205,7 @@ class Firmware:
         lim = self.limiter
         state = lim.state
         qdd = self._qdd
+        tracking = False
         # ---- plan
         if self._stop_requested:
             self._mode = "stopping"
@@ -1209,6 +1235,7 @@ class Firmware:
                     if self.measured_error is not None:
                         self.measured_error.reset()
                 self._was_tracking = True
+            tracking = True
             if self._coasting:   # the hold's time counts from the first late reading
                 if self._t_late_since is None:
                     self._t_late_since = now
@@ -1227,8 +1254,14 @@ class Firmware:
                 command = self.planner.step(u3, self.shadow_limiter.state if own else state)
                 finite = np.shape(command) == (6,) and bool(np.all(np.isfinite(command)))
             else:
-                u = VehicleInput(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2,
-                                 np.array(self._last_f_base_rate), e.alpha1_rate_rad_s3)
+                if self.tone is not None:   # the planner leaves a locked tone to the canceller
+                    (fy, fz), (dfy, dfz) = self._last_f_base, self._last_f_base_rate
+                    fy, fz, w1, a1, dfy, dfz, da1 = self.tone.without_tone(
+                        now, [fy, fz, e.omega1_rad_s, e.alpha1_rad_s2, dfy, dfz, e.alpha1_rate_rad_s3])
+                    u = VehicleInput(e.t_s, np.array((fy, fz)), w1, a1, np.array((dfy, dfz)), da1)
+                else:
+                    u = VehicleInput(e.t_s, np.array(self._last_f_base), e.omega1_rad_s, e.alpha1_rad_s2,
+                                     np.array(self._last_f_base_rate), e.alpha1_rate_rad_s3)
                 command = self.planner.step(u, self.shadow_limiter.state if own else state)
                 if command.__class__ is np.ndarray and command.dtype == np.float64 \
                         and command.shape == (3,):
@@ -1298,6 +1331,12 @@ class Firmware:
                 a_prev[i] = a
                 k_j = scale_a * k_j_legs[i] + extra * k_a_legs[i]   # the learnt tau's share, as k_a's
                 u_l[i], u_v[i] = band.step(i, legs[i], v, a, k_v, k_a, jerk, k_j)
+        tone = self.tone
+        if tone is not None:
+            if tracking:
+                self._tone_cycle(now, u_l, u_v, leg_a)
+            elif tone.detector._count:
+                tone.reset()
         t4 = perf()
         tk[1] = t4
         # ---- trajectory
@@ -1317,6 +1356,24 @@ class Firmware:
         if self.is_3d:   # the planar part (y2, z2, rx2)
             return sp.position, (float(q[1]), float(q[2]), float(q[3]))
         return sp.position, (float(q[0]), float(q[1]), float(q[2]))
+
+    def _tone_cycle(self, now: float, u_l: list, u_v: list, leg_a: list) -> None:
+        """The steady-vibration canceller's cycle (firmware_py.tone): its detector reads the flat
+        tray's tangential force from the estimate, its path the legs measured at the last SYNC;
+        its leg tone is added to the targets (position, velocity, acceleration) before the
+        setpoint generator, and the targets as sent are its path's input."""
+        tone = self.tone
+        e = self._last_estimate
+        fy, fz = self._last_f_base
+        f_t = self._contact_flat(fy, fz, e.omega1_rad_s, e.alpha1_rad_s2,
+                                 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)[0]
+        if tone.step(now, f_t, self.actuators.positions_m.tolist(), now - self.dt_s):
+            pos, vel, acc = tone.offsets(now)
+            for i in range(6):
+                u_l[i] += pos[i]
+                u_v[i] += vel[i]
+                leg_a[i] += acc[i]
+        tone.push_targets(now, u_l)
 
     IMU_LATENCY_EXCESS_MAX_S = 0.05
     """The most [s] of an IMU's reported measurement latency beyond ``[firmware.imu]
@@ -1535,6 +1592,10 @@ class Firmware:
             "supervisor_reduced_cycles": 0 if self.supervisor is None else self.supervisor.reduced_cycles,
             "supervisor_releases": 0 if self.supervisor is None else self.supervisor.releases,
             "supervisor_k_min_permille": 1000 if self.supervisor is None else int(1000 * self.supervisor.k_min),
+            # the steady-vibration canceller: tones locked, cycles it acted, the last tone's frequency
+            "tone_locks": 0 if self.tone is None else self.tone.locks,
+            "tone_active_cycles": 0 if self.tone is None else self.tone.cycles_active,
+            "tone_frequency_centihz": 0 if self.tone is None else int(round(100 * self.tone.last_frequency_hz)),
             "cycle_exceptions": self.cycle_exceptions,
             "faults": self.faults,
             "receive_backlog_cycles": self.backlog_cycles,

@@ -1,0 +1,621 @@
+"""Cancelling a steady floor vibration (a tone) that the drives are too slow to follow as a
+planner's command, by learning their response at that one frequency from the measured legs.
+
+Why. A machine on a suspended floor, or the vehicle's own suspension mode, shakes the vehicle at
+one frequency (3-15 Hz), above the drives' ~3 Hz bandwidth. An online planner that chases it sees
+the vibration late (the estimate's lag) and the drives answer with an amplitude and phase that
+vary by a factor of three and +-35 degrees over the drives the firmware may meet, so their answer
+adds to the shake as often as it removes it (the band-limited output stage and the supervisor
+keep the planner out of that band: docs/SUPERVISOR.md). A *stationary* tone is different: it is
+predictable (its future is its past shifted by whole periods), and its effect on the object
+depends on the drives' response at that one frequency only, which the firmware can measure while
+it cancels. This is the narrow-band adaptive feedforward of active vibration control (the
+filtered-x idea: adapt a complex weight per actuator with a model of the path from command to
+measurement), with the path itself identified online from the legs' TPDO1 positions.
+
+What it does (pure algorithm, no I/O; wired in ``firmware_py.app``):
+
+1. **Detect** (:class:`ToneDetector`): on the loop-rate flat-tray tangential force f_t [m/s^2]
+   (the vehicle's estimate through the object model, tray at home), every ``detect_every_s`` a
+   least-squares sinusoid fit over the last ``detect_window_s`` at the periodogram's peak in
+   [``f_min_hz``, ``f_max_hz``] (Hann window, zero-padded, parabolic interpolation). A tone is
+   *locked* when the fit explains at least ``fit_on`` of the band's variance on ``confirm``
+   analyses in a row at frequencies within ``frequency_tolerance_hz``, and its amplitude over g
+   is at least ``mu_floor``; it is released when the fit falls under ``fit_off`` (or the
+   amplitude under half the floor) ``release`` times in a row. Broadband floors (rough, sills)
+   fit poorly and never lock (tested).
+2. **Demodulate** (:class:`SlidingPhasor`): every signal s(t) is followed by its phasor P at the
+   locked frequency, s(t) ~ Re(P e^{i phi(t)}), as the mean of 2 s e^{-i phi} over the last period
+   (an exact notch of the 2 omega term; half a period of delay). The raw IMU readings (f_y, f_z at
+   the IMU, omega_x; stamped with their measurement time) give the vehicle's tone; the measured
+   legs (stamped with the SYNC they answer) and the legs' targets give the path.
+3. **Desired tray tone**: the object's tangential and normal specific force tones of the flat tray
+   (F_t, F_n; the model's vehicle form, alpha1 = i omega times the gyro's phasor, carried from the
+   IMU to the base centre) are cancelled by a tray translation Y2 = F_t / omega^2, Z2 = F_n /
+   omega^2 (f_t gains y2'' = -omega^2 Y2; translating wins over tilting above ~2 Hz: g theta2 is
+   small beside omega^2 y2), i.e. the leg tones D_i = J_y,i Y2 + J_z,i Z2 (the legs' Jacobian
+   at home).
+4. **Identify the path** per leg: G_i = M_i / U_i (measured leg tone over the target's tone,
+   which includes the planner's own content at that frequency), normalised LMS from the drive
+   model's response (bandwidth, damping, delay, one SYNC period) as the start.
+5. **Adapt** per leg a complex weight W_i, the command's tone C_i = a W_i D_i (a: the authority,
+   ramped over ``rise_s`` / ``fall_s``), by W_i += mu (D_i - M_i) / (G_i D_i) with mu = cycle /
+   max(``adapt_min_s``, ``adapt_periods`` periods): the measured leg tone converges on the
+   desired one whatever the drives and the planner do at that frequency. The start W_i =
+   ``initial_scale`` / G_i errs on the small side: with drives three times faster than the model
+   the first command then overshoots less.
+6. **Limits**: the tone's leg speed stays under ``leg_speed_share`` of the setpoints' speed
+   limit and its amplitude under ``leg_amplitude_max_m`` (all legs scaled together).
+
+What can go wrong: a tone that changes frequency faster than the detector's window re-locks (the
+weights restart); a tone beyond the drives' authority is capped (partial cancellation); with
+wrongly stamped leg feedback the learnt path carries the stamp's phase error (a 5 ms error at
+15 Hz leaves 45 % of the tone). The 6-DOF firmware does not run it yet.
+"""
+from __future__ import annotations
+
+import cmath
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .checks import is_finite_real
+from .filters import highpass2
+
+__all__ = ["ToneParams", "ToneDetector", "SlidingPhasor", "ToneCanceller", "drive_response"]
+
+
+@dataclass(frozen=True)
+class ToneParams:
+    """The ``[firmware.tone]`` section (see the module docstring for what each step does).
+
+    Attributes:
+        enabled: run the canceller (planar firmware).
+        planners: the planners it runs beside (the firmware's planner name; never the
+            unactuated tray, which is the rigid tray every ratio is taken against).
+        f_min_hz / f_max_hz: the band searched for a tone [Hz]; below f_min the planner's own
+            band is (the drives follow it).
+        detect_window_s: the detector's shortest window [s] (its periodogram's).
+        detect_periods: a candidate's fit window holds at least this many of its periods (a
+            band-limited random signal fits one sinusoid over a period or so).
+        detect_every_s: time between analyses [s].
+        fit_on / fit_off: share of the band's variance a sinusoid must explain to lock / to stay.
+        confirm / release: consecutive analyses needed to lock / to release.
+        frequency_tolerance_hz: a locked tone whose frequency moves further re-locks.
+        frequency_refine: share of each later analysis's frequency taken into the locked one
+            (within the tolerance; 0: the phase-locked loop alone refines it).
+        track_periods: the phase-locked loop's time constant in periods of the tone: the
+            vehicle's phasor rotates at the frequency's error, which moves the frequency on.
+        settle_hz: the authority rises only while the frequency's error (that rotation) is below
+            this; above three times it, it falls (a tone answered at the wrong frequency is
+            harm).
+        mu_floor: the smallest tone, as its tangential force's amplitude over g, worth locking.
+        adapt_periods / adapt_min_s: the weights' time constant, in periods of the tone and at
+            least this [s] (longer than the phasors' half-period delay by a margin).
+        identify_rate: the path estimate's normalised LMS step per cycle.
+        initial_scale: the weights' start as a share of the model's inverse.
+        rise_s / fall_s: the authority's ramps at lock and release [s].
+        leg_speed_share: the tone's leg speed bound as a share of the setpoints' speed limit.
+        leg_amplitude_max_m: the tone's largest leg amplitude [m].
+        heave: cancel the normal force's tone too (False: the tangential one only).
+    """
+
+    enabled: bool = False
+    planners: tuple[str, ...] = ("fmpa3",)
+    f_min_hz: float = 2.5
+    f_max_hz: float = 20.0
+    detect_window_s: float = 0.4
+    detect_every_s: float = 0.025
+    detect_periods: float = 3.0
+    fit_on: float = 0.8
+    fit_off: float = 0.5
+    confirm: int = 3
+    release: int = 4
+    frequency_tolerance_hz: float = 0.4
+    frequency_refine: float = 0.0
+    track_periods: float = 1.5
+    settle_hz: float = 0.25
+    mu_floor: float = 0.015
+    adapt_periods: float = 2.0
+    adapt_min_s: float = 0.12
+    identify_rate: float = 0.05
+    initial_scale: float = 0.7
+    rise_s: float = 0.05
+    fall_s: float = 0.3
+    leg_speed_share: float = 0.4
+    leg_amplitude_max_m: float = 0.004
+    heave: bool = True
+
+    def runs_with(self, planner: str) -> bool:
+        """Whether the firmware running ``planner`` runs the canceller."""
+        return self.enabled and planner in self.planners and planner != "unactuated"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.planners, (tuple, list)) or not all(isinstance(n, str) for n in self.planners):
+            raise ValueError(f"firmware.tone.planners must be a list of planner names, got {self.planners!r}")
+        if not isinstance(self.enabled, bool) or not isinstance(self.heave, bool):
+            raise ValueError("firmware.tone.enabled and firmware.tone.heave must be true or false")
+        for name in ("f_min_hz", "f_max_hz", "detect_window_s", "detect_every_s", "frequency_tolerance_hz",
+                     "track_periods", "settle_hz", "detect_periods",
+                     "adapt_periods", "adapt_min_s", "rise_s", "fall_s", "leg_amplitude_max_m"):
+            value = getattr(self, name)
+            if not (is_finite_real(value) and value > 0):
+                raise ValueError(f"firmware.tone.{name} must be a finite number > 0, got {value!r}")
+        if self.f_max_hz <= self.f_min_hz:
+            raise ValueError(f"firmware.tone.f_max_hz ({self.f_max_hz!r}) must exceed f_min_hz ({self.f_min_hz!r})")
+        for name in ("fit_on", "fit_off", "identify_rate", "frequency_refine", "initial_scale", "leg_speed_share", "mu_floor"):
+            value = getattr(self, name)
+            if not (is_finite_real(value) and 0.0 <= value <= 1.0):
+                raise ValueError(f"firmware.tone.{name} must lie in [0, 1], got {value!r}")
+        if self.fit_off > self.fit_on:
+            raise ValueError(f"firmware.tone.fit_off ({self.fit_off!r}) must not exceed fit_on ({self.fit_on!r})")
+        for name in ("confirm", "release"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"firmware.tone.{name} must be an integer >= 1, got {value!r}")
+
+
+def drive_response(omega_rad_s: float, bandwidth_hz: float, damping: float, delay_s: float) -> complex:
+    """The drive model's response at omega [rad/s]: the closed position loop w_n^2 / (w_n^2 -
+    omega^2 + 2 i zeta w_n omega) times the pure delay e^{-i omega delay_s} (the model of
+    ``hil.drive_model``, without its interpolation and limits)."""
+    wn = 2.0 * math.pi * bandwidth_hz
+    return wn * wn / complex(wn * wn - omega_rad_s * omega_rad_s, 2.0 * damping * wn * omega_rad_s) \
+        * cmath.exp(-1j * omega_rad_s * delay_s)
+
+
+class ToneDetector:
+    """Finds a steady tone in a signal sampled at a fixed period (see the module docstring, step 1).
+
+    :meth:`push` one sample per cycle; :attr:`locked`, :attr:`frequency_hz`, :attr:`amplitude`
+    (of the signal's tone, its own units) and :attr:`fit` (the last analysis's share of variance
+    explained) describe the state. Pure numpy; an analysis costs a 1024-point FFT and a 3-column
+    least-squares fit.
+    """
+
+    NFFT = 1024
+
+    def __init__(self, params: ToneParams, dt_s: float, g: float = 9.81) -> None:
+        self.p = params
+        self.dt_s = float(dt_s)
+        self.g = float(g)
+        self.n = max(8, int(round(params.detect_window_s / self.dt_s)))
+        # a candidate must hold ``periods`` periods in its fit window: the buffer keeps the
+        # longest window (at f_min), the fit takes the last max(detect_window_s, periods / f)
+        self.n_max = max(self.n, int(math.ceil(params.detect_periods / params.f_min_hz / self.dt_s)))
+        self._every = max(1, int(round(params.detect_every_s / self.dt_s)))
+        nyquist = 0.5 / self.dt_s
+        self._f_max = min(params.f_max_hz, 0.9 * nyquist)
+        self._window = np.hanning(self.n)
+        freqs = np.fft.rfftfreq(self.NFFT, self.dt_s)
+        self._band = np.nonzero((freqs >= params.f_min_hz) & (freqs <= self._f_max))[0]
+        self._df = freqs[1]
+        # the band only: a braking, a ramp or a wave is no evidence of a tone
+        self._highpass = highpass2(0.6 * params.f_min_hz, 1.0 / self.dt_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self._buf = np.zeros(self.n_max)
+        self._highpass.reset(0.0)
+        self._count = 0
+        self._since = 0
+        self.locked = False
+        self.frequency_hz = 0.0
+        self.amplitude = 0.0
+        self.fit = 0.0
+        self._streak = 0
+        self._misses = 0
+        self._candidate = 0.0
+        self.locks = 0
+
+    def push(self, x: float) -> bool:
+        """Add one sample; True when the lock changed (locked, released or moved) this call."""
+        if x != x or x in (math.inf, -math.inf):
+            x = 0.0
+        if self._count == 0:
+            self._highpass.reset(x)
+        x = self._highpass(x)
+        buf = self._buf
+        buf[:-1] = buf[1:]
+        buf[-1] = x
+        self._count += 1
+        self._since += 1
+        if self._count < self.n or self._since < self._every:
+            return False
+        self._since = 0
+        return self._analyse()
+
+    def _analyse(self) -> bool:
+        p = self.p
+        short = self._buf[-self.n:]
+        spec = np.abs(np.fft.rfft((short - short.mean()) * self._window, self.NFFT)) ** 2
+        band = self._band
+        k = int(band[int(np.argmax(spec[band]))])
+        if 0 < k < spec.size - 1:
+            a, b, c = np.log(spec[k - 1:k + 2] + 1e-300)
+            den = a - 2.0 * b + c
+            shift = 0.5 * (a - c) / den if den < 0 else 0.0
+        else:
+            shift = 0.0
+        f = (k + max(-0.5, min(0.5, shift))) * self._df
+        w = 2.0 * math.pi * f
+        # the fit over at least ``detect_periods`` periods of the candidate
+        n = min(self._count, self.n_max, max(self.n, int(math.ceil(p.detect_periods / f / self.dt_s))))
+        x = self._buf[-n:] - self._buf[-n:].mean()
+        tt = (np.arange(n) - 0.5 * (n - 1)) * self.dt_s
+        x = x - tt * (float(tt @ x) / float(tt @ tt))   # a straight line (a braking, a ramp) is no tone
+        long_enough = n * self.dt_s * f >= 0.95 * p.detect_periods
+        # a sinusoid whose amplitude may grow or fade linearly over the window (an onset)
+        c, s = np.cos(w * tt), np.sin(w * tt)
+        basis = np.column_stack((c, s, tt * c, tt * s, np.ones(n)))
+        coef, *_ = np.linalg.lstsq(basis, x, rcond=None)
+        resid = x - basis @ coef
+        total = float(x @ x)
+        fit = 1.0 - float(resid @ resid) / total if total > 0 else 0.0
+        half = float(tt[-1])   # the amplitude at the window's end
+        amp = math.hypot(float(coef[0] + half * coef[2]), float(coef[1] + half * coef[3]))
+        self.fit = fit
+        big = amp >= p.mu_floor * self.g and long_enough
+        if not self.locked:
+            if fit >= p.fit_on and big and (self._streak == 0
+                                            or abs(f - self._candidate) <= p.frequency_tolerance_hz):
+                self._streak += 1
+                self._candidate = f
+            else:
+                self._streak = 1 if (fit >= p.fit_on and big) else 0
+                self._candidate = f
+            if self._streak >= p.confirm:
+                self.locked, self.frequency_hz, self.amplitude = True, f, amp
+                self._misses = 0
+                self.locks += 1
+                return True
+            return False
+        self.amplitude = amp
+        if fit < p.fit_off or amp < 0.5 * p.mu_floor * self.g:
+            self._misses += 1
+            if self._misses >= p.release:
+                self.locked = False
+                self._streak = 0
+                return True
+            return False
+        self._misses = 0
+        if fit >= p.fit_on:
+            if abs(f - self.frequency_hz) > p.frequency_tolerance_hz:
+                self.frequency_hz = f    # the tone moved: a new lock
+                self.locks += 1
+                return True
+            # within the tolerance: the estimate is refined (an onset's window biases the first)
+            self.frequency_hz += p.frequency_refine * (f - self.frequency_hz)
+        return False
+
+
+class SlidingPhasor:
+    """The phasor P of a signal at one frequency, s(t) ~ c + Re(P e^{i phi(t)}): over the last
+    ``window_s`` (one period: the 2 omega term cancels; delay half a window), the mean of
+    2 (s - s_mean) e^{-i phi}, s_mean the window's own mean (a leg's 0.4 m or gravity's 9.8 m/s^2
+    would leak through a window that is not a whole number of samples). Samples may come at any
+    times (IMU readings between cycles)."""
+
+    __slots__ = ("window_s", "_buf", "_sx", "_se", "_sxe", "_x0")
+
+    def __init__(self, window_s: float = 1.0) -> None:
+        self.window_s = float(window_s)
+        self._buf: deque = deque()
+        self.reset()
+
+    def reset(self, window_s: float | None = None) -> None:
+        if window_s is not None:
+            self.window_s = float(window_s)
+        self._buf.clear()
+        self._sx = 0.0
+        self._se = 0j
+        self._sxe = 0j
+        self._x0 = None
+
+    def push(self, t_s: float, x: float, phase_rad: float) -> None:
+        if self._x0 is None:
+            self._x0 = x      # sums about the first sample: small numbers
+        x -= self._x0
+        e = complex(math.cos(phase_rad), -math.sin(phase_rad))
+        xe = x * e
+        buf = self._buf
+        buf.append((t_s, x, e, xe))
+        self._sx += x
+        self._se += e
+        self._sxe += xe
+        t0 = t_s - self.window_s
+        while buf[0][0] <= t0:
+            _, xo, eo, xeo = buf.popleft()
+            self._sx -= xo
+            self._se -= eo
+            self._sxe -= xeo
+
+    @property
+    def ready(self) -> bool:
+        """Whether the samples span (nearly) a whole window."""
+        buf = self._buf
+        return len(buf) > 2 and buf[-1][0] - buf[0][0] >= 0.8 * self.window_s
+
+    @property
+    def value(self) -> complex:
+        n = len(self._buf)
+        return 2.0 * (self._sxe - (self._sx / n) * self._se) / n if n else 0j
+
+
+class ToneCanceller:
+    """The canceller's state and its per-cycle step (module docstring, steps 2-6).
+
+    Args:
+        params: the ``[firmware.tone]`` section.
+        dt_s: the control period [s].
+        leg_jacobian: (J_y, J_z), each six d(leg length)/d(y2), d(leg)/d(z2) at home [m/m].
+        drive_models: six (bandwidth_hz, damping, delay_s), the firmware's drive models.
+        flat_tray_forces: fn(f_y, f_z, alpha1) -> (f_t, f_n) of the object on the flat tray at
+            home for a vehicle at the base centre, linear (no omega^2 term): the object model's
+            vehicle form, bound by the caller.
+        r_imu_m: the IMU's mount point (y, z) relative to the base centre [m].
+        leg_speed_max_m_s: the setpoints' speed limit [m/s].
+        g: gravity [m/s^2].
+
+    Use per cycle: :meth:`push_imu` for each IMU reading, then :meth:`step` (the detector's sample
+    and the measured legs) which returns whether the tone is active; :meth:`offsets` the tone's
+    leg targets (position, velocity, acceleration) to add at the cycle's time, and
+    :meth:`push_targets` the legs' targets as sent on. :meth:`reset` when tracking stops.
+    """
+
+    N_INPUTS = 7
+    """The planner's input channels :meth:`without_tone` takes the tone out of (f_y, f_z, omega1,
+    alpha1, f_y', f_z', alpha1')."""
+
+    def __init__(self, params: ToneParams, dt_s: float, leg_jacobian, drive_models, flat_tray_forces,
+                 r_imu_m=(0.0, 0.0), leg_speed_max_m_s: float = 0.5, g: float = 9.81) -> None:
+        self.p = params
+        self.dt_s = float(dt_s)
+        self.detector = ToneDetector(params, dt_s, g)
+        self.jy = [float(v) for v in leg_jacobian[0]]
+        self.jz = [float(v) for v in leg_jacobian[1]] if params.heave else [0.0] * 6
+        self.drive_models = [tuple(float(v) for v in m) for m in drive_models]
+        self.flat_tray_forces = flat_tray_forces
+        self.r_y, self.r_z = float(r_imu_m[0]), float(r_imu_m[1])
+        self.leg_speed_max = float(leg_speed_max_m_s)
+        self._imu = [SlidingPhasor() for _ in range(3)]        # f_y, f_z at the IMU; omega_x
+        self._measured = [SlidingPhasor() for _ in range(6)]
+        self._targets = [SlidingPhasor() for _ in range(6)]
+        # the last period's inputs at the longest period searched: replayed into the phasors at
+        # a lock, so that the tone is answered at once rather than a period later
+        self._history_s = 1.0 / params.f_min_hz
+        self._hist_imu: deque = deque()
+        self._hist_measured: deque = deque()
+        self._hist_targets: deque = deque()
+        # the planner's input channels (their own phasors: the estimate's lag at the tone is theirs)
+        self._inputs = [SlidingPhasor() for _ in range(self.N_INPUTS)]
+        self._hist_inputs: deque = deque()
+        self.cycles_active = 0
+        self.locks = 0
+        self.last_frequency_hz = 0.0
+        self.reset()
+
+    @staticmethod
+    def _remember(hist: deque, entry: tuple, keep_s: float) -> None:
+        hist.append(entry)
+        t0 = entry[0] - keep_s
+        while hist[0][0] < t0:
+            hist.popleft()
+
+    # ---- state
+    def reset(self) -> None:
+        """Forget the tone (tracking stopped or restarted): no output until a new lock."""
+        self.detector.reset()
+        self._hist_imu.clear()
+        self._hist_measured.clear()
+        self._hist_targets.clear()
+        self._hist_inputs.clear()
+        self._unlock()
+
+    def _unlock(self) -> None:
+        self.omega = 0.0
+        self._t0 = None
+        self.authority = 0.0
+        self._target_authority = 0.0
+        self.path = [0j] * 6
+        self.weight = [0j] * 6
+        self.command = [0j] * 6
+        self.desired = [0j] * 6
+        self._vehicle_prev = None
+        self.rotation = 0.0
+        for ph in self._imu + self._measured + self._targets + self._inputs:
+            ph.reset()
+
+    def _lock(self, f_hz: float, now: float) -> None:
+        self.locks += 1
+        keep = self.authority if self.omega > 0 else 0.0
+        old_phase = self.phase(now) if self._t0 is not None else 0.0
+        self.omega = w = 2.0 * math.pi * f_hz
+        # the phase runs on continuously through a change of frequency
+        self._t0 = now - old_phase / w
+        period = 1.0 / f_hz
+        for ph in self._imu + self._measured + self._targets + self._inputs:
+            ph.reset(period)
+        for t, fy, fz, wx in self._hist_imu:
+            self._push_imu(t, fy, fz, wx)
+        for hist, phasors in ((self._hist_measured, self._measured), (self._hist_targets, self._targets),
+                              (self._hist_inputs, self._inputs)):
+            for t, values in hist:
+                ph = self.phase(t)
+                for phasor, x in zip(phasors, values):
+                    phasor.push(t, x, ph)
+        dt = self.dt_s
+        self.path = [drive_response(w, b, z, d + dt) for b, z, d in self.drive_models]
+        self.weight = [self.p.initial_scale / g for g in self.path]
+        self.command = [0j] * 6
+        self.authority = keep
+        self._target_authority = 1.0
+        self._vehicle_prev = None
+        self.rotation = 0.0
+
+    def _retune(self, f_hz: float, now: float) -> None:
+        """A refined frequency: the phase runs on continuously, the phasors keep their samples."""
+        phase = self.phase(now)
+        self.omega = 2.0 * math.pi * f_hz
+        self._t0 = now - phase / self.omega
+
+    def phase(self, t_s: float) -> float:
+        """The tone's phase [rad] at t (0 before the first lock)."""
+        return 0.0 if self._t0 is None else self.omega * (t_s - self._t0)
+
+    @property
+    def active(self) -> bool:
+        return self.authority > 0.0
+
+    # ---- inputs
+    def push_imu(self, t_sample_s: float, f_y: float, f_z: float, omega_x: float) -> None:
+        """One bias-corrected IMU reading (specific force at the IMU [m/s^2], pitch rate [rad/s],
+        vehicle frame), stamped with its measurement time."""
+        self._remember(self._hist_imu, (t_sample_s, f_y, f_z, omega_x), self._history_s)
+        if self._t0 is not None:
+            self._push_imu(t_sample_s, f_y, f_z, omega_x)
+
+    def _push_imu(self, t_sample_s: float, f_y: float, f_z: float, omega_x: float) -> None:
+        ph = self.phase(t_sample_s)
+        fy, fz, wx = self._imu
+        fy.push(t_sample_s, f_y, ph)
+        fz.push(t_sample_s, f_z, ph)
+        wx.push(t_sample_s, omega_x, ph)
+
+    def step(self, now: float, f_t_flat: float, measured_legs, t_measured_s: float) -> bool:
+        """One cycle: the detector's sample (the flat tray's tangential force [m/s^2] from the
+        estimate), the measured leg lengths [m] stamped ``t_measured_s`` (the SYNC they answer);
+        True while the tone is applied."""
+        det = self.detector
+        legs = list(measured_legs)
+        if all(x == x for x in legs):
+            self._remember(self._hist_measured, (t_measured_s, legs), self._history_s)
+        else:
+            legs = None
+        if det.push(f_t_flat):
+            if det.locked:
+                self._lock(det.frequency_hz, now)
+            else:
+                self._target_authority = 0.0
+        elif det.locked and self._t0 is not None and self.p.frequency_refine > 0.0 and \
+                det.frequency_hz != self.omega / (2.0 * math.pi):
+            self._retune(det.frequency_hz, now)
+        if self._t0 is None:
+            return False
+        p = self.p
+        dt = self.dt_s
+        if legs is not None:
+            ph = self.phase(t_measured_s)
+            for i in range(6):
+                self._measured[i].push(t_measured_s, legs[i], ph)
+        # the vehicle's tone at the object on the flat tray (step 3), and its rotation: the
+        # frequency's error, which the phase-locked loop takes out
+        ready = self._imu[2].ready
+        w = self.omega
+        if ready:
+            fy, fz, wx = (ph_.value for ph_ in self._imu)
+            alpha = 1j * w * wx
+            fy_base = fy + alpha * self.r_z          # f_O = f_P - (alpha J r), J r = (-r_z, r_y)
+            fz_base = fz - alpha * self.r_y
+            ft_re, fn_re = self.flat_tray_forces(fy_base.real, fz_base.real, alpha.real)
+            ft_im, fn_im = self.flat_tray_forces(fy_base.imag, fz_base.imag, alpha.imag)
+            f_t = complex(ft_re, ft_im)
+            prev = self._vehicle_prev
+            if prev is not None and prev != 0j and f_t != 0j:
+                r = cmath.phase(f_t / prev) / dt
+                self.rotation += (r - self.rotation) * min(1.0, dt * w / (2.0 * math.pi * 0.5))
+                # the loop: d omega / dt = rotation / tau
+                step_w = self.rotation * dt / (p.track_periods * 2.0 * math.pi / w)
+                self._retune((w + step_w) / (2.0 * math.pi), now)
+                self.detector.frequency_hz = self.omega / (2.0 * math.pi)
+                w = self.omega
+            self._vehicle_prev = f_t
+        error_hz = abs(self.rotation) / (2.0 * math.pi)
+        target = self._target_authority
+        if target > 0.0 and error_hz > p.settle_hz:
+            target = self.authority if error_hz < 3.0 * p.settle_hz else 0.0
+        goal = target if ready or target == 0.0 else 0.0
+        if self.authority < goal:
+            self.authority = min(goal, self.authority + dt / p.rise_s)
+        elif self.authority > goal:
+            self.authority = max(goal, self.authority - dt / p.fall_s)
+            if self.authority == 0.0 and self._target_authority == 0.0:
+                self._unlock()
+                return False
+        if not ready:
+            return self.authority > 0.0
+        w2 = w * w
+        y2, z2 = f_t / w2, complex(fn_re, fn_im) / w2
+        jy, jz = self.jy, self.jz
+        desired = self.desired = [jy[i] * y2 + jz[i] * z2 for i in range(6)]
+        # identify the path and adapt the weights (steps 4, 5)
+        mu = dt / max(p.adapt_min_s, p.adapt_periods * 2.0 * math.pi / w)
+        learn = self.authority >= 1.0 and error_hz <= p.settle_hz and self._measured[0].ready and self._targets[0].ready
+        scale = max(abs(d) for d in desired) or 1.0
+        for i in range(6):
+            m = self._measured[i].value
+            u = self._targets[i].value
+            g = self.path[i]
+            uu = (u * u.conjugate()).real
+            if learn and uu > (1e-3 * scale) ** 2 + 1e-14:
+                g += p.identify_rate * (m - g * u) * u.conjugate() / uu
+                if g != 0j:
+                    self.path[i] = g
+            d = desired[i]
+            if learn and abs(d) > 0.05 * scale:
+                self.weight[i] += mu * (d - m) / (self.path[i] * d)
+            self.command[i] = self.authority * self.weight[i] * d
+        # the limits (step 6)
+        peak = max(abs(c) for c in self.command)
+        if peak > 0.0:
+            cap = min(self.p.leg_amplitude_max_m, p.leg_speed_share * self.leg_speed_max / w) / peak
+            if cap < 1.0:
+                self.command = [c * cap for c in self.command]
+        self.cycles_active += 1
+        self.last_frequency_hz = w / (2.0 * math.pi)
+        return True
+
+    def without_tone(self, now: float, values: list) -> list:
+        """The planner's input channels (``N_INPUTS`` floats, see there) with the tone taken out
+        as the authority lets (each channel's own phasor reconstructed at ``now``): the planner
+        leaves the tone to the canceller instead of chasing it with the drives' lag. The values
+        are the raw ones while no tone is locked."""
+        self._remember(self._hist_inputs, (now, list(values)), self._history_s)
+        if self._t0 is None:
+            return values
+        ph = self.phase(now)
+        for phasor, x in zip(self._inputs, values):
+            phasor.push(now, x, ph)
+        a = self.authority
+        if a <= 0.0 or not self._inputs[0].ready:
+            return values
+        e = cmath.exp(1j * ph)
+        return [x - a * (phasor.value * e).real for phasor, x in zip(self._inputs, values)]
+
+    def offsets(self, now: float):
+        """The tone's leg targets at ``now``: three lists of six (position [m], velocity [m/s],
+        acceleration [m/s^2]) to add to the legs' targets (zeros while inactive)."""
+        if self.authority <= 0.0 or self._t0 is None:
+            z = [0.0] * 6
+            return z, z, z
+        w = self.omega
+        e = cmath.exp(1j * self.phase(now))
+        pos, vel, acc = [], [], []
+        for c in self.command:
+            z = c * e
+            pos.append(z.real)
+            vel.append(-w * z.imag)
+            acc.append(-w * w * z.real)
+        return pos, vel, acc
+
+    def push_targets(self, now: float, targets) -> None:
+        """The legs' targets [m] as sent on this cycle (planner and tone together)."""
+        legs = list(targets)
+        self._remember(self._hist_targets, (now, legs), self._history_s)
+        if self._t0 is None:
+            return
+        ph = self.phase(now)
+        for i in range(6):
+            self._targets[i].push(now, legs[i], ph)
