@@ -16,14 +16,16 @@ measurement), with the path itself identified online from the legs' TPDO1 positi
 What it does (pure algorithm, no I/O; wired in ``firmware_py.app``):
 
 1. **Detect** (:class:`ToneDetector`): on the loop-rate flat-tray tangential force f_t [m/s^2]
-   (the vehicle's estimate through the object model, tray at home), every ``detect_every_s`` a
-   least-squares sinusoid fit over the last ``detect_window_s`` at the periodogram's peak in
-   [``f_min_hz``, ``f_max_hz``] (Hann window, zero-padded, parabolic interpolation). A tone is
-   *locked* when the fit explains at least ``fit_on`` of the band's variance on ``confirm``
-   analyses in a row at frequencies within ``frequency_tolerance_hz``, and its amplitude over g
-   is at least ``mu_floor``; it is released when the fit falls under ``fit_off`` (or the
-   amplitude under half the floor) ``release`` times in a row. Broadband floors (rough, sills)
-   fit poorly and never lock (tested).
+   (the vehicle's estimate through the object model, tray at home), high-passed at 0.6 f_min,
+   every ``detect_every_s``: the periodogram's peak in [``f_min_hz``, ``f_max_hz``] over the last
+   ``detect_window_s`` (Hann window, zero-padded, parabolic interpolation), then a least-squares
+   fit of a sinusoid whose amplitude may change linearly (an onset) over at least
+   ``detect_periods`` of its periods. A tone is *locked* when the fit explains at least
+   ``fit_on`` of the variance on ``confirm`` analyses in a row at frequencies within
+   ``frequency_tolerance_hz``, and its amplitude over g is at least ``mu_floor``; it is released
+   when the fit falls under ``fit_off`` (or the amplitude under half the floor) ``release``
+   times in a row. White noise and a random multi-sine never lock (tested); a rough floor at
+   speed still does, now and then (docs/TONE.md), which is why the canceller is opt-in.
 2. **Demodulate** (:class:`SlidingPhasor`): every signal s(t) is followed by its phasor P at the
    locked frequency, s(t) ~ Re(P e^{i phi(t)}), as the mean of 2 s e^{-i phi} over the last period
    (an exact notch of the 2 omega term; half a period of delay). The raw IMU readings (f_y, f_z at
@@ -38,13 +40,18 @@ What it does (pure algorithm, no I/O; wired in ``firmware_py.app``):
 4. **Identify the path** per leg: G_i = M_i / U_i (measured leg tone over the target's tone,
    which includes the planner's own content at that frequency), normalised LMS from the drive
    model's response (bandwidth, damping, delay, one SYNC period) as the start.
-5. **Adapt** per leg a complex weight W_i, the command's tone C_i = a W_i D_i (a: the authority,
+5. **Track the frequency**: the vehicle's phasor rotates at the frequency's error; a
+   phase-locked loop (time constant ``track_periods`` periods) takes it out, and the authority
+   rises only while the error is under ``settle_hz`` (it falls above three times that: a tone
+   answered at the wrong frequency is harm). The planner's input channels have the tone taken
+   out (:meth:`ToneCanceller.without_tone`, each channel's own phasor) as the authority rises.
+6. **Adapt** per leg a complex weight W_i, the command's tone C_i = a W_i D_i (a: the authority,
    ramped over ``rise_s`` / ``fall_s``), by W_i += mu (D_i - M_i) / (G_i D_i) with mu = cycle /
    max(``adapt_min_s``, ``adapt_periods`` periods): the measured leg tone converges on the
    desired one whatever the drives and the planner do at that frequency. The start W_i =
    ``initial_scale`` / G_i errs on the small side: with drives three times faster than the model
    the first command then overshoots less.
-6. **Limits**: the tone's leg speed stays under ``leg_speed_share`` of the setpoints' speed
+7. **Limits**: the tone's leg speed stays under ``leg_speed_share`` of the setpoints' speed
    limit and its amplitude under ``leg_amplitude_max_m`` (all legs scaled together).
 
 What can go wrong: a tone that changes frequency faster than the detector's window re-locks (the
@@ -345,7 +352,7 @@ class SlidingPhasor:
 
 
 class ToneCanceller:
-    """The canceller's state and its per-cycle step (module docstring, steps 2-6).
+    """The canceller's state and its per-cycle step (module docstring, steps 2-7).
 
     Args:
         params: the ``[firmware.tone]`` section.
