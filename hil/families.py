@@ -395,6 +395,7 @@ from hil.vehicle import VehicleTrajectory  # noqa: E402  (after the parameter cl
 
 class _FamilyTrajectory(VehicleTrajectory):
     family: str = ""
+    defined_past_end = True   # the floor, the vibration, the speed profile go on past duration_s
 
     def __init__(self, params, seed: int) -> None:
         params.validate()

@@ -333,7 +333,13 @@ class HilWorld:
             ts = np.array([self.scenario_time(t_hil[i]) for i in missing])
             s = self._start
             moving = ts >= self.scenario.t_start_s
-            m = self.scenario.sample(np.minimum(ts[moving], self.scenario.t_end_s)) \
+            # past its end a scenario is held at its end state, unless its formula goes on (a
+            # generated family's floor or vibration): a frozen pose with the last instant's
+            # velocity and acceleration is no motion at all, and a longer run's flat tray felt
+            # that acceleration for the rest of the run
+            sc = self.scenario
+            m = sc.sample(ts[moving] if getattr(sc, "defined_past_end", False)
+                          else np.minimum(ts[moving], sc.t_end_s)) \
                 if moving.any() else None
             j = 0
             for i, t_s, is_moving in zip(missing, ts, moving):

@@ -41,6 +41,10 @@ class VehicleTrajectory(ABC):
     name: str
     t_start_s: float = 0.0
     t_end_s: float
+    defined_past_end: bool = False
+    """Whether :meth:`sample` is the motion's own formula beyond ``t_end_s`` too (a generated
+    family's floor, vibration or speed profile): a HIL run longer than the scenario samples it
+    there. Otherwise the HIL holds the end state (a trajectory file ends where its data does)."""
 
     @abstractmethod
     def sample(self, t_s) -> PlanarMotion:

@@ -208,3 +208,17 @@ def test_cli_simulate_family(tmp_path):
                  "--out", str(tmp_path / "o"), "--quiet"]) == 0
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["scenario"] == "vibration:3" and summary["scenario_params"]["seed"] == 3
+
+
+def test_a_hil_run_longer_than_its_family_goes_on_with_the_family():
+    """A campaign runs every scenario for its own duration_s (6 s): the 5 s vibration family
+    went on vibrating past its end only in the firmware's IMU history, not in the world, which
+    held the end pose with the last instant's acceleration (the flat tray then felt a constant
+    0.07 m/s^2 per mrad for the rest of the run). Past its end the family's own formula runs."""
+    from tools.config import config_from_dict
+    from tools.hil import run_hil_spec
+    r = run_hil_spec("vibration:0", "unactuated", config_from_dict({"hil": {"duration_s": 6.0}}), seed=0)
+    t, f_t = r.t_s, np.asarray(r.record.contact.f_t)
+    swing = [float(np.ptp(f_t[(t >= a) & (t < a + 0.5)])) for a in (3.0, 5.5)]
+    assert swing[0] > 0.5
+    assert swing[1] == pytest.approx(swing[0], rel=0.02)
