@@ -1361,7 +1361,7 @@ class Firmware:
         """The steady-vibration canceller's cycle (firmware_py.tone): its detector reads the flat
         tray's tangential force from the estimate, its path the legs measured at the last SYNC;
         its leg tone is added to the targets (position, velocity, acceleration) before the
-        setpoint generator, and the targets as sent are its path's input."""
+        setpoint generator."""
         tone = self.tone
         e = self._last_estimate
         fy, fz = self._last_f_base
@@ -1373,7 +1373,6 @@ class Firmware:
                 u_l[i] += pos[i]
                 u_v[i] += vel[i]
                 leg_a[i] += acc[i]
-        tone.push_targets(now, u_l)
 
     IMU_LATENCY_EXCESS_MAX_S = 0.05
     """The most [s] of an IMU's reported measurement latency beyond ``[firmware.imu]
@@ -1595,6 +1594,7 @@ class Firmware:
             # the steady-vibration canceller: tones locked, cycles it acted, the last tone's frequency
             "tone_locks": 0 if self.tone is None else self.tone.locks,
             "tone_active_cycles": 0 if self.tone is None else self.tone.cycles_active,
+            "tone_harm_releases": 0 if self.tone is None else self.tone.harm_releases,
             "tone_frequency_centihz": 0 if self.tone is None else int(round(100 * self.tone.last_frequency_hz)),
             "cycle_exceptions": self.cycle_exceptions,
             "faults": self.faults,

@@ -19,7 +19,7 @@ What it does (pure algorithm, no I/O; wired in ``firmware_py.app``):
    (the vehicle's estimate through the object model, tray at home), high-passed at 0.6 f_min,
    every ``detect_every_s``: the periodogram's peak in [``f_min_hz``, ``f_max_hz``] over the last
    ``detect_window_s`` (Hann window, zero-padded, parabolic interpolation), then a least-squares
-   fit of a sinusoid whose amplitude may change linearly (an onset) over at least
+   fit of one sinusoid (its frequency refined by Gauss-Newton) over at least
    ``detect_periods`` of its periods. A tone is *locked* when the fit explains at least
    ``fit_on`` of the variance on ``confirm`` analyses in a row at frequencies within
    ``frequency_tolerance_hz``, and its amplitude over g is at least ``mu_floor``; it is released
@@ -92,7 +92,7 @@ class ToneParams:
         confirm / release: consecutive analyses needed to lock / to release.
         frequency_tolerance_hz: a locked tone whose frequency moves further re-locks.
         frequency_refine: share of each later analysis's frequency taken into the locked one
-            (within the tolerance; 0: the phase-locked loop alone refines it).
+            (within the tolerance; 0: the canceller's phase-locked loop alone refines it).
         track_periods: the phase-locked loop's time constant in periods of the tone: the
             vehicle's phasor rotates at the frequency's error, which moves the frequency on.
         settle_hz: the authority rises only while the frequency's error (that rotation) is below
@@ -101,15 +101,18 @@ class ToneParams:
         mu_floor: the smallest tone, as its tangential force's amplitude over g, worth locking.
         adapt_periods / adapt_min_s: the weights' time constant, in periods of the tone and at
             least this [s] (longer than the phasors' half-period delay by a margin).
-        identify_rate: the path estimate's normalised LMS step per cycle.
+        harm_periods: after this many periods of learning, a measured leg tone further from the
+            desired one than the desired one is from zero (the tray worse than flat: the drive
+            model's phase is off by more than the loop can take) gives the tone up.
         initial_scale: the weights' start as a share of the model's inverse.
         rise_s / fall_s: the authority's ramps at lock and release [s].
         leg_speed_share: the tone's leg speed bound as a share of the setpoints' speed limit.
         leg_amplitude_max_m: the tone's largest leg amplitude [m].
         heave: cancel the normal force's tone too (False: the tangential one only).
+        planner_input: take the tone out of the planner's input (False: the planner sees it).
     """
 
-    enabled: bool = False
+    enabled: bool = True
     planners: tuple[str, ...] = ("fmpa3",)
     f_min_hz: float = 2.5
     f_max_hz: float = 20.0
@@ -121,19 +124,20 @@ class ToneParams:
     confirm: int = 3
     release: int = 4
     frequency_tolerance_hz: float = 0.4
-    frequency_refine: float = 0.0
+    frequency_refine: float = 0.3
     track_periods: float = 1.5
     settle_hz: float = 0.25
     mu_floor: float = 0.015
-    adapt_periods: float = 2.0
+    adapt_periods: float = 4.0
     adapt_min_s: float = 0.12
-    identify_rate: float = 0.05
+    harm_periods: float = 6.0
     initial_scale: float = 0.7
-    rise_s: float = 0.05
+    rise_s: float = 0.3
     fall_s: float = 0.3
     leg_speed_share: float = 0.4
     leg_amplitude_max_m: float = 0.004
     heave: bool = True
+    planner_input: bool = True
 
     def runs_with(self, planner: str) -> bool:
         """Whether the firmware running ``planner`` runs the canceller."""
@@ -142,17 +146,17 @@ class ToneParams:
     def __post_init__(self) -> None:
         if not isinstance(self.planners, (tuple, list)) or not all(isinstance(n, str) for n in self.planners):
             raise ValueError(f"firmware.tone.planners must be a list of planner names, got {self.planners!r}")
-        if not isinstance(self.enabled, bool) or not isinstance(self.heave, bool):
+        if not all(isinstance(v, bool) for v in (self.enabled, self.heave, self.planner_input)):
             raise ValueError("firmware.tone.enabled and firmware.tone.heave must be true or false")
         for name in ("f_min_hz", "f_max_hz", "detect_window_s", "detect_every_s", "frequency_tolerance_hz",
-                     "track_periods", "settle_hz", "detect_periods",
+                     "track_periods", "settle_hz", "detect_periods", "harm_periods",
                      "adapt_periods", "adapt_min_s", "rise_s", "fall_s", "leg_amplitude_max_m"):
             value = getattr(self, name)
             if not (is_finite_real(value) and value > 0):
                 raise ValueError(f"firmware.tone.{name} must be a finite number > 0, got {value!r}")
         if self.f_max_hz <= self.f_min_hz:
             raise ValueError(f"firmware.tone.f_max_hz ({self.f_max_hz!r}) must exceed f_min_hz ({self.f_min_hz!r})")
-        for name in ("fit_on", "fit_off", "identify_rate", "frequency_refine", "initial_scale", "leg_speed_share", "mu_floor"):
+        for name in ("fit_on", "fit_off", "frequency_refine", "initial_scale", "leg_speed_share", "mu_floor"):
             value = getattr(self, name)
             if not (is_finite_real(value) and 0.0 <= value <= 1.0):
                 raise ValueError(f"firmware.tone.{name} must lie in [0, 1], got {value!r}")
@@ -183,6 +187,7 @@ class ToneDetector:
     """
 
     NFFT = 1024
+    REFINE_STEPS = 2
 
     def __init__(self, params: ToneParams, dt_s: float, g: float = 9.81) -> None:
         self.p = params
@@ -254,15 +259,34 @@ class ToneDetector:
         tt = (np.arange(n) - 0.5 * (n - 1)) * self.dt_s
         x = x - tt * (float(tt @ x) / float(tt @ tt))   # a straight line (a braking, a ramp) is no tone
         long_enough = n * self.dt_s * f >= 0.95 * p.detect_periods
-        # a sinusoid whose amplitude may grow or fade linearly over the window (an onset)
-        c, s = np.cos(w * tt), np.sin(w * tt)
+        # the frequency refined by Gauss-Newton on one sinusoid of constant amplitude (the short
+        # periodogram's peak is off by up to a fifth at an onset); not on a modulated one: t cos
+        # and t sin are the frequency's own derivative directions
+        for i in range(self.REFINE_STEPS + 1):
+            c, s = np.cos(w * tt), np.sin(w * tt)
+            basis = np.column_stack((c, s, np.ones(n)))
+            coef, *_ = np.linalg.lstsq(basis, x, rcond=None)
+            resid = x - basis @ coef
+            if i == self.REFINE_STEPS:
+                break
+            dx_dw = tt * (coef[1] * c - coef[0] * s)
+            den = float(dx_dw @ dx_dw)
+            if den <= 0.0:
+                break
+            step = float(dx_dw @ resid) / den
+            limit = 0.5 * math.pi / (n * self.dt_s)   # a quarter of the window's resolution
+            w += max(-limit, min(limit, step))
+        f = w / (2.0 * math.pi)
+        # the evidence: the share of the variance a sinusoid at that frequency explains when its
+        # amplitude may change linearly over the window (an onset); the canceller then waits
+        # for its phasor to stand still (ToneCanceller.step) before it acts
         basis = np.column_stack((c, s, tt * c, tt * s, np.ones(n)))
         coef, *_ = np.linalg.lstsq(basis, x, rcond=None)
         resid = x - basis @ coef
         total = float(x @ x)
         fit = 1.0 - float(resid @ resid) / total if total > 0 else 0.0
-        half = float(tt[-1])   # the amplitude at the window's end
-        amp = math.hypot(float(coef[0] + half * coef[2]), float(coef[1] + half * coef[3]))
+        end = float(tt[-1])   # the amplitude at the window's end
+        amp = math.hypot(float(coef[0] + end * coef[2]), float(coef[1] + end * coef[3]))
         self.fit = fit
         big = amp >= p.mu_floor * self.g and long_enough
         if not self.locked:
@@ -346,6 +370,12 @@ class SlidingPhasor:
         return len(buf) > 2 and buf[-1][0] - buf[0][0] >= 0.8 * self.window_s
 
     @property
+    def mean(self) -> float:
+        """The window's mean of the signal."""
+        n = len(self._buf)
+        return (self._x0 or 0.0) + (self._sx / n if n else 0.0)
+
+    @property
     def value(self) -> complex:
         n = len(self._buf)
         return 2.0 * (self._sxe - (self._sx / n) * self._se) / n if n else 0j
@@ -368,11 +398,14 @@ class ToneCanceller:
 
     Use per cycle: :meth:`push_imu` for each IMU reading, then :meth:`step` (the detector's sample
     and the measured legs) which returns whether the tone is active; :meth:`offsets` the tone's
-    leg targets (position, velocity, acceleration) to add at the cycle's time, and
-    :meth:`push_targets` the legs' targets as sent on. :meth:`reset` when tracking stops.
+    leg targets (position, velocity, acceleration) to add at the cycle's time. :meth:`reset`
+    when tracking stops.
     """
 
     N_INPUTS = 7
+    STOP_RESIDUAL = 0.7
+    """The gyro's residual rms about the tone's reconstruction, as a share of the tone's rms,
+    above which the tone counts as stopped (the authority falls within a quarter period)."""
     """The planner's input channels :meth:`without_tone` takes the tone out of (f_y, f_z, omega1,
     alpha1, f_y', f_z', alpha1')."""
 
@@ -389,17 +422,17 @@ class ToneCanceller:
         self.leg_speed_max = float(leg_speed_max_m_s)
         self._imu = [SlidingPhasor() for _ in range(3)]        # f_y, f_z at the IMU; omega_x
         self._measured = [SlidingPhasor() for _ in range(6)]
-        self._targets = [SlidingPhasor() for _ in range(6)]
         # the last period's inputs at the longest period searched: replayed into the phasors at
         # a lock, so that the tone is answered at once rather than a period later
         self._history_s = 1.0 / params.f_min_hz
         self._hist_imu: deque = deque()
         self._hist_measured: deque = deque()
-        self._hist_targets: deque = deque()
         # the planner's input channels (their own phasors: the estimate's lag at the tone is theirs)
         self._inputs = [SlidingPhasor() for _ in range(self.N_INPUTS)]
         self._hist_inputs: deque = deque()
         self.cycles_active = 0
+        self.harm_releases = 0
+        self.given_up_hz = 0.0
         self.locks = 0
         self.last_frequency_hz = 0.0
         self.reset()
@@ -415,40 +448,46 @@ class ToneCanceller:
     def reset(self) -> None:
         """Forget the tone (tracking stopped or restarted): no output until a new lock."""
         self.detector.reset()
+        self.given_up_hz = 0.0
         self._hist_imu.clear()
         self._hist_measured.clear()
-        self._hist_targets.clear()
         self._hist_inputs.clear()
         self._unlock()
 
     def _unlock(self) -> None:
         self.omega = 0.0
         self._t0 = None
+        self._pending_hz = 0.0
         self.authority = 0.0
         self._target_authority = 0.0
         self.path = [0j] * 6
         self.weight = [0j] * 6
+        self.error_ratio = 1.0
+        self._learnt_s = 0.0
         self.command = [0j] * 6
         self.desired = [0j] * 6
         self._vehicle_prev = None
         self.rotation = 0.0
-        for ph in self._imu + self._measured + self._targets + self._inputs:
+        self._settled_s = 0.0
+        self._residual2 = self._tone2 = 0.0
+        self._t_residual = 0.0
+        for ph in self._imu + self._measured + self._inputs:
             ph.reset()
 
     def _lock(self, f_hz: float, now: float) -> None:
         self.locks += 1
+        self._pending_hz = 0.0
         keep = self.authority if self.omega > 0 else 0.0
         old_phase = self.phase(now) if self._t0 is not None else 0.0
         self.omega = w = 2.0 * math.pi * f_hz
         # the phase runs on continuously through a change of frequency
         self._t0 = now - old_phase / w
         period = 1.0 / f_hz
-        for ph in self._imu + self._measured + self._targets + self._inputs:
+        for ph in self._imu + self._measured + self._inputs:
             ph.reset(period)
         for t, fy, fz, wx in self._hist_imu:
             self._push_imu(t, fy, fz, wx)
-        for hist, phasors in ((self._hist_measured, self._measured), (self._hist_targets, self._targets),
-                              (self._hist_inputs, self._inputs)):
+        for hist, phasors in ((self._hist_measured, self._measured), (self._hist_inputs, self._inputs)):
             for t, values in hist:
                 ph = self.phase(t)
                 for phasor, x in zip(phasors, values):
@@ -461,6 +500,7 @@ class ToneCanceller:
         self._target_authority = 1.0
         self._vehicle_prev = None
         self.rotation = 0.0
+        self._settled_s = 0.0
 
     def _retune(self, f_hz: float, now: float) -> None:
         """A refined frequency: the phase runs on continuously, the phasors keep their samples."""
@@ -487,9 +527,24 @@ class ToneCanceller:
     def _push_imu(self, t_sample_s: float, f_y: float, f_z: float, omega_x: float) -> None:
         ph = self.phase(t_sample_s)
         fy, fz, wx = self._imu
+        # the gyro against the tone's reconstruction: when the tone stops (a machine switched
+        # off) the reconstruction runs on for a period; the residual says so within a quarter
+        if wx.ready and self.authority > 0.0:
+            p_w = wx.value
+            predicted = wx.mean + (p_w * cmath.exp(1j * ph)).real
+            r = omega_x - predicted
+            k = min(1.0, 4.0 * (t_sample_s - self._t_residual) * self.omega / (2.0 * math.pi))
+            self._residual2 += (r * r - self._residual2) * k
+            self._tone2 += (0.5 * (p_w * p_w.conjugate()).real - self._tone2) * k
+        self._t_residual = t_sample_s
         fy.push(t_sample_s, f_y, ph)
         fz.push(t_sample_s, f_z, ph)
         wx.push(t_sample_s, omega_x, ph)
+
+    @property
+    def tone_stopped(self) -> bool:
+        """Whether the gyro's residual about the tone's reconstruction is as large as the tone."""
+        return self._residual2 > self.STOP_RESIDUAL ** 2 * self._tone2 > 0.0
 
     def step(self, now: float, f_t_flat: float, measured_legs, t_measured_s: float) -> bool:
         """One cycle: the detector's sample (the flat tray's tangential force [m/s^2] from the
@@ -502,10 +557,19 @@ class ToneCanceller:
         else:
             legs = None
         if det.push(f_t_flat):
-            if det.locked:
+            if det.locked and self.authority == 0.0:
                 self._lock(det.frequency_hz, now)
+            elif det.locked:   # a new frequency: fade the old tone out first (see the fall below)
+                self._pending_hz = det.frequency_hz
+                self._target_authority = 0.0
             else:
                 self._target_authority = 0.0
+                self._pending_hz = 0.0
+        if self._pending_hz and self.authority == 0.0:
+            self._lock(self._pending_hz, now)
+        if self.given_up_hz and self._t0 is not None and \
+                abs(self.omega / (2.0 * math.pi) - self.given_up_hz) <= self.p.frequency_tolerance_hz:
+            self._target_authority = 0.0   # not that tone again (until tracking restarts)
         elif det.locked and self._t0 is not None and self.p.frequency_refine > 0.0 and \
                 det.frequency_hz != self.omega / (2.0 * math.pi):
             self._retune(det.frequency_hz, now)
@@ -530,7 +594,7 @@ class ToneCanceller:
             ft_im, fn_im = self.flat_tray_forces(fy_base.imag, fz_base.imag, alpha.imag)
             f_t = complex(ft_re, ft_im)
             prev = self._vehicle_prev
-            if prev is not None and prev != 0j and f_t != 0j:
+            if prev is not None and prev != 0j and f_t != 0j and not self.tone_stopped:
                 r = cmath.phase(f_t / prev) / dt
                 self.rotation += (r - self.rotation) * min(1.0, dt * w / (2.0 * math.pi * 0.5))
                 # the loop: d omega / dt = rotation / tau
@@ -540,16 +604,30 @@ class ToneCanceller:
                 w = self.omega
             self._vehicle_prev = f_t
         error_hz = abs(self.rotation) / (2.0 * math.pi)
+        # settled: the frequency's error measured under settle_hz for a whole period
+        if ready and error_hz <= p.settle_hz and self._vehicle_prev is not None:
+            self._settled_s += dt
+        else:
+            self._settled_s = 0.0
+        settled = self._settled_s * w >= 2.0 * math.pi
         target = self._target_authority
-        if target > 0.0 and error_hz > p.settle_hz:
+        if target > 0.0 and not settled:
             target = self.authority if error_hz < 3.0 * p.settle_hz else 0.0
+        stopped = self.tone_stopped
+        if stopped:
+            target = 0.0
         goal = target if ready or target == 0.0 else 0.0
         if self.authority < goal:
             self.authority = min(goal, self.authority + dt / p.rise_s)
         elif self.authority > goal:
+            # never faster: the command is the tone divided by the drives' gain (ten times the
+            # leg's motion at 8 Hz), and cut short it is a step the drives ring on
             self.authority = max(goal, self.authority - dt / p.fall_s)
             if self.authority == 0.0 and self._target_authority == 0.0:
-                self._unlock()
+                if self._pending_hz:
+                    self._lock(self._pending_hz, now)
+                else:
+                    self._unlock()
                 return False
         if not ready:
             return self.authority > 0.0
@@ -557,23 +635,31 @@ class ToneCanceller:
         y2, z2 = f_t / w2, complex(fn_re, fn_im) / w2
         jy, jz = self.jy, self.jz
         desired = self.desired = [jy[i] * y2 + jz[i] * z2 for i in range(6)]
-        # identify the path and adapt the weights (steps 4, 5)
-        mu = dt / max(p.adapt_min_s, p.adapt_periods * 2.0 * math.pi / w)
-        learn = self.authority >= 1.0 and error_hz <= p.settle_hz and self._measured[0].ready and self._targets[0].ready
+        # adapt the weights on the measured legs (the filtered-x step, the path the model's)
+        period = 2.0 * math.pi / w
+        mu = dt / max(p.adapt_min_s, p.adapt_periods * period)
+        learn = self.authority >= 1.0 and settled and self._measured[0].ready
         scale = max(abs(d) for d in desired) or 1.0
+        err2 = ref2 = 0.0
         for i in range(6):
             m = self._measured[i].value
-            u = self._targets[i].value
-            g = self.path[i]
-            uu = (u * u.conjugate()).real
-            if learn and uu > (1e-3 * scale) ** 2 + 1e-14:
-                g += p.identify_rate * (m - g * u) * u.conjugate() / uu
-                if g != 0j:
-                    self.path[i] = g
             d = desired[i]
+            e = d - m
+            err2 += (e * e.conjugate()).real
+            ref2 += (d * d.conjugate()).real
             if learn and abs(d) > 0.05 * scale:
-                self.weight[i] += mu * (d - m) / (self.path[i] * d)
+                self.weight[i] += mu * e / (self.path[i] * d)
             self.command[i] = self.authority * self.weight[i] * d
+        # do no harm: a measured leg tone further from the desired one than no motion at all is
+        # (the model's phase off by more than the loop can take) makes the tray worse than flat
+        if learn and ref2 > 0.0:
+            ratio = math.sqrt(err2 / ref2)
+            self.error_ratio += (ratio - self.error_ratio) * min(1.0, dt / period)
+            self._learnt_s += dt
+            if self._learnt_s > p.harm_periods * period and self.error_ratio > 1.0:
+                self.given_up_hz = w / (2.0 * math.pi)
+                self.harm_releases += 1
+                self._target_authority = 0.0
         # the limits (step 6)
         peak = max(abs(c) for c in self.command)
         if peak > 0.0:
@@ -596,7 +682,7 @@ class ToneCanceller:
         for phasor, x in zip(self._inputs, values):
             phasor.push(now, x, ph)
         a = self.authority
-        if a <= 0.0 or not self._inputs[0].ready:
+        if a <= 0.0 or not self.p.planner_input or not self._inputs[0].ready:
             return values
         e = cmath.exp(1j * ph)
         return [x - a * (phasor.value * e).real for phasor, x in zip(self._inputs, values)]
@@ -616,13 +702,3 @@ class ToneCanceller:
             vel.append(-w * z.imag)
             acc.append(-w * w * z.real)
         return pos, vel, acc
-
-    def push_targets(self, now: float, targets) -> None:
-        """The legs' targets [m] as sent on this cycle (planner and tone together)."""
-        legs = list(targets)
-        self._remember(self._hist_targets, (now, legs), self._history_s)
-        if self._t0 is None:
-            return
-        ph = self.phase(now)
-        for i in range(6):
-            self._targets[i].push(now, legs[i], ph)

@@ -73,7 +73,7 @@ def _second_order_leg(bandwidth_hz, damping, delay_s, dt):
 
 def test_canceller_converges_on_drives_unlike_its_model():
     """Drives at 4 Hz, damping 0.5, 10 ms (the firmware assumes 3 Hz, 0.7, 4 ms): the measured leg
-    tone converges on the desired one, and the first command is smaller than the model's inverse."""
+    tone converges on the desired one through the model's path (filtered-x)."""
     dt = 0.005
     f0 = 7.0
     w = 2 * math.pi * f0
@@ -91,7 +91,7 @@ def test_canceller_converges_on_drives_unlike_its_model():
     measured = [0.0] * 6
     targets = [0.0] * 6
     history = []
-    for n in range(int(4.0 / dt)):
+    for n in range(int(6.0 / dt)):
         now = n * dt
         for k in range(2):   # a 400 Hz IMU
             ts = now - dt + (k + 1) * dt / 2
@@ -104,7 +104,6 @@ def test_canceller_converges_on_drives_unlike_its_model():
         tone.step(now, f_t, measured, now - dt)
         pos, _, _ = tone.offsets(now)
         targets = [0.35 + pos[i] for i in range(6)]
-        tone.push_targets(now, targets)
         measured = [0.35 + legs[i](targets[i] - 0.35) for i in range(6)]
         history.append((now, tone.authority, [abs(c) for c in tone.command],
                         [tone._measured[i].value / tone.desired[i] if tone.desired[i] else 0j for i in range(6)]))
@@ -113,10 +112,11 @@ def test_canceller_converges_on_drives_unlike_its_model():
     assert authority == 1.0
     for r in ratio:   # the measured leg tone is the desired one
         assert abs(r - 1.0) < 0.1, ratio
-    # the learnt path is the drives' response (with the SYNC's period), not the model's
+    # ... although the model's response is far from the drives'
     true = drive_response(w, 4.0, 0.5, 0.010 + dt)
-    assert abs(tone.path[0] / true - 1.0) < 0.15
-    assert abs(drive_response(w, 3.0, 0.7, 0.004 + dt) / true - 1.0) > 0.3   # the model is off
+    model = drive_response(w, 3.0, 0.7, 0.004 + dt)
+    assert abs(abs(model / true) - 1.0) > 0.3   # half the gain
+    assert tone.harm_releases == 0
 
 
 def test_parameters_are_checked():
@@ -130,9 +130,10 @@ def test_parameters_are_checked():
         ToneParams(planners="fmpa3")
     with pytest.raises(ValueError, match="mu_floor"):
         ToneParams(mu_floor=-1.0)
-    assert not ToneParams(enabled=True, planners=("fmpa3", "unactuated")).runs_with("unactuated")
-    assert ToneParams(enabled=True).runs_with("fmpa3")
-    assert not ToneParams().runs_with("fmpa3")   # opt-in
+    assert not ToneParams(planners=("fmpa3", "unactuated")).runs_with("unactuated")
+    assert ToneParams().runs_with("fmpa3")
+    assert not ToneParams(enabled=False).runs_with("fmpa3")
+    assert not ToneParams().runs_with("washout")
 
 
 def _hil(spec, planner, tone_enabled):
@@ -143,19 +144,29 @@ def _hil(spec, planner, tone_enabled):
 
 
 def test_hil_vibration_with_the_canceller():
-    """vibration:401 (not a tuning seed), HIL seed 3: the tone is locked once and cancelled; the
-    run's peak (its onset) is lower than the flat tray's, and the steady part far lower."""
+    """vibration:401 (not a tuning case), HIL seed 3: the tone is locked once and cancelled once
+    its frequency has settled. The run's peak is the onset (before three periods are seen), which
+    the canceller must not make worse; the steady part it must cut to well under the flat tray's."""
     flat = _hil("vibration:401", "unactuated", True)   # the flat tray never runs the canceller
     assert flat.firmware_counters["tone_locks"] == 0
     off = _hil("vibration:401", "fmpa3", False)
     on = _hil("vibration:401", "fmpa3", True)
     c = on.firmware_counters
-    assert c["tone_locks"] >= 1 and c["tone_active_cycles"] > 400
+    assert c["tone_locks"] >= 1 and c["tone_active_cycles"] > 400 and c["tone_harm_releases"] == 0
     assert off.firmware_counters["tone_locks"] == 0
     f_drawn = flat.scenario.drawn()["frequency_hz_drawn"]
-    assert c["tone_frequency_centihz"] / 100.0 == pytest.approx(f_drawn, abs=0.1)
-    mu_flat, mu_on = np.asarray(flat.record.contact.mu), np.asarray(on.record.contact.mu)
+    assert c["tone_frequency_centihz"] / 100.0 == pytest.approx(f_drawn, abs=0.05)
+    mu_flat, mu_on, mu_off = (np.asarray(r.record.contact.mu) for r in (flat, on, off))
     steady = flat.t_s > 2.5
-    assert on.metrics["mu_peak"] < 0.95 * flat.metrics["mu_peak"]
+    assert on.metrics["mu_peak"] <= 1.005 * min(flat.metrics["mu_peak"], off.metrics["mu_peak"])
     assert mu_on[steady].max() < 0.6 * mu_flat[steady].max()
-    assert off.metrics["mu_peak"] > 0.97 * flat.metrics["mu_peak"]   # without it: no better than flat
+    assert mu_off[steady].max() > 0.9 * mu_flat[steady].max()   # without it the planner leaves it
+
+
+def test_hil_rough_floor_the_canceller_costs_nothing():
+    """rough:401 at the default 1.5 m/s (not a tuning case): a rough floor's pitch has narrow-band
+    stretches the detector may lock on, but the canceller acts only on a phasor that stands
+    still, so the run is within half a percent of the one without it."""
+    off = _hil("rough:401", "fmpa3", False)
+    on = _hil("rough:401", "fmpa3", True)
+    assert on.metrics["mu_peak"] <= 1.005 * off.metrics["mu_peak"]
