@@ -131,7 +131,7 @@ class ToneParams:
     adapt_periods: float = 4.0
     adapt_min_s: float = 0.12
     harm_periods: float = 6.0
-    initial_scale: float = 0.7
+    initial_scale: float = 0.5
     rise_s: float = 0.3
     fall_s: float = 0.3
     leg_speed_share: float = 0.4
@@ -177,17 +177,34 @@ def drive_response(omega_rad_s: float, bandwidth_hz: float, damping: float, dela
         * cmath.exp(-1j * omega_rad_s * delay_s)
 
 
+def _least_squares(basis: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, float]:
+    """Coefficients and residual sum of squares of x on the columns of ``basis``, by the normal
+    equations (a few well-conditioned columns: a tenth of ``np.linalg.lstsq``'s time, which
+    matters once per analysis in the control cycle). Singular: zeros and x's own sum."""
+    gram = basis.T @ basis
+    rhs = basis.T @ x
+    try:
+        coef = np.linalg.solve(gram, rhs)
+    except np.linalg.LinAlgError:
+        return np.zeros(basis.shape[1]), float(x @ x)
+    return coef, max(0.0, float(x @ x - coef @ rhs))
+
+
 class ToneDetector:
     """Finds a steady tone in a signal sampled at a fixed period (see the module docstring, step 1).
 
     :meth:`push` one sample per cycle; :attr:`locked`, :attr:`frequency_hz`, :attr:`amplitude`
     (of the signal's tone, its own units) and :attr:`fit` (the last analysis's share of variance
-    explained) describe the state. Pure numpy; an analysis costs a 1024-point FFT and a 3-column
+    explained) describe the state. Pure numpy; an analysis costs a 512-point FFT and a few small
     least-squares fit.
     """
 
-    NFFT = 1024
+    NFFT = 512
     REFINE_STEPS = 2
+    FIT_SAMPLES = 120
+    SLOW_FACTOR = 4
+    """While the canceller acts, the analyses come this many times less often (they then only
+    watch for a moved or vanished tone; the canceller's own residual check is faster)."""
 
     def __init__(self, params: ToneParams, dt_s: float, g: float = 9.81) -> None:
         self.p = params
@@ -210,6 +227,7 @@ class ToneDetector:
 
     def reset(self) -> None:
         self._buf = np.zeros(self.n_max)
+        self._job = None
         self._highpass.reset(0.0)
         self._count = 0
         self._since = 0
@@ -222,8 +240,9 @@ class ToneDetector:
         self._candidate = 0.0
         self.locks = 0
 
-    def push(self, x: float) -> bool:
-        """Add one sample; True when the lock changed (locked, released or moved) this call."""
+    def push(self, x: float, slow: bool = False) -> bool:
+        """Add one sample; True when the lock changed (locked, released or moved) this call.
+        ``slow``: analyse ``SLOW_FACTOR`` times less often."""
         if x != x or x in (math.inf, -math.inf):
             x = 0.0
         if self._count == 0:
@@ -234,14 +253,27 @@ class ToneDetector:
         buf[-1] = x
         self._count += 1
         self._since += 1
-        if self._count < self.n or self._since < self._every:
+        job = self._job
+        if job is not None:   # an analysis runs one stage per cycle (a third of its time each)
+            try:
+                next(job)
+            except StopIteration as done:
+                self._job = None
+                return bool(done.value)
+            return False
+        if self._count < self.n or self._since < (self._every * self.SLOW_FACTOR if slow else self._every):
             return False
         self._since = 0
-        return self._analyse()
+        self._job = self._analysis(self._buf.copy(), self._count)
+        next(self._job)
+        return False
 
-    def _analyse(self) -> bool:
+    def _analysis(self, buf: np.ndarray, count: int):
+        """One analysis of the samples ``buf`` (a copy), in three stages (a generator: the
+        periodogram, the frequency's refinement, the fit and the decision); returns whether
+        the lock changed."""
         p = self.p
-        short = self._buf[-self.n:]
+        short = buf[-self.n:]
         spec = np.abs(np.fft.rfft((short - short.mean()) * self._window, self.NFFT)) ** 2
         band = self._band
         k = int(band[int(np.argmax(spec[band]))])
@@ -254,37 +286,44 @@ class ToneDetector:
         f = (k + max(-0.5, min(0.5, shift))) * self._df
         w = 2.0 * math.pi * f
         # the fit over at least ``detect_periods`` periods of the candidate
-        n = min(self._count, self.n_max, max(self.n, int(math.ceil(p.detect_periods / f / self.dt_s))))
-        x = self._buf[-n:] - self._buf[-n:].mean()
-        tt = (np.arange(n) - 0.5 * (n - 1)) * self.dt_s
+        yield
+        n = min(count, self.n_max, max(self.n, int(math.ceil(p.detect_periods / f / self.dt_s))))
+        # at most FIT_SAMPLES samples (a long window at a low frequency is decimated: at 2.5 Hz
+        # every second sample still gives 40 per period)
+        stride = -(-n // self.FIT_SAMPLES)
+        x = buf[len(buf) - 1 - (n - 1) // stride * stride::stride]
+        n = x.size
+        x = x - x.mean()
+        tt = (np.arange(n) - 0.5 * (n - 1)) * (self.dt_s * stride)
         x = x - tt * (float(tt @ x) / float(tt @ tt))   # a straight line (a braking, a ramp) is no tone
-        long_enough = n * self.dt_s * f >= 0.95 * p.detect_periods
+        long_enough = n * stride * self.dt_s * f >= 0.95 * p.detect_periods
         # the frequency refined by Gauss-Newton on one sinusoid of constant amplitude (the short
         # periodogram's peak is off by up to a fifth at an onset); not on a modulated one: t cos
         # and t sin are the frequency's own derivative directions
+        ones = np.ones(n)
         for i in range(self.REFINE_STEPS + 1):
-            c, s = np.cos(w * tt), np.sin(w * tt)
-            basis = np.column_stack((c, s, np.ones(n)))
-            coef, *_ = np.linalg.lstsq(basis, x, rcond=None)
-            resid = x - basis @ coef
+            e = np.exp(1j * w * tt)
+            c, s = e.real, e.imag
+            basis = np.column_stack((c, s, ones))
+            coef, _ = _least_squares(basis, x)
             if i == self.REFINE_STEPS:
                 break
             dx_dw = tt * (coef[1] * c - coef[0] * s)
             den = float(dx_dw @ dx_dw)
             if den <= 0.0:
                 break
-            step = float(dx_dw @ resid) / den
-            limit = 0.5 * math.pi / (n * self.dt_s)   # a quarter of the window's resolution
+            step = float(dx_dw @ (x - basis @ coef)) / den
+            limit = 0.5 * math.pi / (n * stride * self.dt_s)   # a quarter of the window's resolution
             w += max(-limit, min(limit, step))
         f = w / (2.0 * math.pi)
+        yield
         # the evidence: the share of the variance a sinusoid at that frequency explains when its
         # amplitude may change linearly over the window (an onset); the canceller then waits
         # for its phasor to stand still (ToneCanceller.step) before it acts
-        basis = np.column_stack((c, s, tt * c, tt * s, np.ones(n)))
-        coef, *_ = np.linalg.lstsq(basis, x, rcond=None)
-        resid = x - basis @ coef
+        basis = np.column_stack((c, s, tt * c, tt * s, ones))
+        coef, rss = _least_squares(basis, x)
         total = float(x @ x)
-        fit = 1.0 - float(resid @ resid) / total if total > 0 else 0.0
+        fit = 1.0 - rss / total if total > 0 else 0.0
         end = float(tt[-1])   # the amplitude at the window's end
         amp = math.hypot(float(coef[0] + end * coef[2]), float(coef[1] + end * coef[3]))
         self.fit = fit
@@ -323,16 +362,18 @@ class ToneDetector:
 
 
 class SlidingPhasor:
-    """The phasor P of a signal at one frequency, s(t) ~ c + Re(P e^{i phi(t)}): over the last
-    ``window_s`` (one period: the 2 omega term cancels; delay half a window), the mean of
-    2 (s - s_mean) e^{-i phi}, s_mean the window's own mean (a leg's 0.4 m or gravity's 9.8 m/s^2
-    would leak through a window that is not a whole number of samples). Samples may come at any
-    times (IMU readings between cycles)."""
+    """The phasors P_k of ``n`` signals sampled together, at one frequency, s_k(t) ~ c_k +
+    Re(P_k e^{i phi(t)}): over the last ``window_s`` (one period: the 2 omega term cancels;
+    delay half a window), the mean of 2 (s_k - s_k,mean) e^{-i phi}, s_k,mean the window's own
+    mean (a leg's 0.4 m or gravity's 9.8 m/s^2 would leak through a window that is not a whole
+    number of samples). Samples may come at any times (IMU readings between cycles). One
+    e^{-i phi} per sample serves all the channels."""
 
-    __slots__ = ("window_s", "_buf", "_sx", "_se", "_sxe", "_x0")
+    __slots__ = ("window_s", "n", "_buf", "_sx", "_se", "_sxe", "_x0")
 
-    def __init__(self, window_s: float = 1.0) -> None:
+    def __init__(self, window_s: float = 1.0, n: int = 1) -> None:
         self.window_s = float(window_s)
+        self.n = int(n)
         self._buf: deque = deque()
         self.reset()
 
@@ -340,28 +381,32 @@ class SlidingPhasor:
         if window_s is not None:
             self.window_s = float(window_s)
         self._buf.clear()
-        self._sx = 0.0
+        self._sx = [0.0] * self.n
         self._se = 0j
-        self._sxe = 0j
+        self._sxe = [0j] * self.n
         self._x0 = None
 
-    def push(self, t_s: float, x: float, phase_rad: float) -> None:
-        if self._x0 is None:
-            self._x0 = x      # sums about the first sample: small numbers
-        x -= self._x0
+    def push(self, t_s: float, values, phase_rad: float) -> None:
+        """One sample of the ``n`` signals (a sequence) at t_s, phase phi(t_s)."""
+        x0 = self._x0
+        if x0 is None:
+            x0 = self._x0 = list(values)   # sums about the first sample: small numbers
         e = complex(math.cos(phase_rad), -math.sin(phase_rad))
-        xe = x * e
-        buf = self._buf
-        buf.append((t_s, x, e, xe))
-        self._sx += x
+        xs = [v - o for v, o in zip(values, x0)]
+        sx, sxe = self._sx, self._sxe
+        for k, x in enumerate(xs):
+            sx[k] += x
+            sxe[k] += x * e
         self._se += e
-        self._sxe += xe
+        buf = self._buf
+        buf.append((t_s, e, xs))
         t0 = t_s - self.window_s
         while buf[0][0] <= t0:
-            _, xo, eo, xeo = buf.popleft()
-            self._sx -= xo
+            _, eo, xo = buf.popleft()
             self._se -= eo
-            self._sxe -= xeo
+            for k, x in enumerate(xo):
+                sx[k] -= x
+                sxe[k] -= x * eo
 
     @property
     def ready(self) -> bool:
@@ -369,16 +414,23 @@ class SlidingPhasor:
         buf = self._buf
         return len(buf) > 2 and buf[-1][0] - buf[0][0] >= 0.8 * self.window_s
 
-    @property
-    def mean(self) -> float:
-        """The window's mean of the signal."""
-        n = len(self._buf)
-        return (self._x0 or 0.0) + (self._sx / n if n else 0.0)
+    def mean(self, k: int = 0) -> float:
+        """The window's mean of signal k."""
+        m = len(self._buf)
+        return (self._x0[k] + self._sx[k] / m) if m else 0.0
 
-    @property
-    def value(self) -> complex:
-        n = len(self._buf)
-        return 2.0 * (self._sxe - (self._sx / n) * self._se) / n if n else 0j
+    def value(self, k: int = 0) -> complex:
+        """The phasor of signal k (0 before any sample)."""
+        m = len(self._buf)
+        return 2.0 * (self._sxe[k] - (self._sx[k] / m) * self._se) / m if m else 0j
+
+    def values(self) -> list:
+        """All ``n`` phasors."""
+        m = len(self._buf)
+        if not m:
+            return [0j] * self.n
+        se = self._se
+        return [2.0 * (sxe - (sx / m) * se) / m for sx, sxe in zip(self._sx, self._sxe)]
 
 
 class ToneCanceller:
@@ -420,15 +472,15 @@ class ToneCanceller:
         self.flat_tray_forces = flat_tray_forces
         self.r_y, self.r_z = float(r_imu_m[0]), float(r_imu_m[1])
         self.leg_speed_max = float(leg_speed_max_m_s)
-        self._imu = [SlidingPhasor() for _ in range(3)]        # f_y, f_z at the IMU; omega_x
-        self._measured = [SlidingPhasor() for _ in range(6)]
+        self._imu = SlidingPhasor(n=3)        # f_y, f_z at the IMU; omega_x
+        self._measured = SlidingPhasor(n=6)
         # the last period's inputs at the longest period searched: replayed into the phasors at
         # a lock, so that the tone is answered at once rather than a period later
         self._history_s = 1.0 / params.f_min_hz
         self._hist_imu: deque = deque()
         self._hist_measured: deque = deque()
         # the planner's input channels (their own phasors: the estimate's lag at the tone is theirs)
-        self._inputs = [SlidingPhasor() for _ in range(self.N_INPUTS)]
+        self._inputs = SlidingPhasor(n=self.N_INPUTS)
         self._hist_inputs: deque = deque()
         self.cycles_active = 0
         self.harm_releases = 0
@@ -467,11 +519,12 @@ class ToneCanceller:
         self.command = [0j] * 6
         self.desired = [0j] * 6
         self._vehicle_prev = None
+        self._vehicle_hist: deque = deque()
         self.rotation = 0.0
         self._settled_s = 0.0
         self._residual2 = self._tone2 = 0.0
         self._t_residual = 0.0
-        for ph in self._imu + self._measured + self._inputs:
+        for ph in (self._imu, self._measured, self._inputs):
             ph.reset()
 
     def _lock(self, f_hz: float, now: float) -> None:
@@ -483,15 +536,13 @@ class ToneCanceller:
         # the phase runs on continuously through a change of frequency
         self._t0 = now - old_phase / w
         period = 1.0 / f_hz
-        for ph in self._imu + self._measured + self._inputs:
+        for ph in (self._imu, self._measured, self._inputs):
             ph.reset(period)
         for t, fy, fz, wx in self._hist_imu:
             self._push_imu(t, fy, fz, wx)
         for hist, phasors in ((self._hist_measured, self._measured), (self._hist_inputs, self._inputs)):
             for t, values in hist:
-                ph = self.phase(t)
-                for phasor, x in zip(phasors, values):
-                    phasor.push(t, x, ph)
+                phasors.push(t, values, self.phase(t))
         dt = self.dt_s
         self.path = [drive_response(w, b, z, d + dt) for b, z, d in self.drive_models]
         self.weight = [self.p.initial_scale / g for g in self.path]
@@ -499,6 +550,7 @@ class ToneCanceller:
         self.authority = keep
         self._target_authority = 1.0
         self._vehicle_prev = None
+        self._vehicle_hist: deque = deque()
         self.rotation = 0.0
         self._settled_s = 0.0
 
@@ -526,20 +578,18 @@ class ToneCanceller:
 
     def _push_imu(self, t_sample_s: float, f_y: float, f_z: float, omega_x: float) -> None:
         ph = self.phase(t_sample_s)
-        fy, fz, wx = self._imu
+        imu = self._imu
         # the gyro against the tone's reconstruction: when the tone stops (a machine switched
         # off) the reconstruction runs on for a period; the residual says so within a quarter
-        if wx.ready and self.authority > 0.0:
-            p_w = wx.value
-            predicted = wx.mean + (p_w * cmath.exp(1j * ph)).real
+        if self.authority > 0.0 and imu.ready:
+            p_w = imu.value(2)
+            predicted = imu.mean(2) + (p_w * cmath.exp(1j * ph)).real
             r = omega_x - predicted
             k = min(1.0, 4.0 * (t_sample_s - self._t_residual) * self.omega / (2.0 * math.pi))
             self._residual2 += (r * r - self._residual2) * k
             self._tone2 += (0.5 * (p_w * p_w.conjugate()).real - self._tone2) * k
         self._t_residual = t_sample_s
-        fy.push(t_sample_s, f_y, ph)
-        fz.push(t_sample_s, f_z, ph)
-        wx.push(t_sample_s, omega_x, ph)
+        imu.push(t_sample_s, (f_y, f_z, omega_x), ph)
 
     @property
     def tone_stopped(self) -> bool:
@@ -556,7 +606,7 @@ class ToneCanceller:
             self._remember(self._hist_measured, (t_measured_s, legs), self._history_s)
         else:
             legs = None
-        if det.push(f_t_flat):
+        if det.push(f_t_flat, slow=self.authority >= 1.0):
             if det.locked and self.authority == 0.0:
                 self._lock(det.frequency_hz, now)
             elif det.locked:   # a new frequency: fade the old tone out first (see the fall below)
@@ -578,31 +628,35 @@ class ToneCanceller:
         p = self.p
         dt = self.dt_s
         if legs is not None:
-            ph = self.phase(t_measured_s)
-            for i in range(6):
-                self._measured[i].push(t_measured_s, legs[i], ph)
+            self._measured.push(t_measured_s, legs, self.phase(t_measured_s))
         # the vehicle's tone at the object on the flat tray (step 3), and its rotation: the
         # frequency's error, which the phase-locked loop takes out
-        ready = self._imu[2].ready
+        ready = self._imu.ready
         w = self.omega
         if ready:
-            fy, fz, wx = (ph_.value for ph_ in self._imu)
+            fy, fz, wx = self._imu.values()
             alpha = 1j * w * wx
             fy_base = fy + alpha * self.r_z          # f_O = f_P - (alpha J r), J r = (-r_z, r_y)
             fz_base = fz - alpha * self.r_y
             ft_re, fn_re = self.flat_tray_forces(fy_base.real, fz_base.real, alpha.real)
             ft_im, fn_im = self.flat_tray_forces(fy_base.imag, fz_base.imag, alpha.imag)
             f_t = complex(ft_re, ft_im)
-            prev = self._vehicle_prev
-            if prev is not None and prev != 0j and f_t != 0j and not self.tone_stopped:
-                r = cmath.phase(f_t / prev) / dt
-                self.rotation += (r - self.rotation) * min(1.0, dt * w / (2.0 * math.pi * 0.5))
+            # the rotation over the last whole period: the phasor's ripple at 2 omega (a window
+            # that is not a whole number of samples) cancels in it
+            hist = self._vehicle_hist
+            hist.append((now, f_t))
+            while now - hist[0][0] > 2.0 * math.pi / w:
+                hist.popleft()
+            t_old, f_old = hist[0]
+            span = now - t_old
+            if span >= 0.9 * 2.0 * math.pi / w and f_old != 0j and f_t != 0j and not self.tone_stopped:
+                self.rotation = cmath.phase(f_t / f_old) / span
+                self._vehicle_prev = f_t
                 # the loop: d omega / dt = rotation / tau
                 step_w = self.rotation * dt / (p.track_periods * 2.0 * math.pi / w)
                 self._retune((w + step_w) / (2.0 * math.pi), now)
                 self.detector.frequency_hz = self.omega / (2.0 * math.pi)
                 w = self.omega
-            self._vehicle_prev = f_t
         error_hz = abs(self.rotation) / (2.0 * math.pi)
         # settled: the frequency's error measured under settle_hz for a whole period
         if ready and error_hz <= p.settle_hz and self._vehicle_prev is not None:
@@ -638,11 +692,12 @@ class ToneCanceller:
         # adapt the weights on the measured legs (the filtered-x step, the path the model's)
         period = 2.0 * math.pi / w
         mu = dt / max(p.adapt_min_s, p.adapt_periods * period)
-        learn = self.authority >= 1.0 and settled and self._measured[0].ready
+        learn = self.authority >= 1.0 and settled and self._measured.ready
         scale = max(abs(d) for d in desired) or 1.0
         err2 = ref2 = 0.0
+        measured = self._measured.values()
         for i in range(6):
-            m = self._measured[i].value
+            m = measured[i]
             d = desired[i]
             e = d - m
             err2 += (e * e.conjugate()).real
@@ -679,13 +734,12 @@ class ToneCanceller:
         if self._t0 is None:
             return values
         ph = self.phase(now)
-        for phasor, x in zip(self._inputs, values):
-            phasor.push(now, x, ph)
+        self._inputs.push(now, values, ph)
         a = self.authority
-        if a <= 0.0 or not self.p.planner_input or not self._inputs[0].ready:
+        if a <= 0.0 or not self.p.planner_input or not self._inputs.ready:
             return values
         e = cmath.exp(1j * ph)
-        return [x - a * (phasor.value * e).real for phasor, x in zip(self._inputs, values)]
+        return [x - a * (p_k * e).real for p_k, x in zip(self._inputs.values(), values)]
 
     def offsets(self, now: float):
         """The tone's leg targets at ``now``: three lists of six (position [m], velocity [m/s],

@@ -15,14 +15,17 @@ def test_sliding_phasor_recovers_amplitude_and_phase_through_an_offset_and_uneve
     rng = np.random.default_rng(4)
     f, amp, phi0, offset = 6.3, 0.37, 0.9, 9.81   # gravity's offset would leak without the mean
     w = 2.0 * math.pi * f
-    ph = SlidingPhasor(1.0 / f)
+    ph = SlidingPhasor(1.0 / f, n=2)
     t = 0.0
     while t < 1.0:
         t += 0.0025 * (1.0 + 0.2 * rng.uniform(-1, 1))   # a free-running 400 Hz unit
-        ph.push(t, offset + amp * math.cos(w * t + phi0), w * t)
+        x = amp * math.cos(w * t + phi0)
+        ph.push(t, (offset + x, -2.0 * x), w * t)   # two channels sampled together
     assert ph.ready
-    assert abs(ph.value) == pytest.approx(amp, rel=0.02)
-    assert cmath.phase(ph.value) == pytest.approx(phi0, abs=0.03)
+    assert abs(ph.value(0)) == pytest.approx(amp, rel=0.02)
+    assert cmath.phase(ph.value(0)) == pytest.approx(phi0, abs=0.03)
+    assert ph.values()[1] == pytest.approx(-2.0 * ph.value(0))
+    assert ph.mean(0) == pytest.approx(offset, abs=0.01)
 
 
 def test_detector_locks_on_a_tone_and_finds_its_frequency():
@@ -106,7 +109,7 @@ def test_canceller_converges_on_drives_unlike_its_model():
         targets = [0.35 + pos[i] for i in range(6)]
         measured = [0.35 + legs[i](targets[i] - 0.35) for i in range(6)]
         history.append((now, tone.authority, [abs(c) for c in tone.command],
-                        [tone._measured[i].value / tone.desired[i] if tone.desired[i] else 0j for i in range(6)]))
+                        [m / d if d else 0j for m, d in zip(tone._measured.values(), tone.desired)]))
     assert tone.locks == 1
     _, authority, _, ratio = history[-1]
     assert authority == 1.0
