@@ -1,63 +1,66 @@
 """Cancelling a steady floor vibration (a tone) that the drives are too slow to follow as a
-planner's command, by learning their response at that one frequency from the measured legs.
+planner's command, with their response at that one frequency corrected on the measured legs.
 
 Why. A machine on a suspended floor, or the vehicle's own suspension mode, shakes the vehicle at
 one frequency (3-15 Hz), above the drives' ~3 Hz bandwidth. An online planner that chases it sees
-the vibration late (the estimate's lag) and the drives answer with an amplitude and phase that
+the vibration late (the estimate's lag), and the drives answer with an amplitude and phase that
 vary by a factor of three and +-35 degrees over the drives the firmware may meet, so their answer
 adds to the shake as often as it removes it (the band-limited output stage and the supervisor
 keep the planner out of that band: docs/SUPERVISOR.md). A *stationary* tone is different: it is
 predictable (its future is its past shifted by whole periods), and its effect on the object
-depends on the drives' response at that one frequency only, which the firmware can measure while
-it cancels. This is the narrow-band adaptive feedforward of active vibration control (the
-filtered-x idea: adapt a complex weight per actuator with a model of the path from command to
-measurement), with the path itself identified online from the legs' TPDO1 positions.
+depends on the drives' response at that one frequency only, which the measured legs show while
+it cancels. This is the narrow-band adaptive feedforward of active vibration control (filtered-x:
+a complex weight per actuator adapted on the measurement through a model of the path from
+command to measurement; here the firmware's drive model).
 
-What it does (pure algorithm, no I/O; wired in ``firmware_py.app``):
+What it does (pure algorithm, no I/O; wired in ``firmware_py.app``; docs/TONE.md):
 
 1. **Detect** (:class:`ToneDetector`): on the loop-rate flat-tray tangential force f_t [m/s^2]
    (the vehicle's estimate through the object model, tray at home), high-passed at 0.6 f_min,
    every ``detect_every_s``: the periodogram's peak in [``f_min_hz``, ``f_max_hz``] over the last
-   ``detect_window_s`` (Hann window, zero-padded, parabolic interpolation), then a least-squares
-   fit of one sinusoid (its frequency refined by Gauss-Newton) over at least
-   ``detect_periods`` of its periods. A tone is *locked* when the fit explains at least
-   ``fit_on`` of the variance on ``confirm`` analyses in a row at frequencies within
-   ``frequency_tolerance_hz``, and its amplitude over g is at least ``mu_floor``; it is released
-   when the fit falls under ``fit_off`` (or the amplitude under half the floor) ``release``
-   times in a row. White noise and a random multi-sine never lock (tested); a rough floor at
-   speed still does, now and then (docs/TONE.md), which is why the canceller is opt-in.
-2. **Demodulate** (:class:`SlidingPhasor`): every signal s(t) is followed by its phasor P at the
-   locked frequency, s(t) ~ Re(P e^{i phi(t)}), as the mean of 2 s e^{-i phi} over the last period
-   (an exact notch of the 2 omega term; half a period of delay). The raw IMU readings (f_y, f_z at
-   the IMU, omega_x; stamped with their measurement time) give the vehicle's tone; the measured
-   legs (stamped with the SYNC they answer) and the legs' targets give the path.
-3. **Desired tray tone**: the object's tangential and normal specific force tones of the flat tray
+   ``detect_window_s``, its frequency refined by Gauss-Newton over at least ``detect_periods``
+   of its periods, then the share of the variance a sinusoid there explains (its amplitude may
+   change linearly: an onset). A tone is *locked* when that share is at least ``fit_on`` on
+   ``confirm`` analyses in a row at frequencies within ``frequency_tolerance_hz``, and its
+   amplitude over g is at least ``mu_floor``; it is released when the share falls under
+   ``fit_off`` (or the amplitude under half the floor) ``release`` times in a row. An analysis
+   runs in three stages over three cycles. White noise and a random multi-sine never lock
+   (tested); a rough floor's narrow-band stretches do now and then, which step 4 keeps harmless.
+2. **Demodulate** (:class:`SlidingPhasor`): each group of signals sampled together is followed by
+   its phasors at the locked frequency, s(t) ~ c + Re(P e^{i phi(t)}), the mean of
+   2 (s - mean) e^{-i phi} over the last period (the 2 omega term cancels; half a period of
+   delay): the raw IMU readings (f_y, f_z at the IMU, omega_x; stamped with their measurement
+   time), the measured legs (stamped with the SYNC they answer), the planner's input channels.
+3. **Desired tray tone**: the object's tangential and normal specific force tones on the flat tray
    (F_t, F_n; the model's vehicle form, alpha1 = i omega times the gyro's phasor, carried from the
    IMU to the base centre) are cancelled by a tray translation Y2 = F_t / omega^2, Z2 = F_n /
    omega^2 (f_t gains y2'' = -omega^2 Y2; translating wins over tilting above ~2 Hz: g theta2 is
    small beside omega^2 y2), i.e. the leg tones D_i = J_y,i Y2 + J_z,i Z2 (the legs' Jacobian
    at home).
-4. **Identify the path** per leg: G_i = M_i / U_i (measured leg tone over the target's tone,
-   which includes the planner's own content at that frequency), normalised LMS from the drive
-   model's response (bandwidth, damping, delay, one SYNC period) as the start.
-5. **Track the frequency**: the vehicle's phasor rotates at the frequency's error; a
-   phase-locked loop (time constant ``track_periods`` periods) takes it out, and the authority
-   rises only while the error is under ``settle_hz`` (it falls above three times that: a tone
-   answered at the wrong frequency is harm). The planner's input channels have the tone taken
-   out (:meth:`ToneCanceller.without_tone`, each channel's own phasor) as the authority rises.
-6. **Adapt** per leg a complex weight W_i, the command's tone C_i = a W_i D_i (a: the authority,
-   ramped over ``rise_s`` / ``fall_s``), by W_i += mu (D_i - M_i) / (G_i D_i) with mu = cycle /
-   max(``adapt_min_s``, ``adapt_periods`` periods): the measured leg tone converges on the
-   desired one whatever the drives and the planner do at that frequency. The start W_i =
-   ``initial_scale`` / G_i errs on the small side: with drives three times faster than the model
-   the first command then overshoots less.
+4. **Track the frequency**: the vehicle's phasor rotates at the frequency's error (measured over
+   a whole period); a phase-locked loop (time constant ``track_periods`` periods) takes it out,
+   and the authority rises only once the error has stayed under ``settle_hz`` for a period (it
+   falls above three times that: a tone answered at the wrong frequency is harm; a random
+   narrow-band stretch never stands still that long). The planner's input channels have the
+   tone taken out (:meth:`ToneCanceller.without_tone`) as the authority rises.
+5. **Adapt** per leg a complex weight W_i, the command's tone C_i = a W_i D_i (a: the authority,
+   ramped over ``rise_s`` / ``fall_s``), by W_i += mu (D_i - M_i) / (G_i D_i), M_i the measured
+   leg tone, G_i the drive model's response (bandwidth, damping, delay, one SYNC period), mu =
+   cycle / max(``adapt_min_s``, ``adapt_periods`` periods): the measured leg tone converges on
+   the desired one whatever the drives and the planner do at that frequency, while the model's
+   phase is within 90 degrees of the drives'. The start W_i = ``initial_scale`` / G_i errs on
+   the small side (drives twice the model's gain then do not overshoot on the rise).
+6. **Do no harm**: after ``harm_periods`` periods of learning, a measured leg tone further from
+   the desired one than no motion at all gives the tone up until tracking restarts.
 7. **Limits**: the tone's leg speed stays under ``leg_speed_share`` of the setpoints' speed
    limit and its amplitude under ``leg_amplitude_max_m`` (all legs scaled together).
 
 What can go wrong: a tone that changes frequency faster than the detector's window re-locks (the
-weights restart); a tone beyond the drives' authority is capped (partial cancellation); with
-wrongly stamped leg feedback the learnt path carries the stamp's phase error (a 5 ms error at
-15 Hz leaves 45 % of the tone). The 6-DOF firmware does not run it yet.
+weights restart, after the old tone has faded out); a tone beyond the drives' authority is capped
+(partial cancellation); with wrongly stamped leg feedback the weights converge on the stamp's
+phase error (a 5 ms error at 15 Hz leaves 45 % of the tone); a vibration's onset is met before
+three periods are seen (the peak of a fading-in tone is not lowered). The 6-DOF firmware does not
+run it yet.
 """
 from __future__ import annotations
 
@@ -95,9 +98,9 @@ class ToneParams:
             (within the tolerance; 0: the canceller's phase-locked loop alone refines it).
         track_periods: the phase-locked loop's time constant in periods of the tone: the
             vehicle's phasor rotates at the frequency's error, which moves the frequency on.
-        settle_hz: the authority rises only while the frequency's error (that rotation) is below
-            this; above three times it, it falls (a tone answered at the wrong frequency is
-            harm).
+        settle_hz: the authority rises only once the frequency's error (that rotation, over a
+            period) has stayed below this for a whole period; above three times it, it falls (a
+            tone answered at the wrong frequency is harm).
         mu_floor: the smallest tone, as its tangential force's amplitude over g, worth locking.
         adapt_periods / adapt_min_s: the weights' time constant, in periods of the tone and at
             least this [s] (longer than the phasors' half-period delay by a margin).

@@ -98,7 +98,6 @@ def test_canceller_converges_on_drives_unlike_its_model():
         now = n * dt
         for k in range(2):   # a 400 Hz IMU
             ts = now - dt + (k + 1) * dt / 2
-            theta_dd = -pitch_amp * w * w * math.sin(w * ts)
             rate = pitch_amp * w * math.cos(w * ts)
             f_y = 0.0 + 0.005 * rng.standard_normal()
             f_z = 9.81 - heave_amp * w * w * math.sin(w * ts + 1.0) + 0.005 * rng.standard_normal()
