@@ -1335,7 +1335,7 @@ class Firmware:
         if tone is not None:
             if tracking:
                 self._tone_cycle(now, u_l, u_v, leg_a)
-            elif tone.detector._count:
+            elif not tone.untouched:   # hold, ramp or stop: the tone is forgotten
                 tone.reset()
         t4 = perf()
         tk[1] = t4
@@ -1591,7 +1591,8 @@ class Firmware:
             "supervisor_reduced_cycles": 0 if self.supervisor is None else self.supervisor.reduced_cycles,
             "supervisor_releases": 0 if self.supervisor is None else self.supervisor.releases,
             "supervisor_k_min_permille": 1000 if self.supervisor is None else int(1000 * self.supervisor.k_min),
-            # the steady-vibration canceller: tones locked, cycles it acted, the last tone's frequency
+            # the steady-vibration canceller: tones locked, cycles it acted (authority > 0), tones
+            # given up by its harm guard, the frequency of the last tone it acted on
             "tone_locks": 0 if self.tone is None else self.tone.locks,
             "tone_active_cycles": 0 if self.tone is None else self.tone.cycles_active,
             "tone_harm_releases": 0 if self.tone is None else self.tone.harm_releases,

@@ -243,6 +243,11 @@ class ToneDetector:
         self._candidate = 0.0
         self.locks = 0
 
+    @property
+    def samples(self) -> int:
+        """Samples pushed since the last reset."""
+        return self._count
+
     def push(self, x: float, slow: bool = False) -> bool:
         """Add one sample; True when the lock changed (locked, released or moved) this call.
         ``slow``: analyse ``SLOW_FACTOR`` times less often."""
@@ -569,7 +574,14 @@ class ToneCanceller:
 
     @property
     def active(self) -> bool:
+        """Whether the tone is being applied (authority above 0)."""
         return self.authority > 0.0
+
+    @property
+    def untouched(self) -> bool:
+        """Whether no cycle has been stepped since the last :meth:`reset` (a reset would change
+        nothing the cycles use)."""
+        return self.detector.samples == 0
 
     # ---- inputs
     def push_imu(self, t_sample_s: float, f_y: float, f_z: float, omega_x: float) -> None:
@@ -724,8 +736,9 @@ class ToneCanceller:
             cap = min(self.p.leg_amplitude_max_m, p.leg_speed_share * self.leg_speed_max / w) / peak
             if cap < 1.0:
                 self.command = [c * cap for c in self.command]
-        self.cycles_active += 1
-        self.last_frequency_hz = w / (2.0 * math.pi)
+        if self.authority > 0.0:
+            self.cycles_active += 1
+            self.last_frequency_hz = w / (2.0 * math.pi)
         return True
 
     def without_tone(self, now: float, values: list) -> list:
