@@ -1359,7 +1359,7 @@ class Firmware:
 
     def _tone_cycle(self, now: float, u_l: list, u_v: list, leg_a: list) -> None:
         """The steady-vibration canceller's cycle (firmware_py.tone): its detector reads the flat
-        tray's tangential force from the estimate, its path the legs measured at the last SYNC;
+        tray's tangential force from the estimate, its weights the legs measured at the last SYNC;
         its leg tone is added to the targets (position, velocity, acceleration) before the
         setpoint generator."""
         tone = self.tone
@@ -1367,7 +1367,9 @@ class Firmware:
         fy, fz = self._last_f_base
         f_t = self._contact_flat(fy, fz, e.omega1_rad_s, e.alpha1_rad_s2,
                                  0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)[0]
-        if tone.step(now, f_t, self.actuators.positions_m.tolist(), now - self.dt_s):
+        act = self.actuators
+        t_sync = act.t_sync_s   # the TPDO1 positions answer the last SYNC sent (the last cycle's)
+        if tone.step(now, f_t, act.positions_m.tolist(), t_sync if t_sync == t_sync else now - self.dt_s):
             pos, vel, acc = tone.offsets(now)
             for i in range(6):
                 u_l[i] += pos[i]

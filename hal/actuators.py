@@ -164,6 +164,9 @@ class ActuatorArray:
         self._rpdo_msgs = [can.Message(arbitration_id=fid, is_extended_id=False, dlc=6,
                                        data=bytearray(6), check=False) for fid in self._rpdo_ids]
         self.positions_m = np.full(n, math.nan)
+        self.t_sync_s = math.nan
+        """When the last SYNC was sent (clock time [s]; nan before the first, or without a
+        clock): the instant the drives' next TPDO1 positions describe."""
         self.statuswords = np.zeros(n, dtype=np.int64)
         self._states = [DriveState.UNKNOWN] * n
         # per-node supervision state as plain lists (read every cycle by health_code)
@@ -283,6 +286,11 @@ class ActuatorArray:
 
     def sync(self) -> None:
         """A SYNC alone (the drives answer with TPDO1; no command is sent)."""
+        self._send_sync()
+
+    def _send_sync(self) -> None:
+        if self.clock is not None:
+            self.t_sync_s = self.clock.now()
         self._send(self._sync)
 
     def _next_controlwords(self) -> None:
@@ -348,7 +356,7 @@ class ActuatorArray:
                 self.last_send_error = f"{type(exc).__name__}: {exc}"
             else:
                 self.frames_sent += 1
-        self._send(self._sync)
+        self._send_sync()
 
     def _send(self, msg: can.Message) -> bool:
         try:

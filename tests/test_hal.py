@@ -416,3 +416,16 @@ def test_send_failures_are_counted_never_raised():
     assert act.send_failures == bus.attempts == 6 + 7 + 7
     assert "Transmit buffer full" in act.last_send_error
     bus.shutdown()
+
+
+def test_the_array_stamps_each_sync_it_sends(buses):
+    """t_sync_s is the clock time of the last SYNC (with a write or alone): the instant the next
+    TPDO1 positions describe, which the tone canceller's phasors need to the millisecond."""
+    clock, disp, act, drives = _actuators(buses)
+    assert math.isnan(act.t_sync_s)
+    clock.advance(0.123)
+    act.write([0.39] * 6)
+    assert act.t_sync_s == pytest.approx(0.123)
+    clock.advance(0.005)
+    act.sync()
+    assert act.t_sync_s == pytest.approx(0.128)
