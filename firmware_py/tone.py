@@ -150,7 +150,7 @@ class ToneParams:
         if not isinstance(self.planners, (tuple, list)) or not all(isinstance(n, str) for n in self.planners):
             raise ValueError(f"firmware.tone.planners must be a list of planner names, got {self.planners!r}")
         if not all(isinstance(v, bool) for v in (self.enabled, self.heave, self.planner_input)):
-            raise ValueError("firmware.tone.enabled and firmware.tone.heave must be true or false")
+            raise ValueError("firmware.tone.enabled, heave and planner_input must be true or false")
         for name in ("f_min_hz", "f_max_hz", "detect_window_s", "detect_every_s", "frequency_tolerance_hz",
                      "track_periods", "settle_hz", "detect_periods", "harm_periods",
                      "adapt_periods", "adapt_min_s", "rise_s", "fall_s", "leg_amplitude_max_m"):
@@ -199,7 +199,7 @@ class ToneDetector:
     :meth:`push` one sample per cycle; :attr:`locked`, :attr:`frequency_hz`, :attr:`amplitude`
     (of the signal's tone, its own units) and :attr:`fit` (the last analysis's share of variance
     explained) describe the state. Pure numpy; an analysis costs a 512-point FFT and a few small
-    least-squares fit.
+    least-squares fits, in three stages over three cycles.
     """
 
     NFFT = 512
@@ -241,7 +241,6 @@ class ToneDetector:
         self._streak = 0
         self._misses = 0
         self._candidate = 0.0
-        self.locks = 0
 
     @property
     def samples(self) -> int:
@@ -347,7 +346,6 @@ class ToneDetector:
             if self._streak >= p.confirm:
                 self.locked, self.frequency_hz, self.amplitude = True, f, amp
                 self._misses = 0
-                self.locks += 1
                 return True
             return False
         self.amplitude = amp
@@ -362,7 +360,6 @@ class ToneDetector:
         if fit >= p.fit_on:
             if abs(f - self.frequency_hz) > p.frequency_tolerance_hz:
                 self.frequency_hz = f    # the tone moved: a new lock
-                self.locks += 1
                 return True
             # within the tolerance: the estimate is refined (an onset's window biases the first)
             self.frequency_hz += p.frequency_refine * (f - self.frequency_hz)
@@ -463,11 +460,12 @@ class ToneCanceller:
     """
 
     N_INPUTS = 7
-    STOP_RESIDUAL = 0.7
-    """The gyro's residual rms about the tone's reconstruction, as a share of the tone's rms,
-    above which the tone counts as stopped (the authority falls within a quarter period)."""
     """The planner's input channels :meth:`without_tone` takes the tone out of (f_y, f_z, omega1,
     alpha1, f_y', f_z', alpha1')."""
+    STOP_RESIDUAL = 0.7
+    """The gyro's residual rms about the tone's reconstruction, as a share of the tone's rms,
+    above which the tone counts as stopped (the authority then falls, at ``fall_s``, and the
+    frequency loop holds)."""
 
     def __init__(self, params: ToneParams, dt_s: float, leg_jacobian, drive_models, flat_tray_forces,
                  r_imu_m=(0.0, 0.0), leg_speed_max_m_s: float = 0.5, g: float = 9.81) -> None:
@@ -526,7 +524,7 @@ class ToneCanceller:
         self._learnt_s = 0.0
         self.command = [0j] * 6
         self.desired = [0j] * 6
-        self._vehicle_prev = None
+        self._rotation_measured = False
         self._vehicle_hist: deque = deque()
         self.rotation = 0.0
         self._settled_s = 0.0
@@ -536,9 +534,11 @@ class ToneCanceller:
             ph.reset()
 
     def _lock(self, f_hz: float, now: float) -> None:
+        """Lock on f_hz at zero authority (its callers: a first lock, or a new frequency once the
+        old tone has faded out): the phasors restart from the history, the weights from the
+        model's inverse."""
         self.locks += 1
         self._pending_hz = 0.0
-        keep = self.authority if self.omega > 0 else 0.0
         old_phase = self.phase(now) if self._t0 is not None else 0.0
         self.omega = w = 2.0 * math.pi * f_hz
         # the phase runs on continuously through a change of frequency
@@ -555,9 +555,8 @@ class ToneCanceller:
         self.path = [drive_response(w, b, z, d + dt) for b, z, d in self.drive_models]
         self.weight = [self.p.initial_scale / g for g in self.path]
         self.command = [0j] * 6
-        self.authority = keep
         self._target_authority = 1.0
-        self._vehicle_prev = None
+        self._rotation_measured = False
         self._vehicle_hist: deque = deque()
         self.rotation = 0.0
         self._settled_s = 0.0
@@ -571,11 +570,6 @@ class ToneCanceller:
     def phase(self, t_s: float) -> float:
         """The tone's phase [rad] at t (0 before the first lock)."""
         return 0.0 if self._t0 is None else self.omega * (t_s - self._t0)
-
-    @property
-    def active(self) -> bool:
-        """Whether the tone is being applied (authority above 0)."""
-        return self.authority > 0.0
 
     @property
     def untouched(self) -> bool:
@@ -630,8 +624,6 @@ class ToneCanceller:
             else:
                 self._target_authority = 0.0
                 self._pending_hz = 0.0
-        if self._pending_hz and self.authority == 0.0:
-            self._lock(self._pending_hz, now)
         if self.given_up_hz and self._t0 is not None and \
                 abs(self.omega / (2.0 * math.pi) - self.given_up_hz) <= self.p.frequency_tolerance_hz:
             self._target_authority = 0.0   # not that tone again (until tracking restarts)
@@ -666,7 +658,7 @@ class ToneCanceller:
             span = now - t_old
             if span >= 0.9 * 2.0 * math.pi / w and f_old != 0j and f_t != 0j and not self.tone_stopped:
                 self.rotation = cmath.phase(f_t / f_old) / span
-                self._vehicle_prev = f_t
+                self._rotation_measured = True
                 # the loop: d omega / dt = rotation / tau
                 step_w = self.rotation * dt / (p.track_periods * 2.0 * math.pi / w)
                 self._retune((w + step_w) / (2.0 * math.pi), now)
@@ -674,7 +666,7 @@ class ToneCanceller:
                 w = self.omega
         error_hz = abs(self.rotation) / (2.0 * math.pi)
         # settled: the frequency's error measured under settle_hz for a whole period
-        if ready and error_hz <= p.settle_hz and self._vehicle_prev is not None:
+        if ready and error_hz <= p.settle_hz and self._rotation_measured:
             self._settled_s += dt
         else:
             self._settled_s = 0.0
