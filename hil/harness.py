@@ -338,8 +338,7 @@ class HilWorld:
             # velocity and acceleration is no motion at all, and a longer run's flat tray felt
             # that acceleration for the rest of the run
             sc = self.scenario
-            m = sc.sample(ts[moving] if getattr(sc, "defined_past_end", False)
-                          else np.minimum(ts[moving], sc.t_end_s)) \
+            m = sc.sample(ts[moving] if sc.defined_past_end else np.minimum(ts[moving], sc.t_end_s)) \
                 if moving.any() else None
             j = 0
             for i, t_s, is_moving in zip(missing, ts, moving):

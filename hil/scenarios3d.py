@@ -91,6 +91,9 @@ class VehicleTrajectory3D(ABC):
     name: str
     t_start_s: float = 0.0
     t_end_s: float
+    defined_past_end: bool = False
+    """As :attr:`hil.vehicle.VehicleTrajectory.defined_past_end`; the 3-D scenarios clip their own
+    time, so the HIL holds their end state."""
 
     @abstractmethod
     def sample(self, t_s) -> Motion6:
