@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["Biquad", "lowpass2", "highpass2", "lowpass1", "highpass1", "bilinear2", "SpectralGate", "check_quiet_gate"]
+import numpy as np
+
+__all__ = ["Biquad", "BiquadChain", "shelf1", "lowpass2", "highpass2", "lowpass1", "highpass1", "bilinear2", "SpectralGate", "check_quiet_gate"]
 
 
 class Biquad:
@@ -32,6 +34,40 @@ class Biquad:
         self.s2 = self.b2 * x - self.a2 * y
         return y
 
+    def response(self, f_hz, fs_hz: float):
+        """H(e^{j w / fs}) at ``f_hz`` (a float or an array) for sampling at ``fs_hz``."""
+        z1 = np.exp(-2j * np.pi * np.asarray(f_hz, dtype=float) / fs_hz)
+        return (self.b0 + self.b1 * z1 + self.b2 * z1 * z1) / (1.0 + self.a1 * z1 + self.a2 * z1 * z1)
+
+
+class BiquadChain:
+    """Biquads in series, called like one (``reset(x0)`` sets each to the steady state of a
+    constant input ``x0``, carried through the DC gains of the sections before it). No I/O."""
+
+    __slots__ = ("sections",)
+
+    def __init__(self, *sections: Biquad):
+        if not sections:
+            raise ValueError("BiquadChain needs at least one section")
+        self.sections = sections
+
+    def reset(self, x0: float = 0.0) -> None:
+        for b in self.sections:
+            b.reset(x0)
+            x0 *= (b.b0 + b.b1 + b.b2) / (1.0 + b.a1 + b.a2)
+
+    def __call__(self, x: float) -> float:
+        for b in self.sections:
+            x = b(x)
+        return x
+
+    def response(self, f_hz, fs_hz: float):
+        """The product of the sections' responses (:meth:`Biquad.response`)."""
+        h = 1.0
+        for b in self.sections:
+            h = h * b.response(f_hz, fs_hz)
+        return h
+
 
 def _check(f_hz: float, fs_hz: float) -> float:
     if not (0.0 < f_hz < 0.5 * fs_hz):
@@ -44,6 +80,17 @@ def lowpass2(f_hz: float, fs_hz: float, zeta: float = math.sqrt(0.5)) -> Biquad:
     k = _check(f_hz, fs_hz)
     norm = 1.0 + 2.0 * zeta * k + k * k
     return Biquad(k * k / norm, 2 * k * k / norm, k * k / norm, 2 * (k * k - 1) / norm, (1 - 2 * zeta * k + k * k) / norm)
+
+
+def shelf1(pole_hz: float, zero_hz: float, fs_hz: float) -> Biquad:
+    """First-order shelf ``(1 + s / w_zero) / (1 + s / w_pole)`` (bilinear, pre-warped at both
+    corners): gain 1 at DC, ``pole_hz / zero_hz`` far above ``zero_hz``; with pole < zero it steps
+    down between the two corners with at most the phase lag of a lead-lag pair there. Raises
+    ValueError for corners outside (0, fs/2)."""
+    kp, kz = _check(pole_hz, fs_hz), _check(zero_hz, fs_hz)
+    # s -> (1 - z^-1) / (1 + z^-1) in units where the pre-warped corners are kp, kz
+    norm = 1.0 + 1.0 / kp
+    return Biquad((1.0 + 1.0 / kz) / norm, (1.0 - 1.0 / kz) / norm, 0.0, (1.0 - 1.0 / kp) / norm, 0.0)
 
 
 def highpass2(f_hz: float, fs_hz: float, zeta: float = math.sqrt(0.5)) -> Biquad:

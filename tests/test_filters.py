@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_py.filters import Biquad, SpectralGate, highpass1, highpass2, lowpass1, lowpass2
+from firmware_py.filters import Biquad, BiquadChain, SpectralGate, highpass1, highpass2, lowpass1, lowpass2, shelf1
 
 FS = 200.0
 MINUS_3DB = 1.0 / math.sqrt(2.0)
@@ -182,3 +182,39 @@ def test_quiet_input_passes_the_input_while_open_and_blends_to_its_low_band_when
     assert w == 0.0 and gate.open_min == 0.0
     assert 1.0 < x[0] < 3.5 and x[1] == pytest.approx(-2.0)   # the low band of the 1 -> 5 step
     assert QuietInput.from_params(SimpleNamespace(**{**vars(keys), "quiet_gate_hz": 0.0}), fs, 2, 1) is None
+
+
+@pytest.mark.parametrize("pole, zero", [(2.0, 5.7), (0.5, 1.0), (10.0, 40.0)])
+def test_shelf_is_whole_at_dc_pole_over_zero_far_above_and_matches_the_analog_shelf(pole, zero):
+    f = shelf1(pole, zero, FS)
+    assert abs(response(f, 0.0)) == pytest.approx(1.0, abs=1e-12)
+    assert abs(response(f, FS / 2)) == pytest.approx(math.tan(math.pi * pole / FS) / math.tan(math.pi * zero / FS),
+                                                     rel=1e-9)
+    for fq in (0.5 * pole, pole, math.sqrt(pole * zero), zero, 2.0 * zero):
+        # pre-warped: the analog shelf at tan-scaled frequencies (exact at each corner)
+        x = math.tan(math.pi * fq / FS)
+        analog = abs((1 + 1j * x / math.tan(math.pi * zero / FS)) / (1 + 1j * x / math.tan(math.pi * pole / FS)))
+        assert abs(response(f, fq)) == pytest.approx(analog, rel=1e-9)
+        if fq <= FS / 10:   # and the analog shelf itself well below Nyquist
+            assert abs(response(f, fq)) == pytest.approx(abs((1 + 1j * fq / zero) / (1 + 1j * fq / pole)), rel=0.05)
+    assert measured_gain(lambda: shelf1(pole, zero, FS), pole) == pytest.approx(abs(response(f, pole)), rel=0.01)
+    assert abs(f.response(pole, FS) - response(f, pole)) < 1e-12
+
+
+def test_shelf_refuses_corners_outside_nyquist():
+    for pole, zero in ((0.0, 5.0), (2.0, 100.0), (-1.0, 5.0)):
+        with pytest.raises(ValueError):
+            shelf1(pole, zero, FS)
+
+
+def test_a_chain_is_its_sections_in_series_and_resets_to_their_steady_state():
+    a, b = shelf1(2.0, 5.7, FS), lowpass2(15.0, FS)
+    chain = BiquadChain(shelf1(2.0, 5.7, FS), lowpass2(15.0, FS))
+    x = np.random.default_rng(3).normal(size=200)
+    assert [chain(v) for v in x] == pytest.approx([b(a(v)) for v in x], abs=1e-15)
+    for fq in (0.0, 1.0, 7.0, 60.0):
+        assert chain.response(fq, FS) == pytest.approx(response(shelf1(2.0, 5.7, FS), fq) * response(lowpass2(15.0, FS), fq))
+    chain.reset(2.5)
+    assert [chain(2.5) for _ in range(5)] == pytest.approx([2.5] * 5, abs=1e-12)
+    with pytest.raises(ValueError):
+        BiquadChain()
