@@ -78,7 +78,7 @@ from .planners import PlannerParams, VehicleInput, make_planner
 from .planners3d import Fmpa3DParams, Mpc3DParams, VehicleInput3D, make_planner3d
 from .platform import PlanarLegChecker, PlatformLimits, ScalarPlatformLimiter
 from .platform3d import Platform3DLimits, ScalarLegChecker3D, ScalarPlatform3DLimiter
-from .filters import lowpass2
+from .filters import BiquadChain, lowpass2, shelf1
 from .identification import DrivePredictor
 from .tone import ToneCanceller, ToneParams
 from .supervisor import (AuthoritySupervisor, BandSplit, MeasuredRealisationError, SupervisorParams,
@@ -192,12 +192,21 @@ class FirmwareParams:
     that lead made up for the lag of Ruckig's excursions from the command. HIL, 3DOF-FMPA, seeds
     3-6, horizontal / wave mean mu_peak with 20000 m/s^3: 0 ms 0.027 / 0.045, 10 ms 0.026 / 0.038,
     20 ms 0.026 / 0.032, 30 ms 0.029 / 0.028, 46 ms 0.038 / 0.036."""
-    lead_acceleration_hz: float = 5.0
-    """Low-pass [Hz] on the legs' reference acceleration where the lag inverse and Ruckig use it
-    (0: none). The planner's acceleration is piecewise constant and changes every cycle; through
-    the lag inverse (x'' / w_n^2, 2 zeta / w_n x'') each change becomes a step of the setpoint's
-    velocity, asking for setpoint accelerations of ~40 m/s^2 and jerks of ~10^4 m/s^3 that Ruckig
-    must clip, which made the legs lag the reference by 4 cycles."""
+    lead_acceleration_hz: float = 0.0
+    """Second-order low-pass [Hz] on the legs' reference acceleration where the lag inverse and
+    Ruckig use it (0: none, the default since the shelf below). The planner's acceleration is
+    piecewise constant and changes every cycle; through the lag inverse (x'' / w_n^2,
+    2 zeta / w_n x'') each change becomes a step of the setpoint's velocity, which with the old
+    200-1000 m/s^3 setpoint jerk limits Ruckig had to clip (the legs lagged the reference by 4
+    cycles); 5 Hz was the default then, and is the 6-DOF firmware's (lead_acceleration_3d_hz)."""
+    lead_acceleration_shelf_hz: tuple[float, ...] = (2.0, 5.7)
+    """(pole_hz, zero_hz) of a first-order shelf on the same acceleration (before the low-pass):
+    the acceleration's term of the lag inverse is whole below pole_hz and pole / zero (0.35) of it
+    above zero_hz (0 < pole < zero); ``()``: none. With the 5 Hz low-pass instead, the command the
+    drives realised was 2.3x the reference at 3 Hz and 2.5x at 4 Hz (3.6x / 4.9x with 4 Hz, 0.5
+    drives): the low-pass lags the term by 53 deg at 3 Hz, where the term is 1.7 times the
+    reference (k_a w^2), and the planner's fast answers to a floor came out doubled. With the
+    shelf 1.7x / 1.6x (docs/OUTPUT_STAGE.md)."""
     lead_jerk_hz: float = 0.0
     """Low-pass [Hz] of the legs' reference jerk (the rate of the low-passed acceleration above):
     with it the command adds the jerk's term of the output lead through the lag inverse, k_j times
@@ -209,8 +218,11 @@ class FirmwareParams:
     seeds 3-6, mean mu_peak turn / lane-change / slalom / brake-in-turn: 5 ms 0.025 / 0.046 /
     0.020 / 0.086, 10 ms 0.026 / 0.044 / 0.022 / 0.086, 20 ms 0.032 / 0.045 / 0.026 / 0.085, 46 ms
     0.048 / 0.072 / 0.047 / 0.098 (46 ms with the old 1000 m/s^3: 0.048 / 0.068 / 0.039 / 0.099)."""
-    lead_acceleration_3d_hz: float | None = None
+    lead_acceleration_3d_hz: float | None = 5.0
     """lead_acceleration_hz of the 6-DOF firmware (None: lead_acceleration_hz)."""
+    lead_acceleration_shelf_3d_hz: tuple[float, ...] | None = ()
+    """lead_acceleration_shelf_hz of the 6-DOF firmware (None: lead_acceleration_shelf_hz; the
+    default ``()``: none, the output stage its figures in docs/HIL3D.md were measured with)."""
     lead_jerk_3d_hz: float | None = None
     """lead_jerk_hz of the 6-DOF firmware (None: lead_jerk_hz). The 6-DOF planners' tilt runs into
     the tilt-rate limit (brake-in-turn) and reverses within 0.1 s (the lane change's end); behind
@@ -386,6 +398,15 @@ class FirmwareParams:
         if self.output_lead_3d_s is not None and not (math.isfinite(self.output_lead_3d_s)
                                                       and 0.0 <= self.output_lead_3d_s <= 0.5):
             raise ValueError(f"firmware.output_lead_3d_s must lie in [0, 0.5] s, got {self.output_lead_3d_s!r}")
+        for name in ("lead_acceleration_shelf_hz", "lead_acceleration_shelf_3d_hz"):
+            shelf = getattr(self, name)
+            if shelf is None and name.endswith("3d_hz"):
+                continue
+            if not (len(shelf) == 0 or (len(shelf) == 2 and all(isinstance(v, (int, float)) and math.isfinite(v)
+                                                                   for v in shelf)
+                                        and 0.0 < shelf[0] < shelf[1] < 0.5 * self.rate_hz)):
+                raise ValueError(f"firmware.{name} must be [] or [pole_hz, zero_hz] with 0 < pole_hz < "
+                                 f"zero_hz < {0.5 * self.rate_hz} (half the rate), got {list(shelf)!r}")
         for name in ("lead_acceleration_hz", "lead_jerk_hz", "lead_acceleration_3d_hz", "lead_jerk_3d_hz"):
             value = getattr(self, name)
             if value is None and name.endswith("3d_hz"):
@@ -444,6 +465,25 @@ class FirmwareParams:
         return (pick(self.output_lead_3d_s, self.output_lead_s),
                 pick(self.lead_acceleration_3d_hz, self.lead_acceleration_hz),
                 pick(self.lead_jerk_3d_hz, self.lead_jerk_hz))
+
+    def lead_acceleration_filter(self):
+        """A factory of the output stage's filter on the legs' reference acceleration, for the form
+        that runs: ``make() -> Biquad | BiquadChain`` (the shelf, then the second-order low-pass;
+        each call a fresh filter), or None when neither is set. The firmware's legs and the
+        supervisor's model of them (``TrayRealisation``) take theirs from here."""
+        acc_hz = self.output_lead_terms()[1]
+        shelf = self.lead_acceleration_shelf_hz
+        if self.is_3d and self.lead_acceleration_shelf_3d_hz is not None:
+            shelf = self.lead_acceleration_shelf_3d_hz
+        fs = self.rate_hz
+        if not shelf and not acc_hz > 0.0:
+            return None
+
+        def make():
+            parts = ([shelf1(shelf[0], shelf[1], fs)] if shelf else []) + \
+                    ([lowpass2(min(acc_hz, 0.45 * fs), fs)] if acc_hz > 0.0 else [])
+            return parts[0] if len(parts) == 1 else BiquadChain(*parts)
+        return make
 
     @property
     def is_3d(self) -> bool:
@@ -634,7 +674,7 @@ class Firmware:
         # reference, or output_reference_drive = (): each leg's own model); the delay beyond the
         # reference's is led on the output with the rest (it was the estimator's look-ahead:
         # identified 20 ms drives, wave 0.113 -> 0.038, docs/IDENTIFY.md)
-        lead_s, acc_hz, jerk_hz = p.output_lead_terms()   # the planar or the 6-DOF firmware's
+        lead_s, _, jerk_hz = p.output_lead_terms()   # the planar or the 6-DOF firmware's
         ref = tuple(p.output_reference_drive) if p.lag_compensation else ()
         models = p.drive_models()
         delay_shift = 0.0
@@ -658,8 +698,8 @@ class Firmware:
                                                p.output_gate_hz, tuple(
                                                    p.output_gate_speed_3d_m_s if self.is_3d and
                                                    p.output_gate_speed_3d_m_s is not None else p.output_gate_speed_m_s))
-        self._lead_filters = ([lowpass2(min(acc_hz, 0.45 * p.rate_hz), p.rate_hz) for _ in range(6)]
-                              if acc_hz > 0 else None)
+        make_acc_filter = p.lead_acceleration_filter()
+        self._lead_filters = [make_acc_filter() for _ in range(6)] if make_acc_filter is not None else None
         self.safe_stop = LegSafeStop(self.setpoints, self.neutral_legs, p.safe_state)
         self.lifecycle = Lifecycle()
         self.model = cfg.model
@@ -712,7 +752,7 @@ class Firmware:
                 self.realisation = TrayRealisation(
                     self._qdd.shape[0], p.rate_hz, p.output_band_hz, p.output_band_passthrough, self._k_v, self._k_a,
                     drive[0], drive[1], lead_s + (ref[2] if ref else models[0][2]),
-                    acc_hz)   # the output stage of the form that runs (output_lead_terms)
+                    make_acc_filter)   # the output stage of the form that runs
             if sp.measured_error_gain > 0.0 and self.drive_predictor is not None:
                 # legs -> pose rows of the Jacobian's inverse at neutral, in the firmware's pose order
                 legs_to_pose = np.linalg.pinv(jacobian(self.geometry, neutral_pose(self.geometry)))

@@ -54,7 +54,7 @@ from scipy.linalg import expm
 
 from .checks import is_finite_real
 from .filters import highpass2, lowpass2
-from .trajectory import BandLimitedInverse
+from .trajectory import BandLimitedInverse, LagCompensator
 
 __all__ = ["SupervisorParams", "AuthoritySupervisor", "TrayRealisation", "SecondOrderLag", "BandSplit",
            "blend_target"]
@@ -492,6 +492,7 @@ class SecondOrderLag:
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name}: {key} must be > 0, got {value!r}")
         self.n = n
+        self.rate_hz = float(rate_hz)
         w = 2.0 * math.pi * f_hz
         self._w2, self._2zw = w * w, 2.0 * damping * w
         a_mat = np.array([[0.0, 1.0], [-w * w, -2.0 * damping * w]])
@@ -520,6 +521,18 @@ class SecondOrderLag:
             vs[i] = p10 * x + p11 * v + g1 * ui
         return pos, vel, acc
 
+    def frequency_response(self, f_hz) -> np.ndarray:
+        """x over u at ``f_hz`` (array) for this discretisation: :meth:`step` returns the state
+        before the update, so x = C (zI - Phi)^-1 Gamma u."""
+        f = np.atleast_1d(np.asarray(f_hz, dtype=float))
+        phi = np.array(self._phi).reshape(2, 2)
+        gamma = np.array(self._gamma)
+        z = np.exp(2j * np.pi * f / self.rate_hz)
+        out = np.empty(f.shape, dtype=complex)
+        for i, zi in enumerate(z):
+            out[i] = np.linalg.solve(zi * np.eye(2) - phi, gamma)[0]
+        return out
+
 
 class BandSplit(SecondOrderLag):
     """Complementary band split of a reference (any number of coordinates) with exact
@@ -540,7 +553,8 @@ class TrayRealisation:
     """The tray as the output stage and the drives will move it, in pose coordinates (a
     linearised copy of what the firmware does to each leg, applied to each pose coordinate).
 
-    Per coordinate: the acceleration low-pass of the output stage (``lead_acceleration_hz``),
+    Per coordinate: the output stage's filter on the acceleration (``lead_acceleration_shelf_hz``
+    and ``lead_acceleration_hz``; ``acceleration_filter`` makes one per coordinate),
     the lag inverse + lead faded above ``band_hz`` with the gate weight g the firmware's output
     gate uses this cycle (:class:`firmware_py.trajectory.BandLimitedInverse`, the same class),
     the pipeline delay the lead covers (``delay_s``), then the reference drive's second-order
@@ -553,7 +567,7 @@ class TrayRealisation:
 
     def __init__(self, n: int, rate_hz: float, band_hz: float, passthrough: float, k_v_s: float,
                  k_a_s2: float, drive_hz: float, damping: float, delay_s: float,
-                 acceleration_hz: float = 0.0) -> None:
+                 acceleration_filter=None) -> None:
         if not (isinstance(n, int) and n >= 1):
             raise ValueError(f"TrayRealisation: n must be an integer >= 1, got {n!r}")
         for name, value in (("rate_hz", rate_hz), ("drive_hz", drive_hz), ("damping", damping)):
@@ -565,11 +579,25 @@ class TrayRealisation:
         self.dt_s = 1.0 / rate_hz
         self.k_v_s, self.k_a_s2 = float(k_v_s), float(k_a_s2)
         self.band = BandLimitedInverse(band_hz, rate_hz, passthrough, 0.0, n_legs=n)
-        self._acc_filters = ([lowpass2(min(acceleration_hz, 0.45 * rate_hz), rate_hz) for _ in range(n)]
-                             if acceleration_hz > 0.0 else None)
+        self._acc_filters = ([acceleration_filter() for _ in range(n)]
+                             if acceleration_filter is not None else None)
         self.delay_steps = int(round(delay_s * rate_hz))
         self._drive = SecondOrderLag(n, drive_hz, damping, rate_hz, name="TrayRealisation")
         self.reset()
+
+    @classmethod
+    def of_output_stage(cls, params, drive=None, n: int = 1) -> "TrayRealisation":
+        """The output stage of firmware parameters ``params`` (a ``FirmwareParams``: its lead, its
+        acceleration filter, its band-limited inverse, calibrated for ``output_reference_drive``)
+        in front of ``drive`` = (bandwidth_hz, damping, delay_s), None: that reference drive; n
+        coordinates. For looking at the stage (``frequency_response``) rather than the firmware's
+        own prediction, which also follows its legs' models."""
+        lead, _, _ = params.output_lead_terms()
+        ref = tuple(params.output_reference_drive) or tuple(params.drive_models()[0])   # (): leg 1's model
+        k_v, k_a = LagCompensator(ref[0], ref[1], lead + ref[2]).feedforward_gains(params.lag_compensation)
+        bw, zeta, delay = ref if drive is None else drive
+        return cls(n, params.rate_hz, params.output_band_hz, params.output_band_passthrough, k_v, k_a,
+                   bw, zeta, lead + delay, params.lead_acceleration_filter())
 
     def reset(self, q0=None) -> None:
         """At rest at ``q0`` (None: home)."""
@@ -603,6 +631,16 @@ class TrayRealisation:
         ring[self._j] = u
         self._j = (self._j + 1) % len(ring)
         return self._drive.step(ring[self._j])   # the oldest: delay_steps cycles ago
+
+    def frequency_response(self, f_hz, gate: float = 0.0) -> np.ndarray:
+        """The realised pose over the reference at ``f_hz`` (array), the same for every coordinate,
+        with the reference's rate and acceleration exact (j w x, -w^2 x) and the output gate at
+        ``gate``: the exact response of :meth:`step` in the steady state (tested against it)."""
+        f = np.atleast_1d(np.asarray(f_hz, dtype=float))
+        acc = 1.0 if self._acc_filters is None else self._acc_filters[0].response(f, 1.0 / self.dt_s)
+        command = self.band.frequency_response(f, self.k_v_s, self.k_a_s2, acceleration_response=acc, gate=gate)
+        delay = np.exp(-2j * np.pi * f * self.delay_steps * self.dt_s)
+        return command * delay * self._drive.frequency_response(f)
 
 
 class MeasuredRealisationError:

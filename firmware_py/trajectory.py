@@ -711,19 +711,21 @@ class BandLimitedInverse:
         full_v = velocity_m_s + k_v_s * acceleration_m_s2 + k_a_s2 * jerk_m_s3
         return u + g * (full - u), u_v + g * (full_v - u_v)
 
-    def frequency_response(self, f_hz, k_v_s: float, k_a_s2: float, k_j_s3: float = 0.0) -> np.ndarray:
+    def frequency_response(self, f_hz, k_v_s: float, k_a_s2: float, k_j_s3: float = 0.0,
+                           acceleration_response=1.0, gate: float = 0.0) -> np.ndarray:
         """F(e^{j w dt}) of command over reference position at f_hz (array), with the reference's
-        rate, acceleration and jerk taken exact (j w x, -w^2 x, -j w^3 x)."""
+        rate, acceleration and jerk taken exact (j w x, -w^2 x, -j w^3 x), the acceleration (and
+        the jerk) through ``acceleration_response`` (the response of the filter the firmware puts
+        on it, default none), and the spectral gate held at ``gate`` (0: the faded command)."""
         f = np.asarray(f_hz, dtype=float)
         jw = 2j * np.pi * f
-        d = 1.0 + k_v_s * jw + k_a_s2 * jw * jw + k_j_s3 * jw ** 3
+        d = 1.0 + k_v_s * jw + (k_a_s2 * jw * jw + k_j_s3 * jw ** 3) * acceleration_response
         if self._filters is None:
             return d
-        b = self._filters[0]
-        zi = np.exp(-jw * self.dt_s)
-        lp = (b.b0 + b.b1 * zi + b.b2 * zi * zi) / (1.0 + b.a1 * zi + b.a2 * zi * zi)
+        lp = self._filters[0].response(f, self.rate_hz)
         h = self.passthrough
-        return h + lp * (d - h)
+        faded = h + lp * (d - h)
+        return faded + gate * (d - faded)
 
 
 class LeadAdapter:

@@ -265,8 +265,10 @@ def test_output_lead_terms_of_each_form():
     planar = FirmwareParams(**corners)
     assert planar.output_lead_terms() == (planar.output_lead_s, planar.lead_acceleration_hz, planar.lead_jerk_hz)
     assert FirmwareParams(planner="fmpa3d", **corners).output_lead_terms() == (0.03, 5.0, 8.0)
-    default3d = FirmwareParams(planner="fmpa3d", lead_jerk_hz=6.0)   # None: the planar values
-    assert default3d.output_lead_terms() == (0.01, default3d.lead_acceleration_hz, 6.0)
+    default3d = FirmwareParams(planner="fmpa3d", lead_jerk_hz=6.0)   # None (the jerk's): the planar value
+    assert default3d.output_lead_terms() == (0.01, 5.0, 6.0)
+    inherit = FirmwareParams(planner="fmpa3d", lead_acceleration_3d_hz=None)
+    assert inherit.output_lead_terms()[1] == inherit.lead_acceleration_hz
     unset = FirmwareParams(planner="fmpa3d", output_lead_3d_s=None, output_lead_s=0.03)
     assert unset.output_lead_terms()[0] == 0.03
     for key, value in (("output_lead_3d_s", -0.01), ("output_lead_3d_s", 0.6), ("lead_jerk_hz", -1.0),

@@ -194,7 +194,7 @@ def test_blend_target_is_the_product_and_its_derivatives():
 def realisation(gate_hz=3.0) -> TrayRealisation:
     lag = LagCompensator(3.0, 0.7, 0.05)
     k_v, k_a = lag.feedforward_gains(True)
-    return TrayRealisation(1, 200.0, 1.5, 0.0, k_v, k_a, 3.0, 0.7, 0.05, 5.0)
+    return TrayRealisation(1, 200.0, 1.5, 0.0, k_v, k_a, 3.0, 0.7, 0.05, lambda: lowpass2(5.0, 200.0))
 
 
 @pytest.mark.parametrize("f_hz, gate, gain_range", [(0.3, 1.0, (0.95, 1.05)), (0.3, 0.0, (0.9, 1.05)),
