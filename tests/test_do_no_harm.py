@@ -9,7 +9,7 @@ setpoints' old 1000 m/s^3 jerk limit, 1.009x, 1.000x, 1.002x. Since the limit is
 (``LegLimits``): 0.987x, 0.9999x, 0.9993x, and the braking and the ramp 0.090x and 0.161x (were
 0.224x and 0.198x); with the estimator's 7 Hz pitch channel (docs/IMU.md) 0.979x, 0.9995x,
 0.997x, 0.089x and 0.150x. With the output stage's acceleration shelf (docs/OUTPUT_STAGE.md)
-0.952x, 0.9994x, 1.0002x, 0.082x and 0.140x: the sill, 1.0002x, is over the issue's bound, never
+0.952x, 0.9994x, 1.0002x, 0.082x and 0.150x: the sill, 1.0002x, is over the issue's bound, never
 worse than the flat tray, by 2e-4 (the old stage's 0.997 was as near), so that bound is a strict
 xfail again; the robustness campaign has runs above it either way (README, "Campaigns").
 """
