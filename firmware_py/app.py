@@ -222,7 +222,8 @@ class FirmwareParams:
     """lead_acceleration_hz of the 6-DOF firmware (None: lead_acceleration_hz)."""
     lead_acceleration_shelf_3d_hz: tuple[float, ...] | None = ()
     """lead_acceleration_shelf_hz of the 6-DOF firmware (None: lead_acceleration_shelf_hz; the
-    default ``()``: none, the output stage its figures in docs/HIL3D.md were measured with)."""
+    default ``()``: none, the output stage its figures in docs/HIL3D.md were measured with; the
+    shelf in place of its 5 Hz low-pass cost brake-in-turn, docs/OUTPUT_STAGE.md)."""
     lead_jerk_3d_hz: float | None = None
     """lead_jerk_hz of the 6-DOF firmware (None: lead_jerk_hz). The 6-DOF planners' tilt runs into
     the tilt-rate limit (brake-in-turn) and reverses within 0.1 s (the lane change's end); behind
