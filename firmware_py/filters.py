@@ -84,9 +84,9 @@ def lowpass2(f_hz: float, fs_hz: float, zeta: float = math.sqrt(0.5)) -> Biquad:
 
 def shelf1(pole_hz: float, zero_hz: float, fs_hz: float) -> Biquad:
     """First-order shelf ``(1 + s / w_zero) / (1 + s / w_pole)`` (bilinear, pre-warped at both
-    corners): gain 1 at DC, ``pole_hz / zero_hz`` far above ``zero_hz``; with pole < zero it steps
-    down between the two corners with at most the phase lag of a lead-lag pair there. Raises
-    ValueError for corners outside (0, fs/2)."""
+    corners): gain 1 at DC, ``pole_hz / zero_hz`` far above ``zero_hz``. With pole < zero it steps
+    down between the corners and lags most at their geometric mean (29 deg for 2 / 5.7 Hz), far
+    less than a low-pass that takes as much off. Raises ValueError for corners outside (0, fs/2)."""
     kp, kz = _check(pole_hz, fs_hz), _check(zero_hz, fs_hz)
     # s -> (1 - z^-1) / (1 + z^-1) in units where the pre-warped corners are kp, kz
     norm = 1.0 + 1.0 / kp
