@@ -100,3 +100,17 @@ def test_a_stage_without_a_reference_drive_is_leg_1s_model():
     assert np.allclose(own.frequency_response(f, 1.0), ref.frequency_response(f, 1.0))
     slower = TrayRealisation.of_output_stage(FirmwareParams(output_reference_drive=(), drive_bandwidth_hz=2.0))
     assert not np.allclose(slower.frequency_response(f, 1.0), ref.frequency_response(f, 1.0))
+
+
+def test_the_shelf_from_a_configuration_table():
+    """As a user writes it: a TOML list, [] for none; a bad one is refused with the key's name."""
+    from tools.config import ConfigError, config_from_dict
+
+    fw = config_from_dict({"firmware": {"lead_acceleration_shelf_hz": [1.5, 4.0]}}).firmware
+    assert np.allclose(fw.lead_acceleration_filter()().response([0.0, 3.0], 200.0),
+                       shelf1(1.5, 4.0, 200.0).response([0.0, 3.0], 200.0))
+    none = config_from_dict({"firmware": {"lead_acceleration_shelf_hz": [], "lead_acceleration_hz": 5.0}}).firmware
+    assert np.allclose(none.lead_acceleration_filter()().response([3.0], 200.0), lowpass2(5.0, 200.0).response([3.0], 200.0))
+    for bad in ([4.0, 1.5], "2, 5.7", [2.0, "x"]):
+        with pytest.raises((ConfigError, ValueError), match="lead_acceleration_shelf_hz"):
+            config_from_dict({"firmware": {"lead_acceleration_shelf_hz": bad}})
