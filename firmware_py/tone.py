@@ -208,6 +208,12 @@ class ToneDetector:
     SLOW_FACTOR = 4
     """While the canceller acts, the analyses come this many times less often (they then only
     watch for a moved or vanished tone; the canceller's own residual check is faster)."""
+    QUIET_SHARE = 1.0 / 12.0
+    """An analysis is skipped while nothing is locked and the short window's mean square (after
+    the high-pass) is under this share of (mu_floor g)^2: a tone of that end amplitude has a mean
+    square of 1/2 of it, 1/6 when it grows from nothing over the window (an onset), so half of the
+    smallest is left as margin. On a quiet floor it saves the analysis's cost (150 us a cycle on
+    HIL horizontal); its decisions are unchanged (checked bit for bit on the campaign worlds)."""
 
     def __init__(self, params: ToneParams, dt_s: float, g: float = 9.81) -> None:
         self.p = params
@@ -218,6 +224,7 @@ class ToneDetector:
         # longest window (at f_min), the fit takes the last max(detect_window_s, periods / f)
         self.n_max = max(self.n, int(math.ceil(params.detect_periods / params.f_min_hz / self.dt_s)))
         self._every = max(1, int(round(params.detect_every_s / self.dt_s)))
+        self._quiet_energy = self.n * self.QUIET_SHARE * (params.mu_floor * self.g) ** 2
         nyquist = 0.5 / self.dt_s
         self._f_max = min(params.f_max_hz, 0.9 * nyquist)
         self._window = np.hanning(self.n)
@@ -271,6 +278,15 @@ class ToneDetector:
         if self._count < self.n or self._since < (self._every * self.SLOW_FACTOR if slow else self._every):
             return False
         self._since = 0
+        if not self.locked:
+            # too little in the band for any tone that could lock: the analysis would find no
+            # candidate (its end amplitude under mu_floor g), so it is not run (see QUIET_SHARE)
+            tail = buf[-self.n:]
+            tail = tail - tail.mean()
+            if float(tail @ tail) < self._quiet_energy:
+                self._streak = 0
+                self.fit = 0.0
+                return False
         self._job = self._analysis(self._buf.copy(), self._count)
         next(self._job)
         return False

@@ -74,6 +74,43 @@ def _second_order_leg(bandwidth_hz, damping, delay_s, dt):
     return step
 
 
+class _CountingDetector(ToneDetector):
+    """Counts the analyses it starts."""
+
+    def __init__(self, *a, **kw):
+        self.analyses = 0
+        super().__init__(*a, **kw)
+
+    def _analysis(self, buf, count):
+        self.analyses += 1
+        return super()._analysis(buf, count)
+
+
+def test_the_detector_skips_its_analysis_on_a_quiet_band_and_decides_the_same():
+    """Quiet noise: no analysis is run. A tone's onset out of that noise: the same lock, at the
+    same cycle, with the same frequency, as a detector that analyses every time."""
+    dt, g = 0.005, 9.81
+    rng = np.random.default_rng(11)
+    t = np.arange(0.0, 4.0, dt)
+    quiet = 0.01 * rng.normal(size=t.size)            # well under mu_floor g = 0.15 m/s^2
+    onset = np.clip((t - 1.5) / 0.5, 0.0, 1.0)
+    signal = quiet + 0.3 * onset * np.sin(2 * np.pi * 6.2 * t)
+    lazy = _CountingDetector(ToneParams(), dt, g)
+    for x in quiet:
+        lazy.push(float(x))
+    assert lazy.analyses == 0 and not lazy.locked
+    lazy, eager = _CountingDetector(ToneParams(), dt, g), _CountingDetector(ToneParams(), dt, g)
+    eager.QUIET_SHARE = 0.0
+    eager._quiet_energy = 0.0
+    trace = []
+    for x in signal:
+        trace.append((lazy.push(float(x)), eager.push(float(x))))
+        assert (lazy.locked, lazy.frequency_hz) == (eager.locked, eager.frequency_hz)
+    assert lazy.locked and lazy.frequency_hz == pytest.approx(6.2, abs=0.1)
+    assert all(a == b for a, b in trace)
+    assert lazy.analyses < eager.analyses
+
+
 def test_canceller_converges_on_drives_unlike_its_model():
     """Drives at 4 Hz, damping 0.5, 10 ms (the firmware assumes 3 Hz, 0.7, 4 ms): the measured leg
     tone converges on the desired one through the model's path (filtered-x)."""
