@@ -540,10 +540,7 @@ class ToneCanceller:
         self._learnt_s = 0.0
         self.command = [0j] * 6
         self.desired = [0j] * 6
-        self._rotation_measured = False
-        self._vehicle_hist: deque = deque()
-        self.rotation = 0.0
-        self._settled_s = 0.0
+        self._restart_frequency_loop()
         self._residual2 = self._tone2 = 0.0
         self._t_residual = 0.0
         for ph in (self._imu, self._measured, self._inputs):
@@ -572,6 +569,11 @@ class ToneCanceller:
         self.weight = [self.p.initial_scale / g for g in self.path]
         self.command = [0j] * 6
         self._target_authority = 1.0
+        self._restart_frequency_loop()
+
+    def _restart_frequency_loop(self) -> None:
+        """The phase-locked loop's state starts afresh (no rotation measured, not settled): at a
+        lock and when the tone is forgotten."""
         self._rotation_measured = False
         self._vehicle_hist: deque = deque()
         self.rotation = 0.0
