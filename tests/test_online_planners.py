@@ -180,6 +180,9 @@ def test_bad_planner_params_named():
         Fmpa3Params(quiet_gate_hz=-1.0)
     with pytest.raises(ValueError, match="quiet_band_hz"):
         Fmpa3Params(quiet_band_hz=0.0)
+    for bad in (-0.5, math.nan, math.inf):
+        with pytest.raises(ValueError, match="push_feedforward"):
+            Fmpa3Params(push_feedforward=bad)
 
 
 def _fmpa3_without_quiet_gate():
@@ -226,6 +229,58 @@ def test_fmpa3_quiet_gate_corner_takes_the_band_the_open_output_stage_amplifies(
 
     assert open_min(3.8) < 0.3 < open_min(3.8, corner_hz=4.0)
     assert open_min(3.3) == 1.0
+
+
+def _pitch_response(push_feedforward: float, frequency_hz: float, amplitude_rad: float = 1e-3):
+    """The 3DOF-FMPA in an ideal loop (its commanded accelerations integrated exactly) against a
+    vehicle pitching sinusoidally about the base centre: (tilt amplitude [rad] over the last
+    3 s, peak mu on the tray / peak mu on a flat tray)."""
+    from firmware_py.planners.base import VehicleInput
+    from firmware_py.planners.fmpa3 import Fmpa3Params, Fmpa3Planner
+
+    model, dt = ObjectParams(), 0.005
+    planner = Fmpa3Planner(Fmpa3Params(push_feedforward=push_feedforward), model)
+    planner.reset(dt)
+    q, qd = np.zeros(3), np.zeros(3)
+    w = 2.0 * math.pi * frequency_hz
+    tilt, mu_tray, mu_flat = [], [], []
+    for k in range(int(6.0 / dt)):
+        t = k * dt
+        theta1 = amplitude_rad * math.sin(w * t)
+        omega1, alpha1 = amplitude_rad * w * math.cos(w * t), -amplitude_rad * w * w * math.sin(w * t)
+        f = (model.g * math.sin(theta1), model.g * math.cos(theta1))
+        acc = planner.step(VehicleInput(t, np.array(f), omega1, alpha1), PlanarMotion(q.copy(), qd.copy(), np.zeros(3)))
+        q, qd = q + qd * dt + 0.5 * acc * dt * dt, qd + acc * dt
+        if t >= 3.0:
+            tilt.append(q[2])
+            mu_tray.append(contact_vehicle_scalar(*f, omega1, alpha1, *q, *qd, *acc, model)[3])
+            mu_flat.append(contact_vehicle_scalar(*f, omega1, alpha1, *([0.0] * 9), model)[3])
+    return 0.5 * (max(tilt) - min(tilt)), max(mu_tray) / max(mu_flat)
+
+
+def test_fmpa3_push_feedforward_cancels_the_rotations_push_by_translation():
+    """A 1 mrad, 3 Hz vehicle pitch pushes the object (0.44 m up) sideways with (h0 + dz) alpha1,
+    11 times the gravity share it tilts in. Without the push feedforward the pendulum answers the
+    push late and the tilt search cancels the rest with gravity: about 14 mrad of tilt for a force
+    barely below the flat tray's. With it the translation takes the push: a third of the tilt
+    and less than half the force. At 1 Hz both work (tilting is cheap there)."""
+    tilt_off, ratio_off = _pitch_response(0.0, 3.0)
+    tilt_on, ratio_on = _pitch_response(1.0, 3.0)
+    assert tilt_off > 0.010 and ratio_off > 0.85, (tilt_off, ratio_off)
+    assert tilt_on < 0.4 * tilt_off and ratio_on < 0.45, (tilt_on, ratio_on)
+    for push in (0.0, 1.0):
+        assert _pitch_response(push, 1.0)[1] < 0.35
+
+
+def test_fmpa3_push_feedforward_leaves_level_driving_alone_and_helps_the_wave(runs):
+    """No pitch, no push: horizontal is bit for bit the same without the channel. The wave's pitch
+    steps are won partly by it (ideal: 0.021 with, 0.030 without)."""
+    from tools.config import config_from_dict
+    off = config_from_dict({"planner": {"fmpa3": {"push_feedforward": 0.0}}})
+    plain = simulate(load_scenario("horizontal", CFG.scenario), "fmpa3", off)
+    np.testing.assert_array_equal(runs[("horizontal", "fmpa3")].platform.q, plain.platform.q)
+    wave_off = simulate(load_scenario("wave", CFG.scenario), "fmpa3", off).metrics["mu_peak"]
+    assert runs[("wave", "fmpa3")].metrics["mu_peak"] < 0.85 * wave_off
 
 
 # ---- the pendulum's plain-float translation command against its two-element array form ----

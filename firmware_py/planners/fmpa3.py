@@ -6,9 +6,27 @@ The vehicle's signals (specific force f, pitch acceleration alpha1) are split at
 - tilt: theta2'' = FMPA choice - alpha1_mid (the negated mid-range rotation of Fig. 5). The FMPA's
   search runs on the full model with the pendulum's translation and the mid-band feedforward held
   over its look-ahead, so it optimises the tilt it will really get.
-- translation: the virtual pendulum (:mod:`.pendulum`), minus the mid-band heave (z2'' gets
-  -f_z,mid, double-integrated with a return-to-centre spring so it cannot drift), plus the
-  translation that turns the tray about the object's centre of mass (below).
+- translation: the virtual pendulum (:mod:`.pendulum`), plus the rotation's push (below), minus
+  the mid-band heave (z2'' gets -f_z,mid), both double-integrated with a return-to-centre spring
+  at ``heave_return_hz`` so they cannot drift, plus the translation that turns the tray about the
+  object's centre of mass (further below).
+
+The rotation's push (``push_feedforward``, 1; 0: the paper's structure). A pitch acceleration
+alpha1 of the vehicle pushes the object's centre of mass, (h0 + dz) above the base centre,
+sideways with the specific force -(h0 + dz) alpha1; the translation y2'' = (h0 + dz) alpha1
+cancels it outright. The pendulum also answers it (its pivot's force carries the same lever
+arm), but as a second-order high-pass at its own 2 Hz: at 3 Hz its counter-acceleration is 0.92
+of the push and 59 deg early, so it leaves 0.95 of it. Without this channel the tilt search
+cancelled that remainder with gravity, which at 3 Hz takes 16 times the pitch in tilt: offline
+(ideal loop, 1 mrad vehicle pitch at 3 Hz) the tray tilted 13.6 mrad for a force 0.93x the flat
+tray's, and in the HIL the drives' errors on that motion made the object's force worse than on
+a flat tray (a 3.1 Hz floor vibration: mu_peak 0.0167 against 0.0081). The channel takes
+alpha1's band up to ``mid_hz`` (the low-pass the band split already runs, scaled by the quiet
+gate's weight); with the pendulum's own share on top, the push at 2-3 Hz is left at 0.3-0.4, and
+the same 1 mrad at 3 Hz takes 4.6 mrad of tilt for 0.29x. Measured (docs/PLANNERS.md): ideal wave
+0.0296 -> 0.0213; on the tuning campaign vibration worst 2.35 -> 1.51 and ramps 0.194 -> 0.167
+(median); a gain of 0.75 or a 0.3 Hz return did worse there, and the push on its full band (the
+pendulum then seeing none of it) ran the wave into the stroke (HIL 0.13).
 
 Do no harm (the quiet gate, ``quiet_gate_hz`` > 0): a :class:`~firmware_py.filters.QuietInput` (its SpectralGate) on
 the vehicle's heave force f_z and the rotation's push at the object (h0 + dz) alpha1 above
@@ -72,7 +90,10 @@ class Fmpa3Params:
     The quiet gate (module docstring): ``quiet_gate_hz`` its corner [Hz] (0: off),
     ``quiet_gate_m_s2`` the rms [m/s^2] of the band where it starts to close and where it is shut,
     ``quiet_band_hz`` the low band kept when shut [Hz], ``quiet_attack_s`` / ``quiet_release_s``
-    how fast it closes and reopens [s]."""
+    how fast it closes and reopens [s]. ``push_feedforward``: the share (>= 0) of the vehicle
+    rotation's push at the object, (h0 + dz) alpha1 up to ``mid_hz``, that the translation takes
+    directly (module docstring; 0: off). ``heave_return_hz`` returns both feedforwards (the push's
+    and the heave's) to centre."""
 
     low_hz: float = 1.5
     mid_hz: float = 3.0
@@ -83,6 +104,7 @@ class Fmpa3Params:
     quiet_band_hz: float = 1.0
     quiet_attack_s: float = 0.05
     quiet_release_s: float = 1.0
+    push_feedforward: float = 1.0
     fmpa: FmpaParams = field(default_factory=lambda: FmpaParams(horizon_points_s=(0.03, 0.06)))
     pendulum: PendulumParams = field(default_factory=PendulumParams)
 
@@ -93,6 +115,8 @@ class Fmpa3Params:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"planner.fmpa3.{name} must be a positive number, got {value!r}")
+        if not (math.isfinite(self.push_feedforward) and self.push_feedforward >= 0.0):
+            raise ValueError(f"planner.fmpa3.push_feedforward must be a number >= 0, got {self.push_feedforward!r}")
         check_quiet_gate("planner.fmpa3", self.quiet_gate_hz, self.quiet_gate_m_s2, self.quiet_band_hz,
                          self.quiet_attack_s, self.quiet_release_s)
         if self.low_hz >= self.mid_hz:
@@ -123,7 +147,10 @@ class Fmpa3Planner(Planner):
         self.core.reset()
         self.pendulum.reset(dt_s)
         self.predictor = InputPredictor(dt_s, p.fmpa.rate_filter_hz)
-        self.heave = (0.0, 0.0)  # heave reference z [m] and z' [m/s]
+        # the translation feedforward's reference (y, z) [m] and its rate (y', z') [m/s]: the
+        # rotation's push (y) and the mid-band heave (z), each returned to centre
+        self.feedforward_pos = (0.0, 0.0)
+        self.feedforward_vel = (0.0, 0.0)
         # on (f_y, f_z, alpha1), gated on the heave force and the rotation's push; None: off
         self.quiet = QuietInput.from_params(p, fs, 3, 2)
         self._first = True
@@ -150,10 +177,15 @@ class Fmpa3Planner(Planner):
         low = [filt(v) for filt, v in zip(self.low, x)]
         upto_mid = [filt(v) for filt, v in zip(self.mid, x)]
         mid = [w * (b - a) for a, b in zip(low, upto_mid)]
-        # Translation: pendulum on low + mid, minus the mid-band heave.
+        # Translation: pendulum on low + mid; plus the rotation's push at the object's centre of mass
+        # up to mid_hz (its sideways specific force -(h0 + dz) alpha1, which the pendulum answers
+        # late: see the module docstring), minus the mid-band heave; both returned to centre.
         self.pendulum.drive_pendulum(u)
         w_c = 2.0 * math.pi * p.heave_return_hz
-        heave_acc = -mid[1] - w_c * w_c * self.heave[0] - 2.0 * w_c * self.heave[1]
+        (ff_y, ff_z), (ff_y_d, ff_z_d) = self.feedforward_pos, self.feedforward_vel
+        push_acc = p.push_feedforward * (self.model.h0 + self.model.dz) * w * upto_mid[2]
+        ff_acc = (push_acc - w_c * w_c * ff_y - 2.0 * w_c * ff_y_d,
+                  -mid[1] - w_c * w_c * ff_z - 2.0 * w_c * ff_z_d)
         # Turning about a point r above the tray surface (default: the object's centre of mass, which
         # removes the sideways push -dz theta2'' and with it the tilt's bandwidth limit):
         # the platform adds y2 = r sin(theta2), z2 = r (1 - cos theta2).
@@ -163,10 +195,10 @@ class Fmpa3Planner(Planner):
         pivot_pos = (r * s, r * (1.0 - c))
         pivot_vel = (r * c * th_d, r * s * th_d)
         trans = self.pendulum.translation_command(
-            state, extra_acc=(0.0, heave_acc), extra_pos=(pivot_pos[0], self.heave[0] + pivot_pos[1]),
-            extra_vel=(pivot_vel[0], self.heave[1] + pivot_vel[1]))
-        z_heave, z_heave_d = self.heave
-        self.heave = (z_heave + dt * (z_heave_d + 0.5 * heave_acc * dt), z_heave_d + dt * heave_acc)
+            state, extra_acc=ff_acc, extra_pos=(pivot_pos[0] + ff_y, pivot_pos[1] + ff_z),
+            extra_vel=(pivot_vel[0] + ff_y_d, pivot_vel[1] + ff_z_d))
+        self.feedforward_pos = (ff_y + dt * (ff_y_d + 0.5 * ff_acc[0] * dt), ff_z + dt * (ff_z_d + 0.5 * ff_acc[1] * dt))
+        self.feedforward_vel = (ff_y_d + dt * ff_acc[0], ff_z_d + dt * ff_acc[1])
         # Tilt: FMPA on the input itself (see the module docstring), with the translation and the mid-band
         # feedforward held over its look-ahead. The negated mid-band pitch acceleration cancels the
         # vehicle's mid-band rotation, so the search sees the vehicle's pitch acceleration as is.
