@@ -536,12 +536,10 @@ class ToneCanceller:
         self._target_authority = 0.0
         self.path = [0j] * 6
         self.weight = [0j] * 6
-        self.error_ratio = 1.0
-        self._learnt_s = 0.0
         self.command = [0j] * 6
         self.desired = [0j] * 6
         self._restart_frequency_loop()
-        self._residual2 = self._tone2 = 0.0
+        self._restart_judgement()
         self._t_residual = 0.0
         for ph in (self._imu, self._measured, self._inputs):
             ph.reset()
@@ -570,6 +568,16 @@ class ToneCanceller:
         self.command = [0j] * 6
         self._target_authority = 1.0
         self._restart_frequency_loop()
+        self._restart_judgement()
+
+    def _restart_judgement(self) -> None:
+        """What the canceller has judged of the tone starts afresh (the measured legs' error ratio and
+        how long it has learnt, the gyro's residual about the reconstruction): at a lock, including
+        a new frequency locked after the old tone faded out, and when the tone is forgotten. Kept
+        over a re-lock, an old tone's hours of learning let a new one be given up at once."""
+        self.error_ratio = 1.0
+        self._learnt_s = 0.0
+        self._residual2 = self._tone2 = 0.0
 
     def _restart_frequency_loop(self) -> None:
         """The phase-locked loop's state starts afresh (no rotation measured, not settled): at a
@@ -646,7 +654,8 @@ class ToneCanceller:
                 abs(self.omega / (2.0 * math.pi) - self.given_up_hz) <= self.p.frequency_tolerance_hz:
             self._target_authority = 0.0   # not that tone again (until tracking restarts)
         elif det.locked and self._t0 is not None and self.p.frequency_refine > 0.0 and \
-                det.frequency_hz != self.omega / (2.0 * math.pi):
+                not self._pending_hz and det.frequency_hz != self.omega / (2.0 * math.pi):
+            # a refined frequency of the same tone; a new tone (pending) waits for the old one's fade
             self._retune(det.frequency_hz, now)
         if self._t0 is None:
             return False

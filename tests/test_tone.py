@@ -158,6 +158,53 @@ def test_canceller_converges_on_drives_unlike_its_model():
     assert tone.harm_releases == 0
 
 
+def test_a_new_tone_waits_for_the_old_ones_fade_and_is_judged_afresh():
+    """The vibration's frequency jumps from 7 to 10 Hz. The old tone fades out at its own
+    frequency (retuning the fading command to the new tone would play the old weights at the
+    wrong frequency), and the new tone is locked with its learning and its harm judgement started
+    afresh (kept, an old tone's seconds of learning let the new one be given up at once), then
+    converges as the first did."""
+    dt = 0.005
+    jy = [0.3, -0.2, 0.5, 0.1, -0.4, 0.25]
+    jz = [0.9, 0.8, 0.85, 0.95, 0.9, 0.8]
+    h = 0.45
+
+    def flat(f_y, f_z, alpha1):
+        return f_y - alpha1 * h, f_z
+
+    tone = ToneCanceller(ToneParams(), dt, (jy, jz), [(3.0, 0.7, 0.004)] * 6, flat)
+    legs = [_second_order_leg(4.0, 0.5, 0.010, dt) for _ in range(6)]
+    rng = np.random.default_rng(2)
+    pitch_amp, heave_amp = 0.0005, 0.0003
+    measured = [0.0] * 6
+    phase, t_prev = 0.0, 0.0
+    fading, relocked = [], None
+    for n in range(int(12.0 / dt)):
+        now = n * dt
+        w = 2 * math.pi * (7.0 if now < 6.0 else 10.0)
+        for k in range(2):   # a 400 Hz IMU; the vibration's phase runs on through the jump
+            ts = now - dt + (k + 1) * dt / 2
+            ph = phase + w * (ts - t_prev)
+            f_z = 9.81 - heave_amp * w * w * math.sin(ph + 1.0) + 0.005 * rng.standard_normal()
+            tone.push_imu(ts, 0.005 * rng.standard_normal(), f_z,
+                          pitch_amp * w * math.cos(ph) + 0.001 * rng.standard_normal())
+        phase, t_prev = phase + w * (now - t_prev), now
+        locks = tone.locks
+        tone.step(now, h * pitch_amp * w * w * math.sin(phase), measured, now - dt)
+        if tone._pending_hz and tone.authority > 0.0:
+            fading.append(tone.omega / (2 * math.pi))
+        if locks == 1 and tone.locks == 2:
+            relocked = (tone.omega / (2 * math.pi), tone.error_ratio, tone._learnt_s)
+        pos, _, _ = tone.offsets(now)
+        measured = [0.35 + legs[i](pos[i]) for i in range(6)]
+    assert fading and max(fading) < 7.5, fading   # the old tone fades at (about) its frequency
+    assert relocked is not None and relocked[0] > 8.5 and relocked[1:] == (1.0, 0.0), relocked
+    assert tone.locks == 2 and tone.harm_releases == 0
+    assert tone.authority == 1.0 and abs(tone.omega / (2 * math.pi) - 10.0) < 0.05
+    ratio = [m / d for m, d in zip(tone._measured.values(), tone.desired)]
+    assert all(abs(r - 1.0) < 0.1 for r in ratio), ratio
+
+
 def test_parameters_are_checked():
     with pytest.raises(ValueError, match="f_max_hz"):
         ToneParams(f_min_hz=5.0, f_max_hz=4.0)
