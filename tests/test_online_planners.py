@@ -216,8 +216,9 @@ def test_fmpa3_quiet_gate_closes_on_a_vibrating_floor_and_stops_the_chase():
 
 def test_fmpa3_quiet_gate_corner_takes_the_band_the_open_output_stage_amplifies():
     """A sustained 3.8 Hz floor vibration (the band the output stage with its gate open realises
-    at 2-2.5x): the default corner (3.5 Hz) shuts the gate most of the way, the old 4 Hz corner
-    only half; a 3.3 Hz one stays below both corners and leaves the gate open."""
+    at 1.4-1.7x, and where the push's 3 Hz feedforward is -115 deg off): the default corner
+    (3 Hz) shuts the gate, 3.5 Hz most of the way, the old 4 Hz corner only half; a 3.3 Hz one
+    starts to close the default gate and leaves the 3.5 Hz one open; 2.8 Hz leaves it open."""
     from tools.config import config_from_dict
 
     def open_min(frequency_hz: float, corner_hz: float | None = None) -> float:
@@ -227,8 +228,9 @@ def test_fmpa3_quiet_gate_corner_takes_the_band_the_open_output_stage_amplifies(
         cfg = config_from_dict(table)
         return simulate(load_scenario("vibration:31", cfg.scenario), "fmpa3", cfg).diagnostics["quiet_gate_open_min"]
 
-    assert open_min(3.8) < 0.3 < open_min(3.8, corner_hz=4.0)
-    assert open_min(3.3) == 1.0
+    assert open_min(3.8) < 0.05 and open_min(3.8, corner_hz=3.5) < 0.3 < open_min(3.8, corner_hz=4.0)
+    assert open_min(3.3) < 0.9 and open_min(3.3, corner_hz=3.5) == 1.0
+    assert open_min(2.8) == 1.0
 
 
 def _pitch_response(push_feedforward: float, frequency_hz: float, amplitude_rad: float = 1e-3):

@@ -30,7 +30,7 @@ pendulum then seeing none of it) ran the wave into the stroke (HIL 0.13).
 
 Do no harm (the quiet gate, ``quiet_gate_hz`` > 0): a :class:`~firmware_py.filters.QuietInput` (its SpectralGate) on
 the vehicle's heave force f_z and the rotation's push at the object (h0 + dz) alpha1 above
-``quiet_gate_hz`` (3.5 Hz) blends the planner's input from the input itself (gate open: what follows)
+``quiet_gate_hz`` (3 Hz) blends the planner's input from the input itself (gate open: what follows)
 to its low band (``quiet_band_hz``, 1 Hz; gate closed) and scales the mid band by the same weight.
 Rough floors, sills and vibration put a sustained band there that the 3 Hz drives cannot follow:
 the FMPA's tilt search chased it at its full tilt acceleration, and what the drives made of that
@@ -45,7 +45,11 @@ gate, 0.038 with it, 0.037 unactuated): the gate describes the drives, not the p
 The corner was 4 Hz until the setpoints' jerk limit rose to 20000 m/s^3; 3.5 Hz also catches
 the 3.5-4 Hz band the output stage with its gate open realises at 2-2.5x (robustness campaign,
 fmpa3: p90 of the ratio to the flat tray 1.19 -> 1.09, worst 2.83 -> 2.57, braking and ramps
-unchanged; 2.5 Hz doubled the wave's mu on seeds 3-6, docs/PLANNERS.md).
+unchanged; 2.5 Hz doubled the wave's mu on seeds 3-6, docs/PLANNERS.md). 3 Hz since the push
+feedforward (above): the 3.5-4.7 Hz vibrations that a gate at 3.5 Hz left half open were made
+worse by the push's 3 Hz channel, -115 deg off there (robustness campaign, fmpa3: vibration p90
+1.305 -> 1.231, worst 1.655 -> 1.531, 9 worlds better and none worse; the paper's scenarios and
+braking and ramps the same; before the push, 3 Hz was no better than 3.5).
 
 Where we depart from the paper's figure, and why (measured with ``aac simulate``, ideal):
 
@@ -99,7 +103,7 @@ class Fmpa3Params:
     mid_hz: float = 3.0
     heave_return_hz: float = 0.5
     rotate_about_m: float | None = None
-    quiet_gate_hz: float = 3.5
+    quiet_gate_hz: float = 3.0
     quiet_gate_m_s2: tuple[float, float] = (0.10, 0.16)
     quiet_band_hz: float = 1.0
     quiet_attack_s: float = 0.05
