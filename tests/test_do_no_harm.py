@@ -13,7 +13,7 @@ setpoints' old 1000 m/s^3 jerk limit, 1.009x, 1.000x, 1.002x. Since the limit is
 worse than the flat tray, by 2e-4 (the old stage's 0.997 was as near), so that bound is a strict
 xfail again; the robustness campaign has runs above it either way (README, "Campaigns"). With
 the 3DOF-FMPA's translation taking the rotation's push (docs/PLANNERS.md): 0.9505x, 0.9982x,
-1.0002x, 0.075x and 0.108x.
+1.0002x, 0.075x and 0.108x; with its quiet gate at 3 Hz 0.9516x, 0.998x, 1.0002x, 0.075x, 0.108x.
 """
 from __future__ import annotations
 
