@@ -111,22 +111,32 @@ def test_the_detector_skips_its_analysis_on_a_quiet_band_and_decides_the_same():
     assert lazy.analyses < eager.analyses
 
 
+_RIG_H_M = 0.45   # the object's height above the base centre the vehicle pitches about
+
+
+def _canceller_rig(dt: float):
+    """A canceller that assumes 3 Hz, 0.7, 4 ms drives, on six legs that are really 4 Hz, 0.5,
+    10 ms: (canceller, legs, noise generator). The flat tray's force is the planar vehicle form,
+    linearised."""
+    jy = [0.3, -0.2, 0.5, 0.1, -0.4, 0.25]
+    jz = [0.9, 0.8, 0.85, 0.95, 0.9, 0.8]
+
+    def flat(f_y, f_z, alpha1):
+        return f_y - alpha1 * _RIG_H_M, f_z
+
+    tone = ToneCanceller(ToneParams(), dt, (jy, jz), [(3.0, 0.7, 0.004)] * 6, flat)
+    legs = [_second_order_leg(4.0, 0.5, 0.010, dt) for _ in range(6)]
+    return tone, legs, np.random.default_rng(2)
+
+
 def test_canceller_converges_on_drives_unlike_its_model():
     """Drives at 4 Hz, damping 0.5, 10 ms (the firmware assumes 3 Hz, 0.7, 4 ms): the measured leg
     tone converges on the desired one through the model's path (filtered-x)."""
     dt = 0.005
     f0 = 7.0
     w = 2 * math.pi * f0
-    jy = [0.3, -0.2, 0.5, 0.1, -0.4, 0.25]
-    jz = [0.9, 0.8, 0.85, 0.95, 0.9, 0.8]
-    h = 0.45   # the object's height above the base centre the vehicle pitches about
-
-    def flat(f_y, f_z, alpha1):   # the planar vehicle form on the flat tray, linearised
-        return f_y - alpha1 * h, f_z
-
-    tone = ToneCanceller(ToneParams(), dt, (jy, jz), [(3.0, 0.7, 0.004)] * 6, flat)
-    legs = [_second_order_leg(4.0, 0.5, 0.010, dt) for _ in range(6)]
-    rng = np.random.default_rng(2)
+    h = _RIG_H_M
+    tone, legs, rng = _canceller_rig(dt)
     pitch_amp, heave_amp = 0.0005, 0.0003
     measured = [0.0] * 6
     targets = [0.0] * 6
@@ -165,16 +175,8 @@ def test_a_new_tone_waits_for_the_old_ones_fade_and_is_judged_afresh():
     afresh (kept, an old tone's seconds of learning let the new one be given up at once), then
     converges as the first did."""
     dt = 0.005
-    jy = [0.3, -0.2, 0.5, 0.1, -0.4, 0.25]
-    jz = [0.9, 0.8, 0.85, 0.95, 0.9, 0.8]
-    h = 0.45
-
-    def flat(f_y, f_z, alpha1):
-        return f_y - alpha1 * h, f_z
-
-    tone = ToneCanceller(ToneParams(), dt, (jy, jz), [(3.0, 0.7, 0.004)] * 6, flat)
-    legs = [_second_order_leg(4.0, 0.5, 0.010, dt) for _ in range(6)]
-    rng = np.random.default_rng(2)
+    h = _RIG_H_M
+    tone, legs, rng = _canceller_rig(dt)
     pitch_amp, heave_amp = 0.0005, 0.0003
     measured = [0.0] * 6
     phase, t_prev = 0.0, 0.0
