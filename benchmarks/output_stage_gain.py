@@ -20,7 +20,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from firmware_py.app import FirmwareParams  # noqa: E402
 from firmware_py.supervisor import TrayRealisation  # noqa: E402
 from tools.config import load_config  # noqa: E402
 
@@ -28,11 +27,6 @@ DRIVES = ((None, "reference drive"), ((4.0, 0.5, 0.004), "4 Hz / 0.5"), ((3.5, 0
           ((2.2, 0.9, 0.012), "2.2 Hz / 0.9 / 12 ms"))
 TABLE_HZ = (0.5, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0)
 OLD = dict(lead_acceleration_hz=5.0, lead_acceleration_shelf_hz=())
-
-
-def stage(params: FirmwareParams, drive=None) -> TrayRealisation:
-    """The planar output stage of ``params`` in front of ``drive`` (None: its reference drive)."""
-    return TrayRealisation.of_output_stage(params, drive)
 
 
 def main(argv=None) -> int:
@@ -48,7 +42,7 @@ def main(argv=None) -> int:
     band = np.linspace(1.5, 10.0, 200)
     for name, p in stages:
         for drive, label in DRIVES:
-            model = stage(p, drive)
+            model = TrayRealisation.of_output_stage(p, drive)
             h = model.frequency_response(f, gate=1.0)
             peak = np.abs(model.frequency_response(band, gate=1.0)).max()
             cells = " ".join(f"{abs(v):5.2f}/{np.degrees(np.angle(v)):+5.0f}  " for v in h)
@@ -61,7 +55,7 @@ def main(argv=None) -> int:
         fig, ax = plt.subplots(figsize=(8, 4.5))
         for (name, p), style in zip(stages, ("-", "--")):
             for (drive, label), colour in zip(DRIVES, ("C0", "C1", "C2", "C3")):
-                ax.plot(fine, np.abs(stage(p, drive).frequency_response(fine, gate=1.0)), style, color=colour,
+                ax.plot(fine, np.abs(TrayRealisation.of_output_stage(p, drive).frequency_response(fine, gate=1.0)), style, color=colour,
                         label=f"{name}, {label}")
         ax.axhline(1.0, color="k", lw=0.6)
         ax.set_xlabel("frequency [Hz]")

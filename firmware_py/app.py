@@ -460,12 +460,14 @@ class FirmwareParams:
     def output_lead_terms(self) -> tuple[float, float, float]:
         """(output lead [s], the acceleration's low-pass [Hz], the jerk's [Hz]) of the output stage
         of the form that runs: the 6-DOF firmware's ``*_3d`` values where set."""
-        if not self.is_3d:
-            return self.output_lead_s, self.lead_acceleration_hz, self.lead_jerk_hz
-        pick = (lambda v3, v: v if v3 is None else v3)
-        return (pick(self.output_lead_3d_s, self.output_lead_s),
-                pick(self.lead_acceleration_3d_hz, self.lead_acceleration_hz),
-                pick(self.lead_jerk_3d_hz, self.lead_jerk_hz))
+        return (self.of_form(self.output_lead_s, self.output_lead_3d_s),
+                self.of_form(self.lead_acceleration_hz, self.lead_acceleration_3d_hz),
+                self.of_form(self.lead_jerk_hz, self.lead_jerk_3d_hz))
+
+    def of_form(self, planar, value_3d):
+        """The value of a key for the form that runs: the 6-DOF firmware's ``*_3d`` value where it
+        runs and the value is set (not None), else the planar key's."""
+        return value_3d if self.is_3d and value_3d is not None else planar
 
     def lead_acceleration_filter(self):
         """A factory of the output stage's filter on the legs' reference acceleration, for the form
@@ -473,9 +475,7 @@ class FirmwareParams:
         each call a fresh filter), or None when neither is set. The firmware's legs and the
         supervisor's model of them (``TrayRealisation``) take theirs from here."""
         acc_hz = self.output_lead_terms()[1]
-        shelf = self.lead_acceleration_shelf_hz
-        if self.is_3d and self.lead_acceleration_shelf_3d_hz is not None:
-            shelf = self.lead_acceleration_shelf_3d_hz
+        shelf = self.of_form(self.lead_acceleration_shelf_hz, self.lead_acceleration_shelf_3d_hz)
         fs = self.rate_hz
         if not shelf and not acc_hz > 0.0:
             return None
@@ -696,9 +696,8 @@ class Firmware:
         self._predicting = False  # the predictor follows the targets sent since the last reset
         self._lead_applied = (0.0, 0.0)   # the learnt (tau [s], kappa [s^2]) the last commands carried
         self.band_inverse = BandLimitedInverse(p.output_band_hz, p.rate_hz, p.output_band_passthrough,
-                                               p.output_gate_hz, tuple(
-                                                   p.output_gate_speed_3d_m_s if self.is_3d and
-                                                   p.output_gate_speed_3d_m_s is not None else p.output_gate_speed_m_s))
+                                               p.output_gate_hz,
+                                               tuple(p.of_form(p.output_gate_speed_m_s, p.output_gate_speed_3d_m_s)))
         make_acc_filter = p.lead_acceleration_filter()
         self._lead_filters = [make_acc_filter() for _ in range(6)] if make_acc_filter is not None else None
         self.safe_stop = LegSafeStop(self.setpoints, self.neutral_legs, p.safe_state)

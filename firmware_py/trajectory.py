@@ -594,8 +594,7 @@ class DriveEqualizer:
         f = np.asarray(f_hz, dtype=float)
         zi = np.exp(-2j * np.pi * f / self.rate_hz)
         b = self._filters[leg]
-        e = np.ones(f.shape, dtype=complex) if b is None else \
-            (b.b0 + b.b1 * zi + b.b2 * zi * zi) / (1.0 + b.a1 * zi + b.a2 * zi * zi)
+        e = np.ones(f.shape, dtype=complex) if b is None else b.response(f, self.rate_hz)
         d = self._delays[leg]
         if d is not None:
             m, frac = d
