@@ -154,7 +154,9 @@ def test_dask_cluster_gives_identical_rows(tiny, tmp_path):
         procs.append(worker)
         from distributed import Client
 
-        deadline = time.monotonic() + 60
+        # Start-up only: two worker processes importing numpy, scipy and the HIL on a loaded 2-core
+        # machine have taken over a minute. A process that died fails at once, with both logs.
+        deadline = time.monotonic() + 180
         while True:
             try:
                 with Client(f"tcp://127.0.0.1:{port}", timeout="5s") as c:
@@ -162,7 +164,13 @@ def test_dask_cluster_gives_identical_rows(tiny, tmp_path):
                         break
             except OSError:
                 pass
-            assert time.monotonic() < deadline, (tmp_path / "worker.log").read_text()
+            alive = all(p.poll() is None for p in procs)
+            if not alive or time.monotonic() > deadline:
+                for f in logs:
+                    f.flush()
+                pytest.fail(f"{'a dask process exited' if not alive else 'workers did not register in 180 s'}:\n"
+                            + "\n".join(f"--- {n}\n{(tmp_path / n).read_text()}"
+                                         for n in ("scheduler.log", "worker.log")))
             time.sleep(0.5)
         out = tmp_path / "dask"
         spec, ref = tiny
