@@ -9,7 +9,8 @@ import math
 
 import numpy as np
 
-__all__ = ["Biquad", "BiquadChain", "shelf1", "lowpass2", "highpass2", "lowpass1", "highpass1", "bilinear2", "SpectralGate", "check_quiet_gate"]
+__all__ = ["Biquad", "BiquadChain", "shelf1", "lowpass2", "highpass2", "lowpass1", "highpass1", "bilinear2", "SpectralGate", "QuietInput", "soft_shrink",
+           "SmallSignalShrink", "check_quiet_gate"]
 
 
 class Biquad:
@@ -186,6 +187,57 @@ class SpectralGate:
             rms = math.sqrt(power)
             self.weight = (hi2 ** 0.5 - rms) / (hi2 ** 0.5 - lo2 ** 0.5)
         return self.weight
+
+
+def soft_shrink(e: float, delta: float) -> tuple[float, float]:
+    """(e^3 / (e^2 + delta^2), its slope d/de) for a deviation ``e`` and a scale ``delta`` >= 0
+    (same units): a smooth shrink that passes large deviations (|e| = 10 delta: 0.99 of them) and
+    takes small ones away (delta: a half; delta / 3: a tenth); slope 0 at e = 0, 9/8 at most (at
+    sqrt(3) delta), 1 far out. ``delta`` = 0: the identity, (e, 1)."""
+    if delta == 0.0:
+        return e, 1.0
+    ee, dd = e * e, delta * delta
+    den = ee + dd
+    return e * ee / den, ee * (ee + 3.0 * dd) / (den * den)
+
+
+class SmallSignalShrink:
+    """Do no harm on small motion: each channel's deviation from its slow baseline (a second-order
+    low-pass at ``baseline_hz``, started at the first input) goes through :func:`soft_shrink` with
+    the channel's scale (0: passed as it is). A planner behind it ignores what is small against
+    the scale at any frequency (estimate noise, a weak floor, a vibration's first cycles or its
+    residue behind a shut quiet gate) and sees what is large (a start, braking, a sill) nearly as
+    it is. Unlike a low-pass it adds no lag: what passes passes at once. ``gain`` holds each
+    channel's slope of the last step, the factor on its rate. Units are the channels' own; no I/O.
+    Raises ValueError for scales that are not ``n`` numbers >= 0."""
+
+    __slots__ = ("_base", "_scales", "_primed", "gain")
+
+    def __init__(self, scales, baseline_hz: float, fs_hz: float) -> None:
+        scales = tuple(float(d) for d in scales)
+        if not scales or not all(math.isfinite(d) and d >= 0.0 for d in scales):
+            raise ValueError(f"small-signal scales must be numbers >= 0, got {scales!r}")
+        self._scales = scales
+        self._base = [lowpass2(min(baseline_hz, 0.45 * fs_hz), fs_hz) for _ in scales]
+        self.gain = [1.0] * len(scales)
+        self._primed = False
+
+    def step(self, x) -> list[float]:
+        """The shrunk sample of ``x`` (one float per channel)."""
+        base = self._base
+        if not self._primed:
+            for filt, x0 in zip(base, x):
+                filt.reset(x0)
+            self._primed = True
+        out, gain = [], self.gain
+        for i, (filt, v, d) in enumerate(zip(base, x, self._scales)):
+            b = filt(v)
+            if d == 0.0:
+                out.append(v)
+                continue
+            e, gain[i] = soft_shrink(v - b, d)
+            out.append(b + e)
+        return out
 
 
 class QuietInput:

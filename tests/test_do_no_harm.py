@@ -14,6 +14,9 @@ worse than the flat tray, by 2e-4 (the old stage's 0.997 was as near), so that b
 xfail again; the robustness campaign has runs above it either way (README, "Campaigns"). With
 the 3DOF-FMPA's translation taking the rotation's push (docs/PLANNERS.md): 0.9505x, 0.9982x,
 1.0002x, 0.075x and 0.108x; with its quiet gate at 3 Hz 0.9516x, 0.998x, 1.0002x, 0.075x, 0.108x.
+With small motion not chased (``[planner.fmpa3] small_signal_m_s2``, docs/PLANNERS.md): 0.975x,
+0.985x, 0.997x, 0.069x and 0.137x: the sill is no longer above the flat tray, so the never-worse
+bound is asserted (it was a strict xfail); the robustness campaign still has runs above it.
 """
 from __future__ import annotations
 
@@ -48,7 +51,5 @@ def test_braking_and_ramps_within_0_3_of_the_flat_tray(ratios, scenario):
     assert ratios[scenario] <= 0.3, ratios
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9's never-worse bound: sill:300 is 1.0002x the flat tray "
-                                       "(the tray's own jitter at the sill's peak; docs/OUTPUT_STAGE.md)")
 def test_floors_never_worse_than_the_flat_tray(ratios):
     assert max(ratios[s] for s in FLOORS) <= 1.0, ratios

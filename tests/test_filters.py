@@ -218,3 +218,59 @@ def test_a_chain_is_its_sections_in_series_and_resets_to_their_steady_state():
     assert [chain(2.5) for _ in range(5)] == pytest.approx([2.5] * 5, abs=1e-12)
     with pytest.raises(ValueError):
         BiquadChain()
+
+
+# ---- the small-signal shrink (do no harm on small fast content) ----
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+from firmware_py.filters import QuietInput, soft_shrink  # noqa: E402
+
+
+def test_soft_shrink_passes_large_deviations_and_takes_small_ones_away():
+    d = 0.1
+    assert soft_shrink(1.0, d)[0] == pytest.approx(0.990099, rel=1e-6)   # 10 delta: 0.99 of it
+    assert soft_shrink(d, d)[0] == pytest.approx(0.5 * d)
+    assert soft_shrink(d / 3.0, d)[0] == pytest.approx(0.1 * d / 3.0)
+    assert soft_shrink(0.0, d) == (0.0, 0.0)
+    assert soft_shrink(0.3, 0.0) == (0.3, 1.0)   # 0: the identity
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-50.0, 50.0, allow_nan=False), st.floats(1e-3, 5.0))
+def test_soft_shrink_is_odd_below_its_input_and_its_slope_is_the_derivative(e, d):
+    y, slope = soft_shrink(e, d)
+    assert soft_shrink(-e, d)[0] == -y
+    assert abs(y) <= abs(e) and y * e >= 0.0
+    h = 1e-6 * max(d, abs(e))
+    numeric = (soft_shrink(e + h, d)[0] - soft_shrink(e - h, d)[0]) / (2 * h)
+    assert slope == pytest.approx(numeric, rel=1e-5, abs=1e-8)
+    assert 0.0 <= slope <= 9.0 / 8.0 + 1e-12   # steepest at e = sqrt(3) delta
+
+
+def test_small_signal_shrink_takes_a_small_wobble_away_passes_a_step_at_once_and_keeps_scale_0():
+    """Scales (0.1, 0): a 6 Hz wobble of 0.03 on 9.81 comes out of the first channel at about a
+    tenth of its size around its baseline, and of the second (scale 0) as it is; a 2.0 step on
+    the first passes at once (no lag: the step's first sample is 0.99 of it), with slope ~1."""
+    from firmware_py.filters import SmallSignalShrink
+
+    fs = 200.0
+    shrink = SmallSignalShrink((0.1, 0.0), 0.1, fs)
+    out = []
+    for k in range(800):
+        wobble = 0.03 * math.sin(2 * math.pi * 6.0 * k / fs)
+        out.append(shrink.step([9.81 + wobble, wobble]))
+    out = np.array(out[400:])
+    assert np.max(np.abs(out[:, 0] - 9.81)) < 0.15 * 0.03
+    assert np.max(np.abs(out[:, 1])) == pytest.approx(0.03, rel=0.02)
+    assert 0.0 <= shrink.gain[0] < 0.3 and shrink.gain[1] == 1.0
+    first = shrink.step([9.81 + 2.0, 0.0])[0]
+    assert first - 9.81 > 0.99 * 2.0 - 0.005 and shrink.gain[0] == pytest.approx(1.0, abs=0.01)
+
+
+def test_small_signal_shrink_refuses_bad_scales():
+    from firmware_py.filters import SmallSignalShrink
+
+    for bad in ((), (0.1, -1.0), (float("nan"),), (float("inf"),)):
+        with pytest.raises(ValueError, match="small-signal"):
+            SmallSignalShrink(bad, 0.1, 200.0)

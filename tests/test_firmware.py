@@ -353,8 +353,10 @@ def test_tracking_after_a_hold_is_eased_in(supervised):
     print(f"supervised={supervised}: peak tilt acceleration after the restart, first 0.1 s / "
           f"0.3 s: eased {eased[0]:.1f} / {eased[1]:.1f}, abrupt {abrupt[0]:.1f} / {abrupt[1]:.1f} rad/s^2")
     # eased: the ramp's rate brought to rest, then the 0.4 rad over the quintic's 0.6 s
-    # (measured 2.4 / 9.3); abrupt: the reset planner's catch-up (16.3 / 16.3)
-    assert eased[0] < 0.25 * abrupt[0] and eased[1] < 0.7 * abrupt[1]
+    # (measured 2.6 / 9.8); abrupt: the reset planner's catch-up (13.4 / 13.4). Before fmpa3 stopped
+    # chasing small motion (small_signal_m_s2) 2.4 / 9.3 against 16.3 / 16.3: the catch-up is
+    # gentler now, so the 0.3 s bound is 0.8 (no easing at all gives 1.0)
+    assert eased[0] < 0.25 * abrupt[0] and eased[1] < 0.8 * abrupt[1]
 
 
 @pytest.mark.parametrize("fault", ["statusword", "emcy", "heartbeat"])

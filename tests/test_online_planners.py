@@ -233,15 +233,17 @@ def test_fmpa3_quiet_gate_corner_takes_the_band_the_open_output_stage_amplifies(
     assert open_min(2.8) == 1.0
 
 
-def _pitch_response(push_feedforward: float, frequency_hz: float, amplitude_rad: float = 1e-3):
+def _pitch_response(push_feedforward: float, frequency_hz: float, amplitude_rad: float = 1e-3, **params):
     """The 3DOF-FMPA in an ideal loop (its commanded accelerations integrated exactly) against a
     vehicle pitching sinusoidally about the base centre: (tilt amplitude [rad] over the last
-    3 s, peak mu on the tray / peak mu on a flat tray)."""
+    3 s, peak mu on the tray / peak mu on a flat tray). ``params``: more Fmpa3Params keys
+    (the small-signal shrink is off unless given: these tests measure the channels themselves)."""
     from firmware_py.planners.base import VehicleInput
     from firmware_py.planners.fmpa3 import Fmpa3Params, Fmpa3Planner
 
     model, dt = ObjectParams(), 0.005
-    planner = Fmpa3Planner(Fmpa3Params(push_feedforward=push_feedforward), model)
+    params.setdefault("small_signal_m_s2", 0.0)
+    planner = Fmpa3Planner(Fmpa3Params(push_feedforward=push_feedforward, **params), model)
     planner.reset(dt)
     q, qd = np.zeros(3), np.zeros(3)
     w = 2.0 * math.pi * frequency_hz
@@ -272,6 +274,37 @@ def test_fmpa3_push_feedforward_cancels_the_rotations_push_by_translation():
     assert tilt_on < 0.4 * tilt_off and ratio_on < 0.45, (tilt_on, ratio_on)
     for push in (0.0, 1.0):
         assert _pitch_response(push, 1.0)[1] < 0.35
+
+
+def test_fmpa3_small_signal_shrink_leaves_small_motion_alone_and_is_never_worse_than_flat():
+    """The shrink (small_signal_m_s2 = 0.1) on heave and on the rotation's push, ideal loop, gate
+    off: a 0.1 mrad, 4 Hz vehicle pitch (push 0.028 m/s^2) barely moves the tray (measured 0.1
+    against 0.6 mrad of tilt); a 3 mrad, 1.5 Hz pitch is still answered (0.47x the flat tray,
+    0.22x without the shrink); and, because it takes small motion away rather than low-passing
+    it, no pitch of 0.1-1 mrad at 1-4 Hz is made worse than the flat tray (the largest ratio
+    measured, 0.91, is the smallest, fastest one: left nearly alone). The gate is off here: with
+    it, 1 mrad at 4-6 Hz is 1.01-1.03x with or without the shrink (the gate's low band)."""
+    tilt_plain, _ = _pitch_response(1.0, 4.0, 1e-4, quiet_gate_hz=0.0)
+    tilt_shrunk, _ = _pitch_response(1.0, 4.0, 1e-4, quiet_gate_hz=0.0, small_signal_m_s2=0.1)
+    assert tilt_shrunk < 0.3 * tilt_plain, (tilt_shrunk, tilt_plain)
+    _, ratio = _pitch_response(1.0, 1.5, 3e-3, quiet_gate_hz=0.0, small_signal_m_s2=0.1)
+    assert ratio < 0.6, ratio
+    for amplitude in (1e-4, 3e-4, 1e-3):
+        for frequency in (1.0, 2.5, 4.0):
+            _, ratio = _pitch_response(1.0, frequency, amplitude, quiet_gate_hz=0.0, small_signal_m_s2=0.1)
+            assert ratio < 1.0, (amplitude, frequency, ratio)
+
+
+def test_fmpa3_small_signal_shrink_off_and_bad_keys():
+    from firmware_py.planners.fmpa3 import Fmpa3Params, Fmpa3Planner
+
+    planner = Fmpa3Planner(Fmpa3Params(small_signal_m_s2=0.0))
+    planner.reset(0.005)
+    assert planner.small is None
+    for key, bad in (("small_signal_m_s2", -0.1), ("small_signal_m_s2", float("nan")),
+                     ("small_signal_baseline_hz", 0.0)):
+        with pytest.raises(ValueError, match=f"planner.fmpa3.{key}"):
+            Fmpa3Params(**{key: bad})
 
 
 def test_fmpa3_push_feedforward_leaves_level_driving_alone_and_helps_the_wave(runs):

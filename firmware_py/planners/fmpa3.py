@@ -51,6 +51,23 @@ worse by the push's 3 Hz channel, -115 deg off there (robustness campaign, fmpa3
 1.305 -> 1.231, worst 1.655 -> 1.531, 9 worlds better and none worse; the paper's scenarios and
 braking and ramps the same; before the push, 3 Hz was no better than 3.5).
 
+Small motion is not chased (``small_signal_m_s2``, 0.1 m/s^2; 0: off): after the quiet gate, the
+heave force f_z and the rotation's push (h0 + dz) alpha1 pass a
+:class:`~firmware_py.filters.SmallSignalShrink`: each one's deviation from its slow baseline
+(``small_signal_baseline_hz``, 0.1 Hz) is shrunk as e^3 / (e^2 + s^2), s the scale (the push's in
+m/s^2 at the object, alpha1's s / (h0 + dz)). What is small against s (the estimate's noise, a weak
+floor, a vibration's first cycles before the gate closes, its residue in the gate's low band) is
+not answered; what is large (a sill, a start, the wave's pitch steps) passes nearly whole and,
+unlike a low-pass, at once. Why: on a weak floor the flat tray's force is small, and chasing it
+with 3 Hz drives, a 28 ms late pitch acceleration and the estimate's noise made it larger (HIL,
+robustness campaign world 13, a class-A floor at 0.8 m/s: 1.43x the flat tray; a 3.7 Hz vibration
+0.5 mrad strong: 1.53x, its peak in the fade-in before the gate closed, and 1.15x in the steady
+state, the gate's low band chased). f_y (the vehicle's acceleration and slope) is left as it is:
+shrinking it cost the slow small cases (ideal, a 1 mrad pitch at 1 Hz: 1.02x against 0.65x). In
+the ideal loop no pitch of 0.1-1 mrad at 1-4 Hz is made worse than the flat tray by it; what it
+gives up is the small motion's benefit (1 mrad at 1 Hz: 0.65x against 0.16x). Measured in
+docs/PLANNERS.md ("Small motion is not chased").
+
 Where we depart from the paper's figure, and why (measured with ``aac simulate``, ideal):
 
 - The FMPA sees the input itself, not its low band. Our FMPA evaluates the full model including
@@ -73,7 +90,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..cost import CostParams
-from ..filters import QuietInput, check_quiet_gate, lowpass2
+from ..filters import QuietInput, SmallSignalShrink, check_quiet_gate, lowpass2
 from ..model import ObjectParams, PlanarMotion
 from ..platform import PlatformLimits
 from .base import Planner, VehicleInput
@@ -97,7 +114,9 @@ class Fmpa3Params:
     how fast it closes and reopens [s]. ``push_feedforward``: the share (>= 0) of the vehicle
     rotation's push at the object, (h0 + dz) alpha1 up to ``mid_hz``, that the translation takes
     directly (module docstring; 0: off). ``heave_return_hz`` returns both feedforwards (the push's
-    and the heave's) to centre."""
+    and the heave's) to centre. ``small_signal_m_s2``: the scale [m/s^2] below which the heave
+    force's and the push's deviations from their ``small_signal_baseline_hz`` [Hz] baseline are
+    not chased (module docstring; 0: off)."""
 
     low_hz: float = 1.5
     mid_hz: float = 3.0
@@ -108,6 +127,8 @@ class Fmpa3Params:
     quiet_band_hz: float = 1.0
     quiet_attack_s: float = 0.05
     quiet_release_s: float = 1.0
+    small_signal_m_s2: float = 0.1
+    small_signal_baseline_hz: float = 0.1
     push_feedforward: float = 1.0
     fmpa: FmpaParams = field(default_factory=lambda: FmpaParams(horizon_points_s=(0.03, 0.06)))
     pendulum: PendulumParams = field(default_factory=PendulumParams)
@@ -119,6 +140,12 @@ class Fmpa3Params:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"planner.fmpa3.{name} must be a positive number, got {value!r}")
+        if not (math.isfinite(self.small_signal_m_s2) and self.small_signal_m_s2 >= 0.0):
+            raise ValueError(f"planner.fmpa3.small_signal_m_s2 must be a number >= 0 (0: off), "
+                             f"got {self.small_signal_m_s2!r}")
+        if not (math.isfinite(self.small_signal_baseline_hz) and self.small_signal_baseline_hz > 0.0):
+            raise ValueError(f"planner.fmpa3.small_signal_baseline_hz must be a positive number, "
+                             f"got {self.small_signal_baseline_hz!r}")
         if not (math.isfinite(self.push_feedforward) and self.push_feedforward >= 0.0):
             raise ValueError(f"planner.fmpa3.push_feedforward must be a number >= 0, got {self.push_feedforward!r}")
         check_quiet_gate("planner.fmpa3", self.quiet_gate_hz, self.quiet_gate_m_s2, self.quiet_band_hz,
@@ -157,6 +184,11 @@ class Fmpa3Planner(Planner):
         self.feedforward_vel = (0.0, 0.0)
         # on (f_y, f_z, alpha1), gated on the heave force and the rotation's push; None: off
         self.quiet = QuietInput.from_params(p, fs, 3, 2)
+        # on (f_y, f_z, alpha1): the heave force and the rotation's push at the object; f_y (the
+        # vehicle's own acceleration and slope) as it is. None: off
+        small = p.small_signal_m_s2
+        self.small = None if not small > 0.0 else SmallSignalShrink(
+            (0.0, small, small / (self.model.h0 + self.model.dz)), min(p.small_signal_baseline_hz, 0.45 * fs), fs)
         self._first = True
 
     def step(self, u: VehicleInput, state: PlanarMotion) -> np.ndarray:
@@ -173,11 +205,17 @@ class Fmpa3Planner(Planner):
             w, x = self.quiet.step(x, x[1], (self.model.h0 + self.model.dz) * x[2])
         else:
             w = 1.0
-        if w < 1.0:
+        # ... and what is small against small_signal_m_s2 is not chased at all (module docstring)
+        if self.small is not None:
+            x = self.small.step(x)
+            _, g_z, g_a = self.small.gain
+        else:
+            g_z = g_a = 1.0
+        if w < 1.0 or self.small is not None:   # the rates go with their channels
             rate = u.f_vehicle_rate
             u = VehicleInput(u.t_s, np.array(x[:2]), u.omega1_rad_s, x[2],
-                             None if rate is None else w * np.asarray(rate),
-                             None if u.alpha1_rate_rad_s3 is None else w * u.alpha1_rate_rad_s3)
+                             None if rate is None else np.array([w * rate[0], w * g_z * rate[1]]),
+                             None if u.alpha1_rate_rad_s3 is None else w * g_a * u.alpha1_rate_rad_s3)
         low = [filt(v) for filt, v in zip(self.low, x)]
         upto_mid = [filt(v) for filt, v in zip(self.mid, x)]
         mid = [w * (b - a) for a, b in zip(low, upto_mid)]
