@@ -209,7 +209,7 @@ class SmallSignalShrink:
     residue behind a shut quiet gate) and sees what is large (a start, braking, a sill) nearly as
     it is. Unlike a low-pass it adds no lag: what passes passes at once. ``gain`` holds each
     channel's slope of the last step, the factor on its rate. Units are the channels' own; no I/O.
-    Raises ValueError for scales that are not ``n`` numbers >= 0."""
+    Raises ValueError for no scales or a scale that is not a finite number >= 0."""
 
     __slots__ = ("_base", "_scales", "_primed", "gain")
 

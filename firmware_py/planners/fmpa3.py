@@ -63,7 +63,7 @@ with 3 Hz drives, a 28 ms late pitch acceleration and the estimate's noise made 
 robustness campaign world 13, a class-A floor at 0.8 m/s: 1.43x the flat tray; a 3.7 Hz vibration
 0.5 mrad strong: 1.53x, its peak in the fade-in before the gate closed, and 1.15x in the steady
 state, the gate's low band chased). f_y (the vehicle's acceleration and slope) is left as it is:
-shrinking it cost the slow small cases (ideal, a 1 mrad pitch at 1 Hz: 1.02x against 0.65x). In
+shrinking it cost the slow small cases (ideal, a 0.1 mrad pitch at 1 Hz: 1.02x against 0.67x). In
 the ideal loop no pitch of 0.1-1 mrad at 1-4 Hz is made worse than the flat tray by it; what it
 gives up is the small motion's benefit (1 mrad at 1 Hz: 0.65x against 0.16x). Measured in
 docs/PLANNERS.md ("Small motion is not chased").
