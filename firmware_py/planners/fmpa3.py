@@ -80,7 +80,8 @@ Where we depart from the paper's figure, and why (measured with ``aac simulate``
   sqrt(g / dz), see :mod:`.fmpa`) is gone, and the FMPA can look ahead only 30-60 ms and act fast.
   This is what three degrees of freedom buy over one; set ``rotate_about_m = 0`` for the plain
   structure: with the default 30/60 ms look-ahead the search then runs away (horizontal 1.12),
-  with the 1-DOF look-ahead (0.13, 0.17, 0.21 s) it gives horizontal 0.037, wave 0.101.
+  with the 1-DOF look-ahead (0.13, 0.17, 0.21 s) it gives horizontal 0.037, wave 0.065 (0.101 before
+  small motion was not chased).
 """
 from __future__ import annotations
 
