@@ -218,7 +218,8 @@ class SmallSignalShrink:
         if not scales or not all(math.isfinite(d) and d >= 0.0 for d in scales):
             raise ValueError(f"small-signal scales must be numbers >= 0, got {scales!r}")
         self._scales = scales
-        self._base = [lowpass2(min(baseline_hz, 0.45 * fs_hz), fs_hz) for _ in scales]
+        # a baseline only where a channel is shrunk (scale 0: passed as it is, nothing to track)
+        self._base = [lowpass2(min(baseline_hz, 0.45 * fs_hz), fs_hz) if d > 0.0 else None for d in scales]
         self.gain = [1.0] * len(scales)
         self._primed = False
 
@@ -227,14 +228,15 @@ class SmallSignalShrink:
         base = self._base
         if not self._primed:
             for filt, x0 in zip(base, x):
-                filt.reset(x0)
+                if filt is not None:
+                    filt.reset(x0)
             self._primed = True
         out, gain = [], self.gain
         for i, (filt, v, d) in enumerate(zip(base, x, self._scales)):
-            b = filt(v)
-            if d == 0.0:
+            if filt is None:
                 out.append(v)
                 continue
+            b = filt(v)
             e, gain[i] = soft_shrink(v - b, d)
             out.append(b + e)
         return out

@@ -189,7 +189,7 @@ class Fmpa3Planner(Planner):
         # vehicle's own acceleration and slope) as it is. None: off
         small = p.small_signal_m_s2
         self.small = None if not small > 0.0 else SmallSignalShrink(
-            (0.0, small, small / (self.model.h0 + self.model.dz)), min(p.small_signal_baseline_hz, 0.45 * fs), fs)
+            (0.0, small, small / (self.model.h0 + self.model.dz)), p.small_signal_baseline_hz, fs)
         self._first = True
 
     def step(self, u: VehicleInput, state: PlanarMotion) -> np.ndarray:
