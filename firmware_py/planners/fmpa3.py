@@ -167,6 +167,8 @@ class Fmpa3Planner(Planner):
         self.params = params
         self.model = model
         self.rotate_about_m = model.dz if params.rotate_about_m is None else params.rotate_about_m
+        # the object's centre of mass above the base centre [m]: the rotation's push is this times alpha1
+        self.lever_m = model.h0 + model.dz
         self.core = FmpaCore(params.fmpa, model, cost, limits)
         self.pendulum = PendulumPlanner(params.pendulum, model)
 
@@ -189,7 +191,7 @@ class Fmpa3Planner(Planner):
         # vehicle's own acceleration and slope) as it is. None: off
         small = p.small_signal_m_s2
         self.small = None if not small > 0.0 else SmallSignalShrink(
-            (0.0, small, small / (self.model.h0 + self.model.dz)), p.small_signal_baseline_hz, fs)
+            (0.0, small, small / self.lever_m), p.small_signal_baseline_hz, fs)
         self._first = True
 
     def step(self, u: VehicleInput, state: PlanarMotion) -> np.ndarray:
@@ -203,7 +205,7 @@ class Fmpa3Planner(Planner):
         # (rough floors, sills, vibration), the planner sees only the input's low band and drops the
         # mid band, so it stops chasing what the tray cannot follow (see the module docstring).
         if self.quiet is not None:
-            w, x = self.quiet.step(x, x[1], (self.model.h0 + self.model.dz) * x[2])
+            w, x = self.quiet.step(x, x[1], self.lever_m * x[2])
         else:
             w = 1.0
         # ... and what is small against small_signal_m_s2 is not chased at all (module docstring)
@@ -226,7 +228,7 @@ class Fmpa3Planner(Planner):
         self.pendulum.drive_pendulum(u)
         w_c = 2.0 * math.pi * p.heave_return_hz
         (ff_y, ff_z), (ff_y_d, ff_z_d) = self.feedforward_pos, self.feedforward_vel
-        push_acc = p.push_feedforward * (self.model.h0 + self.model.dz) * w * upto_mid[2]
+        push_acc = p.push_feedforward * self.lever_m * w * upto_mid[2]
         ff_acc = (push_acc - w_c * w_c * ff_y - 2.0 * w_c * ff_y_d,
                   -mid[1] - w_c * w_c * ff_z - 2.0 * w_c * ff_z_d)
         # Turning about a point r above the tray surface (default: the object's centre of mass, which
