@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-__all__ = ["Biquad", "BiquadChain", "shelf1", "lowpass2", "highpass2", "lowpass1", "highpass1", "bilinear2", "SpectralGate", "QuietInput", "soft_shrink",
+__all__ = ["Biquad", "BiquadChain", "shelf1", "lowpass2", "lowpass2_rate", "highpass2", "lowpass1", "highpass1", "bilinear2", "SpectralGate", "QuietInput", "soft_shrink",
            "SmallSignalShrink", "check_quiet_gate"]
 
 
@@ -92,6 +92,18 @@ def shelf1(pole_hz: float, zero_hz: float, fs_hz: float) -> Biquad:
     # s -> (1 - z^-1) / (1 + z^-1) in units where the pre-warped corners are kp, kz
     norm = 1.0 + 1.0 / kp
     return Biquad((1.0 + 1.0 / kz) / norm, (1.0 - 1.0 / kz) / norm, 0.0, (1.0 - 1.0 / kp) / norm, 0.0)
+
+
+def lowpass2_rate(f_hz: float, fs_hz: float, zeta: float = math.sqrt(0.5)) -> Biquad:
+    """The time derivative of :func:`lowpass2`'s output [input unit / s]: the same poles, the
+    bilinear s = 2 fs (1 - z^-1) / (1 + z^-1) times the low-pass (numerator 2 fs k^2 (1 - z^-2)).
+    Its DC gain is 0, so ``reset(x0)`` starts it at rest on a constant ``x0``. Fed a signal's
+    integral (a rate gyro's omega), it gives the low band of the signal itself (alpha) without
+    differencing it."""
+    k = _check(f_hz, fs_hz)
+    norm = 1.0 + 2.0 * zeta * k + k * k
+    g = 2.0 * fs_hz * k * k / norm
+    return Biquad(g, 0.0, -g, 2 * (k * k - 1) / norm, (1 - 2 * zeta * k + k * k) / norm)
 
 
 def highpass2(f_hz: float, fs_hz: float, zeta: float = math.sqrt(0.5)) -> Biquad:
@@ -247,36 +259,58 @@ class QuietInput:
     mpc3d): a :class:`SpectralGate` on the given gate signals blends the input vector from itself (open,
     weight 1) to its low band (``band_hz``, second-order low-passes; shut, weight 0). The
     low-passes start at the first input (no start-up step). ``open`` is the last weight,
-    ``open_min`` the smallest so far. Units are the input's own; no I/O."""
+    ``open_min`` the smallest so far. Units are the input's own; no I/O.
 
-    __slots__ = ("_low", "gate", "open", "open_min", "_primed")
+    ``derived_channels``: indices of inputs that are the time derivative of a signal the caller
+    also has, given to :meth:`step` as ``integrals`` (one per index, in the same order): their
+    low band is the derivative of that signal's low band (:func:`lowpass2_rate`), not a low-pass
+    of the input. For a derivative that an estimator differences out of a measured rate (alpha1
+    out of the gyro's omega1, re-initialised at 0 when an outlier gate trips) the low band then
+    integrates to the measured rate's change, and a shock leaves no false steady push behind.
+    Raises ValueError for an index outside the input."""
+
+    __slots__ = ("_low", "_derived", "gate", "open", "open_min", "_primed")
 
     def __init__(self, n_inputs: int, band_hz: float, gate_hz: float, rms_lo_hi, attack_s: float,
-                 release_s: float, fs_hz: float, n_gate_channels: int) -> None:
-        self._low = [lowpass2(min(band_hz, 0.45 * fs_hz), fs_hz) for _ in range(n_inputs)]
+                 release_s: float, fs_hz: float, n_gate_channels: int, derived_channels=()) -> None:
+        derived = tuple(derived_channels)
+        if not all(isinstance(i, int) and 0 <= i < n_inputs for i in derived) or len(set(derived)) != len(derived):
+            raise ValueError(f"derived_channels must be distinct input indices in [0, {n_inputs}), got {derived!r}")
+        band = min(band_hz, 0.45 * fs_hz)
+        self._low = [None if i in derived else lowpass2(band, fs_hz) for i in range(n_inputs)]
+        self._derived = [(i, lowpass2_rate(band, fs_hz)) for i in derived]
         self.gate = SpectralGate(min(gate_hz, 0.45 * fs_hz), fs_hz, *rms_lo_hi, attack_s=attack_s,
                                  release_s=release_s, n_channels=n_gate_channels)
         self.open = self.open_min = 1.0
         self._primed = False
 
     @classmethod
-    def from_params(cls, p, fs_hz: float, n_inputs: int, n_gate_channels: int) -> "QuietInput | None":
+    def from_params(cls, p, fs_hz: float, n_inputs: int, n_gate_channels: int,
+                    derived_channels=()) -> "QuietInput | None":
         """From a planner section's ``quiet_*`` keys (checked by :func:`check_quiet_gate`); None
         when ``quiet_gate_hz`` is 0 (off)."""
         if not p.quiet_gate_hz > 0.0:
             return None
         return cls(n_inputs, p.quiet_band_hz, p.quiet_gate_hz, p.quiet_gate_m_s2, p.quiet_attack_s,
-                   p.quiet_release_s, fs_hz, n_gate_channels)
+                   p.quiet_release_s, fs_hz, n_gate_channels, derived_channels)
 
-    def step(self, x, *gate_signals: float):
+    def step(self, x, *gate_signals: float, integrals=()):
         """(weight, the input blended towards its low band) for one sample ``x`` (a sequence of
-        floats; returned unchanged while the gate is fully open)."""
-        low = self._low
+        floats; returned unchanged while the gate is fully open). ``integrals``: this sample of
+        the signal behind each of ``derived_channels``, in their order."""
+        low, derived = self._low, self._derived
+        if len(integrals) != len(derived):
+            raise ValueError(f"QuietInput.step needs {len(derived)} integrals, got {len(integrals)}")
         if not self._primed:
             for filt, x0 in zip(low, x):
-                filt.reset(x0)
+                if filt is not None:
+                    filt.reset(x0)
+            for (_, filt), v0 in zip(derived, integrals):
+                filt.reset(v0)
             self._primed = True
-        quiet = [filt(v) for filt, v in zip(low, x)]
+        quiet = [0.0 if filt is None else filt(v) for filt, v in zip(low, x)]
+        for (i, filt), v in zip(derived, integrals):
+            quiet[i] = filt(v)
         w = self.open = self.gate.step(*gate_signals)
         if w < self.open_min:
             self.open_min = w

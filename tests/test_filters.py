@@ -184,6 +184,75 @@ def test_quiet_input_passes_the_input_while_open_and_blends_to_its_low_band_when
     assert QuietInput.from_params(SimpleNamespace(**{**vars(keys), "quiet_gate_hz": 0.0}), fs, 2, 1) is None
 
 
+@pytest.mark.parametrize("f_c", [0.5, 1.0, 3.0])
+def test_lowpass2_rate_is_the_derivative_of_lowpass2_and_starts_at_rest(f_c):
+    """lowpass2_rate(f) on a signal = d/dt of lowpass2(f) on it: two ways, the frequency response
+    (j w times the low-pass's, to the bilinear map's warp) and a sampled chirp against the
+    low-pass's own output differenced (the trapezoidal rule, exact); at rest on a constant."""
+    from firmware_py.filters import lowpass2_rate
+
+    lp, rate = lowpass2(f_c, FS), lowpass2_rate(f_c, FS)
+    for fq in (0.1, f_c, 2.0 * f_c, 10.0):
+        # the bilinear derivative is 2 fs tanh(j w / (2 fs)) = j 2 fs tan(w / (2 fs)): j w at low f
+        d = 2j * FS * math.tan(math.pi * fq / FS)
+        assert rate.response(fq, FS) == pytest.approx(d * lp.response(fq, FS), rel=1e-9)
+        if fq <= FS / 20:
+            assert abs(rate.response(fq, FS)) == pytest.approx(2 * math.pi * fq * abs(lp.response(fq, FS)), rel=0.01)
+    t = np.arange(int(8 * FS)) / FS
+    x = np.sin(2 * math.pi * (0.2 * t + 0.3 * t * t))          # 0.2 -> 5 Hz
+    y_lp = np.array([lp(v) for v in x])
+    y_rate = np.array([rate(v) for v in x])
+    # the bilinear map is the trapezoidal rule: the mean of two steps' rates is their difference
+    step_difference = np.diff(y_lp) * FS
+    trapezoid = 0.5 * (y_rate[1:] + y_rate[:-1])
+    assert np.max(np.abs(trapezoid - step_difference)) <= 1e-9 * np.max(np.abs(step_difference))
+    rate.reset(3.0)
+    assert [rate(3.0) for _ in range(4)] == pytest.approx([0.0] * 4, abs=1e-12)
+    assert rate.b1 == 0.0 and rate.b0 == -rate.b2      # DC gain 0
+
+
+def test_quiet_input_derives_a_rate_channel_from_its_integral():
+    """QuietInput with ``derived_channels``: a derived channel's low band is the derivative of
+    its integral's low band. A shock whose differenced rate lost part of itself (an estimator
+    re-initialised at 0 in the middle of it) leaves a false steady rate in a low-pass of the rate,
+    none in the derived band, since the integral (the measured omega) came back to 0. Open, the
+    input passes as it is; bad indices and a missing integral are refused."""
+    from types import SimpleNamespace
+
+    fs = 200.0
+    keys = SimpleNamespace(quiet_gate_hz=3.0, quiet_gate_m_s2=(0.1, 0.16), quiet_band_hz=0.5,
+                           quiet_attack_s=0.05, quiet_release_s=1.0)
+    plain = QuietInput.from_params(keys, fs, 2, 1)
+    derived = QuietInput.from_params(keys, fs, 2, 1, derived_channels=(1,))
+    # omega: a 0.2 s pulse of rate (a sill's pitch: up and back), alpha its difference with a
+    # 40 ms stretch zeroed (the estimate re-initialised); the gate is shut by a steady 8 Hz band
+    n = int(8 * fs)
+    t = np.arange(n) / fs
+    omega = np.where((t > 1.0) & (t < 1.2), 0.2 * np.sin(math.pi * (t - 1.0) / 0.2) ** 2, 0.0)
+    alpha = np.gradient(omega, 1.0 / fs)
+    zeroed = (t > 1.1) & (t < 1.14)
+    lost = -np.sum(alpha[zeroed]) / fs
+    alpha[zeroed] = 0.0
+    out_plain, out_derived = [], []
+    for k in range(n):
+        band = math.sin(2 * math.pi * 8.0 * t[k])
+        out_plain.append(plain.step([0.0, alpha[k]], band)[1][1])
+        w, x = derived.step([0.0, alpha[k]], band, integrals=(omega[k],))
+        out_derived.append(x[1])
+    assert w == 0.0
+    # what each low band integrates to (the rate change it tells the planner of): the measured
+    # omega came back to 0, the differenced alpha lost ~0.07 rad/s in the zeroed stretch
+    assert np.sum(out_plain) / fs == pytest.approx(lost, rel=0.05)              # a false push
+    assert abs(np.sum(out_derived) / fs) < 0.02 * lost
+    open_gate = QuietInput.from_params(keys, fs, 2, 1, derived_channels=(1,))
+    assert open_gate.step([1.0, 2.0], 0.0, integrals=(5.0,)) == (1.0, [1.0, 2.0])
+    for bad in ((2,), (-1,), (1, 1), (0.5,)):
+        with pytest.raises(ValueError, match="derived_channels"):
+            QuietInput.from_params(keys, fs, 2, 1, derived_channels=bad)
+    with pytest.raises(ValueError, match="integrals"):
+        derived.step([0.0, 0.0], 0.0)
+
+
 @pytest.mark.parametrize("pole, zero", [(2.0, 5.7), (0.5, 1.0), (10.0, 40.0)])
 def test_shelf_is_whole_at_dc_pole_over_zero_far_above_and_matches_the_analog_shelf(pole, zero):
     f = shelf1(pole, zero, FS)

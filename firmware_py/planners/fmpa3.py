@@ -31,7 +31,12 @@ pendulum then seeing none of it) ran the wave into the stroke (HIL 0.13).
 Do no harm (the quiet gate, ``quiet_gate_hz`` > 0): a :class:`~firmware_py.filters.QuietInput` (its SpectralGate) on
 the vehicle's heave force f_z and the rotation's push at the object (h0 + dz) alpha1 above
 ``quiet_gate_hz`` (3 Hz) blends the planner's input from the input itself (gate open: what follows)
-to its low band (``quiet_band_hz``, 1 Hz; gate closed) and scales the mid band by the same weight.
+to its low band (``quiet_band_hz``, 0.7 Hz; gate closed) and scales the mid band by the same weight.
+alpha1's low band is the derivative of the pitch rate's (``quiet_alpha1_from_omega1``): the
+estimator differences alpha1 out of the gyro and re-initialises it at 0 when a shock trips its
+outlier gate, so a low-pass of alpha1 itself could keep a false push for a second after a sill
+(a 1 Hz low band at -1.9 rad/s^2 with the vehicle at rest again, the tray held 0.12 rad over;
+docs/PLANNERS.md, "The gate's low band").
 Rough floors, sills and vibration put a sustained band there that the 3 Hz drives cannot follow:
 the FMPA's tilt search chased it at its full tilt acceleration, and what the drives made of that
 was a low-frequency tilt wander of 10-40 mrad against a 5 mrad floor pitch (HIL vibration:100,
@@ -51,7 +56,7 @@ worse by the push's 3 Hz channel, -115 deg off there (robustness campaign, fmpa3
 1.305 -> 1.231, worst 1.655 -> 1.531, 9 worlds better and none worse; the paper's scenarios and
 braking and ramps the same; before the push, 3 Hz was no better than 3.5).
 
-Small motion is not chased (``small_signal_m_s2``, 0.1 m/s^2; 0: off): after the quiet gate, the
+Small motion is not chased (``small_signal_m_s2``, 0.15 m/s^2; 0: off): after the quiet gate, the
 heave force f_z and the rotation's push (h0 + dz) alpha1 pass a
 :class:`~firmware_py.filters.SmallSignalShrink`: each one's deviation from its slow baseline
 (``small_signal_baseline_hz``, 0.1 Hz) is shrunk as e^3 / (e^2 + s^2), s the scale (the push's in
@@ -112,7 +117,9 @@ class Fmpa3Params:
     The quiet gate (module docstring): ``quiet_gate_hz`` its corner [Hz] (0: off),
     ``quiet_gate_m_s2`` the rms [m/s^2] of the band where it starts to close and where it is shut,
     ``quiet_band_hz`` the low band kept when shut [Hz], ``quiet_attack_s`` / ``quiet_release_s``
-    how fast it closes and reopens [s]. ``push_feedforward``: the share (>= 0) of the vehicle
+    how fast it closes and reopens [s], ``quiet_alpha1_from_omega1`` whether alpha1's low band is
+    the derivative of the pitch rate's (true) or a low-pass of alpha1 itself (false).
+    ``push_feedforward``: the share (>= 0) of the vehicle
     rotation's push at the object, (h0 + dz) alpha1 up to ``mid_hz``, that the translation takes
     directly (module docstring; 0: off). ``heave_return_hz`` returns both feedforwards (the push's
     and the heave's) to centre. ``small_signal_m_s2``: the scale [m/s^2] below which the heave
@@ -125,10 +132,11 @@ class Fmpa3Params:
     rotate_about_m: float | None = None
     quiet_gate_hz: float = 3.0
     quiet_gate_m_s2: tuple[float, float] = (0.10, 0.16)
-    quiet_band_hz: float = 1.0
+    quiet_band_hz: float = 0.7
     quiet_attack_s: float = 0.05
     quiet_release_s: float = 1.0
-    small_signal_m_s2: float = 0.1
+    quiet_alpha1_from_omega1: bool = True
+    small_signal_m_s2: float = 0.15
     small_signal_baseline_hz: float = 0.1
     push_feedforward: float = 1.0
     fmpa: FmpaParams = field(default_factory=lambda: FmpaParams(horizon_points_s=(0.03, 0.06)))
@@ -151,6 +159,9 @@ class Fmpa3Params:
             raise ValueError(f"planner.fmpa3.push_feedforward must be a number >= 0, got {self.push_feedforward!r}")
         check_quiet_gate("planner.fmpa3", self.quiet_gate_hz, self.quiet_gate_m_s2, self.quiet_band_hz,
                          self.quiet_attack_s, self.quiet_release_s)
+        if not isinstance(self.quiet_alpha1_from_omega1, bool):
+            raise ValueError(f"planner.fmpa3.quiet_alpha1_from_omega1 must be true or false, "
+                             f"got {self.quiet_alpha1_from_omega1!r}")
         if self.low_hz >= self.mid_hz:
             raise ValueError(f"planner.fmpa3.low_hz ({self.low_hz}) must be below mid_hz ({self.mid_hz})")
 
@@ -185,8 +196,10 @@ class Fmpa3Planner(Planner):
         # rotation's push (y) and the mid-band heave (z), each returned to centre
         self.feedforward_pos = (0.0, 0.0)
         self.feedforward_vel = (0.0, 0.0)
-        # on (f_y, f_z, alpha1), gated on the heave force and the rotation's push; None: off
-        self.quiet = QuietInput.from_params(p, fs, 3, 2)
+        # on (f_y, f_z, alpha1), gated on the heave force and the rotation's push; alpha1's low
+        # band from the pitch rate's (quiet_alpha1_from_omega1). None: off
+        self._quiet_from_omega1 = p.quiet_alpha1_from_omega1
+        self.quiet = QuietInput.from_params(p, fs, 3, 2, (2,) if self._quiet_from_omega1 else ())
         # on (f_y, f_z, alpha1): the heave force and the rotation's push at the object; f_y (the
         # vehicle's own acceleration and slope) as it is. None: off
         small = p.small_signal_m_s2
@@ -205,7 +218,8 @@ class Fmpa3Planner(Planner):
         # (rough floors, sills, vibration), the planner sees only the input's low band and drops the
         # mid band, so it stops chasing what the tray cannot follow (see the module docstring).
         if self.quiet is not None:
-            w, x = self.quiet.step(x, x[1], self.lever_m * x[2])
+            w, x = self.quiet.step(x, x[1], self.lever_m * x[2],
+                                   integrals=(float(u.omega1_rad_s),) if self._quiet_from_omega1 else ())
         else:
             w = 1.0
         # ... and what is small against small_signal_m_s2 is not chased at all (module docstring)
