@@ -17,6 +17,8 @@ the 3DOF-FMPA's translation taking the rotation's push (docs/PLANNERS.md): 0.950
 With small motion not chased (``[planner.fmpa3] small_signal_m_s2``, docs/PLANNERS.md): 0.975x,
 0.985x, 0.997x, 0.069x and 0.137x: the sill is no longer above the flat tray, so the never-worse
 bound is asserted (it was a strict xfail); the robustness campaign still has runs above it.
+With the quiet gate's low band at 0.7 Hz, alpha1's from the pitch rate, and the shrink's scale
+at 0.15 m/s^2: 0.996x, 0.987x, 0.9987x, 0.071x and 0.158x.
 """
 from __future__ import annotations
 

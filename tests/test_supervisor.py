@@ -616,8 +616,11 @@ def test_hil_measured_error_is_small_on_the_model_s_drives_and_large_on_others()
     """Through the firmware, a rough floor (the charge goes to the fast band's supervisor): with
     the drives the model, the measured error is the reports' rounding and charging it changes
     nothing measurable; with a 3.5 Hz, 0.58-damped drive (the firmware assumes 3 Hz, 0.7) it is
-    several times larger (measured: rms 0.003 against 0.018 m/s^2; the nominal figure is the
-    second difference of the reports' rounding)."""
+    several times larger (measured: rms 0.003 against 0.018 m/s^2 when this was written; the
+    nominal figure is the second difference of the reports' rounding). The drives' departure
+    scales with what the planner asks of them, and on this weak floor fmpa3 now asks little (its
+    small-motion shrink and the quiet gate's 0.7 Hz band): 0.0031 against 0.0096 before the
+    band, 0.0030 against 0.0085 with it (on HIL horizontal 0.0029 against 0.029)."""
     base = {"hil": {"duration_s": 3.0}, "scenario": {"rough": {"iso_class": "A", "speed_m_s": 1.0}}}
     drive = {"bandwidth_hz": 3.5, "damping": 0.58, "transport_delay_s": 0.008}
     rms = {}
@@ -638,7 +641,7 @@ def test_hil_measured_error_is_small_on_the_model_s_drives_and_large_on_others()
                      result.firmware_counters["drive_model_error_rms_um"])
     assert rms["nominal, off"][0] == 0.0 and SupervisorParams().measured_error_gain == 2.0
     assert rms["nominal"][0] < 0.006
-    assert rms["unlike"][0] > 3.0 * rms["nominal"][0]
+    assert rms["unlike"][0] > 2.5 * rms["nominal"][0] and rms["unlike"][0] > 0.006
     assert abs(rms["nominal"][1] - rms["nominal, off"][1]) < 1e-3
     # the operator's counter of the same departure (legs, before any correction) [um]
     assert rms["nominal"][2] <= 5 and rms["unlike"][2] >= 20 * max(rms["nominal"][2], 1)
