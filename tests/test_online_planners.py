@@ -289,10 +289,53 @@ def test_fmpa3_small_signal_shrink_leaves_small_motion_alone_and_is_never_worse_
     assert tilt_shrunk < 0.3 * tilt_plain, (tilt_shrunk, tilt_plain)
     _, ratio = _pitch_response(1.0, 1.5, 3e-3, quiet_gate_hz=0.0, small_signal_m_s2=0.1)
     assert ratio < 0.6, ratio
-    for amplitude in (1e-4, 3e-4, 1e-3):
-        for frequency in (1.0, 2.5, 4.0):
-            _, ratio = _pitch_response(1.0, frequency, amplitude, quiet_gate_hz=0.0, small_signal_m_s2=0.1)
-            assert ratio < 1.0, (amplitude, frequency, ratio)
+    from firmware_py.planners.fmpa3 import Fmpa3Params
+    for scale in sorted({0.1, Fmpa3Params().small_signal_m_s2}):   # and the default's (0.15)
+        for amplitude in (1e-4, 3e-4, 1e-3):
+            for frequency in (1.0, 2.5, 4.0):
+                _, ratio = _pitch_response(1.0, frequency, amplitude, quiet_gate_hz=0.0, small_signal_m_s2=scale)
+                assert ratio < 1.0, (scale, amplitude, frequency, ratio)
+
+
+def _shock_behind_a_shut_gate(from_omega1: bool):
+    """The 3DOF-FMPA in an ideal loop, its quiet gate shut by a steady 8 Hz heave, meets a
+    sill-like pitch pulse (10 mrad, 0.2 s) whose alpha1 lost 40 ms in the middle, as the
+    estimator's re-initialisation at 0 does: (largest tilt after the pulse began, largest tilt
+    from 0.8 s after it) [rad]."""
+    from firmware_py.planners.base import VehicleInput
+    from firmware_py.planners.fmpa3 import Fmpa3Params, Fmpa3Planner
+
+    model, dt = ObjectParams(), 0.005
+    planner = Fmpa3Planner(Fmpa3Params(quiet_alpha1_from_omega1=from_omega1), model)
+    planner.reset(dt)
+    q, qd = np.zeros(3), np.zeros(3)
+    t = np.arange(int(4.0 / dt)) * dt
+    theta1 = np.where((t > 1.0) & (t < 1.2), 0.01 * np.sin(math.pi * (t - 1.0) / 0.2) ** 2, 0.0)
+    omega1 = np.gradient(theta1, dt)
+    alpha1 = np.gradient(omega1, dt)
+    alpha1[(t > 1.1) & (t < 1.14)] = 0.0
+    tilt = []
+    for k, tk in enumerate(t):
+        f = (model.g * math.sin(theta1[k]), model.g + (math.sin(2 * math.pi * 8.0 * tk) if tk > 0.3 else 0.0))
+        acc = planner.step(VehicleInput(tk, np.array(f), omega1[k], alpha1[k]),
+                           PlanarMotion(q.copy(), qd.copy(), np.zeros(3)))
+        q, qd = q + qd * dt + 0.5 * acc * dt * dt, qd + acc * dt
+        tilt.append(q[2])
+        if tk > 0.9:
+            assert planner.quiet.open == 0.0
+    tilt = np.abs(np.array(tilt))
+    return tilt[t > 1.0].max(), tilt[t > 2.0].max()
+
+
+def test_fmpa3_quiet_gate_takes_alpha1s_low_band_from_the_pitch_rate():
+    """quiet_alpha1_from_omega1 (the default): behind a shut gate, alpha1's low band is the
+    derivative of omega1's, so a pulse whose alpha1 lost a stretch leaves no false push: 0.8 s
+    after it the tray is back within 0.1 mrad (measured), where the low-pass of alpha1 itself
+    still holds 1.7 mrad. The pulse itself is answered alike (2.4 against 2.2 mrad)."""
+    peak_on, after_on = _shock_behind_a_shut_gate(True)
+    peak_off, after_off = _shock_behind_a_shut_gate(False)
+    assert after_off > 1e-3 and after_on < 0.2 * after_off, (after_on, after_off)
+    assert 0.5 * peak_off < peak_on < 2.0 * peak_off, (peak_on, peak_off)
 
 
 def test_fmpa3_small_signal_shrink_off_and_bad_keys():
@@ -302,7 +345,7 @@ def test_fmpa3_small_signal_shrink_off_and_bad_keys():
     planner.reset(0.005)
     assert planner.small is None
     for key, bad in (("small_signal_m_s2", -0.1), ("small_signal_m_s2", float("nan")),
-                     ("small_signal_baseline_hz", 0.0)):
+                     ("small_signal_baseline_hz", 0.0), ("quiet_alpha1_from_omega1", 1)):
         with pytest.raises(ValueError, match=f"planner.fmpa3.{key}"):
             Fmpa3Params(**{key: bad})
 
