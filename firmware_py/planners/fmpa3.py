@@ -35,8 +35,8 @@ to its low band (``quiet_band_hz``, 0.7 Hz; gate closed) and scales the mid band
 alpha1's low band is the derivative of the pitch rate's (``quiet_alpha1_from_omega1``): the
 estimator differences alpha1 out of the gyro and re-initialises it at 0 when a shock trips its
 outlier gate, so a low-pass of alpha1 itself could keep a false push for a second after a sill
-(a 1 Hz low band at -1.9 rad/s^2 with the vehicle at rest again, the tray held 0.12 rad over;
-docs/PLANNERS.md, "The gate's low band").
+(a 1 Hz low band at -1.9 rad/s^2 with the vehicle at rest again, and the tray tilted 0.12 rad
+for it; docs/PLANNERS.md, "The gate's low band").
 Rough floors, sills and vibration put a sustained band there that the 3 Hz drives cannot follow:
 the FMPA's tilt search chased it at its full tilt acceleration, and what the drives made of that
 was a low-frequency tilt wander of 10-40 mrad against a 5 mrad floor pitch (HIL vibration:100,
