@@ -479,9 +479,11 @@ class ToneCanceller:
     """The planner's input channels :meth:`without_tone` takes the tone out of (f_y, f_z, omega1,
     alpha1, f_y', f_z', alpha1')."""
     STOP_RESIDUAL = 0.7
-    """The gyro's residual rms about the tone's reconstruction, as a share of the tone's rms,
-    above which the tone counts as stopped (the authority then falls, at ``fall_s``, and the
-    frequency loop holds)."""
+    """The IMU's residual rms about the tone's reconstruction, as a share of the tone's rms, above
+    which the tone counts as stopped, on every channel that shows it (f_y, f_z and the gyro; the
+    authority then falls, at ``fall_s``, and the frequency loop holds). Judged on every channel
+    because a weak one is mostly noise: a 0.46 mrad pitch at 3.5 Hz is 0.01 rad/s on the gyro,
+    near its noise, and the gyro alone called that tone stopped in its first second."""
 
     def __init__(self, params: ToneParams, dt_s: float, leg_jacobian, drive_models, flat_tray_forces,
                  r_imu_m=(0.0, 0.0), leg_speed_max_m_s: float = 0.5, g: float = 9.81) -> None:
@@ -577,7 +579,9 @@ class ToneCanceller:
         over a re-lock, an old tone's hours of learning let a new one be given up at once."""
         self.error_ratio = 1.0
         self._learnt_s = 0.0
-        self._residual2 = self._tone2 = 0.0
+        # per IMU channel (f_y, f_z, omega_x): the residual's and the tone's mean squares
+        self._residual2 = [0.0, 0.0, 0.0]
+        self._tone2 = [0.0, 0.0, 0.0]
 
     def _restart_frequency_loop(self) -> None:
         """The phase-locked loop's state starts afresh (no rotation measured, not settled): at a
@@ -614,22 +618,34 @@ class ToneCanceller:
     def _push_imu(self, t_sample_s: float, f_y: float, f_z: float, omega_x: float) -> None:
         ph = self.phase(t_sample_s)
         imu = self._imu
-        # the gyro against the tone's reconstruction: when the tone stops (a machine switched
-        # off) the reconstruction runs on for a period; the residual says so within a quarter
-        if self.authority > 0.0 and imu.ready:
-            p_w = imu.value(2)
-            predicted = imu.mean(2) + (p_w * cmath.exp(1j * ph)).real
-            r = omega_x - predicted
+        # the readings against the tone's reconstruction: when the tone stops (a machine switched
+        # off) the reconstruction runs on for a period; the residual says so within a quarter.
+        # Measured whenever the tone is locked, not only while it is applied: a stop called while
+        # the authority fell must be able to clear (it used to stay called for the whole run)
+        if imu.ready:
+            rot = cmath.exp(1j * ph)
             k = min(1.0, 4.0 * (t_sample_s - self._t_residual) * self.omega / (2.0 * math.pi))
-            self._residual2 += (r * r - self._residual2) * k
-            self._tone2 += (0.5 * (p_w * p_w.conjugate()).real - self._tone2) * k
+            res2, tone2 = self._residual2, self._tone2
+            for c, v in enumerate((f_y, f_z, omega_x)):
+                p_c = imu.value(c)
+                r = v - (imu.mean(c) + (p_c * rot).real)
+                res2[c] += (r * r - res2[c]) * k
+                tone2[c] += (0.5 * (p_c * p_c.conjugate()).real - tone2[c]) * k
         self._t_residual = t_sample_s
         imu.push(t_sample_s, (f_y, f_z, omega_x), ph)
 
     @property
     def tone_stopped(self) -> bool:
-        """Whether the gyro's residual about the tone's reconstruction is as large as the tone."""
-        return self._residual2 > self.STOP_RESIDUAL ** 2 * self._tone2 > 0.0
+        """Whether on every IMU channel the residual about the tone's reconstruction is nearly as
+        large as the tone (``STOP_RESIDUAL``; False before any channel has been measured)."""
+        share2 = self.STOP_RESIDUAL ** 2
+        seen = False
+        for r2, t2 in zip(self._residual2, self._tone2):
+            if t2 > 0.0:
+                if r2 <= share2 * t2:
+                    return False
+                seen = True
+        return seen
 
     def step(self, now: float, f_t_flat: float, measured_legs, t_measured_s: float) -> bool:
         """One cycle: the detector's sample (the flat tray's tangential force [m/s^2] from the

@@ -168,6 +168,39 @@ def test_canceller_converges_on_drives_unlike_its_model():
     assert tone.harm_releases == 0
 
 
+def test_a_tone_weak_on_the_gyro_is_applied_and_a_stopped_tone_is_let_go():
+    """A 3.5 Hz vibration, 0.8 mrad of pitch and 0.33 mm of heave: on the gyro the tone (12 mrad/s
+    rms) is no larger than the noise (12 mrad/s rms), on f_z it is 30 times the noise (HIL
+    vibration:300, world 3 of my weak set: 0.46 mrad, 3.5 Hz, the gyro at 200 Hz). Judged on the
+    gyro alone the tone was called stopped while the authority rose and, the residual then no
+    longer measured, stayed so (the code before: authority at most 0.017 for the rest of the
+    run). Judged on every channel it is applied (authority 1); when the machine stops at 6 s,
+    every channel's residual is the old tone and the authority falls to 0."""
+    dt = 0.005
+    f0 = 3.5
+    w = 2 * math.pi * f0
+    tone, legs, rng = _canceller_rig(dt)
+    pitch_amp, heave_amp = 0.0008, 0.00033
+    measured = [0.0] * 6
+    authority = {}
+    for n in range(int(8.0 / dt)):
+        now = n * dt
+        on = 1.0 if now < 6.0 else 0.0
+        for k in range(2):   # a 400 Hz IMU
+            ts = now - dt + (k + 1) * dt / 2
+            rate = on * pitch_amp * w * math.cos(w * ts) + 0.012 * rng.standard_normal()
+            f_z = 9.81 - on * heave_amp * w * w * math.sin(w * ts + 1.0) + 0.005 * rng.standard_normal()
+            tone.push_imu(ts, 0.005 * rng.standard_normal(), f_z, rate)
+        f_t = on * _RIG_H_M * pitch_amp * w * w * math.sin(w * now) + 0.002 * rng.standard_normal()
+        tone.step(now, f_t, measured, now - dt)
+        pos, _, _ = tone.offsets(now)
+        measured = [0.35 + legs[i](pos[i]) for i in range(6)]
+        authority[round(now, 3)] = tone.authority
+    assert tone.locks >= 1
+    assert authority[5.995] == 1.0, max(authority.values())
+    assert authority[7.995] == 0.0
+
+
 def test_a_new_tone_waits_for_the_old_ones_fade_and_is_judged_afresh():
     """The vibration's frequency jumps from 7 to 10 Hz. The old tone fades out at its own
     frequency (retuning the fading command to the new tone would play the old weights at the
