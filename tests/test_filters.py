@@ -7,7 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from firmware_py.filters import Biquad, BiquadChain, SpectralGate, highpass1, highpass2, lowpass1, lowpass2, shelf1
+from hypothesis import given, settings, strategies as st
+
+from firmware_py.filters import (Biquad, BiquadChain, QuietInput, SmallSignalShrink, SpectralGate, highpass1,
+                                 highpass2, lowpass1, lowpass2, lowpass2_rate, shelf1, soft_shrink)
 
 FS = 200.0
 MINUS_3DB = 1.0 / math.sqrt(2.0)
@@ -167,8 +170,6 @@ def test_quiet_input_passes_the_input_while_open_and_blends_to_its_low_band_when
     input's 0.1 Hz low band (the step's fast part gone); off (quiet_gate_hz = 0) is None."""
     from types import SimpleNamespace
 
-    from firmware_py.filters import QuietInput
-
     fs = 200.0
     keys = SimpleNamespace(quiet_gate_hz=4.0, quiet_gate_m_s2=(0.15, 0.3), quiet_band_hz=0.1,
                            quiet_attack_s=0.05, quiet_release_s=1.0)
@@ -189,8 +190,6 @@ def test_lowpass2_rate_is_the_derivative_of_lowpass2_and_starts_at_rest(f_c):
     """lowpass2_rate(f) on a signal = d/dt of lowpass2(f) on it: two ways, the frequency response
     (j w times the low-pass's, to the bilinear map's warp) and a sampled chirp against the
     low-pass's own output differenced (the trapezoidal rule, exact); at rest on a constant."""
-    from firmware_py.filters import lowpass2_rate
-
     lp, rate = lowpass2(f_c, FS), lowpass2_rate(f_c, FS)
     for fq in (0.1, f_c, 2.0 * f_c, 10.0):
         # the bilinear derivative is 2 fs tanh(j w / (2 fs)) = j 2 fs tan(w / (2 fs)): j w at low f
@@ -291,10 +290,6 @@ def test_a_chain_is_its_sections_in_series_and_resets_to_their_steady_state():
 
 # ---- the small-signal shrink (do no harm on small fast content) ----
 
-from hypothesis import given, settings, strategies as st  # noqa: E402
-
-from firmware_py.filters import QuietInput, soft_shrink  # noqa: E402
-
 
 def test_soft_shrink_passes_large_deviations_and_takes_small_ones_away():
     d = 0.1
@@ -321,8 +316,6 @@ def test_small_signal_shrink_takes_a_small_wobble_away_passes_a_step_at_once_and
     """Scales (0.1, 0): a 6 Hz wobble of 0.03 on 9.81 comes out of the first channel at about a
     tenth of its size around its baseline, and of the second (scale 0) as it is; a 2.0 step on
     the first passes at once (no lag: the step's first sample is 0.99 of it), with slope ~1."""
-    from firmware_py.filters import SmallSignalShrink
-
     fs = 200.0
     shrink = SmallSignalShrink((0.1, 0.0), 0.1, fs)
     out = []
@@ -338,8 +331,6 @@ def test_small_signal_shrink_takes_a_small_wobble_away_passes_a_step_at_once_and
 
 
 def test_small_signal_shrink_refuses_bad_scales():
-    from firmware_py.filters import SmallSignalShrink
-
     for bad in ((), (0.1, -1.0), (float("nan"),), (float("inf"),)):
         with pytest.raises(ValueError, match="small-signal"):
             SmallSignalShrink(bad, 0.1, 200.0)
